@@ -1,0 +1,344 @@
+"""Launchers over the Warp dynamics kernels: allocate once per problem size, launch many times.
+
+    dyn = ArmDynamics(RobotModel.from_mjcf("ur5e"))
+    qdd = dyn.forward_dynamics(q, qd, tau, wrench)      # [K, n]
+    roll = dyn.rollout_problem(K=256, horizon=30)       # allocates once
+    x = roll.forward(x0, tau)                           # [K, T+1, 2n]
+    g_x0, g_tau, g_wrench = roll.backward(grad_x)       # adjoints of sum(grad_x * x)
+    x = rollout_torch(dyn, x0, tau)                     # torch autograd through the Warp adjoint
+
+Shapes: K samples, n joints, T steps; x = (q, qd) is [.., 2n]; a wrench is [K, (T,) n, 6] with
+MuJoCo's `xfrc_applied` layout (force then torque, world frame, at the link body's centre of mass).
+Inputs are numpy or torch arrays of floats; results are float64 numpy arrays (torch from the bridge).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import warp as wp
+
+from .errors import ShapeError
+from .kernels import dynamics as kern
+from .robots.model import RobotModel
+
+_WORKSPACE_FIELDS = [name for name in kern.Workspace.vars]
+
+
+def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    """A float64 numpy copy of `value`, checked against `shape` (-1: any). Raises ShapeError."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
+        raise ShapeError(f"{name}: expected an array of floats, got dtype {arr.dtype}")
+    if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape)):
+        want = "[" + ", ".join("*" if s == -1 else str(s) for s in shape) + "]"
+        raise ShapeError(f"{name}: expected shape {want}, got {list(arr.shape)}")
+    return arr.astype(np.float64, copy=False)
+
+
+def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
+    """The kernel-side parameters of a robot."""
+
+    def vec(values):
+        return wp.array(np.asarray(values, dtype=np.float64), dtype=wp.vec3d, device=device)
+
+    def scalars(values):
+        return wp.array(np.asarray(values, dtype=np.float64), dtype=wp.float64, device=device)
+
+    def mats(values):
+        return wp.array(np.asarray(values, dtype=np.float64), dtype=wp.mat33d, device=device)
+
+    def quat_to_mat(quat_wxyz):
+        w, x, y, z = np.asarray(quat_wxyz, dtype=np.float64) / np.linalg.norm(quat_wxyz)
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+
+    m = kern.ChainModel()
+    m.n = robot.n
+    m.tree_pos = vec(robot.tree_pos)
+    m.tree_rot = mats([quat_to_mat(q) for q in robot.tree_quat])
+    m.axis = vec(robot.joint_axis)
+    m.anchor = vec(robot.joint_anchor)
+    m.qpos_ref = scalars(robot.qpos_ref)
+    m.mass = scalars(robot.mass)
+    m.com = vec(robot.com)
+    m.inertia = mats(robot.inertia)
+    m.wrench_point = vec(robot.wrench_point)
+    m.armature = scalars(robot.armature)
+    m.damping = scalars(robot.damping)
+    m.stiffness = scalars(robot.stiffness)
+    m.spring_ref = scalars(robot.spring_ref)
+    m.gravity = wp.vec3d(*robot.gravity)
+    m.flange_link = robot.flange_link
+    m.flange_pos = wp.vec3d(*robot.flange_pos)
+    m.flange_rot = wp.mat33d(*quat_to_mat(robot.flange_quat).reshape(-1))
+    return m
+
+
+def _workspace(K: int, T: int, n: int, device: str, requires_grad: bool) -> kern.Workspace:
+    ws = kern.Workspace()
+    for name in _WORKSPACE_FIELDS:
+        dtype = kern.Workspace.vars[name].type.dtype
+        links = n if name in ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force") else n + 1
+        setattr(ws, name, wp.zeros((K, T, links), dtype=dtype, device=device, requires_grad=requires_grad))
+    return ws
+
+
+def _adjoint_workspace(ws: kern.Workspace) -> kern.Workspace:
+    adj = kern.Workspace()
+    for name in _WORKSPACE_FIELDS:
+        setattr(adj, name, getattr(ws, name).grad)
+    return adj
+
+
+def _zero_grads(*arrays) -> None:
+    for arr in arrays:
+        if not isinstance(arr, wp.array):  # a Workspace struct
+            _zero_grads(*(getattr(arr, name) for name in _WORKSPACE_FIELDS))
+        elif arr.grad is not None:
+            arr.grad.zero_()
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Forward kinematics of K configurations (world frame)."""
+
+    link_pos: np.ndarray  # [K, n, 3] link frame origins (MuJoCo xpos)
+    link_rot: np.ndarray  # [K, n, 3, 3] link orientations (MuJoCo xmat)
+    flange_pos: np.ndarray  # [K, 3] (MuJoCo site_xpos)
+    flange_rot: np.ndarray  # [K, 3, 3] (MuJoCo site_xmat)
+    flange_jac: np.ndarray  # [K, 6, n] rows 0-2 translational (jacp), 3-5 rotational (jacr)
+
+
+class PointEvaluation:
+    """Single-instant kernels for K samples: forward and inverse dynamics, mass matrix, kinematics.
+
+    The Warp arrays are public so a `wp.Tape` can record `launch_*` and differentiate:
+    x [K, 1, 2n], tau [K, 1, n], wrench [K, 1, n] (spatial_vectord), qdd [K, 1, n],
+    mass_matrix [K, n, n], link_pos [K, n], link_rot [K, n], flange_pos [K], flange_rot [K],
+    flange_jac [K, 6, n].
+    """
+
+    def __init__(self, model: kern.ChainModel, K: int, n: int, device: str, requires_grad: bool = False):
+        self.model, self.K, self.n, self.device = model, K, n, device
+
+        def zeros(shape, dtype=wp.float64):
+            return wp.zeros(shape, dtype=dtype, device=device, requires_grad=requires_grad)
+
+        self.x = zeros((K, 1, 2 * n))
+        self.tau = zeros((K, 1, n))
+        self.wrench = zeros((K, 1, n), wp.spatial_vectord)
+        self.qdd = zeros((K, 1, n))
+        self.mass_matrix = zeros((K, n, n))
+        self.link_pos = zeros((K, n), wp.vec3d)
+        self.link_rot = zeros((K, n), wp.mat33d)
+        self.flange_pos = zeros((K,), wp.vec3d)
+        self.flange_rot = zeros((K,), wp.mat33d)
+        self.flange_jac = zeros((K, 6, n))
+        self.ws = _workspace(K, 1, n, device, requires_grad)
+
+    def set_state(self, q, qd=None, tau=None, wrench=None, qdd=None) -> None:
+        K, n = self.K, self.n
+        x = self.x.numpy()
+        x[:, 0, :n] = _as_float64("q", q, (K, n))
+        x[:, 0, n:] = 0.0 if qd is None else _as_float64("qd", qd, (K, n))
+        self.x.assign(x)
+        if tau is not None:
+            self.tau.assign(_as_float64("tau", tau, (K, n)).reshape(K, 1, n))
+        if qdd is not None:
+            self.qdd.assign(_as_float64("qdd", qdd, (K, n)).reshape(K, 1, n))
+        w = np.zeros((K, 1, n, 6)) if wrench is None else _as_float64("wrench", wrench, (K, n, 6)).reshape(K, 1, n, 6)
+        self.wrench.assign(w)
+
+    def launch_forward_dynamics(self) -> None:
+        wp.launch(kern.forward_dynamics_kernel, self.K, [self.model, self.x, self.tau, self.wrench, self.ws, self.qdd], device=self.device)
+
+    def launch_inverse_dynamics(self) -> None:
+        wp.launch(kern.inverse_dynamics_kernel, self.K, [self.model, self.x, self.qdd, self.wrench, self.ws, self.tau], device=self.device)
+
+    def launch_mass_matrix(self) -> None:
+        wp.launch(kern.mass_matrix_kernel, self.K, [self.model, self.x, self.ws, self.mass_matrix], device=self.device)
+
+    def launch_kinematics(self) -> None:
+        outputs = [self.link_pos, self.link_rot, self.flange_pos, self.flange_rot, self.flange_jac]
+        wp.launch(kern.forward_kinematics_kernel, self.K, [self.model, self.x, self.ws, *outputs], device=self.device)
+
+
+class RolloutProblem:
+    """K rollouts of T steps with the model's timestep (MuJoCo's Euler integrator, implicit damping).
+
+    Arrays: x0 [K, 2n], tau [K, T, n], wrench [K, T, n] (spatial_vectord), x [K, T+1, 2n],
+    qdd [K, T, n]. `forward` and `backward` replay recorded launches (no per-call Python
+    argument packing), which is what keeps a K = 1 rollout plus its adjoint well under a millisecond.
+    """
+
+    def __init__(self, model: kern.ChainModel, K: int, T: int, n: int, dt: float, device: str):
+        self.K, self.T, self.n, self.dt, self.device = K, T, n, dt, device
+
+        def zeros(shape, dtype=wp.float64):
+            return wp.zeros(shape, dtype=dtype, device=device, requires_grad=True)
+
+        self.x0 = zeros((K, 2 * n))
+        self.tau = zeros((K, T, n))
+        self.wrench = zeros((K, T, n), wp.spatial_vectord)
+        self.qdd = zeros((K, T, n))
+        self.x = zeros((K, T + 1, 2 * n))
+        self.ws = _workspace(K, T, n, device, requires_grad=True)
+        inputs = [model, self.x0, self.tau, self.wrench, wp.float64(dt), T, self.ws]
+        outputs = [self.qdd, self.x]
+        self._forward = wp.launch(kern.rollout_kernel, K, inputs, outputs, device=device, record_cmd=True)
+        adj_inputs = [kern.ChainModel(), self.x0.grad, self.tau.grad, self.wrench.grad, wp.float64(0.0), 0, _adjoint_workspace(self.ws)]
+        adj_outputs = [self.qdd.grad, self.x.grad]
+        self._adjoint = wp.launch(
+            kern.rollout_kernel, K, inputs, outputs, adj_inputs, adj_outputs, device=device, adjoint=True, record_cmd=True
+        )
+        self.generation = 0  # counts forward runs, so a stale backward can replay its own forward
+
+    def set_inputs(self, x0, tau, wrench=None) -> None:
+        K, T, n = self.K, self.T, self.n
+        self.x0.assign(_as_float64("x0", x0, (K, 2 * n)))
+        self.tau.assign(_as_float64("tau", tau, (K, T, n)))
+        if wrench is None:
+            self.wrench.zero_()
+        else:
+            self.wrench.assign(_as_float64("wrench", wrench, (K, T, n, 6)))
+
+    def launch(self) -> None:
+        """Run the rollout on the arrays as they are (recorded launch)."""
+        self._forward.launch()
+        self.generation += 1
+
+    def forward(self, x0, tau, wrench=None) -> np.ndarray:
+        """States [K, T+1, 2n] from x0 [K, 2n] under tau [K, T, n] and wrench [K, T, n, 6]."""
+        self.set_inputs(x0, tau, wrench)
+        self.launch()
+        return self.x.numpy().copy()
+
+    def backward(self, grad_x, grad_qdd=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Adjoints (d/dx0 [K, 2n], d/dtau [K, T, n], d/dwrench [K, T, n, 6]) of
+        sum(grad_x * x) + sum(grad_qdd * qdd) at the inputs of the last forward run."""
+        K, T, n = self.K, self.T, self.n
+        _zero_grads(self.x0, self.tau, self.wrench, self.qdd, self.ws)
+        self.x.grad.assign(_as_float64("grad_x", grad_x, (K, T + 1, 2 * n)))
+        if grad_qdd is not None:
+            self.qdd.grad.assign(_as_float64("grad_qdd", grad_qdd, (K, T, n)))
+        self._adjoint.launch()
+        return self.x0.grad.numpy().copy(), self.tau.grad.numpy().copy(), self.wrench.grad.numpy().copy()
+
+
+class ArmDynamics:
+    """Nominal dynamics of one robot on one Warp device; problems are cached per size."""
+
+    def __init__(self, robot: RobotModel, device: str = "cpu"):
+        self.robot = robot
+        self.n = robot.n
+        self.device = device
+        self.model = chain_model(robot, device)
+        self._points: dict[int, PointEvaluation] = {}
+        self._rollouts: dict[tuple[int, int], RolloutProblem] = {}
+
+    def point_evaluation(self, K: int) -> PointEvaluation:
+        if K not in self._points:
+            self._points[K] = PointEvaluation(self.model, K, self.n, self.device)
+        return self._points[K]
+
+    def rollout_problem(self, K: int, horizon: int) -> RolloutProblem:
+        if K < 1 or horizon < 1:
+            raise ShapeError(f"rollout needs K >= 1 and horizon >= 1, got K={K}, horizon={horizon}")
+        key = (K, horizon)
+        if key not in self._rollouts:
+            self._rollouts[key] = RolloutProblem(self.model, K, horizon, self.n, self.robot.timestep, self.device)
+        return self._rollouts[key]
+
+    def _batch(self, q) -> PointEvaluation:
+        shape = np.shape(q)
+        if len(shape) != 2 or shape[1] != self.n:
+            raise ShapeError(f"q: expected shape [K, {self.n}], got {list(shape)}")
+        return self.point_evaluation(shape[0])
+
+    def forward_dynamics(self, q, qd, tau, wrench=None) -> np.ndarray:
+        """Joint accelerations [K, n] (as mj_forward's qacc with qfrc_applied = tau)."""
+        p = self._batch(q)
+        p.set_state(q, qd, tau=tau, wrench=wrench)
+        p.launch_forward_dynamics()
+        return p.qdd.numpy()[:, 0].copy()
+
+    def inverse_dynamics(self, q, qd, qdd, wrench=None) -> np.ndarray:
+        """Joint torques [K, n] that give qdd, net of joint damping, springs and the wrenches."""
+        p = self._batch(q)
+        p.set_state(q, qd, qdd=qdd, wrench=wrench)
+        p.launch_inverse_dynamics()
+        return p.tau.numpy()[:, 0].copy()
+
+    def bias_forces(self, q, qd) -> np.ndarray:
+        """h(q, qd) [K, n]: Coriolis, centrifugal, gravity and passive torques (tau = M qdd + h)."""
+        return self.inverse_dynamics(q, qd, np.zeros(np.shape(q)))
+
+    def mass_matrix(self, q) -> np.ndarray:
+        """Joint-space inertia [K, n, n], armature included (MuJoCo's full qM)."""
+        p = self._batch(q)
+        p.set_state(q)
+        p.launch_mass_matrix()
+        return p.mass_matrix.numpy().copy()
+
+    def kinematics(self, q) -> Kinematics:
+        p = self._batch(q)
+        p.set_state(q)
+        p.launch_kinematics()
+        return Kinematics(
+            link_pos=p.link_pos.numpy().copy(),
+            link_rot=p.link_rot.numpy().copy(),
+            flange_pos=p.flange_pos.numpy().copy(),
+            flange_rot=p.flange_rot.numpy().copy(),
+            flange_jac=p.flange_jac.numpy().copy(),
+        )
+
+    def rollout(self, x0, tau, wrench=None) -> np.ndarray:
+        """States [K, T+1, 2n] of K rollouts; T is tau's second dimension."""
+        shape = np.shape(tau)
+        if len(shape) != 3:
+            raise ShapeError(f"tau: expected shape [K, T, {self.n}], got {list(shape)}")
+        return self.rollout_problem(shape[0], shape[1]).forward(x0, tau, wrench)
+
+
+class _RolloutFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, problem: RolloutProblem, x0: torch.Tensor, tau: torch.Tensor, wrench: torch.Tensor | None):
+        problem.forward(x0, tau, wrench)
+        ctx.problem = problem
+        ctx.generation = problem.generation
+        ctx.dtype = x0.dtype
+        ctx.has_wrench = wrench is not None
+        ctx.save_for_backward(x0.detach(), tau.detach(), *(() if wrench is None else (wrench.detach(),)))
+        return torch.from_numpy(problem.x.numpy().copy()).to(x0.dtype)
+
+    @staticmethod
+    def backward(ctx, grad_x: torch.Tensor):
+        problem: RolloutProblem = ctx.problem
+        if problem.generation != ctx.generation:
+            # The shared scratch was overwritten by another rollout since: replay ours first.
+            saved = ctx.saved_tensors
+            problem.forward(saved[0], saved[1], saved[2] if ctx.has_wrench else None)
+        g_x0, g_tau, g_wrench = problem.backward(grad_x.detach().to(torch.float64).cpu().numpy())
+        to = lambda a: torch.from_numpy(a).to(ctx.dtype)  # noqa: E731
+        return None, to(g_x0), to(g_tau), (to(g_wrench) if ctx.has_wrench else None)
+
+
+def rollout_torch(dyn: ArmDynamics, x0: torch.Tensor, tau: torch.Tensor, wrench: torch.Tensor | None = None) -> torch.Tensor:
+    """Differentiable rollout: x [K, T+1, 2n] from x0 [K, 2n], tau [K, T, n], wrench [K, T, n, 6].
+
+    Gradients flow to x0, tau and wrench through the Warp adjoint (computed in float64).
+    """
+    if tau.ndim != 3:
+        raise ShapeError(f"tau: expected shape [K, T, {dyn.n}], got {list(tau.shape)}")
+    problem = dyn.rollout_problem(tau.shape[0], tau.shape[1])
+    return _RolloutFunction.apply(problem, x0, tau, wrench)

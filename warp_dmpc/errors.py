@@ -1,0 +1,21 @@
+"""Named exceptions. The CLI turns each into a one-line message and exit code 2."""
+
+
+class DmpcError(Exception):
+    """Base class of every error warp-dmpc raises on purpose."""
+
+
+class UnknownRobotError(DmpcError):
+    """A robot name that is neither a shipped model nor an existing MJCF path."""
+
+
+class ModelFormatError(DmpcError):
+    """An MJCF file that is missing, malformed, or not a serial chain of hinge joints."""
+
+
+class ShapeError(DmpcError):
+    """An array given to a launcher with the wrong shape or dtype."""
+
+
+class ToleranceError(DmpcError):
+    """A dynamics check against MuJoCo beyond its tolerance."""

@@ -1,0 +1,351 @@
+"""`RobotModel`: the parameters of a fixed-base serial chain of hinge joints, read from MuJoCo.
+
+The chain is read from a compiled `mujoco.MjModel`, never from the XML text, so any MJCF MuJoCo
+accepts (meshes, defaults, includes) loads the same way. Conventions:
+
+- link i is the i-th MuJoCo body that carries a joint; its frame is that body's frame;
+- bodies without a joint are welded to their nearest moving ancestor: their inertia is merged into
+  that link (bodies welded to the world are part of the fixed base and are ignored);
+- `tree_pos[i]`, `tree_quat[i]` (w x y z) place link i's frame, at joint angle `qpos_ref[i]`,
+  in link i-1's frame (link 0: in the world frame), composing any welded bodies between them;
+- the hinge of link i turns about `joint_axis[i]` through `joint_anchor[i]`, both in link i's
+  frame, by the angle q[i] - qpos_ref[i] (MuJoCo's qpos0);
+- `mass`, `com`, `inertia` are the merged rigid body of link i in its own frame (inertia about
+  the centre of mass);
+- `wrench_point[i]` is the MuJoCo body's own centre of mass in link i's frame: where MuJoCo's
+  `xfrc_applied` acts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ..errors import ModelFormatError, UnknownRobotError
+
+MODELS_DIR = Path(__file__).parent / "models"
+SHIPPED_ROBOTS = ("ur5e", "panda", "planar2")
+FLANGE_SITE = "flange"
+HOME_KEY = "home"
+VELOCITY_LIMIT_NUMERIC = "velocity_limit"
+
+_INTEGRATOR_NAMES = {
+    int(mujoco.mjtIntegrator.mjINT_EULER): "Euler",
+    int(mujoco.mjtIntegrator.mjINT_RK4): "RK4",
+    int(mujoco.mjtIntegrator.mjINT_IMPLICIT): "implicit",
+    int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST): "implicitfast",
+}
+_JOINT_TYPE_NAMES = {
+    int(mujoco.mjtJoint.mjJNT_FREE): "free",
+    int(mujoco.mjtJoint.mjJNT_BALL): "ball",
+    int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
+    int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
+}
+
+
+def resolve_mjcf(name_or_path: str | Path) -> Path:
+    """The MJCF file of a shipped robot name, or an existing path. Raises UnknownRobotError."""
+    text = str(name_or_path)
+    if text in SHIPPED_ROBOTS:
+        return MODELS_DIR / f"{text}.xml"
+    path = Path(text).expanduser()
+    if path.suffix.lower() == ".xml" or path.exists():
+        if not path.is_file():
+            raise UnknownRobotError(f"MJCF file not found: {path}")
+        return path.resolve()
+    raise UnknownRobotError(
+        f"unknown robot {text!r}: expected one of {', '.join(SHIPPED_ROBOTS)} or a path to an MJCF file"
+    )
+
+
+def load_mjmodel(name_or_path: str | Path) -> mujoco.MjModel:
+    """Compile the MJCF of a robot name or path with MuJoCo. Raises ModelFormatError."""
+    path = resolve_mjcf(name_or_path)
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    except Exception as exc:  # mujoco raises ValueError with a multi-line message
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelFormatError(f"MuJoCo cannot load {path}: {first}") from exc
+
+
+def _quat_to_mat(quat_wxyz: np.ndarray) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat_wxyz, dtype=np.float64))
+    return mat.reshape(3, 3)
+
+
+def _mat_to_quat(mat: np.ndarray) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(mat, dtype=np.float64).reshape(9))
+    return quat
+
+
+def _name(model: mujoco.MjModel, obj: mujoco.mjtObj, index: int) -> str:
+    return mujoco.mj_id2name(model, obj, index) or f"#{index}"
+
+
+@dataclass(frozen=True, eq=False)
+class RobotModel:
+    """A fixed-base serial chain of n hinge joints. Arrays are float64; shapes given per field."""
+
+    name: str
+    mjcf_path: Path
+    mjcf_sha256: str
+    joint_names: tuple[str, ...]
+    link_names: tuple[str, ...]
+    link_body_ids: np.ndarray  # [n] MuJoCo body id of each link
+    tree_pos: np.ndarray  # [n, 3]
+    tree_quat: np.ndarray  # [n, 4] w x y z
+    joint_axis: np.ndarray  # [n, 3] unit
+    joint_anchor: np.ndarray  # [n, 3]
+    qpos_ref: np.ndarray  # [n]
+    mass: np.ndarray  # [n]
+    com: np.ndarray  # [n, 3]
+    inertia: np.ndarray  # [n, 3, 3] about the centre of mass, link frame
+    wrench_point: np.ndarray  # [n, 3]
+    armature: np.ndarray  # [n]
+    damping: np.ndarray  # [n]
+    stiffness: np.ndarray  # [n]
+    spring_ref: np.ndarray  # [n]
+    frictionloss: np.ndarray  # [n] MuJoCo models it as a constraint; not in the Warp kernels
+    joint_range: np.ndarray  # [n, 2] (-inf, inf) where unlimited
+    torque_limit: np.ndarray  # [n] symmetric bound, inf where none
+    velocity_limit: np.ndarray  # [n] rad/s, inf where the MJCF gives none
+    gravity: np.ndarray  # [3]
+    timestep: float
+    integrator: str
+    flange_link: int
+    flange_pos: np.ndarray  # [3] in the flange link's frame
+    flange_quat: np.ndarray  # [4] w x y z, in the flange link's frame
+    flange_site: str
+    home_q: np.ndarray  # [n]
+    body_to_link: dict[str, tuple[int, np.ndarray]] = field(default_factory=dict)
+    """MuJoCo body name -> (link index or -1 for the fixed base, its centre of mass in that link's frame)."""
+
+    @property
+    def n(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def total_mass(self) -> float:
+        return float(self.mass.sum())
+
+    def link_index(self, link: str) -> int:
+        """Index of the link that carries a MuJoCo body name. Raises KeyError with the choices."""
+        if link not in self.body_to_link or self.body_to_link[link][0] < 0:
+            moving = [b for b, (i, _) in self.body_to_link.items() if i >= 0]
+            raise KeyError(f"unknown link {link!r} of robot {self.name}: expected one of {', '.join(moving)}")
+        return self.body_to_link[link][0]
+
+    def mjmodel(self) -> mujoco.MjModel:
+        """A fresh MuJoCo model compiled from the same file."""
+        return load_mjmodel(self.mjcf_path)
+
+    @classmethod
+    def from_mjcf(cls, name_or_path: str | Path, flange_site: str = FLANGE_SITE) -> "RobotModel":
+        """Read a shipped robot by name (`ur5e`, `panda`, `planar2`) or any MJCF path.
+
+        Raises UnknownRobotError for a name that is not a robot, ModelFormatError for a file
+        MuJoCo rejects or one that is not a fixed-base serial chain of hinge joints.
+        """
+        path = resolve_mjcf(name_or_path)
+        model = load_mjmodel(path)
+        name = path.stem if str(name_or_path) not in SHIPPED_ROBOTS else str(name_or_path)
+        return cls.from_mjmodel(model, name=name, path=path, flange_site=flange_site)
+
+    @classmethod
+    def from_mjmodel(
+        cls, model: mujoco.MjModel, name: str, path: Path, flange_site: str = FLANGE_SITE
+    ) -> "RobotModel":
+        _refuse_unsupported(model, path)
+        link_bodies = [b for b in range(1, model.nbody) if model.body_jntnum[b] > 0]
+        if not link_bodies:
+            raise ModelFormatError(f"{path}: no hinge joint found; a robot needs at least one")
+        link_of_body = _link_of_each_body(model, link_bodies, path)
+        n = len(link_bodies)
+
+        # Pose of every body in the frame of the link it is welded to (at qpos0).
+        pose_in_link: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for b in range(1, model.nbody):
+            rot_local = _quat_to_mat(model.body_quat[b])
+            if model.body_jntnum[b] > 0:
+                pose_in_link[b] = (np.zeros(3), np.eye(3))
+                continue
+            parent = int(model.body_parentid[b])
+            p_pos, p_rot = pose_in_link.get(parent, (np.zeros(3), np.eye(3)))
+            pose_in_link[b] = (p_pos + p_rot @ model.body_pos[b], p_rot @ rot_local)
+
+        tree_pos, tree_quat = np.zeros((n, 3)), np.zeros((n, 4))
+        for i, b in enumerate(link_bodies):
+            parent = int(model.body_parentid[b])
+            p_pos, p_rot = pose_in_link[parent] if parent > 0 else (np.zeros(3), np.eye(3))
+            tree_pos[i] = p_pos + p_rot @ model.body_pos[b]
+            tree_quat[i] = _mat_to_quat(p_rot @ _quat_to_mat(model.body_quat[b]))
+
+        mass, com, inertia = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3, 3))
+        wrench_point = np.zeros((n, 3))
+        body_to_link: dict[str, tuple[int, np.ndarray]] = {}
+        for b in range(1, model.nbody):
+            link = link_of_body[b]
+            pos, rot = pose_in_link[b]
+            body_com = pos + rot @ model.body_ipos[b]
+            body_to_link[_name(model, mujoco.mjtObj.mjOBJ_BODY, b)] = (link, body_com)
+            if link < 0:
+                continue
+            if model.body_jntnum[b] > 0:
+                wrench_point[link] = body_com
+            m_b = float(model.body_mass[b])
+            if m_b <= 0.0:
+                continue
+            r_i = rot @ _quat_to_mat(model.body_iquat[b])
+            i_b = r_i @ np.diag(model.body_inertia[b]) @ r_i.T
+            m_tot = mass[link] + m_b
+            c_new = (mass[link] * com[link] + m_b * body_com) / m_tot
+            inertia[link] = (
+                _shift_inertia(inertia[link], mass[link], com[link] - c_new)
+                + _shift_inertia(i_b, m_b, body_com - c_new)
+            )
+            mass[link], com[link] = m_tot, c_new
+
+        joints = [int(model.body_jntadr[b]) for b in link_bodies]
+        dofs = [int(model.jnt_dofadr[j]) for j in joints]
+        qadr = [int(model.jnt_qposadr[j]) for j in joints]
+        joint_range = np.array(
+            [model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf) for j in joints], dtype=np.float64
+        )
+        axis = np.array([model.jnt_axis[j] / np.linalg.norm(model.jnt_axis[j]) for j in joints])
+
+        site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, flange_site)
+        if site_id < 0:
+            raise ModelFormatError(f"{path}: no site named {flange_site!r} (the flange the controller tracks)")
+        site_body = int(model.site_bodyid[site_id])
+        flange_link = link_of_body[site_body] if site_body > 0 else -1
+        if flange_link < 0:
+            raise ModelFormatError(f"{path}: site {flange_site!r} is on the fixed base, not on a moving link")
+        b_pos, b_rot = pose_in_link[site_body]
+        flange_pos = b_pos + b_rot @ model.site_pos[site_id]
+        flange_quat = _mat_to_quat(b_rot @ _quat_to_mat(model.site_quat[site_id]))
+
+        key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEY)
+        home_q = (model.key_qpos[key] if key >= 0 else model.qpos0)[qadr].astype(np.float64)
+
+        return cls(
+            name=name,
+            mjcf_path=Path(path),
+            mjcf_sha256=hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            joint_names=tuple(_name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints),
+            link_names=tuple(_name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in link_bodies),
+            link_body_ids=np.array(link_bodies, dtype=np.int64),
+            tree_pos=tree_pos,
+            tree_quat=tree_quat,
+            joint_axis=axis,
+            joint_anchor=np.array([model.jnt_pos[j] for j in joints], dtype=np.float64),
+            qpos_ref=model.qpos0[qadr].astype(np.float64),
+            mass=mass,
+            com=com,
+            inertia=inertia,
+            wrench_point=wrench_point,
+            armature=model.dof_armature[dofs].astype(np.float64),
+            damping=model.dof_damping[dofs].astype(np.float64),
+            stiffness=model.jnt_stiffness[joints].astype(np.float64),
+            spring_ref=model.qpos_spring[qadr].astype(np.float64),
+            frictionloss=model.dof_frictionloss[dofs].astype(np.float64),
+            joint_range=joint_range,
+            torque_limit=_torque_limits(model, joints),
+            velocity_limit=_velocity_limits(model, n, path),
+            gravity=np.array(model.opt.gravity, dtype=np.float64),
+            timestep=float(model.opt.timestep),
+            integrator=_INTEGRATOR_NAMES.get(int(model.opt.integrator), str(int(model.opt.integrator))),
+            flange_link=flange_link,
+            flange_pos=flange_pos,
+            flange_quat=flange_quat,
+            flange_site=flange_site,
+            home_q=home_q,
+            body_to_link=body_to_link,
+        )
+
+
+def _shift_inertia(inertia_com: np.ndarray, mass: float, offset: np.ndarray) -> np.ndarray:
+    """Parallel-axis theorem: inertia about a point `offset` away from the centre of mass."""
+    return inertia_com + mass * (offset @ offset * np.eye(3) - np.outer(offset, offset))
+
+
+def _refuse_unsupported(model: mujoco.MjModel, path: Path) -> None:
+    for j in range(model.njnt):
+        jtype = int(model.jnt_type[j])
+        if jtype != int(mujoco.mjtJoint.mjJNT_HINGE):
+            raise ModelFormatError(
+                f"{path}: joint {_name(model, mujoco.mjtObj.mjOBJ_JOINT, j)!r} is a "
+                f"{_JOINT_TYPE_NAMES.get(jtype, jtype)} joint; only hinge joints are supported"
+            )
+    for b in range(1, model.nbody):
+        if model.body_jntnum[b] > 1:
+            raise ModelFormatError(
+                f"{path}: body {_name(model, mujoco.mjtObj.mjOBJ_BODY, b)!r} has {model.body_jntnum[b]} joints; "
+                "give each hinge a body of its own"
+            )
+        if model.body_gravcomp[b] != 0:
+            raise ModelFormatError(
+                f"{path}: body {_name(model, mujoco.mjtObj.mjOBJ_BODY, b)!r} has gravcomp; not supported"
+            )
+    if model.ntendon:
+        raise ModelFormatError(f"{path}: tendon {_name(model, mujoco.mjtObj.mjOBJ_TENDON, 0)!r}: tendons are not supported")
+    if model.neq:
+        raise ModelFormatError(
+            f"{path}: equality constraint {_name(model, mujoco.mjtObj.mjOBJ_EQUALITY, 0)!r}: equality constraints are not supported"
+        )
+    if model.opt.density != 0 or model.opt.viscosity != 0:
+        raise ModelFormatError(f"{path}: fluid forces (option density/viscosity) are not supported")
+
+
+def _link_of_each_body(model: mujoco.MjModel, link_bodies: list[int], path: Path) -> list[int]:
+    """Link index each body is welded to (-1: the fixed base); refuses branches of moving bodies."""
+    link_of_body = [-1] * model.nbody
+    index = {b: i for i, b in enumerate(link_bodies)}
+    for b in range(1, model.nbody):
+        parent = int(model.body_parentid[b])
+        if b in index:
+            expected = index[b] - 1
+            if link_of_body[parent] != expected:
+                prev = link_bodies[expected] if expected >= 0 else 0
+                raise ModelFormatError(
+                    f"{path}: body {_name(model, mujoco.mjtObj.mjOBJ_BODY, b)!r} branches off "
+                    f"{_name(model, mujoco.mjtObj.mjOBJ_BODY, parent)!r}, not a descendant of "
+                    f"{_name(model, mujoco.mjtObj.mjOBJ_BODY, prev)!r}: only a serial chain of moving bodies is supported"
+                )
+            link_of_body[b] = index[b]
+        else:
+            link_of_body[b] = link_of_body[parent]
+    return link_of_body
+
+
+def _torque_limits(model: mujoco.MjModel, joints: list[int]) -> np.ndarray:
+    """Symmetric torque bound per joint: actuatorfrcrange, else the motors' ctrlrange * gear."""
+    limits = np.full(len(joints), np.inf)
+    for i, j in enumerate(joints):
+        if model.jnt_actfrclimited[j]:
+            limits[i] = float(np.max(np.abs(model.jnt_actfrcrange[j])))
+            continue
+        for a in range(model.nu):
+            if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or model.actuator_trnid[a, 0] != j:
+                continue
+            gear = abs(float(model.actuator_gear[a, 0]))
+            if model.actuator_forcelimited[a]:
+                limits[i] = float(np.max(np.abs(model.actuator_forcerange[a]))) * gear
+            elif model.actuator_ctrllimited[a] and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED:
+                limits[i] = float(np.max(np.abs(model.actuator_ctrlrange[a]))) * gear * abs(model.actuator_gainprm[a, 0])
+    return limits
+
+
+def _velocity_limits(model: mujoco.MjModel, n: int, path: Path) -> np.ndarray:
+    numeric = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, VELOCITY_LIMIT_NUMERIC)
+    if numeric < 0:
+        return np.full(n, np.inf)
+    adr, size = int(model.numeric_adr[numeric]), int(model.numeric_size[numeric])
+    if size != n:
+        raise ModelFormatError(f"{path}: custom numeric {VELOCITY_LIMIT_NUMERIC!r} has {size} values for {n} joints")
+    return model.numeric_data[adr : adr + size].astype(np.float64)
