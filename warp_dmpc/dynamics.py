@@ -84,12 +84,18 @@ def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
     return m
 
 
-def _workspace(K: int, T: int, n: int, device: str, requires_grad: bool) -> kern.Workspace:
+_PER_JOINT_FIELDS = ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force")
+_POINT_ONLY_FIELDS = ("force", "composite")  # RNEA and CRBA scratch, unused by rollouts
+
+
+def _workspace(K: int, T: int, n: int, device: str, requires_grad: bool, rollout: bool = False) -> kern.Workspace:
     ws = kern.Workspace()
     for name in _WORKSPACE_FIELDS:
         dtype = kern.Workspace.vars[name].type.dtype
-        links = n if name in ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force") else n + 1
-        setattr(ws, name, wp.zeros((K, T, links), dtype=dtype, device=device, requires_grad=requires_grad))
+        shape = (K, T, n if name in _PER_JOINT_FIELDS else n + 1)
+        if rollout and name in _POINT_ONLY_FIELDS:
+            shape = (1, 1, 1)
+        setattr(ws, name, wp.zeros(shape, dtype=dtype, device=device, requires_grad=requires_grad))
     return ws
 
 
@@ -174,14 +180,17 @@ class PointEvaluation:
 
 
 class RolloutProblem:
-    """K rollouts of T steps with the model's timestep (MuJoCo's Euler integrator, implicit damping).
+    """K rollouts of T steps with the model's timestep: semi-implicit Euler, joint damping implicit
+    as in MuJoCo's Euler integrator (`implicit_damping=True`) or explicit (as newton's solvers).
 
     Arrays: x0 [K, 2n], tau [K, T, n], wrench [K, T, n] (spatial_vectord), x [K, T+1, 2n],
     qdd [K, T, n]. `forward` and `backward` replay recorded launches (no per-call Python
     argument packing), which is what keeps a K = 1 rollout plus its adjoint well under a millisecond.
     """
 
-    def __init__(self, model: kern.ChainModel, K: int, T: int, n: int, dt: float, device: str):
+    def __init__(
+        self, model: kern.ChainModel, K: int, T: int, n: int, dt: float, device: str, implicit_damping: bool = True
+    ):
         self.K, self.T, self.n, self.dt, self.device = K, T, n, dt, device
 
         def zeros(shape, dtype=wp.float64):
@@ -192,11 +201,12 @@ class RolloutProblem:
         self.wrench = zeros((K, T, n), wp.spatial_vectord)
         self.qdd = zeros((K, T, n))
         self.x = zeros((K, T + 1, 2 * n))
-        self.ws = _workspace(K, T, n, device, requires_grad=True)
-        inputs = [model, self.x0, self.tau, self.wrench, wp.float64(dt), T, self.ws]
+        self.ws = _workspace(K, T, n, device, requires_grad=True, rollout=True)
+        damping_dt = wp.float64(dt if implicit_damping else 0.0)
+        inputs = [model, self.x0, self.tau, self.wrench, wp.float64(dt), damping_dt, T, self.ws]
         outputs = [self.qdd, self.x]
         self._forward = wp.launch(kern.rollout_kernel, K, inputs, outputs, device=device, record_cmd=True)
-        adj_inputs = [kern.ChainModel(), self.x0.grad, self.tau.grad, self.wrench.grad, wp.float64(0.0), 0, _adjoint_workspace(self.ws)]
+        adj_inputs = [kern.ChainModel(), self.x0.grad, self.tau.grad, self.wrench.grad, wp.float64(0.0), wp.float64(0.0), 0, _adjoint_workspace(self.ws)]
         adj_outputs = [self.qdd.grad, self.x.grad]
         self._adjoint = wp.launch(
             kern.rollout_kernel, K, inputs, outputs, adj_inputs, adj_outputs, device=device, adjoint=True, record_cmd=True
@@ -244,19 +254,22 @@ class ArmDynamics:
         self.device = device
         self.model = chain_model(robot, device)
         self._points: dict[int, PointEvaluation] = {}
-        self._rollouts: dict[tuple[int, int], RolloutProblem] = {}
+        self._rollouts: dict[tuple[int, int, bool], RolloutProblem] = {}
 
     def point_evaluation(self, K: int) -> PointEvaluation:
         if K not in self._points:
             self._points[K] = PointEvaluation(self.model, K, self.n, self.device)
         return self._points[K]
 
-    def rollout_problem(self, K: int, horizon: int) -> RolloutProblem:
+    def rollout_problem(self, K: int, horizon: int, implicit_damping: bool = True) -> RolloutProblem:
+        """The cached problem of K rollouts over `horizon` steps (allocated on first use)."""
         if K < 1 or horizon < 1:
             raise ShapeError(f"rollout needs K >= 1 and horizon >= 1, got K={K}, horizon={horizon}")
-        key = (K, horizon)
+        key = (K, horizon, implicit_damping)
         if key not in self._rollouts:
-            self._rollouts[key] = RolloutProblem(self.model, K, horizon, self.n, self.robot.timestep, self.device)
+            self._rollouts[key] = RolloutProblem(
+                self.model, K, horizon, self.n, self.robot.timestep, self.device, implicit_damping
+            )
         return self._rollouts[key]
 
     def _batch(self, q) -> PointEvaluation:

@@ -214,18 +214,19 @@ def rollout_kernel(
     tau: wp.array3d(dtype=wp.float64),  # [K, T, n]
     wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n]
     dt: wp.float64,
+    implicit_damping_dt: wp.float64,  # dt: MuJoCo's Euler (damping implicit); 0: explicit damping
     horizon: int,
     ws: Workspace,  # T = horizon
     qdd: wp.array3d(dtype=wp.float64),  # [K, T, n]
     x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n]
 ):
-    """MuJoCo's Euler step: qd' = qd + dt qdd (damping implicit), q' = q + dt qd'."""
+    """Semi-implicit Euler: qd' = qd + dt qdd, q' = q + dt qd' (MuJoCo's Euler with implicit_damping_dt = dt)."""
     k = wp.tid()
     n = model.n
     for i in range(2 * n):
         x[k, 0, i] = x0[k, i]
     for t in range(horizon):
-        articulated_body_accelerations(model, x, tau, wrench, dt, ws, k, t, qdd)
+        articulated_body_accelerations(model, x, tau, wrench, implicit_damping_dt, ws, k, t, qdd)
         for i in range(n):
             qd_next = x[k, t, n + i] + dt * qdd[k, t, i]
             x[k, t + 1, n + i] = qd_next

@@ -1,0 +1,67 @@
+"""Every Warp kernel against MuJoCo, on every shipped robot, 200 random states each."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from warp_dmpc.check import TOLERANCES, compare_with_mujoco, random_states, reference_mjmodel
+from warp_dmpc.dynamics import ArmDynamics
+from warp_dmpc.robots import SHIPPED_ROBOTS
+
+
+@pytest.mark.parametrize("name", SHIPPED_ROBOTS)
+def test_kernels_match_mujoco(robots, name, device):
+    report = compare_with_mujoco(robots[name], samples=200, seed=7, device=device)
+    e = report.errors
+    assert e["qacc_rel"] <= 1e-5  # mj_forward with qfrc_applied and xfrc_applied
+    assert e["inverse_rel"] <= 1e-6  # mj_inverse
+    assert e["mass_matrix_rel"] <= 1e-8  # mj_fullM
+    assert e["link_pos_m"] <= 1e-6 and e["flange_pos_m"] <= 1e-6
+    assert e["link_rot"] <= 1e-6 and e["flange_rot"] <= 1e-6
+    assert e["flange_jac"] <= 1e-6  # mj_jacSite
+    assert e["step_state"] <= 1e-9  # one mj_step (Euler)
+    assert e["rollout_state"] <= 1e-6  # 100 mj_steps
+    assert report.ok and set(report.errors) == set(TOLERANCES)
+
+
+@pytest.mark.parametrize("name", SHIPPED_ROBOTS)
+def test_inverse_dynamics_inverts_forward_dynamics_with_wrenches(robots, cpu_dynamics, name):
+    dyn = cpu_dynamics[name]
+    s = random_states(robots[name], 200, seed=3)
+    qdd = dyn.forward_dynamics(s["q"], s["qd"], s["tau"], s["wrench"])
+    tau = dyn.inverse_dynamics(s["q"], s["qd"], qdd, s["wrench"])
+    np.testing.assert_allclose(tau, s["tau"], rtol=0, atol=1e-9 * np.abs(s["tau"]).max())
+
+
+def test_wrench_acts_like_mujoco_jacobian_transpose(robots, cpu_dynamics):
+    """A wrench at a link's centre of mass changes the torque balance by J_com^T F (mj_jac)."""
+    r = robots["ur5e"]
+    m = reference_mjmodel(r)
+    d = mujoco.MjData(m)
+    s = random_states(r, 20, seed=5)
+    dyn = cpu_dynamics["ur5e"]
+    link = 3
+    for k in range(20):
+        w = np.zeros((1, r.n, 6))
+        w[0, link] = s["wrench"][k, link]
+        zero = np.zeros((1, r.n))
+        tau_w = dyn.inverse_dynamics(s["q"][k : k + 1], zero, zero, w)[0]
+        tau_0 = dyn.inverse_dynamics(s["q"][k : k + 1], zero, zero)[0]
+        d.qpos[:] = s["q"][k]
+        mujoco.mj_forward(m, d)
+        jacp, jacr = np.zeros((3, r.n)), np.zeros((3, r.n))
+        body = r.link_body_ids[link]
+        mujoco.mj_jac(m, d, jacp, jacr, d.xipos[body], body)
+        expected = jacp.T @ w[0, link, :3] + jacr.T @ w[0, link, 3:]
+        np.testing.assert_allclose(tau_0 - tau_w, expected, atol=1e-10)
+
+
+def test_explicit_damping_rollout_differs_from_implicit_by_order_dt(robots):
+    r = robots["ur5e"]
+    dyn = ArmDynamics(r)
+    x0 = np.concatenate([r.home_q, np.full(r.n, 1.0)])[None]
+    tau = np.zeros((1, 1, r.n))
+    implicit = dyn.rollout_problem(1, 1, implicit_damping=True).forward(x0, tau)
+    explicit = dyn.rollout_problem(1, 1, implicit_damping=False).forward(x0, tau)
+    dqd = np.abs(implicit[0, 1, r.n :] - explicit[0, 1, r.n :]).max()
+    assert 0 < dqd < 1e-2

@@ -1,0 +1,96 @@
+"""Bad input to the launcher API and the command line."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from warp_dmpc.cli import app
+from warp_dmpc.errors import ShapeError
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda d: d.forward_dynamics(np.zeros((3, 5)), np.zeros((3, 6)), np.zeros((3, 6))), r"q: expected shape \[K, 6\]"),
+        (lambda d: d.forward_dynamics(np.zeros((3, 6)), np.zeros((2, 6)), np.zeros((3, 6))), r"qd: expected shape \[3, 6\]"),
+        (lambda d: d.forward_dynamics(np.zeros((3, 6)), np.zeros((3, 6)), np.array([["a"] * 6] * 3)), "tau: expected an array of floats"),
+        (lambda d: d.forward_dynamics(np.zeros((3, 6)), np.zeros((3, 6)), np.zeros((3, 6)), np.zeros((3, 6, 3))), r"wrench: expected shape \[3, 6, 6\]"),
+        (lambda d: d.rollout(np.zeros((2, 12)), np.zeros((2, 6))), r"tau: expected shape \[K, T, 6\]"),
+        (lambda d: d.rollout(np.zeros((2, 11)), np.zeros((2, 4, 6))), r"x0: expected shape \[2, 12\]"),
+        (lambda d: d.rollout_problem(0, 5), "K >= 1"),
+    ],
+)
+def test_launcher_rejects_wrong_shapes_and_dtypes(cpu_dynamics, call, message):
+    with pytest.raises(ShapeError, match=message):
+        call(cpu_dynamics["ur5e"])
+
+
+def test_robots_command_lists_shipped_models():
+    result = runner.invoke(app, ["robots"])
+    assert result.exit_code == 0
+    for name in ("ur5e", "panda", "planar2"):
+        assert name in result.output
+
+
+def test_check_command_passes_and_writes_json(tmp_path):
+    out = tmp_path / "sub" / "check.json"
+    result = runner.invoke(app, ["check", "planar2", "--samples", "20", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["ok"] and report["samples"] == 20 and report["errors"]["qacc_rel"] < 1e-5
+
+
+def test_check_command_fails_beyond_tolerance(tmp_path, monkeypatch):
+    import warp_dmpc.check as check
+
+    monkeypatch.setitem(check.TOLERANCES, "qacc_rel", 0.0)
+    result = runner.invoke(app, ["check", "planar2", "--samples", "5"])
+    assert result.exit_code == 1
+    assert "beyond tolerance: qacc_rel" in result.output
+
+
+def test_bench_dynamics_writes_json(tmp_path):
+    out = tmp_path / "bench.json"
+    result = runner.invoke(app, ["bench", "dynamics", "--robot", "planar2", "--horizon", "3", "--repeats", "1", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["K"] for r in rows] == [1, 16, 256]
+    assert all(r["warp_forward_steps_per_s"] > 0 and r["mujoco_1_thread_steps_per_s"] > 0 for r in rows)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["check", "ur10"], "error: unknown robot 'ur10'"),
+        (["check", "/nonexistent/arm.xml"], "error: MJCF file not found"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(args, message):
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", *args], capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert lines and lines[0].startswith(message)
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_malformed_and_unsupported_mjcf(tmp_path):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody>")
+    free = tmp_path / "free.xml"
+    free.write_text('<mujoco><worldbody><body name="b"><freejoint name="f"/><geom size="0.1"/></body></worldbody></mujoco>')
+    for path, message in ((bad, "MuJoCo cannot load"), (free, "joint 'f' is a free joint")):
+        result = runner.invoke(app, ["check", str(path)])
+        assert result.exit_code == 2 and message in result.output
+
+
+def test_check_json_to_unwritable_path_fails_cleanly(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = runner.invoke(app, ["check", "planar2", "--samples", "2", "--json", str(blocker / "report.json")])
+    assert result.exit_code == 2 and "cannot write" in result.output
