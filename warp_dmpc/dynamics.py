@@ -24,7 +24,7 @@ from .errors import ShapeError
 from .kernels import dynamics as kern
 from .robots.model import RobotModel
 
-_WORKSPACE_FIELDS = [name for name in kern.Workspace.vars]
+_WORKSPACE_FIELDS = [name for name in kern.Workspace.vars if not name.startswith("stride")]
 
 
 def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
@@ -85,22 +85,31 @@ def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
 
 
 _PER_JOINT_FIELDS = ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force")
-_POINT_ONLY_FIELDS = ("force", "composite")  # RNEA and CRBA scratch, unused by rollouts
+_KINEMATICS_FIELDS = ("pos", "rot", "vel", "motion", "bias_acc")
+_USED_BY = {
+    "all": tuple(_WORKSPACE_FIELDS),
+    "rollout": tuple(f for f in _WORKSPACE_FIELDS if f not in ("force", "composite")),
+    "inverse_dynamics": _KINEMATICS_FIELDS + ("acc", "force"),
+}
 
 
-def _workspace(K: int, T: int, n: int, device: str, requires_grad: bool, rollout: bool = False) -> kern.Workspace:
+def _workspace(
+    K: int, T: int, n: int, device: str, requires_grad: bool, used_by: str = "all", step_major: bool = False
+) -> kern.Workspace:
+    """Scratch for one kernel family (fields it never touches get a 1-element placeholder), with
+    rows laid out sample-major (k * T + t) or step-major (t * K + k)."""
     ws = kern.Workspace()
+    ws.stride_k, ws.stride_t = (1, K) if step_major else (T, 1)
     for name in _WORKSPACE_FIELDS:
         dtype = kern.Workspace.vars[name].type.dtype
-        shape = (K, T, n if name in _PER_JOINT_FIELDS else n + 1)
-        if rollout and name in _POINT_ONLY_FIELDS:
-            shape = (1, 1, 1)
+        shape = (K * T, n if name in _PER_JOINT_FIELDS else n + 1) if name in _USED_BY[used_by] else (1, 1)
         setattr(ws, name, wp.zeros(shape, dtype=dtype, device=device, requires_grad=requires_grad))
     return ws
 
 
 def _adjoint_workspace(ws: kern.Workspace) -> kern.Workspace:
     adj = kern.Workspace()
+    adj.stride_k, adj.stride_t = ws.stride_k, ws.stride_t
     for name in _WORKSPACE_FIELDS:
         setattr(adj, name, getattr(ws, name).grad)
     return adj
@@ -169,7 +178,7 @@ class PointEvaluation:
         wp.launch(kern.forward_dynamics_kernel, self.K, [self.model, self.x, self.tau, self.wrench, self.ws, self.qdd], device=self.device)
 
     def launch_inverse_dynamics(self) -> None:
-        wp.launch(kern.inverse_dynamics_kernel, self.K, [self.model, self.x, self.qdd, self.wrench, self.ws, self.tau], device=self.device)
+        wp.launch(kern.inverse_dynamics_kernel, (1, self.K), [self.model, self.x, self.qdd, self.wrench, 0, self.ws, self.tau], device=self.device)
 
     def launch_mass_matrix(self) -> None:
         wp.launch(kern.mass_matrix_kernel, self.K, [self.model, self.x, self.ws, self.mass_matrix], device=self.device)
@@ -184,8 +193,13 @@ class RolloutProblem:
     as in MuJoCo's Euler integrator (`implicit_damping=True`) or explicit (as newton's solvers).
 
     Arrays: x0 [K, 2n], tau [K, T, n], wrench [K, T, n] (spatial_vectord), x [K, T+1, 2n],
-    qdd [K, T, n]. `forward` and `backward` replay recorded launches (no per-call Python
-    argument packing), which is what keeps a K = 1 rollout plus its adjoint well under a millisecond.
+    qdd [K, T, n]; their `.grad` arrays hold the adjoints after `backward`.
+
+    The forward pass is one kernel with the horizon inside (one launch). The backward pass is
+    hand-written per step (`rollout_step_adjoint_kernel`: the inverse-mass solve from the stored
+    articulated quantities) plus Warp's adjoint of the RNEA kernel, instead of Warp's automatic
+    adjoint of the whole rollout, which replays every loop and costs about 5x the forward pass.
+    All launches are recorded once, so a call packs no Python arguments.
     """
 
     def __init__(
@@ -193,24 +207,41 @@ class RolloutProblem:
     ):
         self.K, self.T, self.n, self.dt, self.device = K, T, n, dt, device
 
-        def zeros(shape, dtype=wp.float64):
-            return wp.zeros(shape, dtype=dtype, device=device, requires_grad=True)
+        def zeros(shape, dtype=wp.float64, requires_grad=True):
+            return wp.zeros(shape, dtype=dtype, device=device, requires_grad=requires_grad)
 
         self.x0 = zeros((K, 2 * n))
         self.tau = zeros((K, T, n))
         self.wrench = zeros((K, T, n), wp.spatial_vectord)
         self.qdd = zeros((K, T, n))
         self.x = zeros((K, T + 1, 2 * n))
-        self.ws = _workspace(K, T, n, device, requires_grad=True, rollout=True)
+        self.ws = _workspace(K, T, n, device, requires_grad=False, used_by="rollout")
         damping_dt = wp.float64(dt if implicit_damping else 0.0)
         inputs = [model, self.x0, self.tau, self.wrench, wp.float64(dt), damping_dt, T, self.ws]
-        outputs = [self.qdd, self.x]
-        self._forward = wp.launch(kern.rollout_kernel, K, inputs, outputs, device=device, record_cmd=True)
-        adj_inputs = [kern.ChainModel(), self.x0.grad, self.tau.grad, self.wrench.grad, wp.float64(0.0), wp.float64(0.0), 0, _adjoint_workspace(self.ws)]
-        adj_outputs = [self.qdd.grad, self.x.grad]
-        self._adjoint = wp.launch(
-            kern.rollout_kernel, K, inputs, outputs, adj_inputs, adj_outputs, device=device, adjoint=True, record_cmd=True
+        self._forward = wp.launch(kern.rollout_kernel, K, inputs, [self.qdd, self.x], device=device, record_cmd=True)
+
+        self._neg_lambda = zeros((K, T, n), requires_grad=False)
+        self._rnea_tau = zeros((K, T, n), requires_grad=False)
+        self._rnea_ws = _workspace(K, T, n, device, requires_grad=True, used_by="inverse_dynamics", step_major=True)
+        adj_rnea_ws = _adjoint_workspace(self._rnea_ws)
+        self._rnea_forward = wp.launch(
+            kern.inverse_dynamics_kernel, (T, K), [model, self.x, self.qdd, self.wrench, 0, self._rnea_ws],
+            [self._rnea_tau], device=device, record_cmd=True,
         )
+        self._adjoint_steps = []
+        for t in reversed(range(T)):
+            step = [model, self.ws, t, wp.float64(dt), self.qdd.grad, self.x.grad, self.tau.grad, self._neg_lambda]
+            rnea_inputs = [model, self.x, self.qdd, self.wrench, t, self._rnea_ws]
+            rnea_adj = [kern.ChainModel(), self.x.grad, None, self.wrench.grad, 0, adj_rnea_ws]
+            self._adjoint_steps.append(
+                (
+                    wp.launch(kern.rollout_step_adjoint_kernel, K, step, device=device, record_cmd=True),
+                    wp.launch(
+                        kern.inverse_dynamics_kernel, (1, K), rnea_inputs, [self._rnea_tau], rnea_adj, [self._neg_lambda],
+                        device=device, adjoint=True, record_cmd=True,
+                    ),
+                )
+            )
         self.generation = 0  # counts forward runs, so a stale backward can replay its own forward
 
     def set_inputs(self, x0, tau, wrench=None) -> None:
@@ -233,15 +264,27 @@ class RolloutProblem:
         self.launch()
         return self.x.numpy().copy()
 
+    def launch_backward(self) -> None:
+        """Adjoints into x0.grad, tau.grad, wrench.grad from the seeds in x.grad and qdd.grad.
+
+        Overwrites x.grad with the adjoints of every state (x.grad[:, 0] is d/dx0)."""
+        _zero_grads(self.wrench, self._rnea_ws)
+        self._rnea_forward.launch()  # every step's RNEA scratch, in one launch
+        for step, rnea in self._adjoint_steps:
+            step.launch()
+            rnea.launch()
+        self.x0.grad.assign(self.x.grad.numpy()[:, 0])
+
     def backward(self, grad_x, grad_qdd=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Adjoints (d/dx0 [K, 2n], d/dtau [K, T, n], d/dwrench [K, T, n, 6]) of
         sum(grad_x * x) + sum(grad_qdd * qdd) at the inputs of the last forward run."""
         K, T, n = self.K, self.T, self.n
-        _zero_grads(self.x0, self.tau, self.wrench, self.qdd, self.ws)
         self.x.grad.assign(_as_float64("grad_x", grad_x, (K, T + 1, 2 * n)))
-        if grad_qdd is not None:
+        if grad_qdd is None:
+            self.qdd.grad.zero_()
+        else:
             self.qdd.grad.assign(_as_float64("grad_qdd", grad_qdd, (K, T, n)))
-        self._adjoint.launch()
+        self.launch_backward()
         return self.x0.grad.numpy().copy(), self.tau.grad.numpy().copy(), self.wrench.grad.numpy().copy()
 
 
@@ -330,9 +373,10 @@ class _RolloutFunction(torch.autograd.Function):
         ctx.problem = problem
         ctx.generation = problem.generation
         ctx.dtype = x0.dtype
+        ctx.device = x0.device
         ctx.has_wrench = wrench is not None
         ctx.save_for_backward(x0.detach(), tau.detach(), *(() if wrench is None else (wrench.detach(),)))
-        return torch.from_numpy(problem.x.numpy().copy()).to(x0.dtype)
+        return torch.from_numpy(problem.x.numpy().copy()).to(dtype=x0.dtype, device=x0.device)
 
     @staticmethod
     def backward(ctx, grad_x: torch.Tensor):
@@ -342,7 +386,7 @@ class _RolloutFunction(torch.autograd.Function):
             saved = ctx.saved_tensors
             problem.forward(saved[0], saved[1], saved[2] if ctx.has_wrench else None)
         g_x0, g_tau, g_wrench = problem.backward(grad_x.detach().to(torch.float64).cpu().numpy())
-        to = lambda a: torch.from_numpy(a).to(ctx.dtype)  # noqa: E731
+        to = lambda a: torch.from_numpy(a).to(dtype=ctx.dtype, device=ctx.device)  # noqa: E731
         return None, to(g_x0), to(g_tau), (to(g_wrench) if ctx.has_wrench else None)
 
 

@@ -9,13 +9,15 @@ articulated inertia of a child adds to its parent as is, and gravity enters as t
 acceleration (0, -g). Everything is float64.
 
 Differentiability: one thread per sample; the horizon and the links are dynamic loops, and Warp's
-adjoint replays a dynamic loop's body without keeping its local variables. So every value carried
-from one link or time step to the next lives in a scratch array indexed [sample, step, link] that is
-written exactly once per launch, which keeps `wp.Tape` gradients exact.
+adjoint replays a dynamic loop's body without keeping its local variables (nor does it rerun whole
+loops before reversing them). So every value carried from one link or time step to the next lives
+in a scratch row of a `Workspace`, written exactly once per launch, which keeps `wp.Tape`
+gradients of these kernels exact, provided the forward launch ran first. The rollout's own
+backward pass is written by hand (`rollout_step_adjoint_kernel` plus the RNEA adjoint).
 
-Index conventions of the scratch arrays (K samples, T steps, n links):
-  pose/velocity/acceleration arrays have n + 1 entries: entry 0 is the fixed base, entry i + 1 is link i;
-  art_inertia/art_bias have n + 1 entries: entry i is link i's contribution to its parent, entry n is zero.
+Scratch entries per row (one row per sample and step): pose/velocity/acceleration fields have
+n + 1 entries, entry 0 the fixed base and entry i + 1 link i; art_inertia/art_bias/force have
+n + 1 entries, entry i link i's contribution to its parent and entry n zero.
 """
 
 import warp as wp
@@ -49,21 +51,32 @@ class ChainModel:
 
 @wp.struct
 class Workspace:
-    """Per-launch scratch of the recursions, shapes [K, T, n + 1] or [K, T, n]."""
+    """Per-launch scratch of the recursions: rows of n + 1 or n entries, one row per (sample k,
+    step t) at row k * stride_k + t * stride_t. Each workspace picks the layout its launches read
+    contiguously: sample-major for the rollout (one thread walks its horizon), step-major for the
+    per-step adjoint launches (K threads read one step)."""
 
-    pos: wp.array3d(dtype=wp.vec3d)  # [K, T, n+1] link frame origin, world
-    rot: wp.array3d(dtype=wp.mat33d)  # [K, T, n+1] link frame orientation, world
-    vel: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n+1] spatial velocity
-    acc: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n+1] spatial acceleration (gravity included)
-    motion: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n] joint motion axis S_i
-    bias_acc: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n] velocity-product acceleration c_i
-    art_inertia: wp.array3d(dtype=wp.spatial_matrixd)  # [K, T, n+1] articulated inertia passed to the parent
-    art_bias: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n+1] articulated bias force passed to the parent
-    joint_inertia_axis: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n] U_i = IA_i S_i
-    joint_inertia: wp.array3d(dtype=wp.float64)  # [K, T, n] D_i = S_i^T U_i + armature (+ dt damping)
-    joint_force: wp.array3d(dtype=wp.float64)  # [K, T, n] u_i = tau_i - S_i^T pA_i
-    force: wp.array3d(dtype=wp.spatial_vectord)  # [K, T, n+1] RNEA: force transmitted to link i by its parent
-    composite: wp.array3d(dtype=wp.spatial_matrixd)  # [K, T, n+1] CRBA: composite inertia of links i..n-1
+    stride_k: int
+    stride_t: int
+
+    pos: wp.array2d(dtype=wp.vec3d)  # [rows, n+1] link frame origin, world
+    rot: wp.array2d(dtype=wp.mat33d)  # [rows, n+1] link frame orientation, world
+    vel: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n+1] spatial velocity
+    acc: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n+1] spatial acceleration (gravity included)
+    motion: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n] joint motion axis S_i
+    bias_acc: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n] velocity-product acceleration c_i
+    art_inertia: wp.array2d(dtype=wp.spatial_matrixd)  # [rows, n+1] articulated inertia passed to the parent
+    art_bias: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n+1] articulated bias force passed to the parent
+    joint_inertia_axis: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n] U_i = IA_i S_i
+    joint_inertia: wp.array2d(dtype=wp.float64)  # [rows, n] D_i = S_i^T U_i + armature (+ dt damping)
+    joint_force: wp.array2d(dtype=wp.float64)  # [rows, n] u_i = tau_i - S_i^T pA_i
+    force: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n+1] RNEA: force transmitted to link i by its parent
+    composite: wp.array2d(dtype=wp.spatial_matrixd)  # [rows, n+1] CRBA: composite inertia of links i..n-1
+
+
+@wp.func
+def ws_row(ws: Workspace, k: int, t: int):
+    return k * ws.stride_k + t * ws.stride_t
 
 
 @wp.func
@@ -96,9 +109,32 @@ def spatial_inertia_world(mass: wp.float64, com: wp.vec3d, inertia_com: wp.mat33
 
 @wp.func
 def link_inertia_world(model: ChainModel, ws: Workspace, k: int, t: int, i: int):
-    r = ws.rot[k, t, i + 1]
-    com_w = ws.pos[k, t, i + 1] + r * model.com[i]
-    return spatial_inertia_world(model.mass[i], com_w, r * model.inertia[i] * wp.transpose(r))
+    row = ws_row(ws, k, t)
+    rot = ws.rot[row, i + 1]
+    com_w = ws.pos[row, i + 1] + rot * model.com[i]
+    return spatial_inertia_world(model.mass[i], com_w, rot * model.inertia[i] * wp.transpose(rot))
+
+
+@wp.func
+def link_rigid_force(model: ChainModel, ws: Workspace, k: int, t: int, i: int, a: wp.spatial_vectord):
+    """I_i a + v_i x* (I_i v_i) of link i with 3-vector algebra: no 6x6 inertia is formed,
+    which keeps the RNEA adjoint (the rollout's backward pass) cheap."""
+    row = ws_row(ws, k, t)
+    rot = ws.rot[row, i + 1]
+    c = ws.pos[row, i + 1] + rot * model.com[i]
+    inertia_c = rot * model.inertia[i] * wp.transpose(rot)
+    m = model.mass[i]
+    v = ws.vel[row, i + 1]
+    omega = wp.spatial_top(v)
+    alpha = wp.spatial_top(a)
+    momentum = m * (wp.spatial_bottom(v) + wp.cross(omega, c))
+    angular_momentum = inertia_c * omega + wp.cross(c, momentum)
+    force = m * (wp.spatial_bottom(a) + wp.cross(alpha, c))
+    torque = inertia_c * alpha + wp.cross(c, force)
+    return spatial(
+        torque + wp.cross(omega, angular_momentum) + wp.cross(wp.spatial_bottom(v), momentum),
+        force + wp.cross(omega, momentum),
+    )
 
 
 @wp.func
@@ -107,10 +143,11 @@ def external_force_world(
 ):
     """A wrench in MuJoCo's xfrc_applied layout (force, torque; world frame; at the body's centre
     of mass) as a spatial force at the world origin."""
+    r = ws_row(ws, k, t)
     w = wrench[k, t, i]
     force = wp.vec3d(w[0], w[1], w[2])
     torque = wp.vec3d(w[3], w[4], w[5])
-    point = ws.pos[k, t, i + 1] + ws.rot[k, t, i + 1] * model.wrench_point[i]
+    point = ws.pos[r, i + 1] + ws.rot[r, i + 1] * model.wrench_point[i]
     return spatial(torque + wp.cross(point, force), force)
 
 
@@ -118,24 +155,25 @@ def external_force_world(
 def kinematics_pass(model: ChainModel, x: wp.array3d(dtype=wp.float64), ws: Workspace, k: int, t: int):
     """Link poses, motion axes, spatial velocities and velocity-product accelerations at x[k, t]."""
     n = model.n
-    ws.pos[k, t, 0] = wp.vec3d()
-    ws.rot[k, t, 0] = wp.identity(n=3, dtype=wp.float64)
-    ws.vel[k, t, 0] = wp.spatial_vectord()
+    r = ws_row(ws, k, t)
+    ws.pos[r, 0] = wp.vec3d()
+    ws.rot[r, 0] = wp.identity(n=3, dtype=wp.float64)
+    ws.vel[r, 0] = wp.spatial_vectord()
     for i in range(n):
         qd = x[k, t, n + i]
-        r_parent = ws.rot[k, t, i]
+        r_parent = ws.rot[r, i]
         r_body = r_parent * model.tree_rot[i]
-        p_body = ws.pos[k, t, i] + r_parent * model.tree_pos[i]
+        p_body = ws.pos[r, i] + r_parent * model.tree_pos[i]
         r_link = r_body * hinge_rotation(model.axis[i], x[k, t, i] - model.qpos_ref[i])
         anchor_w = p_body + r_body * model.anchor[i]
         axis_w = r_body * model.axis[i]
         s = spatial(axis_w, wp.cross(anchor_w, axis_w))
-        v = ws.vel[k, t, i] + s * qd
-        ws.pos[k, t, i + 1] = anchor_w - r_link * model.anchor[i]
-        ws.rot[k, t, i + 1] = r_link
-        ws.vel[k, t, i + 1] = v
-        ws.motion[k, t, i] = s
-        ws.bias_acc[k, t, i] = wp.spatial_cross(v, s * qd)
+        v = ws.vel[r, i] + s * qd
+        ws.pos[r, i + 1] = anchor_w - r_link * model.anchor[i]
+        ws.rot[r, i + 1] = r_link
+        ws.vel[r, i + 1] = v
+        ws.motion[r, i] = s
+        ws.bias_acc[r, i] = wp.spatial_cross(v, s * qd)
 
 
 @wp.func
@@ -163,34 +201,33 @@ def articulated_body_accelerations(
     velocity update of MuJoCo's Euler integrator with implicit joint damping; h = 0 is mj_forward.
     """
     n = model.n
+    r = ws_row(ws, k, t)
     kinematics_pass(model, x, ws, k, t)
-    ws.art_inertia[k, t, n] = wp.spatial_matrixd()
-    ws.art_bias[k, t, n] = wp.spatial_vectord()
+    ws.art_inertia[r, n] = wp.spatial_matrixd()
+    ws.art_bias[r, n] = wp.spatial_vectord()
     for j in range(n):
         i = n - 1 - j
-        inertia = link_inertia_world(model, ws, k, t, i)
-        v = ws.vel[k, t, i + 1]
-        s = ws.motion[k, t, i]
-        ia = inertia + ws.art_inertia[k, t, i + 1]
+        s = ws.motion[r, i]
+        ia = link_inertia_world(model, ws, k, t, i) + ws.art_inertia[r, i + 1]
         pa = (
-            wp.spatial_cross_dual(v, inertia * v)
+            link_rigid_force(model, ws, k, t, i, wp.spatial_vectord())
             - external_force_world(model, ws, wrench, k, t, i)
-            + ws.art_bias[k, t, i + 1]
+            + ws.art_bias[r, i + 1]
         )
         u_axis = ia * s
         d = wp.dot(s, u_axis) + model.armature[i] + implicit_damping_dt * model.damping[i]
         u = tau[k, t, i] + passive_torque(model, x, k, t, i) - wp.dot(s, pa)
         ia_parent = ia - wp.outer(u_axis, u_axis) / d
-        ws.art_inertia[k, t, i] = ia_parent
-        ws.art_bias[k, t, i] = pa + ia_parent * ws.bias_acc[k, t, i] + u_axis * (u / d)
-        ws.joint_inertia_axis[k, t, i] = u_axis
-        ws.joint_inertia[k, t, i] = d
-        ws.joint_force[k, t, i] = u
-    ws.acc[k, t, 0] = spatial(wp.vec3d(), -model.gravity)
+        ws.art_inertia[r, i] = ia_parent
+        ws.art_bias[r, i] = pa + ia_parent * ws.bias_acc[r, i] + u_axis * (u / d)
+        ws.joint_inertia_axis[r, i] = u_axis
+        ws.joint_inertia[r, i] = d
+        ws.joint_force[r, i] = u
+    ws.acc[r, 0] = spatial(wp.vec3d(), -model.gravity)
     for i in range(n):
-        a = ws.acc[k, t, i] + ws.bias_acc[k, t, i]
-        qdd_i = (ws.joint_force[k, t, i] - wp.dot(ws.joint_inertia_axis[k, t, i], a)) / ws.joint_inertia[k, t, i]
-        ws.acc[k, t, i + 1] = a + ws.motion[k, t, i] * qdd_i
+        a = ws.acc[r, i] + ws.bias_acc[r, i]
+        qdd_i = (ws.joint_force[r, i] - wp.dot(ws.joint_inertia_axis[r, i], a)) / ws.joint_inertia[r, i]
+        ws.acc[r, i + 1] = a + ws.motion[r, i] * qdd_i
         qdd[k, t, i] = qdd_i
 
 
@@ -236,35 +273,80 @@ def rollout_kernel(
 @wp.kernel
 def inverse_dynamics_kernel(
     model: ChainModel,
-    x: wp.array3d(dtype=wp.float64),  # [K, 1, 2n]
-    qdd: wp.array3d(dtype=wp.float64),  # [K, 1, n]
-    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, 1, n]
-    ws: Workspace,  # T = 1
-    tau: wp.array3d(dtype=wp.float64),  # [K, 1, n]
+    x: wp.array3d(dtype=wp.float64),  # [K, >=T, 2n]
+    qdd: wp.array3d(dtype=wp.float64),  # [K, T, n]
+    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n]
+    first_step: int,  # launched over (steps, K): thread (j, k) evaluates step first_step + j
+    ws: Workspace,  # [K, T, ...]
+    tau: wp.array3d(dtype=wp.float64),  # [K, T, n]
 ):
     """Recursive Newton-Euler: the joint torque giving qdd, net of passive forces and wrenches."""
-    k = wp.tid()
-    t = 0
+    j_step, k = wp.tid()
+    t = first_step + j_step
     n = model.n
+    r = ws_row(ws, k, t)
     kinematics_pass(model, x, ws, k, t)
-    ws.acc[k, t, 0] = spatial(wp.vec3d(), -model.gravity)
+    ws.acc[r, 0] = spatial(wp.vec3d(), -model.gravity)
     for i in range(n):
-        ws.acc[k, t, i + 1] = ws.acc[k, t, i] + ws.bias_acc[k, t, i] + ws.motion[k, t, i] * qdd[k, t, i]
-    ws.force[k, t, n] = wp.spatial_vectord()
+        ws.acc[r, i + 1] = ws.acc[r, i] + ws.bias_acc[r, i] + ws.motion[r, i] * qdd[k, t, i]
+    ws.force[r, n] = wp.spatial_vectord()
     for j in range(n):
         i = n - 1 - j
-        inertia = link_inertia_world(model, ws, k, t, i)
-        v = ws.vel[k, t, i + 1]
         f = (
-            inertia * ws.acc[k, t, i + 1]
-            + wp.spatial_cross_dual(v, inertia * v)
+            link_rigid_force(model, ws, k, t, i, ws.acc[r, i + 1])
             - external_force_world(model, ws, wrench, k, t, i)
-            + ws.force[k, t, i + 1]
+            + ws.force[r, i + 1]
         )
-        ws.force[k, t, i] = f
+        ws.force[r, i] = f
         tau[k, t, i] = (
-            wp.dot(ws.motion[k, t, i], f) + model.armature[i] * qdd[k, t, i] - passive_torque(model, x, k, t, i)
+            wp.dot(ws.motion[r, i], f) + model.armature[i] * qdd[k, t, i] - passive_torque(model, x, k, t, i)
         )
+
+
+@wp.kernel
+def rollout_step_adjoint_kernel(
+    model: ChainModel,
+    ws: Workspace,  # the forward rollout's scratch [K, T, ...]
+    t: int,
+    dt: wp.float64,
+    adj_qdd_seed: wp.array3d(dtype=wp.float64),  # [K, T, n] seed on qdd itself (usually zero)
+    adj_x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] in: complete at t+1; out: step-t terms added at t
+    adj_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] out
+    neg_lambda: wp.array3d(dtype=wp.float64),  # [K, T, n] out: -(M + h D)^-1 adj_qdd, the RNEA seed
+):
+    """Hand-written reverse of one Euler step, up to the RNEA term.
+
+    qdd = FD(q, qd, tau, w) solves ID(q, qd, qdd, w) + h D qdd = tau, so for an adjoint qdd_bar:
+    tau_bar = lambda = (M + h D)^-1 qdd_bar and (q, qd, w)_bar = -lambda^T dID/d(q, qd, w). Here
+    lambda comes from the forward pass's stored U_i, D_i (an O(n) articulated solve with no
+    velocity or gravity terms); the adjoint launch of `inverse_dynamics_kernel` seeded with
+    -lambda adds the RNEA term (Warp's adjoint replays loop bodies but not whole loops, so the
+    RNEA forward must have filled its scratch first). Not differentiated itself, so locals may
+    carry across loops.
+    """
+    k = wp.tid()
+    n = model.n
+    r = ws_row(ws, k, t)
+    # Reverse of q' = q + dt qd', qd' = qd + dt qdd.
+    for i in range(n):
+        adj_q_next = adj_x[k, t + 1, i]
+        adj_qd_next = adj_x[k, t + 1, n + i] + dt * adj_q_next
+        adj_x[k, t, i] = adj_x[k, t, i] + adj_q_next
+        adj_x[k, t, n + i] = adj_x[k, t, n + i] + adj_qd_next
+        neg_lambda[k, t, i] = dt * adj_qd_next + adj_qdd_seed[k, t, i]  # adj_qdd, replaced by -lambda below
+    # lambda = (M + h D)^-1 adj_qdd by the articulated-body recursions on the stored U_i, D_i.
+    bias = wp.spatial_vectord()
+    for j in range(n):
+        i = n - 1 - j
+        u = neg_lambda[k, t, i] - wp.dot(ws.motion[r, i], bias)
+        adj_tau[k, t, i] = u  # the articulated joint force, until the forward sweep below
+        bias = bias + ws.joint_inertia_axis[r, i] * (u / ws.joint_inertia[r, i])
+    acc = wp.spatial_vectord()
+    for i in range(n):
+        lam = (adj_tau[k, t, i] - wp.dot(ws.joint_inertia_axis[r, i], acc)) / ws.joint_inertia[r, i]
+        acc = acc + ws.motion[r, i] * lam
+        adj_tau[k, t, i] = lam
+        neg_lambda[k, t, i] = -lam
 
 
 @wp.kernel
@@ -278,15 +360,16 @@ def mass_matrix_kernel(
     k = wp.tid()
     t = 0
     n = model.n
+    r = ws_row(ws, k, t)
     kinematics_pass(model, x, ws, k, t)
-    ws.composite[k, t, n] = wp.spatial_matrixd()
+    ws.composite[r, n] = wp.spatial_matrixd()
     for j in range(n):
         i = n - 1 - j
-        ws.composite[k, t, i] = link_inertia_world(model, ws, k, t, i) + ws.composite[k, t, i + 1]
+        ws.composite[r, i] = link_inertia_world(model, ws, k, t, i) + ws.composite[r, i + 1]
     for j in range(n):
-        f = ws.composite[k, t, j] * ws.motion[k, t, j]
+        f = ws.composite[r, j] * ws.motion[r, j]
         for i in range(j + 1):
-            m_ij = wp.dot(ws.motion[k, t, i], f)
+            m_ij = wp.dot(ws.motion[r, i], f)
             if i == j:
                 m_ij = m_ij + model.armature[i]
             mass_matrix[k, i, j] = m_ij
@@ -308,22 +391,23 @@ def forward_kinematics_kernel(
     k = wp.tid()
     t = 0
     n = model.n
+    r = ws_row(ws, k, t)
     kinematics_pass(model, x, ws, k, t)
     for i in range(n):
-        link_pos[k, i] = ws.pos[k, t, i + 1]
-        link_rot[k, i] = ws.rot[k, t, i + 1]
-    r_link = ws.rot[k, t, model.flange_link + 1]
-    p_flange = ws.pos[k, t, model.flange_link + 1] + r_link * model.flange_pos
+        link_pos[k, i] = ws.pos[r, i + 1]
+        link_rot[k, i] = ws.rot[r, i + 1]
+    r_link = ws.rot[r, model.flange_link + 1]
+    p_flange = ws.pos[r, model.flange_link + 1] + r_link * model.flange_pos
     flange_pos[k] = p_flange
     flange_rot[k] = r_link * model.flange_rot
     for i in range(n):
-        s = ws.motion[k, t, i]
+        s = ws.motion[r, i]
         w = wp.spatial_top(s)
         # velocity of the flange point from joint i: v_O + omega x p
         v = wp.spatial_bottom(s) + wp.cross(w, p_flange)
         on_path = F64(0.0)
         if i <= model.flange_link:
             on_path = F64(1.0)
-        for r in range(3):
-            flange_jac[k, r, i] = on_path * v[r]
-            flange_jac[k, 3 + r, i] = on_path * w[r]
+        for axis in range(3):
+            flange_jac[k, axis, i] = on_path * v[axis]
+            flange_jac[k, 3 + axis, i] = on_path * w[axis]
