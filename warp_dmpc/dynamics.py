@@ -224,10 +224,6 @@ class RolloutProblem:
         self._rnea_tau = zeros((K, T, n), requires_grad=False)
         self._rnea_ws = _workspace(K, T, n, device, requires_grad=True, used_by="inverse_dynamics", step_major=True)
         adj_rnea_ws = _adjoint_workspace(self._rnea_ws)
-        self._rnea_forward = wp.launch(
-            kern.inverse_dynamics_kernel, (T, K), [model, self.x, self.qdd, self.wrench, 0, self._rnea_ws],
-            [self._rnea_tau], device=device, record_cmd=True,
-        )
         self._adjoint_steps = []
         for t in reversed(range(T)):
             step = [model, self.ws, t, wp.float64(dt), self.qdd.grad, self.x.grad, self.tau.grad, self._neg_lambda]
@@ -269,7 +265,6 @@ class RolloutProblem:
 
         Overwrites x.grad with the adjoints of every state (x.grad[:, 0] is d/dx0)."""
         _zero_grads(self.wrench, self._rnea_ws)
-        self._rnea_forward.launch()  # every step's RNEA scratch, in one launch
         for step, rnea in self._adjoint_steps:
             step.launch()
             rnea.launch()

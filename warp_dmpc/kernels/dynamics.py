@@ -270,25 +270,30 @@ def rollout_kernel(
             x[k, t + 1, i] = x[k, t, i] + dt * qd_next
 
 
-@wp.kernel
-def inverse_dynamics_kernel(
-    model: ChainModel,
-    x: wp.array3d(dtype=wp.float64),  # [K, >=T, 2n]
-    qdd: wp.array3d(dtype=wp.float64),  # [K, T, n]
-    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n]
-    first_step: int,  # launched over (steps, K): thread (j, k) evaluates step first_step + j
-    ws: Workspace,  # [K, T, ...]
-    tau: wp.array3d(dtype=wp.float64),  # [K, T, n]
-):
-    """Recursive Newton-Euler: the joint torque giving qdd, net of passive forces and wrenches."""
-    j_step, k = wp.tid()
-    t = first_step + j_step
+@wp.func
+def rnea_accelerations(model: ChainModel, qdd: wp.array3d(dtype=wp.float64), ws: Workspace, k: int, t: int):
+    """Spatial accelerations of every link for qdd[k, t], gravity as the base acceleration."""
     n = model.n
     r = ws_row(ws, k, t)
-    kinematics_pass(model, x, ws, k, t)
     ws.acc[r, 0] = spatial(wp.vec3d(), -model.gravity)
     for i in range(n):
         ws.acc[r, i + 1] = ws.acc[r, i] + ws.bias_acc[r, i] + ws.motion[r, i] * qdd[k, t, i]
+
+
+@wp.func
+def rnea_torques(
+    model: ChainModel,
+    x: wp.array3d(dtype=wp.float64),
+    qdd: wp.array3d(dtype=wp.float64),
+    wrench: wp.array3d(dtype=wp.spatial_vectord),
+    ws: Workspace,
+    k: int,
+    t: int,
+    tau: wp.array3d(dtype=wp.float64),
+):
+    """Backward sweep of the recursive Newton-Euler algorithm: link forces, then joint torques."""
+    n = model.n
+    r = ws_row(ws, k, t)
     ws.force[r, n] = wp.spatial_vectord()
     for j in range(n):
         i = n - 1 - j
@@ -298,9 +303,29 @@ def inverse_dynamics_kernel(
             + ws.force[r, i + 1]
         )
         ws.force[r, i] = f
-        tau[k, t, i] = (
-            wp.dot(ws.motion[r, i], f) + model.armature[i] * qdd[k, t, i] - passive_torque(model, x, k, t, i)
-        )
+        tau[k, t, i] = wp.dot(ws.motion[r, i], f) + model.armature[i] * qdd[k, t, i] - passive_torque(model, x, k, t, i)
+
+
+@wp.kernel
+def inverse_dynamics_kernel(
+    model: ChainModel,
+    x: wp.array3d(dtype=wp.float64),  # [K, >=T, 2n]
+    qdd: wp.array3d(dtype=wp.float64),  # [K, T, n]
+    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n]
+    first_step: int,  # launched over (steps, K): thread (j, k) evaluates step first_step + j
+    ws: Workspace,
+    tau: wp.array3d(dtype=wp.float64),  # [K, T, n]
+):
+    """Recursive Newton-Euler: the joint torque giving qdd, net of passive forces and wrenches.
+
+    The kernel body is three function calls and no loop: Warp's adjoint kernel runs calls forward
+    before reversing them (it only replays loop bodies), so an adjoint launch of this kernel fills
+    its own scratch and needs no forward launch first."""
+    j_step, k = wp.tid()
+    t = first_step + j_step
+    kinematics_pass(model, x, ws, k, t)
+    rnea_accelerations(model, qdd, ws, k, t)
+    rnea_torques(model, x, qdd, wrench, ws, k, t, tau)
 
 
 @wp.kernel
@@ -320,9 +345,7 @@ def rollout_step_adjoint_kernel(
     tau_bar = lambda = (M + h D)^-1 qdd_bar and (q, qd, w)_bar = -lambda^T dID/d(q, qd, w). Here
     lambda comes from the forward pass's stored U_i, D_i (an O(n) articulated solve with no
     velocity or gravity terms); the adjoint launch of `inverse_dynamics_kernel` seeded with
-    -lambda adds the RNEA term (Warp's adjoint replays loop bodies but not whole loops, so the
-    RNEA forward must have filled its scratch first). Not differentiated itself, so locals may
-    carry across loops.
+    -lambda adds the RNEA term. Not differentiated itself, so locals may carry across loops.
     """
     k = wp.tid()
     n = model.n
