@@ -84,12 +84,12 @@ def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
     return m
 
 
-_PER_JOINT_FIELDS = ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force")
+_PER_JOINT_FIELDS = ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force", "force_adjoint")
 _KINEMATICS_FIELDS = ("pos", "rot", "vel", "motion", "bias_acc")
 _USED_BY = {
     "all": tuple(_WORKSPACE_FIELDS),
-    "rollout": tuple(f for f in _WORKSPACE_FIELDS if f not in ("force", "composite")),
-    "inverse_dynamics": _KINEMATICS_FIELDS + ("acc", "force"),
+    "rollout": tuple(f for f in _WORKSPACE_FIELDS if f not in ("force", "force_adjoint", "composite")),
+    "rnea_reverse": _KINEMATICS_FIELDS + ("acc", "force", "force_adjoint"),
 }
 
 
@@ -105,22 +105,6 @@ def _workspace(
         shape = (K * T, n if name in _PER_JOINT_FIELDS else n + 1) if name in _USED_BY[used_by] else (1, 1)
         setattr(ws, name, wp.zeros(shape, dtype=dtype, device=device, requires_grad=requires_grad))
     return ws
-
-
-def _adjoint_workspace(ws: kern.Workspace) -> kern.Workspace:
-    adj = kern.Workspace()
-    adj.stride_k, adj.stride_t = ws.stride_k, ws.stride_t
-    for name in _WORKSPACE_FIELDS:
-        setattr(adj, name, getattr(ws, name).grad)
-    return adj
-
-
-def _zero_grads(*arrays) -> None:
-    for arr in arrays:
-        if not isinstance(arr, wp.array):  # a Workspace struct
-            _zero_grads(*(getattr(arr, name) for name in _WORKSPACE_FIELDS))
-        elif arr.grad is not None:
-            arr.grad.zero_()
 
 
 @dataclass(frozen=True)
@@ -196,10 +180,10 @@ class RolloutProblem:
     qdd [K, T, n]; their `.grad` arrays hold the adjoints after `backward`.
 
     The forward pass is one kernel with the horizon inside (one launch). The backward pass is
-    hand-written per step (`rollout_step_adjoint_kernel`: the inverse-mass solve from the stored
-    articulated quantities) plus Warp's adjoint of the RNEA kernel, instead of Warp's automatic
-    adjoint of the whole rollout, which replays every loop and costs about 5x the forward pass.
-    All launches are recorded once, so a call packs no Python arguments.
+    written by hand, one launch per step (`rollout_step_adjoint_kernel`: an inverse-mass solve on
+    the stored articulated quantities and a reverse sweep of the RNEA), instead of Warp's
+    automatic adjoint of the whole rollout, which replays every loop and cost about 5x the
+    forward pass. All launches are recorded once, so a call packs no Python arguments.
     """
 
     def __init__(
@@ -222,22 +206,20 @@ class RolloutProblem:
 
         self._neg_lambda = zeros((K, T, n), requires_grad=False)
         self._rnea_tau = zeros((K, T, n), requires_grad=False)
-        self._rnea_ws = _workspace(K, T, n, device, requires_grad=True, used_by="inverse_dynamics", step_major=True)
-        adj_rnea_ws = _adjoint_workspace(self._rnea_ws)
-        self._adjoint_steps = []
-        for t in reversed(range(T)):
-            step = [model, self.ws, t, wp.float64(dt), self.qdd.grad, self.x.grad, self.tau.grad, self._neg_lambda]
-            rnea_inputs = [model, self.x, self.qdd, self.wrench, t, self._rnea_ws]
-            rnea_adj = [kern.ChainModel(), self.x.grad, None, self.wrench.grad, 0, adj_rnea_ws]
-            self._adjoint_steps.append(
-                (
-                    wp.launch(kern.rollout_step_adjoint_kernel, K, step, device=device, record_cmd=True),
-                    wp.launch(
-                        kern.inverse_dynamics_kernel, (1, K), rnea_inputs, [self._rnea_tau], rnea_adj, [self._neg_lambda],
-                        device=device, adjoint=True, record_cmd=True,
-                    ),
-                )
+        self._rnea_ws = _workspace(K, T, n, device, requires_grad=False, used_by="rnea_reverse", step_major=True)
+        self._adjoint_steps = [
+            wp.launch(
+                kern.rollout_step_adjoint_kernel,
+                K,
+                [
+                    model, self.x, self.qdd, self.wrench, self.ws, self._rnea_ws, t, wp.float64(dt),
+                    self.qdd.grad, self.x.grad, self.tau.grad, self.wrench.grad, self._neg_lambda, self._rnea_tau,
+                ],
+                device=device,
+                record_cmd=True,
             )
+            for t in reversed(range(T))
+        ]
         self.generation = 0  # counts forward runs, so a stale backward can replay its own forward
 
     def set_inputs(self, x0, tau, wrench=None) -> None:
@@ -264,10 +246,8 @@ class RolloutProblem:
         """Adjoints into x0.grad, tau.grad, wrench.grad from the seeds in x.grad and qdd.grad.
 
         Overwrites x.grad with the adjoints of every state (x.grad[:, 0] is d/dx0)."""
-        _zero_grads(self.wrench, self._rnea_ws)
-        for step, rnea in self._adjoint_steps:
+        for step in self._adjoint_steps:
             step.launch()
-            rnea.launch()
         self.x0.grad.assign(self.x.grad.numpy()[:, 0])
 
     def backward(self, grad_x, grad_qdd=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

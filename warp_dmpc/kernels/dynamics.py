@@ -71,6 +71,7 @@ class Workspace:
     joint_inertia: wp.array2d(dtype=wp.float64)  # [rows, n] D_i = S_i^T U_i + armature (+ dt damping)
     joint_force: wp.array2d(dtype=wp.float64)  # [rows, n] u_i = tau_i - S_i^T pA_i
     force: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n+1] RNEA: force transmitted to link i by its parent
+    force_adjoint: wp.array2d(dtype=wp.spatial_vectord)  # [rows, n] RNEA reverse: adjoint of that force
     composite: wp.array2d(dtype=wp.spatial_matrixd)  # [rows, n+1] CRBA: composite inertia of links i..n-1
 
 
@@ -328,48 +329,192 @@ def inverse_dynamics_kernel(
     rnea_torques(model, x, qdd, wrench, ws, k, t, tau)
 
 
+@wp.func
+def inverse_mass_solve(ws: Workspace, r: int, n: int, rhs: wp.array3d(dtype=wp.float64), k: int, t: int):
+    """rhs[k, t] <- (M + h D)^-1 rhs[k, t] by the articulated-body recursions on the stored
+    U_i, D_i of row r (no velocity or gravity terms: an O(n) solve)."""
+    bias = wp.spatial_vectord()
+    for j in range(n):
+        i = n - 1 - j
+        u = rhs[k, t, i] - wp.dot(ws.motion[r, i], bias)
+        rhs[k, t, i] = u  # the articulated joint force, until the forward sweep below
+        bias = bias + ws.joint_inertia_axis[r, i] * (u / ws.joint_inertia[r, i])
+    acc = wp.spatial_vectord()
+    for i in range(n):
+        lam = (rhs[k, t, i] - wp.dot(ws.joint_inertia_axis[r, i], acc)) / ws.joint_inertia[r, i]
+        acc = acc + ws.motion[r, i] * lam
+        rhs[k, t, i] = lam
+
+
+@wp.func
+def rnea_reverse(
+    model: ChainModel,
+    x: wp.array3d(dtype=wp.float64),
+    qdd: wp.array3d(dtype=wp.float64),
+    wrench: wp.array3d(dtype=wp.spatial_vectord),
+    ws: Workspace,
+    k: int,
+    t: int,
+    tau_adjoint: wp.array3d(dtype=wp.float64),
+    adj_x: wp.array3d(dtype=wp.float64),
+    adj_wrench: wp.array3d(dtype=wp.spatial_vectord),
+):
+    """Reverse mode of the RNEA at fixed qdd, written by hand: adds mu^T dtau/dq and mu^T dtau/dqd
+    to adj_x[k, t] and writes mu^T dtau/dwrench to adj_wrench[k, t], for mu = tau_adjoint[k, t].
+
+    Needs the forward RNEA's scratch in row r. Links are swept once from the tip: each link's
+    force adjoint is the prefix sum Lambda_i = sum_{l <= i} mu_l S_l (forces add up towards the
+    base), then the rigid-body force, the wrench, the accelerations, the velocities and the pose
+    recursion are reversed in turn, with the parent's adjoints carried in local variables.
+    """
+    n = model.n
+    r = ws_row(ws, k, t)
+    prefix = wp.spatial_vectord()
+    for i in range(n):
+        prefix = prefix + ws.motion[r, i] * tau_adjoint[k, t, i]
+        ws.force_adjoint[r, i] = prefix
+
+    adj_acc_child = wp.spatial_vectord()
+    adj_vel_child = wp.spatial_vectord()
+    adj_rot_child = wp.mat33d()
+    adj_pos_child = wp.vec3d()
+    for j in range(n):
+        i = n - 1 - j
+        mu = tau_adjoint[k, t, i]
+        q_i = x[k, t, i]
+        qd_i = x[k, t, n + i]
+        s = ws.motion[r, i]
+        rot = ws.rot[r, i + 1]
+        pos = ws.pos[r, i + 1]
+        v = ws.vel[r, i + 1]
+        a = ws.acc[r, i + 1]
+        lam_f = ws.force_adjoint[r, i]
+        adj_s = ws.force[r, i] * mu
+        adj_q = mu * model.stiffness[i]
+        adj_qd = mu * model.damping[i]
+
+        # f = I a + v x* I v (3-vector form of link_rigid_force), adjoint lam_f.
+        com_local = model.com[i]
+        inertia_local = model.inertia[i]
+        m = model.mass[i]
+        c = pos + rot * com_local
+        inertia_c = rot * inertia_local * wp.transpose(rot)
+        omega = wp.spatial_top(v)
+        v_o = wp.spatial_bottom(v)
+        alpha = wp.spatial_top(a)
+        a_o = wp.spatial_bottom(a)
+        momentum = m * (v_o + wp.cross(omega, c))
+        ang_momentum = inertia_c * omega + wp.cross(c, momentum)
+        force = m * (a_o + wp.cross(alpha, c))
+        adj_ang = wp.spatial_top(lam_f)
+        adj_lin = wp.spatial_bottom(lam_f)
+        adj_torque = adj_ang
+        adj_omega = wp.cross(ang_momentum, adj_ang) + wp.cross(momentum, adj_lin)
+        adj_ang_momentum = wp.cross(adj_ang, omega)
+        adj_v_o = wp.cross(momentum, adj_ang)
+        adj_momentum = wp.cross(adj_ang, v_o) + wp.cross(adj_lin, omega)
+        adj_force = adj_lin + wp.cross(adj_torque, c)
+        adj_inertia_c = wp.outer(adj_torque, alpha) + wp.outer(adj_ang_momentum, omega)
+        adj_alpha = wp.transpose(inertia_c) * adj_torque + m * wp.cross(c, adj_force)
+        adj_c = wp.cross(force, adj_torque) + m * wp.cross(adj_force, alpha)
+        adj_a_o = m * adj_force
+        adj_omega = adj_omega + wp.transpose(inertia_c) * adj_ang_momentum
+        adj_c = adj_c + wp.cross(momentum, adj_ang_momentum)
+        adj_momentum = adj_momentum + wp.cross(adj_ang_momentum, c)
+        adj_v_o = adj_v_o + m * adj_momentum
+        adj_omega = adj_omega + m * wp.cross(c, adj_momentum)
+        adj_c = adj_c + m * wp.cross(adj_momentum, omega)
+        adj_rot = (adj_inertia_c + wp.transpose(adj_inertia_c)) * rot * inertia_local + wp.outer(adj_c, com_local)
+        adj_pos = adj_c
+
+        # f -= (torque + p x F, F) of the wrench at p = pos + rot * wrench_point.
+        w = wrench[k, t, i]
+        w_force = wp.vec3d(w[0], w[1], w[2])
+        point = pos + rot * model.wrench_point[i]
+        adj_point = -wp.cross(w_force, adj_ang)
+        adj_w_force = -(adj_lin + wp.cross(adj_ang, point))
+        adj_wrench[k, t, i] = wp.spatial_vectord(
+            adj_w_force[0], adj_w_force[1], adj_w_force[2], -adj_ang[0], -adj_ang[1], -adj_ang[2]
+        )
+        adj_pos = adj_pos + adj_point
+        adj_rot = adj_rot + wp.outer(adj_point, model.wrench_point[i])
+
+        # a_i = a_{i-1} + c_i + S_i qdd_i, c_i = v_i x (S_i qd_i).
+        adj_a = spatial(adj_alpha, adj_a_o) + adj_acc_child
+        adj_acc_child = adj_a
+        adj_s = adj_s + adj_a * qdd[k, t, i]
+        s_qd = s * qd_i
+        adj_s_qd = -wp.spatial_cross_dual(v, adj_a)
+        adj_v = spatial(adj_omega, adj_v_o) + adj_vel_child + wp.spatial_cross_dual(s_qd, adj_a)
+        adj_s = adj_s + adj_s_qd * qd_i + adj_v * qd_i
+        adj_qd = adj_qd + wp.dot(s, adj_s_qd) + wp.dot(s, adj_v)
+        adj_vel_child = adj_v  # v_i = v_{i-1} + S_i qd_i
+
+        # Pose: S_i = (axis_w, anchor_w x axis_w), pos = anchor_w - rot * anchor, rot = r_body * hinge.
+        adj_rot = adj_rot + adj_rot_child
+        adj_pos = adj_pos + adj_pos_child
+        r_parent = ws.rot[r, i]
+        r_body = r_parent * model.tree_rot[i]
+        anchor = model.anchor[i]
+        axis = model.axis[i]
+        angle = q_i - model.qpos_ref[i]
+        hinge = hinge_rotation(axis, angle)
+        skew_axis = wp.skew(axis)
+        d_hinge = wp.cos(angle) * skew_axis + wp.sin(angle) * (skew_axis * skew_axis)
+        anchor_w = pos + rot * anchor
+        axis_w = r_body * axis
+        adj_axis_w = wp.spatial_top(adj_s) + wp.cross(wp.spatial_bottom(adj_s), anchor_w)
+        adj_anchor_w = wp.cross(axis_w, wp.spatial_bottom(adj_s)) + adj_pos
+        adj_rot = adj_rot - wp.outer(adj_pos, anchor)
+        adj_r_body = adj_rot * wp.transpose(hinge) + wp.outer(adj_axis_w, axis) + wp.outer(adj_anchor_w, anchor)
+        adj_q = adj_q + wp.ddot(wp.transpose(r_body) * adj_rot, d_hinge)
+        adj_rot_child = adj_r_body * wp.transpose(model.tree_rot[i]) + wp.outer(adj_anchor_w, model.tree_pos[i])
+        adj_pos_child = adj_anchor_w
+
+        adj_x[k, t, i] = adj_x[k, t, i] + adj_q
+        adj_x[k, t, n + i] = adj_x[k, t, n + i] + adj_qd
+
+
 @wp.kernel
 def rollout_step_adjoint_kernel(
     model: ChainModel,
-    ws: Workspace,  # the forward rollout's scratch [K, T, ...]
+    x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] the forward rollout's states
+    qdd: wp.array3d(dtype=wp.float64),  # [K, T, n] its accelerations
+    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n]
+    ws: Workspace,  # the forward rollout's scratch
+    rnea_ws: Workspace,  # scratch of the RNEA at this step
     t: int,
     dt: wp.float64,
     adj_qdd_seed: wp.array3d(dtype=wp.float64),  # [K, T, n] seed on qdd itself (usually zero)
     adj_x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] in: complete at t+1; out: step-t terms added at t
     adj_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] out
-    neg_lambda: wp.array3d(dtype=wp.float64),  # [K, T, n] out: -(M + h D)^-1 adj_qdd, the RNEA seed
+    adj_wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n] out
+    neg_lambda: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch: the RNEA's torque adjoint
+    rnea_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch: the RNEA's torques (unused)
 ):
-    """Hand-written reverse of one Euler step, up to the RNEA term.
+    """Reverse of one Euler step, written by hand.
 
     qdd = FD(q, qd, tau, w) solves ID(q, qd, qdd, w) + h D qdd = tau, so for an adjoint qdd_bar:
-    tau_bar = lambda = (M + h D)^-1 qdd_bar and (q, qd, w)_bar = -lambda^T dID/d(q, qd, w). Here
-    lambda comes from the forward pass's stored U_i, D_i (an O(n) articulated solve with no
-    velocity or gravity terms); the adjoint launch of `inverse_dynamics_kernel` seeded with
-    -lambda adds the RNEA term. Not differentiated itself, so locals may carry across loops.
+    tau_bar = lambda = (M + h D)^-1 qdd_bar and (q, qd, w)_bar = -lambda^T dID/d(q, qd, w).
+    lambda comes from the forward pass's stored U_i, D_i; the RNEA term from `rnea_reverse`.
+    Not differentiated itself, so locals may carry across loop iterations.
     """
     k = wp.tid()
     n = model.n
-    r = ws_row(ws, k, t)
     # Reverse of q' = q + dt qd', qd' = qd + dt qdd.
     for i in range(n):
         adj_q_next = adj_x[k, t + 1, i]
         adj_qd_next = adj_x[k, t + 1, n + i] + dt * adj_q_next
         adj_x[k, t, i] = adj_x[k, t, i] + adj_q_next
         adj_x[k, t, n + i] = adj_x[k, t, n + i] + adj_qd_next
-        neg_lambda[k, t, i] = dt * adj_qd_next + adj_qdd_seed[k, t, i]  # adj_qdd, replaced by -lambda below
-    # lambda = (M + h D)^-1 adj_qdd by the articulated-body recursions on the stored U_i, D_i.
-    bias = wp.spatial_vectord()
-    for j in range(n):
-        i = n - 1 - j
-        u = neg_lambda[k, t, i] - wp.dot(ws.motion[r, i], bias)
-        adj_tau[k, t, i] = u  # the articulated joint force, until the forward sweep below
-        bias = bias + ws.joint_inertia_axis[r, i] * (u / ws.joint_inertia[r, i])
-    acc = wp.spatial_vectord()
+        adj_tau[k, t, i] = dt * adj_qd_next + adj_qdd_seed[k, t, i]
+    inverse_mass_solve(ws, ws_row(ws, k, t), n, adj_tau, k, t)
     for i in range(n):
-        lam = (adj_tau[k, t, i] - wp.dot(ws.joint_inertia_axis[r, i], acc)) / ws.joint_inertia[r, i]
-        acc = acc + ws.motion[r, i] * lam
-        adj_tau[k, t, i] = lam
-        neg_lambda[k, t, i] = -lam
+        neg_lambda[k, t, i] = -adj_tau[k, t, i]
+    kinematics_pass(model, x, rnea_ws, k, t)
+    rnea_accelerations(model, qdd, rnea_ws, k, t)
+    rnea_torques(model, x, qdd, wrench, rnea_ws, k, t, rnea_tau)
+    rnea_reverse(model, x, qdd, wrench, rnea_ws, k, t, neg_lambda, adj_x, adj_wrench)
 
 
 @wp.kernel
