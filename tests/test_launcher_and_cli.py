@@ -94,3 +94,16 @@ def test_check_json_to_unwritable_path_fails_cleanly(tmp_path):
     blocker.write_text("x")
     result = runner.invoke(app, ["check", "planar2", "--samples", "2", "--json", str(blocker / "report.json")])
     assert result.exit_code == 2 and "cannot write" in result.output
+
+
+def test_readme_python_example_runs():
+    """The README's Python API example is code that runs, not prose."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    block = re.search(r"## Python API\n\n```python\n(.*?)```", readme, re.S).group(1)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)
+    assert namespace["u"].grad.shape == (4, 30, 6) and np.isfinite(namespace["u"].grad.numpy()).all()
+    assert namespace["kin"].flange_jac.shape == (4, 6, 6)
