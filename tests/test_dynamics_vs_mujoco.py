@@ -56,12 +56,24 @@ def test_wrench_acts_like_mujoco_jacobian_transpose(robots, cpu_dynamics):
         np.testing.assert_allclose(tau_0 - tau_w, expected, atol=1e-10)
 
 
-def test_explicit_damping_rollout_differs_from_implicit_by_order_dt(robots):
+def test_explicit_damping_rollout_matches_mujoco_without_eulerdamp(robots):
+    """implicit_damping=False is MuJoCo's Euler with mjDSBL_EULERDAMP; the default is not."""
     r = robots["ur5e"]
     dyn = ArmDynamics(r)
-    x0 = np.concatenate([r.home_q, np.full(r.n, 1.0)])[None]
-    tau = np.zeros((1, 1, r.n))
-    implicit = dyn.rollout_problem(1, 1, implicit_damping=True).forward(x0, tau)
-    explicit = dyn.rollout_problem(1, 1, implicit_damping=False).forward(x0, tau)
-    dqd = np.abs(implicit[0, 1, r.n :] - explicit[0, 1, r.n :]).max()
-    assert 0 < dqd < 1e-2
+    m = reference_mjmodel(r)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    d = mujoco.MjData(m)
+    s = random_states(r, 4, seed=9)
+    T = 50
+    tau = np.repeat(0.1 * s["tau"][:, None], T, axis=1)
+    x0 = np.concatenate([s["q"], s["qd"]], 1)
+    explicit = dyn.rollout_problem(4, T, implicit_damping=False).forward(x0, tau)
+    implicit = dyn.rollout_problem(4, T, implicit_damping=True).forward(x0, tau)
+    for k in range(4):
+        d.qpos[:], d.qvel[:] = s["q"][k], s["qd"][k]
+        for t in range(T):
+            d.qfrc_applied[:] = tau[k, t]
+            mujoco.mj_step(m, d)
+        state = np.concatenate([d.qpos, d.qvel])
+        assert np.abs(explicit[k, T] - state).max() < 1e-9
+        assert np.abs(implicit[k, T] - state).max() > 1e-6  # the two integrators really differ

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from warp_dmpc.cli import app
-from warp_dmpc.errors import ShapeError
+from warp_dmpc.errors import NonFiniteError, ShapeError, UnknownLinkError
 
 runner = CliRunner()
 
@@ -29,6 +29,21 @@ runner = CliRunner()
 def test_launcher_rejects_wrong_shapes_and_dtypes(cpu_dynamics, call, message):
     with pytest.raises(ShapeError, match=message):
         call(cpu_dynamics["ur5e"])
+
+
+def test_launcher_rejects_nan(cpu_dynamics):
+    tau = np.zeros((2, 3, 6))
+    tau[1, 2, 4] = np.nan
+    with pytest.raises(NonFiniteError, match=r"tau: non-finite value nan at index \[1, 2, 4\]"):
+        cpu_dynamics["ur5e"].rollout(np.zeros((2, 12)), tau)
+
+
+def test_unknown_link_names_the_choices(robots):
+    assert robots["ur5e"].link_index("forearm_link") == 2
+    with pytest.raises(UnknownLinkError, match="unknown link 'gripper' of robot ur5e: expected one of shoulder_link"):
+        robots["ur5e"].link_index("gripper")
+    with pytest.raises(UnknownLinkError, match="unknown link 'base'"):
+        robots["ur5e"].link_index("base")  # the fixed base is not a link
 
 
 def test_robots_command_lists_shipped_models():

@@ -51,7 +51,7 @@ def bench_dynamics(
         t_fwd = _best_time(problem.launch, repeats)
         t_fwd_bwd = _best_time(lambda: (problem.launch(), problem.backward(seed)), repeats)
 
-        mujoco.mj_resetDataKeyframe(model, data, 0) if model.nkey else mujoco.mj_resetData(model, data)
+        mujoco.mj_resetDataKeyframe(model, data, 0)  # keyframe 0 is the home pose, as x0
         state0 = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
         mujoco.mj_getState(model, data, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         states = np.tile(state0, (K, 1))

@@ -82,15 +82,22 @@ def random_states(robot: RobotModel, samples: int, seed: int = 0) -> dict[str, n
     }
 
 
+def chain_indices(m: mujoco.MjModel, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo's qpos and qvel addresses of the robot's joints, in chain order."""
+    joints = m.body_jntadr[robot.link_body_ids]
+    return m.jnt_qposadr[joints], m.jnt_dofadr[joints]
+
+
 def _set(m, d, robot, q, qd, tau=None, wrench=None):
+    qadr, dofs = chain_indices(m, robot)
     d.qpos[:] = 0.0
     d.qvel[:] = 0.0
-    d.qpos[[m.jnt_qposadr[m.body_jntadr[b]] for b in robot.link_body_ids]] = q
-    d.qvel[[m.jnt_dofadr[m.body_jntadr[b]] for b in robot.link_body_ids]] = qd
     d.qfrc_applied[:] = 0.0
     d.xfrc_applied[:] = 0.0
+    d.qpos[qadr] = q
+    d.qvel[dofs] = qd
     if tau is not None:
-        d.qfrc_applied[[m.jnt_dofadr[m.body_jntadr[b]] for b in robot.link_body_ids]] = tau
+        d.qfrc_applied[dofs] = tau
     if wrench is not None:
         d.xfrc_applied[robot.link_body_ids] = wrench
 
@@ -100,7 +107,7 @@ def compare_with_mujoco(robot: RobotModel, samples: int = 200, seed: int = 0, de
     m = reference_mjmodel(robot)
     d = mujoco.MjData(m)
     n = robot.n
-    dofs = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in robot.link_body_ids])
+    qadr, dofs = chain_indices(m, robot)
     dyn = ArmDynamics(robot, device)
     s = random_states(robot, samples, seed)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, robot.flange_site)
@@ -133,7 +140,7 @@ def compare_with_mujoco(robot: RobotModel, samples: int = 200, seed: int = 0, de
         jac = np.vstack([jacp[:, dofs], jacr[:, dofs]])
         err["flange_jac"] = max(err["flange_jac"], np.abs(kin.flange_jac[k] - jac).max())
         mujoco.mj_step(m, d)
-        state = np.concatenate([d.qpos[[m.jnt_qposadr[m.body_jntadr[b]] for b in robot.link_body_ids]], d.qvel[dofs]])
+        state = np.concatenate([d.qpos[qadr], d.qvel[dofs]])
         err["step_state"] = max(err["step_state"], np.abs(x_step[k, 1] - state).max())
 
         _set(m, d, robot, s["q"][k], s["qd"][k])
@@ -158,8 +165,7 @@ def rollout_error(robot: RobotModel, m: mujoco.MjModel, dyn: ArmDynamics, s: dic
     rng = np.random.default_rng(1)
     d = mujoco.MjData(m)
     n = robot.n
-    dofs = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in robot.link_body_ids])
-    qadr = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in robot.link_body_ids])
+    qadr, dofs = chain_indices(m, robot)
     tau = 0.1 * s["tau"][:count, None, :] * rng.uniform(0.5, 1.5, (count, steps, n))
     wrench = 0.1 * np.repeat(s["wrench"][:count, None], steps, axis=1)
     x = dyn.rollout(np.concatenate([s["q"][:count], s["qd"][:count]], axis=1), tau, wrench)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .errors import ShapeError
+from .errors import NonFiniteError, ShapeError
 from .kernels import dynamics as kern
 from .robots.model import RobotModel
 
@@ -28,7 +28,9 @@ _WORKSPACE_FIELDS = [name for name in kern.Workspace.vars if not name.startswith
 
 
 def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    """A float64 numpy copy of `value`, checked against `shape` (-1: any). Raises ShapeError."""
+    """`value` as float64 numpy, checked against `shape` (-1: any) and for NaN or infinity.
+
+    Raises ShapeError or NonFiniteError naming the argument."""
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
     arr = np.asarray(value)
@@ -37,7 +39,11 @@ def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape)):
         want = "[" + ", ".join("*" if s == -1 else str(s) for s in shape) + "]"
         raise ShapeError(f"{name}: expected shape {want}, got {list(arr.shape)}")
-    return arr.astype(np.float64, copy=False)
+    arr = arr.astype(np.float64, copy=False)
+    if not np.isfinite(arr).all():
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise NonFiniteError(f"{name}: non-finite value {arr[bad]} at index {list(bad)}")
+    return arr
 
 
 def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:

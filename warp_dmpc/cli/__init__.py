@@ -45,9 +45,6 @@ def handle_errors(fn):
         except DmpcError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from None
-        except KeyError as exc:  # unknown link or scenario names raise KeyError with the choices
-            typer.echo(f"error: {exc.args[0] if exc.args else exc}", err=True)
-            raise typer.Exit(2) from None
 
     return wrapper
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ..errors import ModelFormatError, UnknownRobotError
+from ..errors import ModelFormatError, UnknownLinkError, UnknownRobotError
 
 MODELS_DIR = Path(__file__).parent / "models"
 SHIPPED_ROBOTS = ("ur5e", "panda", "planar2")
@@ -135,10 +135,10 @@ class RobotModel:
         return float(self.mass.sum())
 
     def link_index(self, link: str) -> int:
-        """Index of the link that carries a MuJoCo body name. Raises KeyError with the choices."""
+        """Index of the link that carries a MuJoCo body name. Raises UnknownLinkError with the choices."""
         if link not in self.body_to_link or self.body_to_link[link][0] < 0:
             moving = [b for b, (i, _) in self.body_to_link.items() if i >= 0]
-            raise KeyError(f"unknown link {link!r} of robot {self.name}: expected one of {', '.join(moving)}")
+            raise UnknownLinkError(f"unknown link {link!r} of robot {self.name}: expected one of {', '.join(moving)}")
         return self.body_to_link[link][0]
 
     def mjmodel(self) -> mujoco.MjModel:
