@@ -180,3 +180,21 @@ def test_foreign_mjcf_with_meshes_matches_mujoco(tmp_path):
     report = compare_with_mujoco(robot, samples=200)
     assert report.ok, report.errors
     assert report.errors["qacc_rel"] < 1e-10
+
+
+def test_disable_flags_of_the_mjcf_are_honoured(tmp_path):
+    """<flag gravity/damper/eulerdamp="disable"/> switch the same terms off in the Warp model."""
+    tail = '<option><flag gravity="disable" damper="disable" eulerdamp="disable"/></option>'
+    path = _write(tmp_path, j1='type="hinge" axis="0 0 1" damping="2"', tail=tail)
+    robot = RobotModel.from_mjcf(path)
+    assert np.all(robot.gravity == 0) and np.all(robot.damping == 0) and not robot.implicit_damping
+    report = compare_with_mujoco(robot, samples=50)
+    assert report.ok, report.errors
+
+
+def test_friction_loss_is_read_and_reported(tmp_path):
+    path = _write(tmp_path, j1='type="hinge" axis="0 0 1" frictionloss="0.5"')
+    robot = RobotModel.from_mjcf(path)
+    assert robot.frictionloss[0] == 0.5
+    report = compare_with_mujoco(robot, samples=20)
+    assert report.ok and any("friction loss" in note for note in report.notes)

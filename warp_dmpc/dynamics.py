@@ -285,8 +285,12 @@ class ArmDynamics:
             self._points[K] = PointEvaluation(self.model, K, self.n, self.device)
         return self._points[K]
 
-    def rollout_problem(self, K: int, horizon: int, implicit_damping: bool = True) -> RolloutProblem:
-        """The cached problem of K rollouts over `horizon` steps (allocated on first use)."""
+    def rollout_problem(self, K: int, horizon: int, implicit_damping: bool | None = None) -> RolloutProblem:
+        """The cached problem of K rollouts over `horizon` steps (allocated on first use).
+
+        implicit_damping: None follows the MJCF (MuJoCo's Euler unless eulerdamp is disabled)."""
+        if implicit_damping is None:
+            implicit_damping = self.robot.implicit_damping
         if K < 1 or horizon < 1:
             raise ShapeError(f"rollout needs K >= 1 and horizon >= 1, got K={K}, horizon={horizon}")
         key = (K, horizon, implicit_damping)

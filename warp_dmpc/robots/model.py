@@ -115,9 +115,10 @@ class RobotModel:
     joint_range: np.ndarray  # [n, 2] (-inf, inf) where unlimited
     torque_limit: np.ndarray  # [n] symmetric bound, inf where none
     velocity_limit: np.ndarray  # [n] rad/s, inf where the MJCF gives none
-    gravity: np.ndarray  # [3]
+    gravity: np.ndarray  # [3] zero where the MJCF disables gravity
     timestep: float
     integrator: str
+    implicit_damping: bool  # MuJoCo's Euler treats joint damping implicitly unless eulerdamp is disabled
     flange_link: int
     flange_pos: np.ndarray  # [3] in the flange link's frame
     flange_quat: np.ndarray  # [4] w x y z, in the flange link's frame
@@ -230,6 +231,13 @@ class RobotModel:
         flange_pos = b_pos + b_rot @ model.site_pos[site_id]
         flange_quat = _mat_to_quat(b_rot @ _quat_to_mat(model.site_quat[site_id]))
 
+        # What the MJCF's <flag> switches off is off in the model too.
+        off = int(model.opt.disableflags)
+        disabled = {name: bool(off & int(getattr(mujoco.mjtDisableBit, f"mjDSBL_{name}"))) for name in
+                    ("GRAVITY", "DAMPER", "SPRING", "EULERDAMP")}
+        damping = 0.0 if disabled["DAMPER"] else model.dof_damping[dofs].astype(np.float64)
+        stiffness = 0.0 if disabled["SPRING"] else model.jnt_stiffness[joints].astype(np.float64)
+
         key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEY)
         home_q = (model.key_qpos[key] if key >= 0 else model.qpos0)[qadr].astype(np.float64)
 
@@ -250,16 +258,17 @@ class RobotModel:
             inertia=inertia,
             wrench_point=wrench_point,
             armature=model.dof_armature[dofs].astype(np.float64),
-            damping=model.dof_damping[dofs].astype(np.float64),
-            stiffness=model.jnt_stiffness[joints].astype(np.float64),
+            damping=np.zeros(n) + damping,
+            stiffness=np.zeros(n) + stiffness,
             spring_ref=model.qpos_spring[qadr].astype(np.float64),
             frictionloss=model.dof_frictionloss[dofs].astype(np.float64),
             joint_range=joint_range,
             torque_limit=_torque_limits(model, joints),
             velocity_limit=_velocity_limits(model, n, path),
-            gravity=np.array(model.opt.gravity, dtype=np.float64),
+            gravity=np.zeros(3) if disabled["GRAVITY"] else np.array(model.opt.gravity, dtype=np.float64),
             timestep=float(model.opt.timestep),
             integrator=_INTEGRATOR_NAMES.get(int(model.opt.integrator), str(int(model.opt.integrator))),
+            implicit_damping=not disabled["EULERDAMP"],
             flange_link=flange_link,
             flange_pos=flange_pos,
             flange_quat=flange_quat,
