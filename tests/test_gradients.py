@@ -122,3 +122,45 @@ def test_tape_forward_dynamics_gradient(robots, rng):
     # d qdd / d tau is the inverse mass matrix: an analytic check of the torque adjoint.
     minv = np.linalg.inv(dyn.mass_matrix(s["q"]))
     np.testing.assert_allclose(grad_tau, np.einsum("ki,kij->kj", weight, minv), rtol=1e-9, atol=1e-12)
+
+
+def test_hand_written_rollout_adjoint_matches_warp_tape(robots, rng):
+    """The rollout kernel is differentiable by wp.Tape too (given a workspace with gradients):
+    Warp's automatic adjoint and the hand-written backward pass agree to round-off."""
+    from warp_dmpc.dynamics import _workspace
+    from warp_dmpc.kernels import dynamics as kern
+
+    r = robots["panda"]
+    dyn = ArmDynamics(r)
+    K, T, n = 3, 8, r.n
+    s = random_states(r, K, seed=13)
+    x0 = np.concatenate([s["q"], s["qd"]], 1)
+    tau = 0.2 * s["tau"][:, None] + rng.normal(0, 1, (K, T, n))
+    wrench = rng.normal(0, 5, (K, T, n, 6))
+    seed = rng.normal(0, 1, (K, T + 1, 2 * n))
+
+    problem = dyn.rollout_problem(K, T)
+    problem.forward(x0, tau, wrench)
+    g_x0, g_tau, g_wrench = problem.backward(seed)
+
+    arrays = {
+        "x0": wp.array(x0, dtype=wp.float64, requires_grad=True),
+        "tau": wp.array(tau, dtype=wp.float64, requires_grad=True),
+        "wrench": wp.array(wrench, dtype=wp.spatial_vectord, requires_grad=True),
+        "qdd": wp.zeros((K, T, n), dtype=wp.float64, requires_grad=True),
+        "x": wp.zeros((K, T + 1, 2 * n), dtype=wp.float64, requires_grad=True),
+    }
+    ws = _workspace(K, T, n, "cpu", requires_grad=True, used_by="rollout")
+    dt = wp.float64(r.timestep)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(
+            kern.rollout_kernel, K,
+            [dyn.model, arrays["x0"], arrays["tau"], arrays["wrench"], dt, dt, T, ws],
+            [arrays["qdd"], arrays["x"]],
+        )
+    tape.backward(grads={arrays["x"]: wp.array(seed, dtype=wp.float64)})
+    np.testing.assert_allclose(arrays["x"].numpy(), problem.x.numpy(), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(arrays["x0"].grad.numpy(), g_x0, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(arrays["tau"].grad.numpy(), g_tau, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(arrays["wrench"].grad.numpy(), g_wrench, rtol=1e-9, atol=1e-12)
