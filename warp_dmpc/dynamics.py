@@ -134,7 +134,7 @@ class PointEvaluation:
     """
 
     def __init__(self, model: kern.ChainModel, K: int, n: int, device: str, requires_grad: bool = False):
-        self.model, self.K, self.n, self.device = model, K, n, device
+        self.model, self.K, self.n, self.device, self.requires_grad = model, K, n, device, requires_grad
 
         def zeros(shape, dtype=wp.float64):
             return wp.zeros(shape, dtype=dtype, device=device, requires_grad=requires_grad)
@@ -150,6 +150,7 @@ class PointEvaluation:
         self.flange_rot = zeros((K,), wp.mat33d)
         self.flange_jac = zeros((K, 6, n))
         self.ws = _workspace(K, 1, n, device, requires_grad)
+        self._recorded: dict[str, wp.Launch] = {}
 
     def set_state(self, q, qd=None, tau=None, wrench=None, qdd=None) -> None:
         K, n = self.K, self.n
@@ -164,18 +165,30 @@ class PointEvaluation:
         w = np.zeros((K, 1, n, 6)) if wrench is None else _as_float64("wrench", wrench, (K, n, 6)).reshape(K, 1, n, 6)
         self.wrench.assign(w)
 
+    def _launch(self, name: str, kernel, inputs, dim=None) -> None:
+        # Recorded on first use: a controller calls these every control step, and a recorded
+        # launch skips the per-call argument packing (about 25 us -> 6 us on the CPU). With
+        # gradients asked for, a plain launch, so that a wp.Tape sees it.
+        if self.requires_grad:
+            wp.launch(kernel, dim or self.K, inputs, device=self.device)
+            return
+        if name not in self._recorded:
+            self._recorded[name] = wp.launch(kernel, dim or self.K, inputs, device=self.device, record_cmd=True)
+        self._recorded[name].launch()
+
     def launch_forward_dynamics(self) -> None:
-        wp.launch(kern.forward_dynamics_kernel, self.K, [self.model, self.x, self.tau, self.wrench, self.ws, self.qdd], device=self.device)
+        self._launch("fd", kern.forward_dynamics_kernel, [self.model, self.x, self.tau, self.wrench, self.ws, self.qdd])
 
     def launch_inverse_dynamics(self) -> None:
-        wp.launch(kern.inverse_dynamics_kernel, (1, self.K), [self.model, self.x, self.qdd, self.wrench, 0, self.ws, self.tau], device=self.device)
+        inputs = [self.model, self.x, self.qdd, self.wrench, 0, self.ws, self.tau]
+        self._launch("id", kern.inverse_dynamics_kernel, inputs, dim=(1, self.K))
 
     def launch_mass_matrix(self) -> None:
-        wp.launch(kern.mass_matrix_kernel, self.K, [self.model, self.x, self.ws, self.mass_matrix], device=self.device)
+        self._launch("crba", kern.mass_matrix_kernel, [self.model, self.x, self.ws, self.mass_matrix])
 
     def launch_kinematics(self) -> None:
         outputs = [self.link_pos, self.link_rot, self.flange_pos, self.flange_rot, self.flange_jac]
-        wp.launch(kern.forward_kinematics_kernel, self.K, [self.model, self.x, self.ws, *outputs], device=self.device)
+        self._launch("fk", kern.forward_kinematics_kernel, [self.model, self.x, self.ws, *outputs])
 
 
 class RolloutProblem:

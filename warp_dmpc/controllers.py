@@ -1,0 +1,60 @@
+"""Controllers that only need the nominal model. The adaptive and MPC controllers build on these.
+
+A controller maps a measurement (q, qd) and a reference (q_ref, qd_ref, qdd_ref) to a joint
+torque. It never imports the plant; only the episode loop meets both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ConfigError, _non_negative, _positive
+from .dynamics import ArmDynamics
+
+
+@dataclass(frozen=True)
+class ComputedTorqueConfig:
+    """tau = M(q) (qdd_ref + kp e + kd e_dot) + h(q, qd) on the nominal model, plus exploration
+    noise of `exploration` times the torque limit (standard deviation, white per control step)."""
+
+    kp: float = 400.0  # 1/s^2: natural frequency 20 rad/s
+    kd: float = 40.0  # 1/s: critically damped with kp
+    exploration: float = 0.0
+
+    def validate(self, where: str = "controller") -> None:
+        _positive(where, kp=self.kp, kd=self.kd)
+        _non_negative(where, exploration=self.exploration)
+        if self.exploration > 1.0:
+            raise ConfigError(f"{where}.exploration: {self.exploration} is more than the torque limit")
+
+
+class ComputedTorque:
+    """Computed-torque control on the nominal Warp model (one recorded RNEA launch per step)."""
+
+    def __init__(self, dyn: ArmDynamics, config: ComputedTorqueConfig = ComputedTorqueConfig(), seed: int = 0):
+        config.validate()
+        self.dyn, self.config = dyn, config
+        self.n = dyn.n
+        self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
+        self.noise_scale = config.exploration * np.where(np.isfinite(self.limit), self.limit, 0.0)
+        self.rng = np.random.default_rng(seed)
+        self._point = dyn.point_evaluation(1)
+        # Views into the Warp arrays (CPU): writing them is the whole input transfer.
+        self._x = self._point.x.numpy()[0, 0]
+        self._qdd = self._point.qdd.numpy()[0, 0]
+        self._tau = self._point.tau.numpy()[0, 0]
+        self._point.wrench.zero_()
+
+    def __call__(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
+        """Joint torque [n], saturated at the torque limits."""
+        n, c = self.n, self.config
+        self._x[:n] = q
+        self._x[n:] = qd
+        self._qdd[:] = qdd_ref + c.kp * (q_ref - q) + c.kd * (qd_ref - qd)
+        self._point.launch_inverse_dynamics()
+        tau = self._tau.copy()
+        if c.exploration > 0:
+            tau += self.rng.normal(0.0, 1.0, n) * self.noise_scale
+        return np.clip(tau, -self.limit, self.limit)

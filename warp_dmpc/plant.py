@@ -1,0 +1,222 @@
+"""The plant: MuJoCo simulating the real arm, with what the nominal model does not know.
+
+The robot's own MJCF plus a payload body welded at the flange, link masses and inertias scaled,
+joint damping and friction changed, an actuator gain error, measurement noise, and external
+wrenches on named links with time profiles (METHOD section 1). Torques enter through
+`qfrc_applied` (the MJCF's own actuators are disabled, so any serial arm gets the same torque
+interface); wrenches through `xfrc_applied`. The plant never imports a controller.
+"""
+
+from __future__ import annotations
+
+import math
+import mujoco
+import numpy as np
+
+from .config import ConfigError, Uncertainty, WrenchDisturbance
+from .errors import UnknownLinkError
+from .robots.model import RobotModel
+
+PAYLOAD_BODY = "dmpc_payload"
+NOISE_SINUSOIDS = 32  # components of the band-limited noise
+
+
+class WrenchProfile:
+    """s(t) of one disturbance (see `WrenchDisturbance`), per wrench component: [..., 6]."""
+
+    def __init__(self, disturbance: WrenchDisturbance, rng: np.random.Generator):
+        self.d = disturbance
+        self.amplitude = np.concatenate([disturbance.force, disturbance.torque]).astype(np.float64)
+        if disturbance.profile == "noise":
+            # Unit-variance band-limited noise: a sum of sinusoids with random frequencies in
+            # (0, bandwidth] and random phases, independent per component; smooth and reproducible.
+            self.freq = rng.uniform(0.0, disturbance.bandwidth, (NOISE_SINUSOIDS, 6))
+            self.phase = rng.uniform(0.0, 2 * np.pi, (NOISE_SINUSOIDS, 6))
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """The wrench [T, 6] (force, torque) at the times t [T]."""
+        d = self.d
+        t = np.asarray(t, dtype=np.float64)
+        since = t - d.start
+        if d.profile == "step":
+            s = np.ones_like(t)
+        elif d.profile == "ramp":
+            s = np.minimum(1.0, since / d.ramp_time)
+        elif d.profile == "sinusoid":
+            s = np.sin(2 * np.pi * d.frequency * since + d.phase)
+        elif d.profile == "impulse_train":
+            s = (np.mod(since, d.period) < d.width).astype(np.float64)
+        else:  # noise
+            s = None
+        active = ((t >= d.start) & (t < d.end)).astype(np.float64)
+        if s is None:
+            waves = np.cos(2 * np.pi * self.freq[None] * since[:, None, None] + self.phase[None])
+            return math.sqrt(2.0 / NOISE_SINUSOIDS) * waves.sum(axis=1) * self.amplitude * active[:, None]
+        return (s * active)[:, None] * self.amplitude[None, :]
+
+
+class Plant:
+    """MuJoCo simulation of `robot` under `uncertainty` and `disturbances`, stepped per control step."""
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        uncertainty: Uncertainty = Uncertainty(),
+        disturbances: tuple[WrenchDisturbance, ...] = (),
+        dt_ctrl: float | None = None,
+        seed: int = 0,
+    ):
+        uncertainty.validate()
+        for i, d in enumerate(disturbances):
+            d.validate(f"disturbances[{i}]")
+        self.robot = robot
+        self.uncertainty = uncertainty
+        self.model = self._build_model(robot, uncertainty)
+        self.data = mujoco.MjData(self.model)
+        dt_ctrl = robot.timestep if dt_ctrl is None else dt_ctrl
+        substeps = dt_ctrl / robot.timestep
+        if dt_ctrl <= 0 or abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
+            raise ConfigError(f"dt_ctrl: {dt_ctrl} s is not a positive multiple of the plant step {robot.timestep} s")
+        self.dt_ctrl, self.substeps = float(dt_ctrl), int(round(substeps))
+        joints = self.model.body_jntadr[robot.link_body_ids]
+        self.qadr, self.dofs = self.model.jnt_qposadr[joints], self.model.jnt_dofadr[joints]
+        self.payload_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, PAYLOAD_BODY)
+        self._limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, np.inf)
+        self._gain = 1.0 + uncertainty.actuator_gain_error
+        self._tau_buffer = np.zeros(robot.n)
+        if np.array_equal(self.dofs, np.arange(robot.n)):  # the usual case: slices are faster
+            self.dofs = slice(0, robot.n)
+        rng = np.random.default_rng(seed)
+        self.noise_rng = np.random.default_rng(rng.integers(2**63))
+        self.disturbances = []  # (link index, profile)
+        for d in disturbances:
+            links = range(robot.n) if d.link == "*" else [self._link(d.link)]
+            for link in links:
+                self.disturbances.append((link, WrenchProfile(d, np.random.default_rng(rng.integers(2**63)))))
+        self.reset(robot.home_q)
+
+    @staticmethod
+    def _build_model(robot: RobotModel, u: Uncertainty) -> mujoco.MjModel:
+        spec = mujoco.MjSpec.from_file(str(robot.mjcf_path))
+        site = spec.site(robot.flange_site)
+        payload = site.parent.add_body(name=PAYLOAD_BODY, pos=site.pos, quat=site.quat)
+        payload.explicitinertial = True
+        payload.ipos = list(u.payload_com)
+        payload.mass = 0.0
+        payload.inertia = [0.0, 0.0, 0.0]
+        model = spec.compile()
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+        for body, (link, _) in robot.body_to_link.items():
+            if link < 0:
+                continue
+            b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+            scale = u.link_mass_scale * u.link_scales.get(robot.link_names[link], 1.0)
+            model.body_mass[b] *= scale
+            model.body_inertia[b] *= scale
+        unknown = set(u.link_scales) - set(robot.link_names)
+        if unknown:
+            raise UnknownLinkError(
+                f"uncertainty.link_scales: unknown link {sorted(unknown)[0]!r} of robot {robot.name}: "
+                f"expected one of {', '.join(robot.link_names)}"
+            )
+        model.dof_damping[:] *= u.damping_scale
+        model.dof_frictionloss[:] = model.dof_frictionloss * u.friction_scale + u.friction_loss
+        return model
+
+    def _link(self, name: str) -> int:
+        if name not in self.robot.link_names:
+            raise UnknownLinkError(
+                f"unknown link {name!r} of robot {self.robot.name}: expected one of {', '.join(self.robot.link_names)} or '*'"
+            )
+        return self.robot.link_names.index(name)
+
+    def set_payload(self, mass: float) -> None:
+        """Put a solid sphere of `mass` kg on the flange (0 removes it)."""
+        radius = self.uncertainty.payload_radius
+        self.model.body_mass[self.payload_id] = mass
+        self.model.body_inertia[self.payload_id] = 0.4 * mass * radius**2
+
+    @property
+    def payload_mass(self) -> float:
+        return float(self.model.body_mass[self.payload_id])
+
+    def reset(self, q, qd=None) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.qadr] = q
+        self.data.qvel[self.dofs] = 0.0 if qd is None else qd
+        self.time = 0.0
+        self._xfrc = np.zeros((0, self.model.nbody, 6))
+        self._xfrc_index = 0
+        self.set_payload(self.uncertainty.payload_mass)
+        self._pending_payload = list(self.uncertainty.payload_changes)
+        self._next_payload_time = -math.inf
+        mujoco.mj_forward(self.model, self.data)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self.qadr].copy()
+
+    @property
+    def qd(self) -> np.ndarray:
+        return self.data.qvel[self.dofs].copy()
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) as the sensors report them, with the measurement noise."""
+        u, n = self.uncertainty, self.robot.n
+        q, qd = self.q, self.qd
+        if u.q_noise_std > 0:
+            q = q + self.noise_rng.normal(0.0, u.q_noise_std, n)
+        if u.qd_noise_std > 0:
+            qd = qd + self.noise_rng.normal(0.0, u.qd_noise_std, n)
+        return q, qd
+
+    def link_wrenches(self, t: np.ndarray) -> np.ndarray:
+        """The external wrench on each link at the times t [T]: [T, n, 6]."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        wrench = np.zeros((len(t), self.robot.n, 6))
+        for link, profile in self.disturbances:
+            wrench[:, link] += profile(t)
+        return wrench
+
+    def schedule(self, control_steps: int) -> np.ndarray:
+        """Precompute the wrenches of the next `control_steps` steps from the current time (so a
+        step costs little more than mj_step) and return them per control step: [steps, n, 6]."""
+        times = self.time + self.robot.timestep * np.arange(control_steps * self.substeps)
+        wrench = self.link_wrenches(times)
+        self._xfrc = np.zeros((len(times), self.model.nbody, 6))
+        self._xfrc[:, self.robot.link_body_ids] = wrench
+        self._xfrc_index = 0
+        return wrench[:: self.substeps].copy()
+
+    def step(self, tau_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply the commanded torque [n] for one control step (held over the substeps).
+
+        Returns (tau_applied [n]: what the actuators produced, qdd [n]: the true acceleration,
+        mean over the substeps). Wrenches come from `schedule`; without one, none act. This is
+        the hot loop of data generation: slices instead of fancy indexing, no temporaries."""
+        d = self.data
+        tau = self._tau_buffer
+        np.multiply(tau_cmd, self._gain, out=tau)
+        np.minimum(tau, self._limit, out=tau)
+        np.maximum(tau, -self._limit, out=tau)
+        d.qfrc_applied[self.dofs] = tau
+        qdd = None
+        for _ in range(self.substeps):
+            if self.time >= self._next_payload_time:
+                self._apply_payload_changes()
+            if self._xfrc_index < len(self._xfrc):
+                d.xfrc_applied[:] = self._xfrc[self._xfrc_index]
+                self._xfrc_index += 1
+            else:
+                d.xfrc_applied[:] = 0.0
+            mujoco.mj_step(self.model, d)
+            qdd = d.qacc[self.dofs].copy() if qdd is None else qdd + d.qacc[self.dofs]
+            self.time += self.robot.timestep
+        if self.substeps > 1:
+            qdd /= self.substeps
+        return tau.copy(), qdd
+
+    def _apply_payload_changes(self) -> None:
+        while self._pending_payload and self._pending_payload[0].time <= self.time + 1e-12:
+            self.set_payload(self._pending_payload.pop(0).mass)
+        self._next_payload_time = self._pending_payload[0].time - 1e-12 if self._pending_payload else math.inf
