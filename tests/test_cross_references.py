@@ -53,5 +53,27 @@ def test_kinematics_match_pytorch_kinematics(robots, cpu_dynamics, name):
 
 
 def test_pytorch_kinematics_still_needs_the_mujoco4_shim():
-    """Fails the day pytorch-kinematics fixes its JOINT_TYPE_MAP keys: then delete the shim."""
+    """Fails the day pytorch-kinematics fixes its JOINT_TYPE_MAP keys or its joint anchors:
+    then the matching part of the shim can go."""
     assert pk_compat.upstream_needs_joint_type_fix()
+    assert pk_compat.upstream_needs_joint_pos_fix()
+
+
+def test_pytorch_kinematics_on_a_foreign_mjcf_with_joint_anchors(tmp_path):
+    """Off-origin joint anchors, welded bodies and a rotated pedestal: the anchor fix matters."""
+    from test_robots import FOREIGN, _box_obj
+
+    from warp_dmpc.dynamics import ArmDynamics
+    from warp_dmpc.robots import RobotModel
+
+    _box_obj(tmp_path / "box.obj", (0.05, 0.04, 0.1))
+    path = tmp_path / "foreign.xml"
+    path.write_text(FOREIGN.format(meshdir=tmp_path))
+    robot = RobotModel.from_mjcf(path)
+    s = random_states(robot, 200, seed=24)
+    kin = ArmDynamics(robot).kinematics(s["q"])
+    assets = {"box.obj": (tmp_path / "box.obj").read_bytes()}
+    pos, rot, jac = pk_compat.flange_pose_and_jacobian(path.read_text(), torch.from_numpy(s["q"]), assets=assets)
+    np.testing.assert_allclose(kin.flange_pos, pos.numpy(), atol=1e-9)
+    np.testing.assert_allclose(kin.flange_rot, rot.numpy(), atol=1e-9)
+    np.testing.assert_allclose(kin.flange_jac, jac.numpy(), atol=1e-9)

@@ -73,10 +73,7 @@ def test_tape_kinematics_gradient_is_the_jacobian(robots, device):
     r = robots["ur5e"]
     dyn = ArmDynamics(r, device)
     s = random_states(r, 4, seed=2)
-    p = dyn.point_evaluation(4)
-    from warp_dmpc.dynamics import PointEvaluation
-
-    p = PointEvaluation(dyn.model, 4, r.n, device, requires_grad=True)
+    p = dyn.point_evaluation(4, requires_grad=True)
     p.set_state(s["q"])
     jac = None
     for row in range(3):
@@ -96,12 +93,10 @@ def test_tape_forward_dynamics_gradient(robots, rng):
     """wp.Tape through the articulated-body kernel against central differences of qdd."""
     r = robots["ur5e"]
     dyn = ArmDynamics(r)
-    from warp_dmpc.dynamics import PointEvaluation
-
     K = 3
     s = random_states(r, K, seed=4)
     weight = rng.normal(0, 1, (K, r.n))
-    p = PointEvaluation(dyn.model, K, r.n, "cpu", requires_grad=True)
+    p = dyn.point_evaluation(K, requires_grad=True)
     p.set_state(s["q"], s["qd"], tau=s["tau"], wrench=s["wrench"])
     tape = wp.Tape()
     with tape:

@@ -7,19 +7,22 @@ import time
 
 import mujoco
 import numpy as np
+import warp as wp
 from mujoco import rollout as mj_rollout
 
 from .dynamics import ArmDynamics
 from .robots.model import RobotModel
 
 
-def _best_time(fn, repeats: int) -> float:
-    """Median wall time of `fn` over `repeats` calls, after one warm-up call."""
+def _median_time(fn, repeats: int, device: str = "cpu") -> float:
+    """Median wall time of `fn` over `repeats` calls, after one warm-up call (synchronised on a GPU)."""
     fn()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
+        if device != "cpu":
+            wp.synchronize_device(device)
         times.append(time.perf_counter() - start)
     return float(np.median(times))
 
@@ -30,12 +33,17 @@ def bench_dynamics(
     """Warp rollout (forward, forward + backward) against `mujoco.rollout` on the same K x T steps.
 
     All rollouts start at the home pose with random torques around gravity compensation; MuJoCo
-    applies them through the model's torque motors. Figures are sample-steps per second.
+    takes them as qfrc_applied (its actuators disabled), so any serial arm works. Figures are
+    sample-steps per second.
     """
+    from .check import chain_indices
+
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot, device)
     model = robot.mjmodel()
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
     data = mujoco.MjData(model)
+    qadr, dofs = chain_indices(model, robot)
     n = robot.n
     cores = os.cpu_count() or 1
     rng = np.random.default_rng(0)
@@ -48,16 +56,20 @@ def bench_dynamics(
         problem = dyn.rollout_problem(K, horizon)
         problem.forward(x0, tau)
         seed = np.ones((K, horizon + 1, 2 * n))
-        t_fwd = _best_time(problem.launch, repeats)
-        t_fwd_bwd = _best_time(lambda: (problem.launch(), problem.backward(seed)), repeats)
+        t_fwd = _median_time(problem.launch, repeats, device)
+        t_fwd_bwd = _median_time(lambda: (problem.launch(), problem.backward(seed)), repeats, device)
 
-        mujoco.mj_resetDataKeyframe(model, data, 0)  # keyframe 0 is the home pose, as x0
+        mujoco.mj_resetData(model, data)
+        data.qpos[qadr] = robot.home_q
         state0 = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
         mujoco.mj_getState(model, data, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         states = np.tile(state0, (K, 1))
-        ctrl = np.ascontiguousarray(tau)
+        qfrc = np.zeros((K, horizon, model.nv))
+        qfrc[:, :, dofs] = tau
+        spec = int(mujoco.mjtState.mjSTATE_QFRC_APPLIED)
         t_mj = {
-            threads: _best_time(lambda r=runner, d=datas: r.rollout(model, d, states, ctrl), repeats)
+            threads: _median_time(
+                lambda r=runner, d=datas: r.rollout(model, d, states, qfrc, control_spec=spec), repeats)
             for threads, runner in runners.items()
             for datas in [[mujoco.MjData(model) for _ in range(threads)]]
         }
@@ -76,4 +88,60 @@ def bench_dynamics(
                 "backward_cost_vs_forward": (t_fwd_bwd - t_fwd) / t_fwd,
             }
         )
+    return rows
+
+
+def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
+    """The plant's control step (scenario a's disturbance, payload, noise) against a bare Python
+    loop of mj_step that sets the same torques and wrenches, in this process."""
+    from .config import Uncertainty, WrenchDisturbance
+    from .plant import Plant
+
+    robot = RobotModel.from_mjcf(robot_name)
+    disturbance = (WrenchDisturbance(robot.link_names[min(2, robot.n - 1)], "step", force=(0.0, 0.0, -40.0)),)
+    plant = Plant(robot, Uncertainty(payload_mass=1.0, q_noise_std=1e-4), disturbance)
+    tau = np.zeros(robot.n)
+
+    def plant_loop():
+        plant.reset(robot.home_q)
+        plant.schedule(steps)
+        for _ in range(steps):
+            plant.measure()
+            plant.step(tau)
+
+    model = robot.mjmodel()
+    data = mujoco.MjData(model)
+    wrench = np.zeros(6)
+    wrench[2] = -40.0
+    body = robot.link_body_ids[min(2, robot.n - 1)]
+
+    def bare_loop():
+        mujoco.mj_resetData(model, data)
+        for _ in range(steps):
+            data.qfrc_applied[:] = tau
+            data.xfrc_applied[body] = wrench
+            mujoco.mj_step(model, data)
+
+    t_plant = _median_time(plant_loop, 5) / steps
+    t_bare = _median_time(bare_loop, 5) / steps
+    return {"plant_step_us": t_plant * 1e6, "bare_mj_step_us": t_bare * 1e6, "plant_overhead": t_plant / t_bare}
+
+
+def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int = 8, max_duration: float = 2.0,
+                   worker_counts=(1, 2)) -> list[dict]:
+    """Episodes and simulated steps per second of `generate` with 1 and 2 workers (fresh datasets
+    in a temporary folder; each worker's start-up, imports and planning included)."""
+    import tempfile
+
+    from .generate import GenerateConfig, generate
+
+    config = GenerateConfig(robot=robot_name, scenarios=scenarios, episodes=episodes, max_duration=max_duration)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in worker_counts:
+            summary = generate(config, f"{tmp}/w{workers}.zarr", workers=workers)
+            rows.append({"workers": workers, "episodes": summary["ran"], "seconds": summary["seconds"],
+                         "episodes_per_s": summary["episodes_per_s"], "steps_per_s": summary["steps_per_s"]})
+    for row in rows:
+        row["speedup_vs_1_worker"] = row["episodes_per_s"] / rows[0]["episodes_per_s"]
     return rows

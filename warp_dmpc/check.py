@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from .dynamics import ArmDynamics
+from .errors import DmpcError
 from .robots.model import RobotModel
 
 # Errors are float64 round-off (1e-13 and below) on the shipped robots; the bounds leave room
@@ -59,6 +60,7 @@ def reference_mjmodel(robot: RobotModel) -> mujoco.MjModel:
     m = robot.mjmodel()
     off = mujoco.mjtDisableBit
     m.opt.disableflags |= int(off.mjDSBL_ACTUATION | off.mjDSBL_CONTACT | off.mjDSBL_LIMIT | off.mjDSBL_FRICTIONLOSS)
+    m.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_INVDISCRETE)  # mj_inverse in continuous time
     m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
     return m
 
@@ -104,6 +106,8 @@ def _set(m, d, robot, q, qd, tau=None, wrench=None):
 
 def compare_with_mujoco(robot: RobotModel, samples: int = 200, seed: int = 0, device: str = "cpu") -> CheckReport:
     """Every kernel against MuJoCo on `samples` random states; errors are maxima over samples."""
+    if samples < 1 or seed < 0:
+        raise DmpcError(f"check needs samples >= 1 and seed >= 0, got samples={samples}, seed={seed}")
     m = reference_mjmodel(robot)
     d = mujoco.MjData(m)
     n = robot.n

@@ -31,9 +31,12 @@ def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     """`value` as float64 numpy, checked against `shape` (-1: any) and for NaN or infinity.
 
     Raises ShapeError or NonFiniteError naming the argument."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    arr = np.asarray(value)
+    try:
+        if isinstance(value, torch.Tensor):
+            value = value.detach().to("cpu", torch.float64).numpy()
+        arr = np.asarray(value)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ShapeError(f"{name}: not an array of floats ({exc})") from None
     if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
         raise ShapeError(f"{name}: expected an array of floats, got dtype {arr.dtype}")
     if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape)):
@@ -58,20 +61,10 @@ def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
     def mats(values):
         return wp.array(np.asarray(values, dtype=np.float64), dtype=wp.mat33d, device=device)
 
-    def quat_to_mat(quat_wxyz):
-        w, x, y, z = np.asarray(quat_wxyz, dtype=np.float64) / np.linalg.norm(quat_wxyz)
-        return np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
-
     m = kern.ChainModel()
     m.n = robot.n
     m.tree_pos = vec(robot.tree_pos)
-    m.tree_rot = mats([quat_to_mat(q) for q in robot.tree_quat])
+    m.tree_rot = mats(robot.tree_rot)
     m.axis = vec(robot.joint_axis)
     m.anchor = vec(robot.joint_anchor)
     m.qpos_ref = scalars(robot.qpos_ref)
@@ -86,7 +79,7 @@ def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
     m.gravity = wp.vec3d(*robot.gravity)
     m.flange_link = robot.flange_link
     m.flange_pos = wp.vec3d(*robot.flange_pos)
-    m.flange_rot = wp.mat33d(*quat_to_mat(robot.flange_quat).reshape(-1))
+    m.flange_rot = wp.mat33d(*robot.flange_rot.reshape(-1))
     return m
 
 
@@ -232,7 +225,8 @@ class RolloutProblem:
                 K,
                 [
                     model, self.x, self.qdd, self.wrench, self.ws, self._rnea_ws, t, wp.float64(dt),
-                    self.qdd.grad, self.x.grad, self.tau.grad, self.wrench.grad, self._neg_lambda, self._rnea_tau,
+                    self.qdd.grad, self.x.grad, self.tau.grad, self.wrench.grad, self.x0.grad,
+                    self._neg_lambda, self._rnea_tau,
                 ],
                 device=device,
                 record_cmd=True,
@@ -243,6 +237,7 @@ class RolloutProblem:
 
     def set_inputs(self, x0, tau, wrench=None) -> None:
         K, T, n = self.K, self.T, self.n
+        self.generation += 1  # the backward pass reads the inputs too: a stale one must replay
         self.x0.assign(_as_float64("x0", x0, (K, 2 * n)))
         self.tau.assign(_as_float64("tau", tau, (K, T, n)))
         if wrench is None:
@@ -267,7 +262,6 @@ class RolloutProblem:
         Overwrites x.grad with the adjoints of every state (x.grad[:, 0] is d/dx0)."""
         for step in self._adjoint_steps:
             step.launch()
-        self.x0.grad.assign(self.x.grad.numpy()[:, 0])
 
     def backward(self, grad_x, grad_qdd=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Adjoints (d/dx0 [K, 2n], d/dtau [K, T, n], d/dwrench [K, T, n, 6]) of
@@ -290,13 +284,16 @@ class ArmDynamics:
         self.n = robot.n
         self.device = device
         self.model = chain_model(robot, device)
-        self._points: dict[int, PointEvaluation] = {}
+        self._points: dict[tuple[int, bool], PointEvaluation] = {}
         self._rollouts: dict[tuple[int, int, bool], RolloutProblem] = {}
 
-    def point_evaluation(self, K: int) -> PointEvaluation:
-        if K not in self._points:
-            self._points[K] = PointEvaluation(self.model, K, self.n, self.device)
-        return self._points[K]
+    def point_evaluation(self, K: int, requires_grad: bool = False) -> PointEvaluation:
+        """The cached single-instant kernels for K samples. With requires_grad the arrays carry
+        gradients and the launches are plain ones that a `wp.Tape` records."""
+        key = (K, requires_grad)
+        if key not in self._points:
+            self._points[key] = PointEvaluation(self.model, K, self.n, self.device, requires_grad)
+        return self._points[key]
 
     def rollout_problem(self, K: int, horizon: int, implicit_damping: bool | None = None) -> RolloutProblem:
         """The cached problem of K rollouts over `horizon` steps (allocated on first use).
@@ -367,7 +364,8 @@ class ArmDynamics:
 class _RolloutFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, problem: RolloutProblem, x0: torch.Tensor, tau: torch.Tensor, wrench: torch.Tensor | None):
-        problem.forward(x0, tau, wrench)
+        problem.set_inputs(x0, tau, wrench)
+        problem.launch()
         ctx.problem = problem
         ctx.generation = problem.generation
         ctx.dtype = x0.dtype
@@ -377,6 +375,7 @@ class _RolloutFunction(torch.autograd.Function):
         return torch.from_numpy(problem.x.numpy().copy()).to(dtype=x0.dtype, device=x0.device)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_x: torch.Tensor):
         problem: RolloutProblem = ctx.problem
         if problem.generation != ctx.generation:
@@ -393,6 +392,9 @@ def rollout_torch(dyn: ArmDynamics, x0: torch.Tensor, tau: torch.Tensor, wrench:
 
     Gradients flow to x0, tau and wrench through the Warp adjoint (computed in float64).
     """
+    for name, value in (("x0", x0), ("tau", tau), ("wrench", wrench)):
+        if value is not None and not isinstance(value, torch.Tensor):
+            raise ShapeError(f"{name}: expected a torch tensor, got {type(value).__name__}")
     if tau.ndim != 3:
         raise ShapeError(f"tau: expected shape [K, T, {dyn.n}], got {list(tau.shape)}")
     problem = dyn.rollout_problem(tau.shape[0], tau.shape[1])

@@ -26,7 +26,3 @@ class UnknownLinkError(DmpcError, KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the whole message
         return str(self.args[0]) if self.args else ""
-
-
-class ToleranceError(DmpcError):
-    """A dynamics check against MuJoCo beyond its tolerance."""

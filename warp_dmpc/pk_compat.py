@@ -50,7 +50,7 @@ _PROBE_XML = """<mujoco><worldbody><body name="b"><joint name="j" pos="0.1 0 0"/
 <geom size="0.1"/><site name="s"/></body></worldbody></mujoco>"""
 
 __all__ = ["upstream_needs_joint_type_fix", "upstream_needs_joint_pos_fix",
-           "apply_joint_type_fix", "build_chain", "site_frame_name",
+           "apply_joint_type_fix", "build_chain",
            "flange_pose_and_jacobian", "link_positions"]
 
 
@@ -130,21 +130,20 @@ def build_chain(mjcf_xml: str, end_frame: str | None = None, dtype=torch.float64
     return chain
 
 
-def site_frame_name(site: str) -> str:
-    """pk frame name of an MJCF site: the site's own name (a fixed child of its body)."""
-    return site
-
-
 @functools.lru_cache(maxsize=32)
 def _cached(mjcf_xml: str, end_frame, dtype, assets_key):
+    """(full chain, serial chain to end_frame or None, its joint columns, qpos0 [n])."""
     assets = dict(assets_key) if assets_key else None
     full = build_chain(mjcf_xml, None, dtype, assets)
+    m = mujoco.MjModel.from_xml_string(mjcf_xml, assets=assets)
+    # pk turns a joint by q, MuJoCo by q - qpos0 (the joint's `ref`): shift before calling pk.
+    qpos0 = torch.tensor(m.qpos0[m.jnt_qposadr], dtype=dtype)
     if end_frame is None:
-        return full, None, None
+        return full, None, None, qpos0
     serial = build_chain(mjcf_xml, end_frame, dtype, assets)
     names = full.get_joint_parameter_names()
     cols = torch.tensor([names.index(n) for n in serial.get_joint_parameter_names()], dtype=torch.long)
-    return full, serial, cols
+    return full, serial, cols, qpos0
 
 
 def _key(assets):
@@ -160,8 +159,8 @@ def flange_pose_and_jacobian(mjcf_xml: str, q: torch.Tensor, site: str = "flange
     the world-frame angular velocity (``jacr``).  Joints that do not move the
     site get zero columns.  Chains are cached per (xml, site, dtype, assets).
     """
-    _, serial, cols = _cached(mjcf_xml, site_frame_name(site), q.dtype, _key(assets))
-    jac_s, pose = serial.jacobian_tensor(q[:, cols], ret_eef_pose=True)
+    _, serial, cols, qpos0 = _cached(mjcf_xml, site, q.dtype, _key(assets))
+    jac_s, pose = serial.jacobian_tensor((q - qpos0)[:, cols], ret_eef_pose=True)
     jac = q.new_zeros(q.shape[0], 6, q.shape[1])
     jac[:, :, cols] = jac_s
     return pose[:, :3, 3], pose[:, :3, :3], jac
@@ -169,6 +168,6 @@ def flange_pose_and_jacobian(mjcf_xml: str, q: torch.Tensor, site: str = "flange
 
 def link_positions(mjcf_xml: str, q: torch.Tensor, body_names, assets: dict | None = None):
     """World positions [K, len(body_names), 3] of the named body (or site) frames."""
-    full, _, _ = _cached(mjcf_xml, None, q.dtype, _key(assets))
+    full, _, _, qpos0 = _cached(mjcf_xml, None, q.dtype, _key(assets))
     idx = full.get_frame_indices(*body_names)
-    return full.forward_kinematics_tensor(q)[idx, :, :3, 3].transpose(0, 1)
+    return full.forward_kinematics_tensor(q - qpos0)[idx, :, :3, 3].transpose(0, 1)

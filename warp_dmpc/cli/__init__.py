@@ -26,6 +26,9 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks: each prints a table; --json FILE writes the same figures.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+dataset_app = typer.Typer(help="Inspect, validate and pack datasets (directories, .zarr.zip, http(s)/s3 URLs).",
+                          no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
 console = Console(width=None if sys.stdout.isatty() else 140)
 
 
@@ -93,7 +96,8 @@ def robots() -> None:
 def check(
     robot: str = typer.Argument(..., help="A shipped robot name or the path of a serial-arm MJCF file."),
     samples: int = typer.Option(200, min=1, help="Random states, torques and wrenches to compare."),
-    seed: int = typer.Option(0, help="Seed of the random states."),
+    seed: int = typer.Option(0, min=0, help="Seed of the random states."),
+    site: str = typer.Option("flange", help="The site the controller tracks (the flange)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the report as JSON to this file."),
 ) -> None:
     """Compare the Warp dynamics with MuJoCo; exit 1 when an error exceeds its tolerance."""
@@ -101,7 +105,7 @@ def check(
     from ..check import compare_with_mujoco
     from ..robots import RobotModel
 
-    report = compare_with_mujoco(RobotModel.from_mjcf(robot), samples=samples, seed=seed)
+    report = compare_with_mujoco(RobotModel.from_mjcf(robot, flange_site=site), samples=samples, seed=seed)
     table = Table(title=f"Warp vs MuJoCo: {report.robot}, {samples} random states")
     for column in ("quantity", "max error", "tolerance", ""):
         table.add_column(column)
@@ -153,9 +157,165 @@ def bench_dynamics_cmd(
         write_json(json_path, {"benchmark": "dynamics", "robot": robot, "cpu_count": cores, "rows": rows})
 
 
+@bench_app.command("generate")
+@handle_errors
+def bench_generate_cmd(
+    robot: str = typer.Option("ur5e", help="Robot to simulate."),
+    episodes: int = typer.Option(8, min=2, help="Episodes per run (scenario a, cut to --max-duration)."),
+    max_duration: float = typer.Option(2.0, help="Seconds per episode."),
+    json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
+) -> None:
+    """Episodes and steps per second with 1 and 2 workers; the plant's step against a bare mj_step."""
+    _quiet_warp()
+    from ..bench import bench_generate, bench_plant_step
+
+    step = bench_plant_step(robot)
+    rows = bench_generate(robot, episodes=episodes, max_duration=max_duration)
+    table = Table(title=f"dmpc generate, {robot}, scenario a, {episodes} episodes of {max_duration} s")
+    for h in ("workers", "seconds", "episodes/s", "steps/s", "speed-up"):
+        table.add_column(h, justify="right")
+    for r in rows:
+        table.add_row(str(r["workers"]), f"{r['seconds']:.2f}", f"{r['episodes_per_s']:.2f}",
+                      f"{r['steps_per_s']:,.0f}", f"{r['speedup_vs_1_worker']:.2f}x")
+    console.print(table)
+    console.print(f"plant step {step['plant_step_us']:.2f} us vs bare mj_step loop {step['bare_mj_step_us']:.2f} us: "
+                  f"{step['plant_overhead']:.2f}x")
+    if json_path is not None:
+        write_json(json_path, {"benchmark": "generate", "robot": robot, "cpu_count": os.cpu_count(),
+                               "rows": rows, "plant_step": step})
+
+
+@app.command()
+@handle_errors
+def generate(
+    out: Path = typer.Option(Path("runs/data/dataset.zarr"), "--out", "-o", help="Dataset directory to write."),
+    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: ur5e]."),
+    scenarios: str = typer.Option(None, help="Built-in scenarios 'a,b,...' or a scenario TOML file [default: a,b,c,d,e,f]."),
+    episodes: int = typer.Option(None, help="Episodes per scenario [default: 4]."),
+    seed: int = typer.Option(None, help="Seed of every random choice [default: 0]."),
+    max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
+    exploration: float = typer.Option(None, help="Exploration noise, fraction of the torque limit [default: 0.02]."),
+    config: Path = typer.Option(None, help="A generate config TOML; the options above override it."),
+    workers: int = typer.Option(1, min=1, help="Processes running episodes."),
+    ray_address: str = typer.Option(None, help="Run the episodes on this Ray cluster ('local' starts one)."),
+    resume: bool = typer.Option(False, help="Continue an interrupted run of the same config."),
+    overwrite: bool = typer.Option(False, help="Replace an existing dataset."),
+) -> None:
+    """Run seeded disturbed episodes of the scenarios and write them to a zarr dataset."""
+    _quiet_warp()
+    from dataclasses import replace
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ..config import from_dict, load_toml
+    from ..generate import GenerateConfig, generate as run
+
+    cfg = from_dict(GenerateConfig, load_toml(config), str(config)) if config else GenerateConfig()
+    overrides = {"robot": robot, "scenarios": scenarios, "episodes": episodes, "seed": seed, "max_duration": max_duration}
+    cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    if exploration is not None:
+        cfg = replace(cfg, controller=replace(cfg.controller, exploration=exploration))
+    if resume and overwrite:
+        raise DmpcError("--resume and --overwrite exclude each other")
+    columns = [TextColumn("episodes"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+               TimeElapsedColumn()]
+    import time
+
+    done = {"n": 0, "total": 0, "ran": 0, "start": time.perf_counter()}
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task("generate", total=None, rate="")
+
+        def on_start(total: int, pending: int) -> None:
+            done.update(total=total, n=total - pending, start=time.perf_counter())
+            progress.update(task, total=total, completed=done["n"])
+
+        def on_done(index: int) -> None:
+            done["n"] += 1
+            done["ran"] += 1
+            rate = done["ran"] / max(time.perf_counter() - done["start"], 1e-9)
+            progress.update(task, completed=done["n"], rate=f"{rate:.2f} episodes/s")
+
+        try:
+            summary = run(cfg, out, workers=workers, resume=resume, overwrite=overwrite, ray_address=ray_address,
+                          on_start=on_start, on_done=on_done)
+        except KeyboardInterrupt:
+            progress.stop()
+            typer.echo(f"interrupted after {done['n']} of {done['total']} episodes; rerun the same command with --resume",
+                       err=True)
+            raise typer.Exit(130) from None
+    console.print(
+        f"{out}: {summary['episodes']} episodes ({summary['ran']} run now) in {summary['seconds']:.1f} s, "
+        f"{summary['episodes_per_s']:.2f} episodes/s, {summary['steps_per_s']:,.0f} steps/s"
+    )
+
+
+@dataset_app.command("info")
+@handle_errors
+def dataset_info(
+    url: str = typer.Argument(..., help="Dataset directory, .zarr.zip file or URL."),
+    json_path: Path = typer.Option(None, "--json", help="Also write the info as JSON to this file."),
+) -> None:
+    """Schema, robot, episodes per scenario and sizes."""
+    from ..datasets import open_dataset
+
+    with open_dataset(url) as ds:
+        info = ds.info()
+    table = Table(title=f"{url}")
+    table.add_column("key")
+    table.add_column("value", overflow="fold")
+    for key, value in info.items():
+        table.add_row(key, json.dumps(value, default=str) if isinstance(value, (dict, list)) else str(value))
+    console.print(table)
+    if json_path is not None:
+        write_json(json_path, info)
+
+
+@dataset_app.command("validate")
+@handle_errors
+def dataset_validate(url: str = typer.Argument(..., help="Dataset directory, .zarr.zip file or URL.")) -> None:
+    """Check schema version, shapes, episode ends, finiteness and the MJCF hash; exit 1 on a problem."""
+    from ..datasets import open_dataset
+
+    with open_dataset(url) as ds:
+        problems = ds.validate()
+    if problems:
+        for problem in problems:
+            typer.echo(f"error: {problem}", err=True)
+        raise typer.Exit(1)
+    console.print(f"{url}: valid")
+
+
+@dataset_app.command("pack")
+@handle_errors
+def dataset_pack(
+    directory: Path = typer.Argument(..., help="A complete dataset directory."),
+    out: Path = typer.Argument(..., help="The .zarr.zip file to write."),
+    overwrite: bool = typer.Option(False, help="Replace an existing file."),
+) -> None:
+    """Pack a dataset directory into one .zarr.zip file to share."""
+    from ..datasets import pack
+
+    pack(directory, out, overwrite=overwrite)
+    console.print(f"{out}: {out.stat().st_size:,} bytes")
+
+
 def main() -> None:
+    """The console script: like `app()`, but a usage error (a bad option value, an unknown
+    command) is one line on stderr and exit code 2, not a box."""
+    # typer ships its own copy of click; its usage errors live here.
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
     try:
-        app()
-    except KeyboardInterrupt:
+        code = app(standalone_mode=False)  # returns the code of a typer.Exit
+    except typer.Exit as exc:
+        code = exc.exit_code
+    except NoArgsIsHelpError as exc:
+        exc.show()
+        code = 0
+    except ClickException as exc:
+        typer.echo(f"error: {exc.format_message()}", err=True)
+        code = exc.exit_code
+    except (typer.Abort, KeyboardInterrupt):
         typer.echo("interrupted", err=True)
-        sys.exit(130)
+        code = 130
+    sys.exit(code if isinstance(code, int) else 0)

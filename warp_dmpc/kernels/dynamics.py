@@ -489,6 +489,7 @@ def rollout_step_adjoint_kernel(
     adj_x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] in: complete at t+1; out: step-t terms added at t
     adj_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] out
     adj_wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n] out
+    adj_x0: wp.array2d(dtype=wp.float64),  # [K, 2n] out, written by the t = 0 launch
     neg_lambda: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch: the RNEA's torque adjoint
     rnea_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch: the RNEA's torques (unused)
 ):
@@ -515,6 +516,9 @@ def rollout_step_adjoint_kernel(
     rnea_accelerations(model, qdd, rnea_ws, k, t)
     rnea_torques(model, x, qdd, wrench, rnea_ws, k, t, rnea_tau)
     rnea_reverse(model, x, qdd, wrench, rnea_ws, k, t, neg_lambda, adj_x, adj_wrench)
+    if t == 0:
+        for i in range(2 * n):
+            adj_x0[k, i] = adj_x[k, 0, i]
 
 
 @wp.kernel

@@ -53,7 +53,9 @@ def resolve_mjcf(name_or_path: str | Path) -> Path:
     if text in SHIPPED_ROBOTS:
         return MODELS_DIR / f"{text}.xml"
     path = Path(text).expanduser()
-    if path.suffix.lower() == ".xml" or path.exists():
+    if text and (path.suffix.lower() == ".xml" or path.exists()):
+        if path.is_dir():
+            raise UnknownRobotError(f"{path} is a directory, not an MJCF file")
         if not path.is_file():
             raise UnknownRobotError(f"MJCF file not found: {path}")
         return path.resolve()
@@ -67,14 +69,16 @@ def load_mjmodel(name_or_path: str | Path) -> mujoco.MjModel:
     path = resolve_mjcf(name_or_path)
     try:
         return mujoco.MjModel.from_xml_path(str(path))
-    except Exception as exc:  # mujoco raises ValueError with a multi-line message
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelFormatError(f"MuJoCo cannot load {path}: {first}") from exc
+    except Exception as exc:  # mujoco raises ValueError with a multi-line message: keep it on one line
+        lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+        reason = "; ".join(lines[:2]) if lines else type(exc).__name__
+        raise ModelFormatError(f"MuJoCo cannot load {path}: {reason}") from exc
 
 
 def _quat_to_mat(quat_wxyz: np.ndarray) -> np.ndarray:
     mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat_wxyz, dtype=np.float64))
+    quat = np.asarray(quat_wxyz, dtype=np.float64)
+    mujoco.mju_quat2Mat(mat, quat / np.linalg.norm(quat))
     return mat.reshape(3, 3)
 
 
@@ -136,11 +140,25 @@ class RobotModel:
         return float(self.mass.sum())
 
     def link_index(self, link: str) -> int:
-        """Index of the link that carries a MuJoCo body name. Raises UnknownLinkError with the choices."""
-        if link not in self.body_to_link or self.body_to_link[link][0] < 0:
-            moving = [b for b, (i, _) in self.body_to_link.items() if i >= 0]
-            raise UnknownLinkError(f"unknown link {link!r} of robot {self.name}: expected one of {', '.join(moving)}")
-        return self.body_to_link[link][0]
+        """Index of a link (a MuJoCo body that carries a joint). Raises UnknownLinkError with the choices.
+
+        Bodies welded to a link are not links: wrench slot i acts at link i's own body's centre
+        of mass (see `body_to_link` for where a welded body sits)."""
+        if link not in self.link_names:
+            raise UnknownLinkError(
+                f"unknown link {link!r} of robot {self.name}: expected one of {', '.join(self.link_names)}"
+            )
+        return self.link_names.index(link)
+
+    @property
+    def tree_rot(self) -> np.ndarray:
+        """[n, 3, 3] rotation matrices of `tree_quat`."""
+        return np.array([_quat_to_mat(q) for q in self.tree_quat])
+
+    @property
+    def flange_rot(self) -> np.ndarray:
+        """[3, 3] rotation matrix of `flange_quat`."""
+        return _quat_to_mat(self.flange_quat)
 
     def mjmodel(self) -> mujoco.MjModel:
         """A fresh MuJoCo model compiled from the same file."""
@@ -307,6 +325,12 @@ def _refuse_unsupported(model: mujoco.MjModel, path: Path) -> None:
         raise ModelFormatError(
             f"{path}: equality constraint {_name(model, mujoco.mjtObj.mjOBJ_EQUALITY, 0)!r}: equality constraints are not supported"
         )
+    for a in range(model.nu):
+        if model.actuator_armature[a] != 0 or model.actuator_damping[a] != 0 or np.any(model.actuator_dampingpoly[a]):
+            raise ModelFormatError(
+                f"{path}: actuator {_name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)!r} has armature or damping; "
+                "not supported: put them on the joint"
+            )
     if model.opt.density != 0 or model.opt.viscosity != 0:
         raise ModelFormatError(f"{path}: fluid forces (option density/viscosity) are not supported")
 
@@ -333,20 +357,30 @@ def _link_of_each_body(model: mujoco.MjModel, link_bodies: list[int], path: Path
 
 
 def _torque_limits(model: mujoco.MjModel, joints: list[int]) -> np.ndarray:
-    """Symmetric torque bound per joint: actuatorfrcrange, else the motors' ctrlrange * gear."""
+    """Symmetric torque bound per joint: its actuatorfrcrange, else the sum over the torque motors
+    on it (fixed gain, no bias) of forcerange or ctrlrange * gain times the gear; inf where none.
+    Servos (a bias term) say nothing about the torque a joint can take and are not counted."""
     limits = np.full(len(joints), np.inf)
     for i, j in enumerate(joints):
         if model.jnt_actfrclimited[j]:
             limits[i] = float(np.max(np.abs(model.jnt_actfrcrange[j])))
             continue
+        total, found = 0.0, False
         for a in range(model.nu):
             if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or model.actuator_trnid[a, 0] != j:
                 continue
+            if model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED or model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE:
+                continue
             gear = abs(float(model.actuator_gear[a, 0]))
             if model.actuator_forcelimited[a]:
-                limits[i] = float(np.max(np.abs(model.actuator_forcerange[a]))) * gear
-            elif model.actuator_ctrllimited[a] and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED:
-                limits[i] = float(np.max(np.abs(model.actuator_ctrlrange[a]))) * gear * abs(model.actuator_gainprm[a, 0])
+                total += float(np.max(np.abs(model.actuator_forcerange[a]))) * gear
+            elif model.actuator_ctrllimited[a]:
+                total += float(np.max(np.abs(model.actuator_ctrlrange[a]))) * gear * abs(model.actuator_gainprm[a, 0])
+            else:
+                total = np.inf
+            found = True
+        if found:
+            limits[i] = total
     return limits
 
 

@@ -1,0 +1,48 @@
+"""Trajectory datasets: zarr v3 groups written episode by episode, shared as folders, zips or URLs.
+
+    from warp_dmpc.datasets import DatasetWriter, open_dataset, pack
+
+The format is documented in docs/dataset-format.md; `schema` names its fields and rules, `store`
+writes and reads it.
+"""
+
+from .schema import (
+    DONE,
+    FAILED,
+    FIELDS,
+    PENDING,
+    REQUIRED_FIELDS,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    DatasetError,
+    DatasetExistsError,
+    FieldSpec,
+    choose_chunk_len,
+    config_sha256,
+    mjcf_sha256,
+    transition_fields,
+)
+from .store import DatasetWriter, TrajectoryDataset, open_dataset, pack, unpack, validate_dataset
+
+__all__ = [
+    "DONE",
+    "FAILED",
+    "FIELDS",
+    "PENDING",
+    "REQUIRED_FIELDS",
+    "SCHEMA_NAME",
+    "SCHEMA_VERSION",
+    "DatasetError",
+    "DatasetExistsError",
+    "DatasetWriter",
+    "FieldSpec",
+    "TrajectoryDataset",
+    "choose_chunk_len",
+    "config_sha256",
+    "mjcf_sha256",
+    "open_dataset",
+    "pack",
+    "transition_fields",
+    "unpack",
+    "validate_dataset",
+]

@@ -1,0 +1,72 @@
+"""The closed loop: a controller on the plant over a scenario, recorded step by step.
+
+generate, train and evaluate all run episodes through `run_episode`. This is the only module where
+the plant and a controller meet.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .controllers import ComputedTorque, ComputedTorqueConfig
+from .dynamics import ArmDynamics
+from .paths import JointReference
+from .plant import Plant
+from .robots.model import RobotModel
+from .scenarios import Scenario
+
+
+def episode_fields(n: int) -> dict[str, tuple[int, ...]]:
+    """Per-step shape of every recorded field (see docs/dataset-format.md)."""
+    vec = (n,)
+    return {
+        "t": (), "q": vec, "qd": vec, "q_meas": vec, "qd_meas": vec, "tau": vec, "tau_applied": vec,
+        "qdd": vec, "tau_ext": vec, "tau_mismatch": vec, "wrench": (n, 6), "q_ref": vec, "qd_ref": vec,
+        "qdd_ref": vec, "flange_ref": (3,), "flange_pos": (3,), "payload_mass": (),
+    }
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Everything one episode depends on: the same spec gives the same arrays."""
+
+    scenario: Scenario  # already randomised
+    seed: int
+    dt_ctrl: float
+    controller: ComputedTorqueConfig
+
+
+def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec) -> dict[str, np.ndarray]:
+    """Run one episode and return its record: {field: array [T, *shape]} (float64)."""
+    scenario = spec.scenario
+    steps = len(reference.t)
+    seeds = np.random.SeedSequence(spec.seed).spawn(2)
+    plant = Plant(robot, scenario.uncertainty, scenario.disturbances, spec.dt_ctrl, seed=int(seeds[0].generate_state(1)[0]))
+    controller = ComputedTorque(dyn, spec.controller, seed=int(seeds[1].generate_state(1)[0]))
+    plant.reset(reference.q[0], reference.qd[0])
+    wrench = plant.schedule(steps)
+
+    n = robot.n
+    rec = {name: np.zeros((steps, *shape)) for name, shape in episode_fields(n).items()}
+    for k in range(steps):
+        rec["q"][k], rec["qd"][k] = plant.q, plant.qd
+        q_m, qd_m = plant.measure()
+        rec["q_meas"][k], rec["qd_meas"][k] = q_m, qd_m
+        rec["payload_mass"][k] = plant.payload_mass
+        tau = controller(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
+        rec["tau"][k] = tau
+        rec["tau_applied"][k], rec["qdd"][k] = plant.step(tau)
+
+    rec["t"][:] = reference.t
+    rec["wrench"][:] = wrench
+    rec["q_ref"][:], rec["qd_ref"][:], rec["qdd_ref"][:] = reference.q, reference.qd, reference.qdd
+    rec["flange_ref"][:] = reference.flange_pos
+    # Batched over the episode on the nominal Warp model (its kinematics are the plant's):
+    zeros = np.zeros((steps, n))
+    rec["tau_ext"][:] = dyn.inverse_dynamics(rec["q"], zeros, zeros) - dyn.inverse_dynamics(rec["q"], zeros, zeros, wrench)
+    # What the nominal model misses: M qdd + h of the nominal model minus the commanded torque.
+    rec["tau_mismatch"][:] = dyn.inverse_dynamics(rec["q"], rec["qd"], rec["qdd"]) - rec["tau"]
+    rec["flange_pos"][:] = dyn.kinematics(rec["q"]).flange_pos
+    return rec

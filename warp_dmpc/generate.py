@@ -1,0 +1,234 @@
+"""`dmpc generate`: seeded disturbed episodes of the scenarios, written to a zarr dataset.
+
+Every episode is fixed by (config, episode index): its scenario, its random variation, its seeds.
+So episodes can run in any order, in any process, and a rerun after an interruption only redoes
+the episodes whose status is not done: the arrays end identical to an uninterrupted run. Each
+episode owns whole chunks of the dataset (see `datasets.choose_chunk_len`), which is what lets
+worker processes write their episodes into the same store concurrently.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, _positive, to_dict
+from .controllers import ComputedTorqueConfig
+from .datasets import DatasetWriter, config_sha256
+from .dynamics import ArmDynamics
+from .episode import EpisodeSpec, episode_fields, run_episode
+from .paths import JointReference, joint_reference
+from .robots.model import RobotModel
+from .scenarios import Randomization, Scenario, load_scenarios
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    robot: str = "ur5e"  # a shipped robot or an MJCF path
+    scenarios: str = "a,b,c,d,e,f"  # built-in names or a TOML file
+    episodes: int = 4  # per scenario; episode 0 of each scenario is the nominal (unrandomised) one
+    seed: int = 0
+    dt_ctrl: float = 0.001  # s, a multiple of the model's timestep
+    max_duration: float = float("inf")  # s, cuts every scenario short (quick runs)
+    controller: ComputedTorqueConfig = ComputedTorqueConfig(exploration=0.02)
+    randomization: Randomization = field(default_factory=Randomization)
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError(f"episodes: must be at least 1, got {self.episodes}")
+        _positive("generate", dt_ctrl=self.dt_ctrl)
+        if not self.max_duration > 0:
+            raise ConfigError(f"max_duration: must be positive, got {self.max_duration}")
+        self.controller.validate()
+        self.randomization.validate()
+
+
+@dataclass
+class Plan:
+    """The resolved episodes of a config: what each index is, before anything runs."""
+
+    config: GenerateConfig
+    robot: RobotModel
+    scenarios: list[Scenario]  # durations already cut to max_duration
+    references: dict[str, JointReference]
+    episode_scenario: list[int]  # index into scenarios, per episode
+    episode_seed: list[int]
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_seed)
+
+    def episode_length(self, index: int) -> int:
+        return len(self.references[self.scenarios[self.episode_scenario[index]].name].t)
+
+    def episode_spec(self, index: int) -> EpisodeSpec:
+        scenario = self.scenarios[self.episode_scenario[index]]
+        seed = self.episode_seed[index]
+        first_of_scenario = self.episode_scenario.index(self.episode_scenario[index]) == index
+        if not first_of_scenario:
+            scenario = self.config.randomization.apply(scenario, np.random.default_rng(seed))
+        return EpisodeSpec(scenario, seed, self.config.dt_ctrl, self.config.controller)
+
+    def attrs(self) -> dict:
+        """Root attributes of the dataset (the writer adds schema, versions and hashes)."""
+        return {
+            "robot": self.robot.name,
+            "mjcf": self.robot.mjcf_path.read_text(),
+            "dt_sim": self.robot.timestep,
+            "dt_ctrl": self.config.dt_ctrl,
+            "config": {
+                "generate": to_dict(self.config),
+                "scenarios": [to_dict(s) for s in self.scenarios],
+            },
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+
+
+def plan(config: GenerateConfig) -> Plan:
+    """Resolve robot, scenarios and joint references; raises on bad input before anything runs."""
+    config.validate()
+    robot = RobotModel.from_mjcf(config.robot)
+    scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    references = {s.name: joint_reference(robot, s.path, s.duration, config.dt_ctrl) for s in scenarios}
+    episode_scenario, episode_seed = [], []
+    for si in range(len(scenarios)):
+        for e in range(config.episodes):
+            episode_scenario.append(si)
+            episode_seed.append(int(np.random.SeedSequence([config.seed, si, e]).generate_state(1, np.uint64)[0] >> 1))
+    return Plan(config, robot, scenarios, references, episode_scenario, episode_seed)
+
+
+def open_writer(p: Plan, out: Path, resume: bool, overwrite: bool) -> DatasetWriter:
+    attrs = p.attrs()
+    if resume and Path(out).exists():
+        return DatasetWriter.open_for_resume(out, config_sha256=config_sha256(attrs["config"]))
+    return DatasetWriter.create(
+        out,
+        attrs=attrs,
+        fields=episode_fields(p.robot.n),
+        episode_lengths=[p.episode_length(i) for i in range(p.n_episodes)],
+        scenarios=[p.scenarios[s].name for s in p.episode_scenario],
+        seeds=p.episode_seed,
+        overwrite=overwrite,
+    )
+
+
+# ---- running episodes -------------------------------------------------------------------------
+
+_CONTEXTS: dict = {}  # per process: (config, out) -> (plan, dynamics, writer), built once
+
+
+def _context(config: GenerateConfig, out: str):
+    key = (config, out)
+    if key not in _CONTEXTS:
+        import warp as wp
+
+        wp.config.log_level = wp.LOG_WARNING
+        p = plan(config)
+        writer = DatasetWriter.open_for_resume(out, config_sha256=config_sha256(p.attrs()["config"]))
+        _CONTEXTS[key] = (p, ArmDynamics(p.robot), writer)
+    return _CONTEXTS[key]
+
+
+def run_shard(config: GenerateConfig, out: str, indices: list[int]) -> list[int]:
+    """Run and write the episodes `indices` of the dataset at `out`: the unit of work that runs
+    in this process, in a spawned worker or as a Ray task. Each episode owns its chunks, so
+    shards never collide."""
+    p, dyn, writer = _context(config, out)
+    for index in indices:
+        _run_and_write(p, dyn, writer, index)
+    return indices
+
+
+def _run_and_write(p: Plan, dyn: ArmDynamics, writer: DatasetWriter, index: int) -> None:
+    reference = p.references[p.scenarios[p.episode_scenario[index]].name]
+    record = run_episode(p.robot, dyn, reference, p.episode_spec(index))
+    writer.write_episode(index, {k: v.astype(np.float32) for k, v in record.items()})
+
+
+def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers: int, on_done) -> None:
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers) as pool:
+        for indices in pool.imap_unordered(_run_shard_star, [(config, out, s) for s in shards]):
+            for index in indices:
+                on_done(index)
+
+
+def _run_shard_star(args) -> list[int]:
+    return run_shard(*args)
+
+
+def _run_shards_on_ray(config, out: str, shards: list[list[int]], address: str, on_done) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--ray-address needs Ray: pip install 'warp-dmpc[ray]'") from None
+    ray.init(address=None if address == "local" else address, ignore_reinit_error=True, include_dashboard=False,
+             log_to_driver=False, logging_level="ERROR")
+    remote = ray.remote(run_shard)
+    refs = [remote.remote(config, out, s) for s in shards]
+    while refs:
+        ready, refs = ray.wait(refs, num_returns=1)
+        for index in ray.get(ready[0]):
+            on_done(index)
+
+
+def run_pending(
+    p: Plan, writer: DatasetWriter, out: Path, workers: int = 1, ray_address: str | None = None,
+    on_done: Callable[[int], None] | None = None,
+) -> list[int]:
+    """Run every pending episode: here, in `workers` spawned processes, or on Ray; one episode
+    per shard so progress is per episode. Returns the indices run."""
+    pending = writer.pending_episodes()
+    on_done = on_done or (lambda index: None)
+    out = str(out)
+    shards = [[i] for i in pending]
+    if ray_address:
+        ArmDynamics(p.robot).rollout_problem(1, 1)  # warm the Warp kernel cache once
+        _run_shards_on_ray(p.config, out, shards, ray_address, on_done)
+    elif workers > 1 and len(pending) > 1:
+        ArmDynamics(p.robot).rollout_problem(1, 1)
+        _run_shards_in_processes(p.config, out, shards, min(workers, len(pending)), on_done)
+    else:
+        _CONTEXTS[(p.config, out)] = (p, ArmDynamics(p.robot), writer)
+        for index in pending:
+            run_shard(p.config, out, [index])
+            on_done(index)
+    return pending
+
+
+def generate(
+    config: GenerateConfig,
+    out: str | os.PathLike,
+    *,
+    workers: int = 1,
+    ray_address: str | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    on_start: Callable[[int, int], None] | None = None,
+    on_done: Callable[[int], None] | None = None,
+) -> dict:
+    """Plan, create (or resume) the dataset at `out`, run the pending episodes. Returns a summary."""
+    if workers < 1:
+        raise ConfigError(f"workers: must be at least 1, got {workers}")
+    out = Path(out)
+    p = plan(config)
+    writer = open_writer(p, out, resume, overwrite)
+    pending = writer.pending_episodes()
+    if on_start:
+        on_start(p.n_episodes, len(pending))
+    start = time.perf_counter()
+    run_pending(p, writer, out, workers, ray_address, on_done)
+    seconds = time.perf_counter() - start
+    steps = sum(p.episode_length(i) for i in pending)
+    return {"episodes": p.n_episodes, "ran": len(pending), "seconds": seconds, "steps": steps,
+            "episodes_per_s": len(pending) / seconds if seconds > 0 else float("nan"),
+            "steps_per_s": steps / seconds if seconds > 0 else float("nan")}
+

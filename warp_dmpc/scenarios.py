@@ -1,0 +1,239 @@
+"""Scenarios: a flange path, a duration, the disturbances and the uncertainty of one task.
+
+The six of METHOD section 9 are built in as `a` to `f` for every shipped robot (and any serial arm:
+links are chosen by their role along the chain); users add their own in TOML:
+
+    [[scenario]]
+    name = "push"
+    duration = 6.0
+    path = { kind = "circle", plane = "xz", radius = 0.1, period = 3.0 }
+    disturbances = [ { link = "forearm_link", profile = "step", force = [0, 0, -30], start = 2.0 } ]
+    uncertainty = { payload_mass = 1.0 }
+
+`Randomization` turns one scenario into many seeded episodes (magnitudes, onsets, payloads...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .config import (
+    ConfigError,
+    PayloadChange,
+    Uncertainty,
+    WrenchDisturbance,
+    _non_negative,
+    _positive,
+    from_dict,
+    load_toml,
+    to_dict,
+)
+from .paths import PathSpec, default_paths
+from .robots.model import RobotModel
+
+# Which link plays which role in the scenario table, per shipped robot; other arms by position.
+LINK_ROLES = {
+    "ur5e": {"shoulder": "shoulder_link", "upper_arm": "upper_arm_link", "forearm": "forearm_link",
+             "wrist_1": "wrist_1_link", "wrist_3": "wrist_3_link"},
+    "panda": {"shoulder": "link1", "upper_arm": "link2", "forearm": "link4", "wrist_1": "link6", "wrist_3": "link7"},
+    "planar2": {"shoulder": "link1", "upper_arm": "link1", "forearm": "link2", "wrist_1": "link2", "wrist_3": "link2"},
+}
+_ROLE_FRACTION = {"shoulder": 0.0, "upper_arm": 0.2, "forearm": 0.4, "wrist_1": 0.6, "wrist_3": 1.0}
+
+
+def role_link(robot: RobotModel, role: str) -> str:
+    """The link name that plays `role` (shoulder, upper_arm, forearm, wrist_1, wrist_3)."""
+    if robot.name in LINK_ROLES:
+        return LINK_ROLES[robot.name][role]
+    return robot.link_names[int(round(_ROLE_FRACTION[role] * (robot.n - 1)))]
+
+
+def planar_axis(robot: RobotModel) -> np.ndarray | None:
+    """The common joint axis (world frame, at home) of a planar arm, or None."""
+    axes = robot_axes_at_home(robot)
+    if np.all(np.abs(np.abs(axes @ axes[0]) - 1.0) < 1e-9):
+        return axes[0]
+    return None
+
+
+def robot_axes_at_home(robot: RobotModel) -> np.ndarray:
+    from .dynamics import ArmDynamics
+
+    kin = ArmDynamics(robot).kinematics(robot.home_q[None])
+    return np.einsum("nij,nj->ni", kin.link_rot[0], robot.joint_axis)
+
+
+def in_motion_plane(robot: RobotModel, force) -> tuple[float, float, float]:
+    """A force direction a planar arm can feel: its component along the joint axis is turned
+    into the plane's horizontal direction (a 3-D arm gets the force as given)."""
+    force = np.asarray(force, dtype=np.float64)
+    axis = planar_axis(robot)
+    if axis is None:
+        return tuple(force)
+    along = force @ axis
+    horizontal = np.cross(axis, [0.0, 0.0, 1.0])
+    horizontal = horizontal / np.linalg.norm(horizontal) if np.linalg.norm(horizontal) > 1e-9 else np.array([1.0, 0, 0])
+    return tuple(force - along * axis + along * horizontal)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration: float  # s
+    path: PathSpec
+    disturbances: tuple[WrenchDisturbance, ...] = ()
+    uncertainty: Uncertainty = Uncertainty()
+    description: str = ""
+
+    def validate(self, robot: RobotModel) -> None:
+        where = f"scenario {self.name!r}"
+        _positive(where, duration=self.duration)
+        self.path.validate()
+        self.uncertainty.validate(f"{where}.uncertainty")
+        for i, d in enumerate(self.disturbances):
+            d.validate(f"{where}.disturbances[{i}]")
+            if d.link != "*":
+                robot.link_index(d.link)  # UnknownLinkError names the choices
+        for link in self.uncertainty.link_scales:
+            robot.link_index(link)
+
+    @property
+    def onsets(self) -> tuple[float, ...]:
+        """Times at which a disturbance starts or the payload changes, sorted."""
+        times = {d.start for d in self.disturbances} | {c.time for c in self.uncertainty.payload_changes}
+        return tuple(sorted(t for t in times if t < self.duration))
+
+
+@dataclass(frozen=True)
+class Randomization:
+    """Per-episode seeded variation of a scenario. Each factor is drawn uniformly in its range."""
+
+    magnitude: tuple[float, float] = (0.7, 1.3)  # factor on every wrench's force and torque
+    onset_jitter: float = 0.25  # s, every disturbance start and payload change moves by up to this
+    payload: tuple[float, float] = (0.7, 1.3)  # factor on every payload mass
+    link_mass: tuple[float, float] = (0.95, 1.05)  # factor on link masses and inertias
+    damping: tuple[float, float] = (0.8, 1.25)  # factor on joint damping
+    gain_error: float = 0.02  # actuator gain error drawn in +-this, added to the scenario's
+
+    def validate(self, where: str = "randomization") -> None:
+        for name in ("magnitude", "payload", "link_mass", "damping"):
+            lo, hi = getattr(self, name)
+            if not (0 <= lo <= hi):
+                raise ConfigError(f"{where}.{name}: expected 0 <= low <= high, got {[lo, hi]}")
+        _non_negative(where, onset_jitter=self.onset_jitter, gain_error=self.gain_error)
+
+    def apply(self, scenario: Scenario, rng: np.random.Generator) -> Scenario:
+        """One random variation of `scenario` (the nominal one when every range is a point)."""
+
+        def draw(bounds):
+            return float(rng.uniform(*bounds))
+
+        def jitter(t):
+            return max(0.0, t + float(rng.uniform(-self.onset_jitter, self.onset_jitter)))
+
+        disturbances = []
+        for d in scenario.disturbances:
+            k = draw(self.magnitude)
+            start = jitter(d.start)
+            end = d.end if not np.isfinite(d.end) else max(start + 1e-3, d.end + (start - d.start))
+            disturbances.append(replace(d, force=tuple(k * f for f in d.force),
+                                        torque=tuple(k * t for t in d.torque), start=start, end=end))
+        u = scenario.uncertainty
+        p = draw(self.payload)
+        changes = sorted((PayloadChange(jitter(c.time), p * c.mass) for c in u.payload_changes), key=lambda c: c.time)
+        uncertainty = replace(
+            u,
+            payload_mass=p * u.payload_mass,
+            payload_changes=tuple(changes),
+            link_mass_scale=u.link_mass_scale * draw(self.link_mass),
+            damping_scale=u.damping_scale * draw(self.damping),
+            actuator_gain_error=u.actuator_gain_error + float(rng.uniform(-self.gain_error, self.gain_error)),
+        )
+        return replace(scenario, disturbances=tuple(disturbances), uncertainty=uncertainty)
+
+
+NO_RANDOMIZATION = Randomization((1.0, 1.0), 0.0, (1.0, 1.0), (1.0, 1.0), (1.0, 1.0), 0.0)
+
+
+def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
+    """The six scenarios of METHOD section 9 for `robot`, keyed "a" to "f"."""
+    paths = default_paths(robot)
+    link = lambda role: role_link(robot, role)  # noqa: E731
+    force = lambda f: in_motion_plane(robot, f)  # noqa: E731
+    return {
+        "a": Scenario("a", 8.0, paths["a"],
+                      (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),),
+                      description="circle, vertical plane; 40 N down on the forearm from t = 2 s"),
+        "b": Scenario("b", 12.0, paths["b"],
+                      (WrenchDisturbance(link("wrist_3"), "sinusoid", force=force((0, 30, 0)), frequency=1.0, start=1.5),),
+                      description="figure-eight, horizontal plane; 30 N lateral at 1 Hz on wrist 3"),
+        "c": Scenario("c", 8.0, paths["c"],
+                      (WrenchDisturbance(link("upper_arm"), "impulse_train", force=force((0, 0, -60)), period=1.5,
+                                         width=0.05, start=1.5),),
+                      description="square, vertical plane; 60 N impulses of 50 ms every 1.5 s on the upper arm"),
+        "d": Scenario("d", 8.0, paths["d"],
+                      (WrenchDisturbance(link("shoulder"), "ramp", force=force((50, 0, 0)), ramp_time=2.0, start=1.5),),
+                      Uncertainty(payload_changes=(PayloadChange(3.0, 2.0),)),
+                      description="helix; force ramping to 50 N on the shoulder, 2 kg payload from t = 3 s"),
+        "e": Scenario("e", _via_duration(paths["e"]), paths["e"],
+                      (WrenchDisturbance(link("wrist_1"), "step", force=force((0, 20, 0)), start=1.0),),
+                      Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0),)),
+                      description="pick and place through four via points; 3 kg picked at the second, 20 N on wrist 1"),
+        "f": Scenario("f", 8.0, paths["f"],
+                      (WrenchDisturbance("*", "noise", force=(25.0, 25.0, 25.0), bandwidth=2.0, start=1.0),),
+                      Uncertainty(damping_scale=2.0, friction_loss=0.5),
+                      description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
+    }
+
+
+def _via_duration(path: PathSpec) -> float:
+    return path.start_time + len(path.points) * path.segment_time + 1.0
+
+
+def _second_via_time(path: PathSpec) -> float:
+    return path.start_time + 2 * path.segment_time
+
+
+def scenario_from_dict(data: dict, where: str = "scenario") -> Scenario:
+    return from_dict(Scenario, data, where)
+
+
+def load_scenarios(spec: str, robot: RobotModel) -> list[Scenario]:
+    """Scenarios from "a,c,f" (built-in names) or a TOML file with [[scenario]] tables."""
+    if spec.endswith(".toml") or Path(spec).is_file():
+        data = load_toml(spec)
+        unknown = set(data) - {"scenario"}
+        if unknown:
+            raise ConfigError(f"{spec}: unknown top-level key {sorted(unknown)[0]!r}; expected [[scenario]] tables")
+        tables = data.get("scenario", [])
+        if not tables:
+            raise ConfigError(f"{spec}: no [[scenario]] table")
+        scenarios = [scenario_from_dict(t, f"{spec}: scenario[{i}]") for i, t in enumerate(tables)]
+    else:
+        builtin = builtin_scenarios(robot)
+        names = [s.strip() for s in spec.split(",") if s.strip()]
+        for name in names:
+            if name not in builtin:
+                raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(builtin)} or a .toml file")
+        scenarios = [builtin[name] for name in names]
+    if not scenarios:
+        raise ConfigError("no scenario given")
+    names = [s.name for s in scenarios]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"scenario names repeat: {names}")
+    for s in scenarios:
+        s.validate(robot)
+    return scenarios
+
+
+def scenarios_to_toml_data(scenarios: list[Scenario]) -> dict:
+    return {"scenario": [to_dict(s) for s in scenarios]}
+
+
+__all__ = [
+    "LINK_ROLES", "NO_RANDOMIZATION", "Randomization", "Scenario", "builtin_scenarios", "load_scenarios",
+    "role_link", "scenario_from_dict", "scenarios_to_toml_data",
+]
