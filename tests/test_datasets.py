@@ -36,7 +36,7 @@ FIELDS = {
     "t": (),
     "q": (N_JOINTS,),
     "qd": (N_JOINTS,),
-    "tau_applied": (N_JOINTS,),
+    "tau": (N_JOINTS,),
     "tau_mismatch": (N_JOINTS,),
     "wrench": (N_LINKS, 6),
     "payload_mass": (),
@@ -142,7 +142,7 @@ def test_transitions_stay_inside_episodes(tmp_path):
         lo = ends[i] - (n - 1)
         np.testing.assert_array_equal(tr.x[lo:ends[i]].numpy(), state[:-1])
         np.testing.assert_array_equal(tr.x_next[lo:ends[i]].numpy(), state[1:])
-        np.testing.assert_array_equal(tr.u[lo:ends[i]].numpy(), e["tau_applied"][:-1])
+        np.testing.assert_array_equal(tr.u[lo:ends[i]].numpy(), e["tau"][:-1])
         np.testing.assert_array_equal(tr.disturbance[lo:ends[i]].numpy(), e["tau_mismatch"][:-1])
         assert (tr.episode[lo:ends[i]] == i).all()
     # The last transition of episode 0 ends at its own last step, not the first of episode 1.

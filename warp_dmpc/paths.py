@@ -564,9 +564,9 @@ def _node_solutions(task: _Task, spec: PathSpec, tn: np.ndarray, side: np.ndarra
         qk = q[None].copy()
         for _ in range(12 if k == 0 else 6):
             e, J, ep, eo = task.residual(qk, targets[k:k + 1])
-            if ep[0] < 1e-9 and eo[0] < 1e-9:
+            if ep[0] < 1e-7 and eo[0] < 1e-7:  # the batched polish below takes it to round-off
                 break
-            qk += task.step(qk, e, J, 1e-6)
+            qk += task.step(qk, e, J, 1e-8)
         qs[k] = q = qk[0]
 
     # Batched polish of the nodes and their stencil points (4 per node), all at once.
@@ -645,6 +645,15 @@ def _first_hit(mask: np.ndarray) -> tuple[int, int]:
 
 DEFAULT_DURATIONS = {"a": 8.0, "b": 12.0, "c": 8.0, "d": 8.0, "f": 8.0}  # s; "e": via_duration(path)
 
+# Reference points moved off home (m) where a shape would leave a shipped arm's workspace. The Panda's
+# home flange is near the edge of its reach for a downward-pointing flange: forward (+x) and upward
+# shapes there are unreachable or fold joint 4 past its range, so those start further back/lower.
+# planar2's home is 1.76 m from its shoulder (reach 2 m): the square goes down instead of up.
+_CENTERS = {
+    "panda": {"b": (-0.1, 0.0, 0.0), "c": (-0.1, 0.0, -0.2), "f": (-0.15, 0.0, 0.0)},
+    "planar2": {"c": (0.0, 0.0, -0.2)},
+}
+
 
 def via_duration(spec: PathSpec, hold: float = 1.0) -> float:
     """Start hold + all via segments + a final `hold` at the last point (s)."""
@@ -654,14 +663,17 @@ def via_duration(spec: PathSpec, hold: float = 1.0) -> float:
 def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
     """The six paths of METHOD section 9 for `robot`, keyed "a" to "f".
 
-    UR5e and Panda (and any arm with n >= 3 that is not planar): (a) circle r 0.15 in the vertical
-    x-z plane, period 4 s; (b) figure-eight (Gerono) amplitude 0.15 in the horizontal x-y plane,
-    period 6 s; (c) square side 0.2 in the x-z plane, 8 s per loop; (d) helix r 0.1 in the x-y plane
-    rising 0.2 along z over 2 loops of 4 s (8 s of motion); (e) pick and place: above the pick
-    point, the pick point (the second), above the place point, the place point, 1.5 s each;
-    (f) line 0.4 along x, back and forth every 4 s. Each holds 0.5 s at the start.
-    Planar arms: every path in their plane of motion (x-z for planar2): the figure-eight too, and
-    the helix seen from the side (rise_along = "in_plane": a circle whose centre rises 0.2 along z).
+    UR5e (and any arm that is not planar): (a) circle r 0.15 in the vertical x-z plane, period 4 s;
+    (b) figure-eight (Gerono) amplitude 0.15 in the horizontal x-y plane, period 6 s; (c) square side
+    0.2 in the x-z plane, 8 s per loop; (d) helix r 0.1 in the x-y plane, loops of 4 s, rising 0.2
+    along z over 1.75 loops, so the rise is complete at t = 8 s; (e) pick and place: above the pick
+    point, the pick point (the second via point), above the place point, the place point, 1.5 s
+    each (total via_duration = 7.5 s); (f) line 0.4 along x, back and forth every 4 s. Each holds
+    0.5 s at the start and ramps up over 1 s.
+    The Panda gets the same shapes, sizes and planes, with b, c and f moved back (and c down) into its
+    workspace (`_CENTERS`). Planar arms get every path in their plane of motion (x-z for planar2):
+    the figure-eight too, and the helix seen from the side (rise_along = "in_plane": a circle whose
+    centre rises 0.2 along z).
     """
     task = _Task(robot)
     plane = task.plane_name if task.kind == "plane" else None
@@ -669,20 +681,22 @@ def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
         raise PathError(f"robot {robot.name}: default paths need a planar arm moving in the x-z, y-z or x-y plane")
     vertical = plane or "xz"
     horizontal = plane or "xy"
-    u1, u2, w = _AXES[vertical]
-
-    side_dir = _AXES[horizontal][1] if task.kind != "plane" else np.zeros(3)
-    pick, place = 0.12 * u1 + 0.05 * side_dir, -0.12 * u1 - 0.05 * side_dir
-    down, lift = -0.15 * np.array([0, 0, 1.0]), -0.05 * np.array([0, 0, 1.0])
-    points = tuple(tuple(float(c) for c in p) for p in (pick + lift, pick + down, place + lift, place + down))
+    u1 = _AXES[vertical][0]
+    lateral = np.zeros(3) if plane else _AXES[horizontal][1]  # y for 3-D arms; planar arms stay in plane
+    up = np.array([0.0, 0.0, 1.0])
+    pick, place = 0.12 * u1 + 0.05 * lateral, -0.12 * u1 - 0.05 * lateral
+    points = tuple(tuple(float(c) for c in p)
+                   for p in (pick - 0.05 * up, pick - 0.15 * up, place - 0.05 * up, place - 0.15 * up))
+    centers = _CENTERS.get(robot.name, {})
+    c = lambda key: centers.get(key, (0.0, 0.0, 0.0))  # noqa: E731
     return {
-        "a": PathSpec(kind="circle", plane=vertical, radius=0.15, period=4.0),
-        "b": PathSpec(kind="figure_eight", plane=horizontal, amplitude=0.15, period=6.0),
-        "c": PathSpec(kind="square", plane=vertical, side=0.2, period=8.0),
-        "d": PathSpec(kind="helix", plane=horizontal, radius=0.1, rise=0.2, turns=2.0, period=4.0,
+        "a": PathSpec(kind="circle", plane=vertical, center=c("a"), radius=0.15, period=4.0),
+        "b": PathSpec(kind="figure_eight", plane=horizontal, center=c("b"), amplitude=0.15, period=6.0),
+        "c": PathSpec(kind="square", plane=vertical, center=c("c"), side=0.2, period=8.0),
+        "d": PathSpec(kind="helix", plane=horizontal, center=c("d"), radius=0.1, rise=0.2, turns=1.75, period=4.0,
                       rise_along="in_plane" if plane else "normal"),
-        "e": PathSpec(kind="via_points", points=points, segment_time=1.5),
-        "f": PathSpec(kind="line", plane=vertical, length=0.4, period=4.0),
+        "e": PathSpec(kind="via_points", center=c("e"), points=points, segment_time=1.5),
+        "f": PathSpec(kind="line", plane=vertical, center=c("f"), length=0.4, period=4.0),
     }
 
 

@@ -31,7 +31,7 @@ from .config import (
     load_toml,
     to_dict,
 )
-from .paths import PathSpec, default_paths
+from .paths import PathSpec, default_paths, via_duration
 from .robots.model import RobotModel
 
 # Which link plays which role in the scenario table, per shipped robot; other arms by position.
@@ -178,7 +178,7 @@ def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
                       (WrenchDisturbance(link("shoulder"), "ramp", force=force((50, 0, 0)), ramp_time=2.0, start=1.5),),
                       Uncertainty(payload_changes=(PayloadChange(3.0, 2.0),)),
                       description="helix; force ramping to 50 N on the shoulder, 2 kg payload from t = 3 s"),
-        "e": Scenario("e", _via_duration(paths["e"]), paths["e"],
+        "e": Scenario("e", via_duration(paths["e"]), paths["e"],
                       (WrenchDisturbance(link("wrist_1"), "step", force=force((0, 20, 0)), start=1.0),),
                       Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0),)),
                       description="pick and place through four via points; 3 kg picked at the second, 20 N on wrist 1"),
@@ -189,11 +189,8 @@ def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
     }
 
 
-def _via_duration(path: PathSpec) -> float:
-    return path.start_time + len(path.points) * path.segment_time + 1.0
-
-
 def _second_via_time(path: PathSpec) -> float:
+    """When the via-point path reaches its second point (the pick)."""
     return path.start_time + 2 * path.segment_time
 
 

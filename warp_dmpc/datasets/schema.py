@@ -60,7 +60,8 @@ FIELDS: dict[str, FieldSpec] = {
     "qdd": FieldSpec(("n",), "rad/s^2", "true joint accelerations"),
     "tau_ext": FieldSpec(("n",), "N m", "J^T F of the external wrenches"),
     "tau_mismatch": FieldSpec(
-        ("n",), "N m", "generalised torque the nominal model misses (the disturbance to learn)"
+        ("n",), "N m", "ID_nominal(q, qd, qdd) - tau: the generalised torque the nominal model misses, "
+        "relative to the commanded torque (actuator error, payload, model errors, friction, wrenches)"
     ),
     "wrench": FieldSpec(
         ("L", 6), "N, N m", "external wrench per link, MuJoCo xfrc_applied layout (force, torque)"
@@ -74,14 +75,15 @@ FIELDS: dict[str, FieldSpec] = {
 }
 
 #: Fields every dataset must have: the ones training transitions are made of.
-REQUIRED_FIELDS = ("t", "q", "qd", "tau_applied", "tau_mismatch")
+REQUIRED_FIELDS = ("t", "q", "qd", "tau", "tau_mismatch")
 
 #: How training transitions are made from the fields, for step k of an episode (k + 1 in the same
-#: episode): x = concat(q, qd)[k], u = tau_applied[k], x_next = concat(q, qd)[k + 1],
+#: episode): x = concat(q, qd)[k], u = tau[k] (the commanded torque: what a controller knows),
+#: x_next = concat(q, qd)[k + 1],
 #: disturbance = tau_mismatch[k].
 transition_fields: dict[str, tuple[str, ...]] = {
     "x": ("q", "qd"),
-    "u": ("tau_applied",),
+    "u": ("tau",),
     "x_next": ("q", "qd"),
     "disturbance": ("tau_mismatch",),
 }

@@ -307,7 +307,7 @@ class DatasetWriter:
             config_sha256, chunk_len, fields, package_versions (unless given) and created. An
             optional attrs["fields"] = {name: {"unit": ..., "description": ...}} overrides units.
         fields: {name: per-step shape}, e.g. {"t": (), "q": (n,), "wrench": (L, 6)}; must include
-            t, q, qd, tau_applied, tau_mismatch.
+            t, q, qd, tau, tau_mismatch.
         episode_lengths, scenarios, seeds: one entry per episode, in time-axis order.
         overwrite: replace an existing dataset at `path`. The new skeleton is built in a hidden
             sibling folder first and swapped in by renames, so a failure while creating leaves
@@ -666,7 +666,7 @@ class TrajectoryDataset:
     def transitions(self, episodes: list[int] | None = None):
         """A torch Dataset of (x, u, x_next, disturbance) float32 tensors, held in memory.
 
-        x = concat(q, qd)[k] [2n], u = tau_applied[k] [n], x_next = concat(q, qd)[k + 1] [2n],
+        x = concat(q, qd)[k] [2n], u = tau[k] [n] (commanded), x_next = concat(q, qd)[k + 1] [2n],
         disturbance = tau_mismatch[k] [n], for k = 0 .. len_e - 2 of each episode: a transition
         never crosses an episode boundary. episodes: indices (default every done episode); each
         must be done.
@@ -679,13 +679,13 @@ class TrajectoryDataset:
             raise DatasetError(f"episodes {not_done[:10]} of {self.url} are not done")
         parts: dict[str, list[np.ndarray]] = {"x": [], "u": [], "x_next": [], "d": [], "ep": []}
         for i in idx:
-            e = self.episode(i, ["q", "qd", "tau_applied", "tau_mismatch"])
+            e = self.episode(i, ["q", "qd", "tau", "tau_mismatch"])
             if len(e["q"]) < 2:
                 continue
             x = np.concatenate([e["q"], e["qd"]], axis=1)
             parts["x"].append(x[:-1])
             parts["x_next"].append(x[1:])
-            parts["u"].append(e["tau_applied"][:-1])
+            parts["u"].append(e["tau"][:-1])
             parts["d"].append(e["tau_mismatch"][:-1])
             parts["ep"].append(np.full(len(x) - 1, i, dtype=np.int64))
         n = self.fields["q"][0]

@@ -13,7 +13,7 @@ from torch.utils.data import Dataset
 class TransitionDataset(Dataset):
     """In-memory transitions (x, u, x_next, disturbance), all float32 tensors.
 
-    x [N, 2n] = concat(q, qd) at step k, u [N, n] = tau_applied at step k,
+    x [N, 2n] = concat(q, qd) at step k, u [N, n] = tau (commanded) at step k,
     x_next [N, 2n] = concat(q, qd) at step k + 1 of the same episode,
     disturbance [N, n] = tau_mismatch at step k. `episode` [N] (int64) is the episode each
     transition comes from, for splitting by episode.

@@ -1,0 +1,275 @@
+"""Scenarios, episodes and `dmpc generate`: physics sanity, determinism, resume, workers, bad input."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from warp_dmpc.cli import app
+from warp_dmpc.config import ConfigError, Uncertainty, WrenchDisturbance, dumps_toml
+from warp_dmpc.controllers import ComputedTorqueConfig
+from warp_dmpc.datasets import DONE, PENDING, open_dataset
+from warp_dmpc.episode import EpisodeSpec, run_episode
+from warp_dmpc.errors import UnknownLinkError
+from warp_dmpc.generate import GenerateConfig, generate
+from warp_dmpc.paths import joint_reference
+from warp_dmpc.scenarios import NO_RANDOMIZATION, Randomization, builtin_scenarios, load_scenarios, scenarios_to_toml_data
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def ur5e_scenarios(robots):
+    return builtin_scenarios(robots["ur5e"])
+
+
+def _episode(robots, cpu_dynamics, scenario, duration=1.0, exploration=0.0):
+    r = robots["ur5e"]
+    scenario = replace(scenario, duration=duration)
+    ref = joint_reference(r, scenario.path, scenario.duration, 0.001)
+    return run_episode(r, cpu_dynamics["ur5e"], ref, EpisodeSpec(scenario, 7, 0.001, ComputedTorqueConfig(exploration=exploration)))
+
+
+def test_six_scenarios_on_every_shipped_robot(robots):
+    for name, robot in robots.items():
+        scenarios = builtin_scenarios(robot)
+        assert sorted(scenarios) == list("abcdef"), name
+        for s in scenarios.values():
+            s.validate(robot)
+            for d in s.disturbances:
+                assert d.link == "*" or d.link in robot.link_names
+
+
+def test_nominal_plant_leaves_no_mismatch(robots, cpu_dynamics, ur5e_scenarios):
+    """Without uncertainty or wrenches the plant is the nominal model: MuJoCo's qacc satisfies
+    the Warp inverse dynamics exactly, and computed torque tracks the reference."""
+    rec = _episode(robots, cpu_dynamics, replace(ur5e_scenarios["a"], disturbances=(), uncertainty=Uncertainty()))
+    assert np.abs(rec["tau_mismatch"]).max() < 1e-8
+    assert np.abs(rec["q"] - rec["q_ref"]).max() < 1e-4
+    np.testing.assert_allclose(rec["tau_applied"], rec["tau"])
+
+
+def test_mismatch_of_a_pure_wrench_is_its_generalised_torque(robots, cpu_dynamics, ur5e_scenarios):
+    s = replace(ur5e_scenarios["a"], uncertainty=Uncertainty(),
+                disturbances=(WrenchDisturbance("forearm_link", "step", force=(0, 10, -40), start=0.3),))
+    rec = _episode(robots, cpu_dynamics, s)
+    assert np.abs(rec["tau_ext"][:290]).max() == 0
+    assert np.abs(rec["tau_ext"][310:, :2]).min() > 0  # joints beyond the forearm feel nothing
+    assert np.all(rec["tau_ext"][:, 3:] == 0)
+    np.testing.assert_allclose(rec["tau_mismatch"], rec["tau_ext"], atol=1e-8)
+    assert np.all(rec["wrench"][310:, 2, 2] == -40.0)
+
+
+def test_payload_and_gain_error_show_up_in_the_mismatch(robots, cpu_dynamics, ur5e_scenarios):
+    s = replace(ur5e_scenarios["a"], disturbances=(), uncertainty=Uncertainty(actuator_gain_error=-0.1, payload_mass=2.0))
+    rec = _episode(robots, cpu_dynamics, s)
+    np.testing.assert_allclose(rec["tau_applied"], 0.9 * rec["tau"])
+    assert np.all(rec["payload_mass"] == 2.0)
+    assert np.abs(rec["tau_mismatch"]).max() > 1.0  # 2 kg at the flange: newtons, not round-off
+
+
+def test_randomization_is_seeded_and_bounded(ur5e_scenarios):
+    s = ur5e_scenarios["d"]
+    assert NO_RANDOMIZATION.apply(s, np.random.default_rng(1)) == s
+    rnd = Randomization()
+    a, b = (rnd.apply(s, np.random.default_rng(k)) for k in (1, 1))
+    assert a == b
+    c = rnd.apply(s, np.random.default_rng(2))
+    assert c != a
+    k = c.disturbances[0].force[0] / s.disturbances[0].force[0]
+    assert rnd.magnitude[0] <= k <= rnd.magnitude[1]
+    assert abs(c.disturbances[0].start - s.disturbances[0].start) <= rnd.onset_jitter
+
+
+def test_scenarios_round_trip_through_a_toml_file(tmp_path, robots, ur5e_scenarios):
+    path = tmp_path / "mine.toml"
+    path.write_text(dumps_toml(scenarios_to_toml_data([ur5e_scenarios["b"], ur5e_scenarios["e"]])))
+    loaded = load_scenarios(str(path), robots["ur5e"])
+    assert loaded == [ur5e_scenarios["b"], ur5e_scenarios["e"]]
+
+
+@pytest.mark.parametrize(
+    "text, error, message",
+    [
+        ('[[scenario]]\nname = "x"\nduration = -1.0\npath = { kind = "circle" }\n', ConfigError, "duration: must be positive"),
+        ('[[scenario]]\nname = "x"\nduration = 2.0\npath = { kind = "circle" }\n'
+         'disturbances = [ { link = "elbow", force = [0, 0, 1] } ]\n', UnknownLinkError, "unknown link 'elbow'"),
+        ('[[scenario]]\nname = "x"\nduration = 2.0\npath = { kind = "circle" }\n'
+         'disturbances = [ { link = "forearm_link", profile = "ramp", ramp_time = 0 } ]\n', ConfigError, "ramp_time: must be positive"),
+        ('[[scenario]]\nname = "x"\nduration = 2.0\npath = { kind = "circle" }\nspeed = 3\n', ConfigError, "speed: unknown key"),
+        ('[[scenario]]\nname = "x"\nduration = 2.0\n', ConfigError, "path: missing"),
+        ("not toml [", ConfigError, "not valid TOML"),
+    ],
+)
+def test_bad_scenario_files(tmp_path, robots, text, error, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(error, match=message):
+        load_scenarios(str(path), robots["ur5e"])
+
+
+def test_unknown_builtin_scenario(robots):
+    with pytest.raises(ConfigError, match="unknown scenario 'z'"):
+        load_scenarios("a,z", robots["ur5e"])
+
+
+SMALL = GenerateConfig(scenarios="a,f", episodes=2, max_duration=1.5, seed=5)  # f's noise starts at ~1 s
+
+
+def _arrays(url):
+    with open_dataset(url) as ds:
+        return {name: ds.array(name)[:] for name in ds.fields}, ds.status.copy()
+
+
+def test_generate_is_deterministic_and_valid(tmp_path):
+    generate(SMALL, tmp_path / "one.zarr")
+    generate(SMALL, tmp_path / "two.zarr")
+    a, status = _arrays(tmp_path / "one.zarr")
+    b, _ = _arrays(tmp_path / "two.zarr")
+    assert np.all(status == DONE)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    with open_dataset(tmp_path / "one.zarr") as ds:
+        assert ds.validate() == []
+        assert list(ds.scenarios) == ["a", "a", "f", "f"]
+        x, u, x_next, d = ds.transitions()[0]
+        assert x.shape == (12,) and u.shape == (6,) and d.shape == (6,)
+    # episode 3 is a random variation of f, episode 2 the nominal one: their wrenches differ
+    f_nominal, f_random = a["wrench"][3000:4500], a["wrench"][4500:6000]
+    assert np.abs(f_nominal).max() > 0 and not np.array_equal(f_nominal, f_random)
+
+
+def test_two_workers_write_the_same_dataset(tmp_path):
+    generate(SMALL, tmp_path / "serial.zarr")
+    generate(SMALL, tmp_path / "parallel.zarr", workers=2)
+    a, _ = _arrays(tmp_path / "serial.zarr")
+    b, status = _arrays(tmp_path / "parallel.zarr")
+    assert np.all(status == DONE)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_half_written_episode_is_redone_on_resume(tmp_path):
+    generate(SMALL, tmp_path / "ref.zarr")
+    out = tmp_path / "broken.zarr"
+    generate(SMALL, out)
+    import zarr
+
+    group = zarr.open_group(str(out), mode="r+")
+    group["data/q"][1500:3000] = np.nan  # episode 1 half rewritten, then the writer died
+    group["meta/status"][1] = PENDING
+    summary = generate(SMALL, out, resume=True)
+    assert summary["ran"] == 1
+    a, _ = _arrays(tmp_path / "ref.zarr")
+    b, status = _arrays(out)
+    assert np.all(status == DONE)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "warp_dmpc.cli", "generate", *args]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_interrupted_generate_resumes_to_the_same_arrays(tmp_path, sig):
+    args = ["--scenarios", "a", "--episodes", "10", "--max-duration", "6", "--seed", "9"]
+    subprocess.run(_cli("--out", str(tmp_path / "clean.zarr"), *args), check=True, capture_output=True)
+    out = tmp_path / "cut.zarr"
+    proc = subprocess.Popen(_cli("--out", str(out), *args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    done = 0
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "zarr.json").exists():
+            try:
+                with open_dataset(out) as ds:
+                    done = int((ds.status == DONE).sum())
+            except Exception:
+                done = 0
+            if done >= 2:
+                proc.send_signal(sig)
+                break
+        time.sleep(0.02)
+    rc = proc.wait(60)
+    stderr = proc.stderr.read().decode()
+    assert 2 <= done < 10, "the run ended before it could be interrupted"
+    if sig == signal.SIGINT:
+        assert rc == 130 and "rerun the same command with --resume" in stderr
+    _, status = _arrays(out)
+    assert (status == DONE).sum() < 10
+    refused = subprocess.run(_cli("--out", str(out), *args), capture_output=True, text=True)
+    assert refused.returncode == 2 and "error:" in refused.stderr
+    subprocess.run(_cli("--out", str(out), *args, "--resume"), check=True, capture_output=True)
+    a, _ = _arrays(tmp_path / "clean.zarr")
+    b, status = _arrays(out)
+    assert np.all(status == DONE)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_generate_on_a_local_ray_instance(tmp_path):
+    pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'warp-dmpc[ray]'")
+    import ray
+
+    config = replace(SMALL, episodes=1)
+    generate(config, tmp_path / "serial.zarr")
+    try:
+        generate(config, tmp_path / "ray.zarr", ray_address="local")
+    finally:
+        ray.shutdown()
+    a, _ = _arrays(tmp_path / "serial.zarr")
+    b, status = _arrays(tmp_path / "ray.zarr")
+    assert np.all(status == DONE)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--scenarios", "q"], "unknown scenario 'q'"),
+        (["--robot", "ur10"], "unknown robot 'ur10'"),
+        (["--episodes", "0"], "episodes: must be at least 1"),
+        (["--max-duration", "-1"], "max_duration: must be positive"),
+        (["--exploration", "-0.5"], "exploration: must be >= 0"),
+        (["--resume", "--overwrite"], "exclude each other"),
+    ],
+)
+def test_generate_bad_input(tmp_path, args, message):
+    result = runner.invoke(app, ["generate", "--out", str(tmp_path / "x.zarr"), *args])
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert not (tmp_path / "x.zarr").exists()
+
+
+def test_generate_refuses_an_existing_dataset_and_keeps_it(tmp_path):
+    out = tmp_path / "d.zarr"
+    generate(SMALL, out)
+    before, _ = _arrays(out)
+    result = runner.invoke(app, ["generate", "--out", str(out), "--scenarios", "a", "--episodes", "1", "--max-duration", "0.5"])
+    assert result.exit_code == 2 and "error:" in result.output
+    after, _ = _arrays(out)
+    for name in before:
+        np.testing.assert_array_equal(before[name], after[name])
+    # resuming with another config is refused too, naming the hashes
+    result = runner.invoke(app, ["generate", "--out", str(out), "--scenarios", "a", "--episodes", "1", "--resume"])
+    assert result.exit_code == 2 and "config" in result.output
+
+
+def test_dataset_cli_info_validate_pack(tmp_path):
+    out = tmp_path / "d.zarr"
+    generate(SMALL, out)
+    assert runner.invoke(app, ["dataset", "validate", str(out)]).exit_code == 0
+    info = runner.invoke(app, ["dataset", "info", str(out), "--json", str(tmp_path / "info.json")])
+    assert info.exit_code == 0 and "ur5e" in info.output
+    packed = tmp_path / "d.zarr.zip"
+    assert runner.invoke(app, ["dataset", "pack", str(out), str(packed)]).exit_code == 0
+    assert runner.invoke(app, ["dataset", "validate", str(packed)]).exit_code == 0
+    bad = runner.invoke(app, ["dataset", "validate", str(tmp_path / "nothing.zarr")])
+    assert bad.exit_code == 2 and "error:" in bad.output
