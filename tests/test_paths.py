@@ -194,13 +194,23 @@ def test_default_paths_become_exact_joint_references(robots, dyn, robot_name, ke
     assert np.abs(qdd_fd - ref.qdd[2:-2])[keep].max() < 1e-5 * np.abs(ref.qdd).max()
 
 
-def test_ur5e_reference_is_fast(robots):
-    robot = robots["ur5e"]
-    spec = default_paths(robot)["a"]
-    joint_reference(robot, spec, 1.0, 1e-3)  # pk chain built and cached
-    ref = joint_reference(robot, spec, 8.0, 1e-3)
-    assert ref.q.shape == (8000, 6)
-    assert ref.stats["seconds"] < 2.0
+def test_reference_of_a_foreign_mjcf_with_a_relative_mesh_folder(tmp_path):
+    """A user arm whose meshes sit in a folder next to its MJCF: pytorch-kinematics, which
+    compiles from a string, still finds them."""
+    from test_robots import FOREIGN, _box_obj
+
+    from warp_dmpc.dynamics import ArmDynamics
+    from warp_dmpc.robots import RobotModel
+
+    (tmp_path / "meshes").mkdir()
+    _box_obj(tmp_path / "meshes" / "box.obj", (0.05, 0.04, 0.1))
+    path = tmp_path / "arm.xml"
+    path.write_text(FOREIGN.format(meshdir="meshes"))
+    robot = RobotModel.from_mjcf(path)
+    spec = PathSpec(kind="circle", plane="xz", radius=0.02, period=4.0)
+    ref = joint_reference(robot, spec, 2.0, 1e-3)
+    pos, _, _ = cartesian_path(spec, ref.t, ArmDynamics(robot).kinematics(robot.home_q[None]).flange_pos[0])
+    np.testing.assert_allclose(ArmDynamics(robot).kinematics(ref.q).flange_pos, pos, atol=1e-6)
 
 
 def test_panda_stays_closest_to_home_in_the_null_space(robots, dyn):

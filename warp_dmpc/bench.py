@@ -122,15 +122,22 @@ def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
             data.xfrc_applied[body] = wrench
             mujoco.mj_step(model, data)
 
-    t_plant = _median_time(plant_loop, 5) / steps
-    t_bare = _median_time(bare_loop, 5) / steps
+    # Interleaved rounds, medians: this machine's speed drifts more than the difference we measure.
+    plant_times, bare_times = [], []
+    for _ in range(11):
+        plant_times.append(_median_time(plant_loop, 1))
+        bare_times.append(_median_time(bare_loop, 1))
+    t_plant, t_bare = float(np.median(plant_times)) / steps, float(np.median(bare_times)) / steps
     return {"plant_step_us": t_plant * 1e6, "bare_mj_step_us": t_bare * 1e6, "plant_overhead": t_plant / t_bare}
 
 
-def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int = 8, max_duration: float = 2.0,
+def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int = 16, max_duration: float = 4.0,
                    worker_counts=(1, 2)) -> list[dict]:
-    """Episodes and simulated steps per second of `generate` with 1 and 2 workers (fresh datasets
-    in a temporary folder; each worker's start-up, imports and planning included)."""
+    """Throughput of `generate` with 1 and 2 workers on fresh datasets in a temporary folder.
+
+    Reported per run: the wall time (worker start-up, imports and planning included) and the
+    steady rate, counted from the moment every worker has finished its first episode, which is
+    what a long generation job sees."""
     import tempfile
 
     from .generate import GenerateConfig, generate
@@ -139,9 +146,18 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for workers in worker_counts:
-            summary = generate(config, f"{tmp}/w{workers}.zarr", workers=workers)
-            rows.append({"workers": workers, "episodes": summary["ran"], "seconds": summary["seconds"],
-                         "episodes_per_s": summary["episodes_per_s"], "steps_per_s": summary["steps_per_s"]})
+            stamps: list[float] = []
+            start = time.perf_counter()
+            summary = generate(config, f"{tmp}/w{workers}.zarr", workers=workers,
+                               on_done=lambda index: stamps.append(time.perf_counter()))
+            steps_per_episode = summary["steps"] / summary["ran"]
+            warm = stamps[workers - 1]
+            steady = (len(stamps) - workers) / (stamps[-1] - warm)
+            rows.append({
+                "workers": workers, "episodes": summary["ran"], "wall_seconds": time.perf_counter() - start,
+                "startup_seconds": stamps[0] - start, "steady_episodes_per_s": steady,
+                "steady_steps_per_s": steady * steps_per_episode, "wall_episodes_per_s": summary["episodes_per_s"],
+            })
     for row in rows:
-        row["speedup_vs_1_worker"] = row["episodes_per_s"] / rows[0]["episodes_per_s"]
+        row["speedup_vs_1_worker"] = row["steady_episodes_per_s"] / rows[0]["steady_episodes_per_s"]
     return rows

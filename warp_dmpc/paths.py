@@ -61,7 +61,7 @@ _AXES = {  # plane -> (u1, u2, w)
 # Acceptance thresholds of `joint_reference`.
 UNREACHABLE_POSITION = 1e-5  # m, IK residual beyond which a path is unreachable
 UNREACHABLE_ORIENTATION = 1e-4  # rad
-TRACKING_TOLERANCE = 1e-7  # m / rad: FK of the interpolated reference vs the path on the fine grid
+TRACKING_TOLERANCE = 1e-9  # m / rad: FK of the interpolated reference vs the path on the grid (refine beyond)
 JUMP_FACTOR = 10.0  # a step |q[k+1] - q[k]| above this times the local speed * dt is a discontinuity
 
 
@@ -329,7 +329,7 @@ class _Task:
 
     def __init__(self, robot: RobotModel):
         self.robot = robot
-        self.xml = robot.mjcf_path.read_text()
+        self.xml = pk_compat.standalone_xml(robot.mjcf_path)
         self.site = robot.flange_site
         self.q0 = np.asarray(robot.home_q, dtype=np.float64)
         pos, rot, jac = self.fk(self.q0[None])
@@ -423,21 +423,27 @@ def _time_grid(duration: float, dt: float) -> np.ndarray:
     return np.arange(N) * dt
 
 
-def _nodes(spec: PathSpec, t_end: float, vmax: float, H: float) -> tuple[np.ndarray, np.ndarray]:
+def _nodes(spec: PathSpec, t_end: float, vmax: float, H: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """IK nodes in [0, t_end]: every breakpoint, and at most H (and 1 cm of path) apart.
 
     Returns the node times [M] and a side flag [M] for the derivative stencil: 0 central,
     +1 one-sided forward (at breakpoints and t = 0), -1 backward (at t_end).
     """
-    H = min(H, 0.01 / max(vmax, 1e-12))
-    edges = [0.0] + spec.breakpoints(t_end) + [t_end]
+    H = max(min(H, 0.01 / max(vmax, 1e-12)), 0.5 * dt)  # nodes closer than the grid are no use
+    inner = spec.breakpoints(t_end)
+    edges = [0.0] + inner + [t_end]
+    # The path is smooth across t = 0 and t_end (it is defined beyond both) unless a breakpoint
+    # sits there: the path's formula changes at start_time and, e.g., at square corners.
+    near_end = spec.breakpoints(t_end + 0.02)
+    kink_at_0 = spec.start_time <= 1e-9
+    kink_at_end = any(t_end - 1e-9 <= b for b in near_end)
     times, side = [], []
     for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
         m = max(1, int(math.ceil((b - a) / H - 1e-9)))
         times.extend(a + (b - a) * np.arange(m) / m)
-        side.extend([1] + [0] * (m - 1))
+        side.extend([1 if (k > 0 or kink_at_0) else 0] + [0] * (m - 1))
     times.append(t_end)
-    side.append(-1)
+    side.append(-1 if kink_at_end else 0)
     return np.array(times), np.array(side)
 
 
@@ -527,7 +533,7 @@ def joint_reference(robot: RobotModel, spec: PathSpec, duration: float, dt: floa
     vmax = float(np.linalg.norm(vel, axis=1).max())
     H = node_spacing
     for attempt in range(4):
-        tn, side = _nodes(spec, float(t[-1]), vmax, H)
+        tn, side = _nodes(spec, float(t[-1]), vmax, H, dt)
         qn, vn, an = _node_solutions(task, spec, tn, side)
         q, qd, qdd = _hermite5(tn, qn, vn, an, t)
         ep, eo = _tracking_errors(task, q, pos)
@@ -535,7 +541,7 @@ def joint_reference(robot: RobotModel, spec: PathSpec, duration: float, dt: floa
             break
         H /= 2
     worst = int(np.argmax(np.maximum(ep, eo)))
-    if max(ep[worst], eo[worst]) > 10 * TRACKING_TOLERANCE:
+    if max(ep[worst], eo[worst]) > 1e-6:  # the accuracy every reference promises
         raise PathError(f"discontinuous joint reference at t = {t[worst]:.3f} s: no smooth IK solution "
                         f"(flange error {max(ep[worst], eo[worst]):.3g} between IK nodes)")
 
@@ -567,12 +573,18 @@ def _node_solutions(task: _Task, spec: PathSpec, tn: np.ndarray, side: np.ndarra
             if ep[0] < 1e-7 and eo[0] < 1e-7:  # the batched polish below takes it to round-off
                 break
             qk += task.step(qk, e, J, 1e-8)
+        if ep[0] > 1e-3 or eo[0] > 1e-2:  # far off: converge this node fully before going on
+            qk, ep, eo = _solve_nodes(task, targets[k:k + 1], qk, iters=60, damping=1e-8, tol=1e-12)
+            if ep[0] > UNREACHABLE_POSITION or eo[0] > UNREACHABLE_ORIENTATION:
+                raise PathError(_unreachable(tn[k], ep[0], eo[0]))
         qs[k] = q = qk[0]
 
     # Batched polish of the nodes and their stencil points (4 per node), all at once.
     gaps = np.diff(tn)
     h = min(2e-3, 0.2 * gaps.min())
-    offsets = np.stack([_STENCILS[int(s)][0] for s in side]) * h  # [M, 4]
+    # One-sided stencils span 4 steps and are one order less accurate: half the step there.
+    hs = np.where(side == 0, h, h / 2)
+    offsets = np.stack([_STENCILS[int(s)][0] for s in side]) * hs[:, None]  # [M, 4]
     ts = (tn[:, None] + offsets).reshape(-1)
     slope = np.gradient(qs, tn, axis=0) if M > 1 else np.zeros_like(qs)
     q_st = (qs[:, None, :] + offsets[..., None] * slope[:, None, :]).reshape(-1, n)
@@ -583,8 +595,7 @@ def _node_solutions(task: _Task, spec: PathSpec, tn: np.ndarray, side: np.ndarra
     bad = np.nonzero((ep > UNREACHABLE_POSITION) | (eo > UNREACHABLE_ORIENTATION))[0]
     if len(bad):
         k = int(bad[np.argmin(all_t[bad])])
-        what = f"flange error {ep[k]:.3g} m" if ep[k] > UNREACHABLE_POSITION else f"orientation error {eo[k]:.3g} rad"
-        raise PathError(f"path unreachable at t = {all_t[k]:.3f} s: {what}")
+        raise PathError(_unreachable(all_t[k], ep[k], eo[k]))
 
     qn = q_all[:M]
     qst = q_all[M:].reshape(M, 4, n)
@@ -593,9 +604,15 @@ def _node_solutions(task: _Task, spec: PathSpec, tn: np.ndarray, side: np.ndarra
         rows = side == s
         if rows.any():
             _, _, w2, w2c = _STENCILS[s]
-            vn[rows] = _first(s, qn[rows], qst[rows], h)
-            an[rows] = (np.einsum("j,mjn->mn", w2, qst[rows]) + w2c * qn[rows]) / h**2
+            hh = h if s == 0 else h / 2
+            vn[rows] = _first(s, qn[rows], qst[rows], hh)
+            an[rows] = (np.einsum("j,mjn->mn", w2, qst[rows]) + w2c * qn[rows]) / hh**2
     return qn, vn, an
+
+
+def _unreachable(t: float, ep: float, eo: float) -> str:
+    what = f"flange error {ep:.3g} m" if ep > UNREACHABLE_POSITION else f"orientation error {eo:.3g} rad"
+    return f"path unreachable at t = {max(t, 0.0):.3f} s: {what}"
 
 
 def _first(s: int, q0: np.ndarray, qst: np.ndarray, h: float) -> np.ndarray:

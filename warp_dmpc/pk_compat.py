@@ -50,7 +50,7 @@ _PROBE_XML = """<mujoco><worldbody><body name="b"><joint name="j" pos="0.1 0 0"/
 <geom size="0.1"/><site name="s"/></body></worldbody></mujoco>"""
 
 __all__ = ["upstream_needs_joint_type_fix", "upstream_needs_joint_pos_fix",
-           "apply_joint_type_fix", "build_chain",
+           "apply_joint_type_fix", "build_chain", "standalone_xml",
            "flange_pose_and_jacobian", "link_positions"]
 
 
@@ -128,6 +128,32 @@ def build_chain(mjcf_xml: str, end_frame: str | None = None, dtype=torch.float64
     if end_frame is not None:
         chain = pk.SerialChain(chain, end_frame, dtype=dtype).to(dtype=dtype, device="cpu")
     return chain
+
+
+def standalone_xml(mjcf_path) -> str:
+    """The MJCF at `mjcf_path` as an XML string that compiles from a string anywhere: asset
+    folders (meshdir, texturedir, assetdir) and included files made absolute. pytorch-kinematics
+    compiles from a string, which has no folder to resolve relative paths against. The XML text
+    is otherwise kept as written (MjSpec.to_xml would round its numbers)."""
+    import xml.etree.ElementTree as ET
+    from pathlib import Path
+
+    path = Path(mjcf_path).resolve()
+    root = ET.fromstring(path.read_text())
+    compilers = root.findall("compiler") or [ET.SubElement(root, "compiler")]
+    for compiler in compilers:
+        if "assetdir" not in compiler.attrib:  # assetdir stands for both folders
+            compiler.attrib.setdefault("meshdir", "")
+            compiler.attrib.setdefault("texturedir", "")
+        for attr in ("meshdir", "texturedir", "assetdir"):
+            if attr in compiler.attrib:
+                folder = Path(compiler.get(attr))
+                compiler.set(attr, str(folder if folder.is_absolute() else (path.parent / folder).resolve()))
+    for include in root.iter("include"):
+        file = Path(include.get("file", ""))
+        if not file.is_absolute():
+            include.set("file", str((path.parent / file).resolve()))
+    return ET.tostring(root, encoding="unicode")
 
 
 @functools.lru_cache(maxsize=32)

@@ -78,14 +78,18 @@ class Plant:
         if dt_ctrl <= 0 or abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
             raise ConfigError(f"dt_ctrl: {dt_ctrl} s is not a positive multiple of the plant step {robot.timestep} s")
         self.dt_ctrl, self.substeps = float(dt_ctrl), int(round(substeps))
+        # RobotModel admits only a serial chain of hinges, so its joints are the model's
+        # degrees of freedom 0..n-1 in chain order: slices (views into MjData), no fancy indexing.
         joints = self.model.body_jntadr[robot.link_body_ids]
-        self.qadr, self.dofs = self.model.jnt_qposadr[joints], self.model.jnt_dofadr[joints]
+        assert self.model.nv == robot.n and np.array_equal(self.model.jnt_dofadr[joints], np.arange(robot.n))
+        self.qadr = self.dofs = slice(0, robot.n)
         self.payload_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, PAYLOAD_BODY)
         self._limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, np.inf)
+        self._neg_limit = -self._limit
         self._gain = 1.0 + uncertainty.actuator_gain_error
-        self._tau_buffer = np.zeros(robot.n)
-        if np.array_equal(self.dofs, np.arange(robot.n)):  # the usual case: slices are faster
-            self.dofs = slice(0, robot.n)
+        self._dt_sim = robot.timestep
+        self._qfrc_view = self.data.qfrc_applied[self.dofs]
+        self._qacc_view = self.data.qacc[self.dofs]
         rng = np.random.default_rng(seed)
         self.noise_rng = np.random.default_rng(rng.integers(2**63))
         self.disturbances = []  # (link index, profile)
@@ -147,6 +151,8 @@ class Plant:
         self.time = 0.0
         self._xfrc = np.zeros((0, self.model.nbody, 6))
         self._xfrc_index = 0
+        self._noise = np.zeros((0, 2, self.robot.n))
+        self._step_index = 0
         self.set_payload(self.uncertainty.payload_mass)
         self._pending_payload = list(self.uncertainty.payload_changes)
         self._next_payload_time = -math.inf
@@ -161,14 +167,24 @@ class Plant:
         return self.data.qvel[self.dofs].copy()
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
-        """(q, qd) as the sensors report them, with the measurement noise."""
+        """(q, qd) as the sensors report them, with the measurement noise (drawn per control
+        step: within a schedule from its precomputed draws, outside one afresh)."""
+        q, qd = self.data.qpos[self.qadr], self.data.qvel[self.dofs]
+        if self._step_index < len(self._noise):
+            noise = self._noise[self._step_index]
+            return q + noise[0], qd + noise[1]
+        noise = self._draw_noise(1)[0]
+        return q + noise[0], qd + noise[1]
+
+    def _draw_noise(self, steps: int) -> np.ndarray:
+        """Measurement noise of `steps` control steps: [steps, 2, n] (q row, qd row)."""
         u, n = self.uncertainty, self.robot.n
-        q, qd = self.q, self.qd
+        noise = np.zeros((steps, 2, n))
         if u.q_noise_std > 0:
-            q = q + self.noise_rng.normal(0.0, u.q_noise_std, n)
+            noise[:, 0] = self.noise_rng.normal(0.0, u.q_noise_std, (steps, n))
         if u.qd_noise_std > 0:
-            qd = qd + self.noise_rng.normal(0.0, u.qd_noise_std, n)
-        return q, qd
+            noise[:, 1] = self.noise_rng.normal(0.0, u.qd_noise_std, (steps, n))
+        return noise
 
     def link_wrenches(self, t: np.ndarray) -> np.ndarray:
         """The external wrench on each link at the times t [T]: [T, n, 6]."""
@@ -186,6 +202,8 @@ class Plant:
         self._xfrc = np.zeros((len(times), self.model.nbody, 6))
         self._xfrc[:, self.robot.link_body_ids] = wrench
         self._xfrc_index = 0
+        self._noise = self._draw_noise(control_steps)
+        self._step_index = 0
         return wrench[:: self.substeps].copy()
 
     def step(self, tau_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -195,25 +213,28 @@ class Plant:
         mean over the substeps). Wrenches come from `schedule`; without one, none act. This is
         the hot loop of data generation: slices instead of fancy indexing, no temporaries."""
         d = self.data
-        tau = self._tau_buffer
-        np.multiply(tau_cmd, self._gain, out=tau)
+        tau = self._qfrc_view  # the torque is clipped in place in MuJoCo's own buffer
+        if self._gain != 1.0:
+            tau_cmd = np.multiply(tau_cmd, self._gain)
+        np.maximum(tau_cmd, self._neg_limit, out=tau)
         np.minimum(tau, self._limit, out=tau)
-        np.maximum(tau, -self._limit, out=tau)
-        d.qfrc_applied[self.dofs] = tau
         qdd = None
         for _ in range(self.substeps):
             if self.time >= self._next_payload_time:
                 self._apply_payload_changes()
-            if self._xfrc_index < len(self._xfrc):
-                d.xfrc_applied[:] = self._xfrc[self._xfrc_index]
-                self._xfrc_index += 1
-            else:
+            i = self._xfrc_index
+            if i < len(self._xfrc):
+                d.xfrc_applied[:] = self._xfrc[i]
+                self._xfrc_index = i + 1
+            elif i == len(self._xfrc):  # past the schedule: no wrench (cleared once)
                 d.xfrc_applied[:] = 0.0
+                self._xfrc_index = i + 1
             mujoco.mj_step(self.model, d)
-            qdd = d.qacc[self.dofs].copy() if qdd is None else qdd + d.qacc[self.dofs]
-            self.time += self.robot.timestep
+            qdd = self._qacc_view.copy() if qdd is None else qdd + self._qacc_view
+            self.time += self._dt_sim
         if self.substeps > 1:
             qdd /= self.substeps
+        self._step_index += 1
         return tau.copy(), qdd
 
     def _apply_payload_changes(self) -> None:

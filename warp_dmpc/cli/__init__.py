@@ -161,8 +161,8 @@ def bench_dynamics_cmd(
 @handle_errors
 def bench_generate_cmd(
     robot: str = typer.Option("ur5e", help="Robot to simulate."),
-    episodes: int = typer.Option(8, min=2, help="Episodes per run (scenario a, cut to --max-duration)."),
-    max_duration: float = typer.Option(2.0, help="Seconds per episode."),
+    episodes: int = typer.Option(16, min=4, help="Episodes per run (scenario a, cut to --max-duration)."),
+    max_duration: float = typer.Option(4.0, help="Seconds per episode."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
     """Episodes and steps per second with 1 and 2 workers; the plant's step against a bare mj_step."""
@@ -172,11 +172,12 @@ def bench_generate_cmd(
     step = bench_plant_step(robot)
     rows = bench_generate(robot, episodes=episodes, max_duration=max_duration)
     table = Table(title=f"dmpc generate, {robot}, scenario a, {episodes} episodes of {max_duration} s")
-    for h in ("workers", "seconds", "episodes/s", "steps/s", "speed-up"):
+    for h in ("workers", "wall s", "start-up s", "steady episodes/s", "steady steps/s", "speed-up"):
         table.add_column(h, justify="right")
     for r in rows:
-        table.add_row(str(r["workers"]), f"{r['seconds']:.2f}", f"{r['episodes_per_s']:.2f}",
-                      f"{r['steps_per_s']:,.0f}", f"{r['speedup_vs_1_worker']:.2f}x")
+        table.add_row(str(r["workers"]), f"{r['wall_seconds']:.2f}", f"{r['startup_seconds']:.2f}",
+                      f"{r['steady_episodes_per_s']:.2f}", f"{r['steady_steps_per_s']:,.0f}",
+                      f"{r['speedup_vs_1_worker']:.2f}x")
     console.print(table)
     console.print(f"plant step {step['plant_step_us']:.2f} us vs bare mj_step loop {step['bare_mj_step_us']:.2f} us: "
                   f"{step['plant_overhead']:.2f}x")
