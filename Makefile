@@ -14,11 +14,15 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job on its built-in default. It grows with the project: today the robot models,
-# the dynamics check against MuJoCo and the dynamics benchmark.
+# The main job on its built-in default. It grows with the project: today the robot models, the
+# dynamics check against MuJoCo, a small disturbed-trajectory dataset of the six scenarios, and
+# the dynamics benchmark.
 demo: setup
 	$(BIN)/dmpc robots
 	$(BIN)/dmpc check ur5e --json runs/demo/check_ur5e.json
+	$(BIN)/dmpc generate --out runs/demo/dataset.zarr --episodes 2 --max-duration 4 --workers 2 --overwrite
+	$(BIN)/dmpc dataset validate runs/demo/dataset.zarr
+	$(BIN)/dmpc dataset info runs/demo/dataset.zarr --json runs/demo/dataset_info.json
 	$(BIN)/dmpc bench dynamics --json runs/demo/bench_dynamics.json
 
 test: setup
@@ -26,6 +30,7 @@ test: setup
 
 bench: setup
 	$(BIN)/dmpc bench dynamics --json runs/bench/dynamics.json
+	$(BIN)/dmpc bench generate --json runs/bench/generate.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

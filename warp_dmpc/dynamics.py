@@ -84,21 +84,17 @@ def chain_model(robot: RobotModel, device: str = "cpu") -> kern.ChainModel:
 
 
 _PER_JOINT_FIELDS = ("motion", "bias_acc", "joint_inertia_axis", "joint_inertia", "joint_force", "force_adjoint")
-_KINEMATICS_FIELDS = ("pos", "rot", "vel", "motion", "bias_acc")
 _USED_BY = {
     "all": tuple(_WORKSPACE_FIELDS),
-    "rollout": tuple(f for f in _WORKSPACE_FIELDS if f not in ("force", "force_adjoint", "composite")),
-    "rnea_reverse": _KINEMATICS_FIELDS + ("acc", "force", "force_adjoint"),
+    "rollout": tuple(f for f in _WORKSPACE_FIELDS if f != "composite"),
 }
 
 
-def _workspace(
-    K: int, T: int, n: int, device: str, requires_grad: bool, used_by: str = "all", step_major: bool = False
-) -> kern.Workspace:
-    """Scratch for one kernel family (fields it never touches get a 1-element placeholder), with
-    rows laid out sample-major (k * T + t) or step-major (t * K + k)."""
+def _workspace(K: int, T: int, n: int, device: str, requires_grad: bool, used_by: str = "all") -> kern.Workspace:
+    """Scratch for one kernel family (fields it never touches get a 1-element placeholder), rows
+    sample-major (row k * T + t: one thread walks its own horizon through contiguous rows)."""
     ws = kern.Workspace()
-    ws.stride_k, ws.stride_t = (1, K) if step_major else (T, 1)
+    ws.stride_k, ws.stride_t = T, 1
     for name in _WORKSPACE_FIELDS:
         dtype = kern.Workspace.vars[name].type.dtype
         shape = (K * T, n if name in _PER_JOINT_FIELDS else n + 1) if name in _USED_BY[used_by] else (1, 1)
@@ -218,13 +214,12 @@ class RolloutProblem:
 
         self._neg_lambda = zeros((K, T, n), requires_grad=False)
         self._rnea_tau = zeros((K, T, n), requires_grad=False)
-        self._rnea_ws = _workspace(K, T, n, device, requires_grad=False, used_by="rnea_reverse", step_major=True)
         self._adjoint_steps = [
             wp.launch(
                 kern.rollout_step_adjoint_kernel,
                 K,
                 [
-                    model, self.x, self.qdd, self.wrench, self.ws, self._rnea_ws, t, wp.float64(dt),
+                    model, self.x, self.qdd, self.wrench, self.ws, t, wp.float64(dt),
                     self.qdd.grad, self.x.grad, self.tau.grad, self.wrench.grad, self.x0.grad,
                     self._neg_lambda, self._rnea_tau,
                 ],

@@ -218,6 +218,10 @@ def generate(
         cfg = replace(cfg, controller=replace(cfg.controller, exploration=exploration))
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DmpcError(f"cannot create {out.parent}: {exc.strerror or exc}") from None
     columns = [TextColumn("episodes"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
                TimeElapsedColumn()]
     import time

@@ -52,9 +52,7 @@ class ChainModel:
 @wp.struct
 class Workspace:
     """Per-launch scratch of the recursions: rows of n + 1 or n entries, one row per (sample k,
-    step t) at row k * stride_k + t * stride_t. Each workspace picks the layout its launches read
-    contiguously: sample-major for the rollout (one thread walks its horizon), step-major for the
-    per-step adjoint launches (K threads read one step)."""
+    step t) at row k * stride_k + t * stride_t (the launchers lay them out sample-major)."""
 
     stride_k: int
     stride_t: int
@@ -481,8 +479,7 @@ def rollout_step_adjoint_kernel(
     x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] the forward rollout's states
     qdd: wp.array3d(dtype=wp.float64),  # [K, T, n] its accelerations
     wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n]
-    ws: Workspace,  # the forward rollout's scratch
-    rnea_ws: Workspace,  # scratch of the RNEA at this step
+    ws: Workspace,  # the forward rollout's scratch (its kinematics and accelerations are the RNEA's)
     t: int,
     dt: wp.float64,
     adj_qdd_seed: wp.array3d(dtype=wp.float64),  # [K, T, n] seed on qdd itself (usually zero)
@@ -497,7 +494,8 @@ def rollout_step_adjoint_kernel(
 
     qdd = FD(q, qd, tau, w) solves ID(q, qd, qdd, w) + h D qdd = tau, so for an adjoint qdd_bar:
     tau_bar = lambda = (M + h D)^-1 qdd_bar and (q, qd, w)_bar = -lambda^T dID/d(q, qd, w).
-    lambda comes from the forward pass's stored U_i, D_i; the RNEA term from `rnea_reverse`.
+    lambda comes from the forward pass's stored U_i, D_i; the RNEA term from `rnea_reverse`, on
+    the forward pass's stored kinematics.
     Not differentiated itself, so locals may carry across loop iterations.
     """
     k = wp.tid()
@@ -512,10 +510,10 @@ def rollout_step_adjoint_kernel(
     inverse_mass_solve(ws, ws_row(ws, k, t), n, adj_tau, k, t)
     for i in range(n):
         neg_lambda[k, t, i] = -adj_tau[k, t, i]
-    kinematics_pass(model, x, rnea_ws, k, t)
-    rnea_accelerations(model, qdd, rnea_ws, k, t)
-    rnea_torques(model, x, qdd, wrench, rnea_ws, k, t, rnea_tau)
-    rnea_reverse(model, x, qdd, wrench, rnea_ws, k, t, neg_lambda, adj_x, adj_wrench)
+    # The forward pass left this step's link poses, velocities and accelerations (the ABA's
+    # accelerations with the qdd it found are the RNEA's); only the link forces are missing.
+    rnea_torques(model, x, qdd, wrench, ws, k, t, rnea_tau)
+    rnea_reverse(model, x, qdd, wrench, ws, k, t, neg_lambda, adj_x, adj_wrench)
     if t == 0:
         for i in range(2 * n):
             adj_x0[k, i] = adj_x[k, 0, i]
