@@ -77,3 +77,17 @@ def test_explicit_damping_rollout_matches_mujoco_without_eulerdamp(robots):
         state = np.concatenate([d.qpos, d.qvel])
         assert np.abs(explicit[k, T] - state).max() < 1e-9
         assert np.abs(implicit[k, T] - state).max() > 1e-6  # the two integrators really differ
+
+
+def test_large_batches_run_in_chunks_with_the_same_results(robots):
+    """K above MAX_BATCH runs in chunks (one scratch for every K): same numbers as small batches."""
+    r = robots["planar2"]
+    dyn = ArmDynamics(r)
+    dyn.MAX_BATCH = 64
+    s = random_states(r, 150, seed=31)
+    whole = dyn.forward_dynamics(s["q"], s["qd"], s["tau"], s["wrench"])
+    parts = np.concatenate([dyn.forward_dynamics(s["q"][i : i + 50], s["qd"][i : i + 50], s["tau"][i : i + 50],
+                                                 s["wrench"][i : i + 50]) for i in range(0, 150, 50)])
+    np.testing.assert_array_equal(whole, parts)
+    kin = dyn.kinematics(s["q"])
+    assert kin.flange_jac.shape == (150, 6, 2) and set(k for k, _ in dyn._points) == {64, 50}

@@ -35,6 +35,8 @@ class ComputedTorque:
 
     def __init__(self, dyn: ArmDynamics, config: ComputedTorqueConfig = ComputedTorqueConfig(), seed: int = 0):
         config.validate()
+        if dyn.device != "cpu":
+            raise ConfigError(f"the controllers run on the CPU device, got dynamics on {dyn.device!r}")
         self.dyn, self.config = dyn, config
         self.n = dyn.n
         self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)

@@ -28,7 +28,7 @@ _WORKSPACE_FIELDS = [name for name in kern.Workspace.vars if not name.startswith
 
 
 def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    """`value` as float64 numpy, checked against `shape` (-1: any) and for NaN or infinity.
+    """`value` as float64 numpy, checked against `shape` (-1: any size, shown as K) and for NaN or infinity.
 
     Raises ShapeError or NonFiniteError naming the argument."""
     try:
@@ -40,7 +40,7 @@ def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
         raise ShapeError(f"{name}: expected an array of floats, got dtype {arr.dtype}")
     if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape)):
-        want = "[" + ", ".join("*" if s == -1 else str(s) for s in shape) + "]"
+        want = "[" + ", ".join("K" if s == -1 else str(s) for s in shape) + "]"
         raise ShapeError(f"{name}: expected shape {want}, got {list(arr.shape)}")
     arr = arr.astype(np.float64, copy=False)
     if not np.isfinite(arr).all():
@@ -271,8 +271,17 @@ class RolloutProblem:
         return self.x0.grad.numpy().copy(), self.tau.grad.numpy().copy(), self.wrench.grad.numpy().copy()
 
 
+def _pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
+    """`a` [k, ...] with its last row repeated up to `rows` rows."""
+    if len(a) == rows:
+        return a
+    return np.concatenate([a, np.repeat(a[-1:], rows - len(a), axis=0)])
+
+
 class ArmDynamics:
     """Nominal dynamics of one robot on one Warp device; problems are cached per size."""
+
+    MAX_BATCH = 1024  # point evaluations of more samples run in chunks of this size
 
     def __init__(self, robot: RobotModel, device: str = "cpu"):
         self.robot = robot
@@ -305,25 +314,38 @@ class ArmDynamics:
             )
         return self._rollouts[key]
 
-    def _batch(self, q) -> PointEvaluation:
-        shape = np.shape(q)
-        if len(shape) != 2 or shape[1] != self.n:
-            raise ShapeError(f"q: expected shape [K, {self.n}], got {list(shape)}")
-        return self.point_evaluation(shape[0])
+    def _evaluate(self, launch: str, outputs: tuple[str, ...], q, qd=None, tau=None, qdd=None, wrench=None):
+        """Run one point kernel over K samples, in chunks of at most MAX_BATCH (one cached scratch
+        serves every K); returns the named output arrays [K, ...] (float64 copies)."""
+        q = _as_float64("q", q, (-1, self.n))
+        K, n = q.shape[0], self.n
+        args = {
+            "qd": None if qd is None else _as_float64("qd", qd, (K, n)),
+            "tau": None if tau is None else _as_float64("tau", tau, (K, n)),
+            "qdd": None if qdd is None else _as_float64("qdd", qdd, (K, n)),
+            "wrench": None if wrench is None else _as_float64("wrench", wrench, (K, n, 6)),
+        }
+        size = max(1, min(K, self.MAX_BATCH))
+        p = self.point_evaluation(size)
+        results = {name: [] for name in outputs}
+        for start in range(0, K, size):
+            rows = min(size, K - start)
+            pad = lambda a: None if a is None else _pad_rows(a[start : start + rows], size)  # noqa: E731
+            p.set_state(pad(q), **{k: pad(v) for k, v in args.items()})
+            getattr(p, launch)()
+            for name in outputs:
+                results[name].append(getattr(p, name).numpy()[:rows].copy())
+        return [np.concatenate(results[name]) for name in outputs]
 
     def forward_dynamics(self, q, qd, tau, wrench=None) -> np.ndarray:
         """Joint accelerations [K, n] (as mj_forward's qacc with qfrc_applied = tau)."""
-        p = self._batch(q)
-        p.set_state(q, qd, tau=tau, wrench=wrench)
-        p.launch_forward_dynamics()
-        return p.qdd.numpy()[:, 0].copy()
+        (qdd,) = self._evaluate("launch_forward_dynamics", ("qdd",), q, qd, tau=tau, wrench=wrench)
+        return qdd[:, 0]
 
     def inverse_dynamics(self, q, qd, qdd, wrench=None) -> np.ndarray:
         """Joint torques [K, n] that give qdd, net of joint damping, springs and the wrenches."""
-        p = self._batch(q)
-        p.set_state(q, qd, qdd=qdd, wrench=wrench)
-        p.launch_inverse_dynamics()
-        return p.tau.numpy()[:, 0].copy()
+        (tau,) = self._evaluate("launch_inverse_dynamics", ("tau",), q, qd, qdd=qdd, wrench=wrench)
+        return tau[:, 0]
 
     def bias_forces(self, q, qd) -> np.ndarray:
         """h(q, qd) [K, n]: Coriolis, centrifugal, gravity and passive torques (tau = M qdd + h)."""
@@ -331,22 +353,12 @@ class ArmDynamics:
 
     def mass_matrix(self, q) -> np.ndarray:
         """Joint-space inertia [K, n, n], armature included (MuJoCo's full qM)."""
-        p = self._batch(q)
-        p.set_state(q)
-        p.launch_mass_matrix()
-        return p.mass_matrix.numpy().copy()
+        (mass,) = self._evaluate("launch_mass_matrix", ("mass_matrix",), q)
+        return mass
 
     def kinematics(self, q) -> Kinematics:
-        p = self._batch(q)
-        p.set_state(q)
-        p.launch_kinematics()
-        return Kinematics(
-            link_pos=p.link_pos.numpy().copy(),
-            link_rot=p.link_rot.numpy().copy(),
-            flange_pos=p.flange_pos.numpy().copy(),
-            flange_rot=p.flange_rot.numpy().copy(),
-            flange_jac=p.flange_jac.numpy().copy(),
-        )
+        fields = ("link_pos", "link_rot", "flange_pos", "flange_rot", "flange_jac")
+        return Kinematics(*self._evaluate("launch_kinematics", fields, q))
 
     def rollout(self, x0, tau, wrench=None) -> np.ndarray:
         """States [K, T+1, 2n] of K rollouts; T is tau's second dimension."""
