@@ -59,11 +59,11 @@ def test_mismatch_of_a_pure_wrench_is_its_generalised_torque(robots, cpu_dynamic
     s = replace(ur5e_scenarios["a"], uncertainty=Uncertainty(),
                 disturbances=(WrenchDisturbance("forearm_link", "step", force=(0, 10, -40), start=0.3),))
     rec = _episode(robots, cpu_dynamics, s)
-    assert np.abs(rec["tau_ext"][:290]).max() == 0
-    assert np.abs(rec["tau_ext"][310:, :2]).min() > 0  # joints beyond the forearm feel nothing
+    assert np.abs(rec["tau_ext"][:300]).max() == 0  # the step starts at t = 0.3 s: sample 300
+    assert np.abs(rec["tau_ext"][300:, :2]).min() > 0  # joints beyond the forearm feel nothing
     assert np.all(rec["tau_ext"][:, 3:] == 0)
     np.testing.assert_allclose(rec["tau_mismatch"], rec["tau_ext"], atol=1e-8)
-    assert np.all(rec["wrench"][310:, 2, 2] == -40.0)
+    assert np.all(rec["wrench"][300:, 2, 2] == -40.0) and np.all(rec["wrench"][:300] == 0)
 
 
 def test_payload_and_gain_error_show_up_in_the_mismatch(robots, cpu_dynamics, ur5e_scenarios):
@@ -242,10 +242,42 @@ def test_generate_on_a_local_ray_instance(tmp_path):
     ],
 )
 def test_generate_bad_input(tmp_path, args, message):
-    result = runner.invoke(app, ["generate", "--out", str(tmp_path / "x.zarr"), *args])
+    result = runner.invoke(app, ["generate", "--out", str(tmp_path / "new" / "x.zarr"), *args])
     assert result.exit_code == 2, result.output
     assert message in result.output
-    assert not (tmp_path / "x.zarr").exists()
+    assert not (tmp_path / "new").exists()  # nothing created, not even the folder
+
+
+def test_a_diverging_episode_is_marked_failed_and_the_rest_go_on(tmp_path):
+    path = tmp_path / "blowup.toml"
+    path.write_text(
+        '[[scenario]]\nname = "boom"\nduration = 0.5\npath = { kind = "line", plane = "xz", length = 0.1, period = 2.0 }\n'
+        'disturbances = [ { link = "wrist_3_link", force = [1e12, 0, 0], start = 0.2 } ]\n'
+        '[[scenario]]\nname = "calm"\nduration = 0.5\npath = { kind = "line", plane = "xz", length = 0.1, period = 2.0 }\n'
+    )
+    out = tmp_path / "d.zarr"
+    result = runner.invoke(app, ["generate", "--out", str(out), "--scenarios", str(path), "--episodes", "1"])
+    assert result.exit_code == 1 and "episode 0 failed: the simulation diverged at t = 0.2" in result.output
+    with open_dataset(out) as ds:
+        assert list(ds.status) == [2, DONE] and ds.validate() != []
+
+
+def test_bad_dt_ctrl_is_refused_before_anything_is_written(tmp_path):
+    config = tmp_path / "g.toml"
+    config.write_text("dt_ctrl = 0.0015\n")
+    out = tmp_path / "new" / "x.zarr"
+    result = runner.invoke(app, ["generate", "--config", str(config), "--out", str(out)])
+    assert result.exit_code == 2 and "not a positive multiple of the plant step" in result.output
+    assert not (tmp_path / "new").exists()
+
+
+def test_seeds_follow_the_scenario_name_not_its_position(tmp_path):
+    one = replace(SMALL, scenarios="f", episodes=2)
+    generate(one, tmp_path / "f.zarr")
+    generate(SMALL, tmp_path / "af.zarr")
+    f, _ = _arrays(tmp_path / "f.zarr")
+    af, _ = _arrays(tmp_path / "af.zarr")
+    np.testing.assert_array_equal(f["q"], af["q"][3000:])
 
 
 def test_generate_refuses_an_existing_dataset_and_keeps_it(tmp_path):

@@ -60,9 +60,9 @@ def test_payload_adds_its_weight_at_the_flange(robots):
     expected = -jacp.T @ (2.0 * r.gravity)
     np.testing.assert_allclose(plant.data.qfrc_bias - base.data.qfrc_bias, expected, atol=1e-9)
     assert plant.payload_mass == 2.0
-    for _ in range(6):
+    for k in range(1, 8):  # the change at 5 ms holds from the start of control step 5 on
         plant.step(np.zeros(r.n))
-    assert plant.payload_mass == 5.0
+        assert plant.payload_mass == (5.0 if k >= 5 else 2.0), k
 
 
 def test_model_errors_are_applied(robots):
@@ -147,3 +147,33 @@ def test_from_dict_names_the_bad_key_path():
         from_dict(WrenchDisturbance, {"link": "x", "force": [1.0, 2.0]})
     with pytest.raises(ConfigError, match="link: missing"):
         from_dict(WrenchDisturbance, {})
+
+
+def test_plant_time_does_not_drift(robots):
+    u = Uncertainty(payload_changes=(PayloadChange(7.3, 1.0),))
+    plant = Plant(robots["planar2"], u)
+    for _ in range(7300):
+        plant.step(np.zeros(2))
+    assert plant.time == pytest.approx(7.3, abs=1e-12) and plant.payload_mass == 1.0
+
+
+def test_substeps_record_the_mean_wrench_of_the_control_step(robots):
+    """dt_ctrl = 5 plant steps: a 3 ms impulse inside one control step is recorded as its mean."""
+    d = (WrenchDisturbance("link2", "impulse_train", force=(10.0, 0, 0), start=0.011, period=1.0, width=0.003),)
+    plant = Plant(robots["planar2"], disturbances=d, dt_ctrl=0.005)
+    wrench = plant.schedule(4)
+    np.testing.assert_allclose(wrench[:, 1, 0], [0.0, 0.0, 10.0 * 3 / 5, 0.0])
+    for _ in range(4):
+        plant.step(np.zeros(2))
+    assert plant.time == pytest.approx(0.02)
+
+
+def test_a_diverging_simulation_is_an_error(robots):
+    from warp_dmpc.plant import PlantDivergedError
+
+    d = (WrenchDisturbance("wrist_3_link", "step", force=(1e12, 0, 0)),)
+    plant = Plant(robots["ur5e"], disturbances=d)
+    plant.schedule(100)
+    with pytest.raises(PlantDivergedError, match="diverged at t = "):
+        for _ in range(100):
+            plant.step(np.zeros(6))

@@ -109,7 +109,7 @@ def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
             plant.measure()
             plant.step(tau)
 
-    model = robot.mjmodel()
+    model = plant.model  # the same model (payload body, actuation off): only the loop differs
     data = mujoco.MjData(model)
     wrench = np.zeros(6)
     wrench[2] = -40.0
@@ -136,8 +136,8 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     """Throughput of `generate` with 1 and 2 workers on fresh datasets in a temporary folder.
 
     Reported per run: the wall time (worker start-up, imports and planning included) and the
-    steady rate, counted from the moment every worker has finished its first episode, which is
-    what a long generation job sees."""
+    steady rate, counted from the moment the first `workers` episodes have finished (by then
+    every worker is running), which is what a long generation job sees."""
     import tempfile
 
     from .generate import GenerateConfig, generate

@@ -55,10 +55,10 @@ class WrenchDisturbance:
     def validate(self, where: str = "disturbance") -> None:
         if self.profile not in PROFILES:
             raise ConfigError(f"{where}.profile: unknown profile {self.profile!r}; expected one of {', '.join(PROFILES)}")
-        _finite(where, force=self.force, torque=self.torque, start=self.start, phase=self.phase)
+        check_finite(where, force=self.force, torque=self.torque, start=self.start, phase=self.phase)
         if self.end <= self.start:
             raise ConfigError(f"{where}.end: {self.end} must be after start {self.start}")
-        _positive(where, ramp_time=self.ramp_time, frequency=self.frequency, period=self.period,
+        check_positive(where, ramp_time=self.ramp_time, frequency=self.frequency, period=self.period,
                   width=self.width, bandwidth=self.bandwidth)
         if self.profile == "impulse_train" and self.width > self.period:
             raise ConfigError(f"{where}.width: {self.width} s is longer than the period {self.period} s")
@@ -90,15 +90,15 @@ class Uncertainty:
     qd_noise_std: float = 0.0  # rad/s
 
     def validate(self, where: str = "uncertainty") -> None:
-        _finite(where, payload_com=self.payload_com, actuator_gain_error=self.actuator_gain_error)
-        _non_negative(where, payload_mass=self.payload_mass, friction_loss=self.friction_loss,
+        check_finite(where, payload_com=self.payload_com, actuator_gain_error=self.actuator_gain_error)
+        check_non_negative(where, payload_mass=self.payload_mass, friction_loss=self.friction_loss,
                       q_noise_std=self.q_noise_std, qd_noise_std=self.qd_noise_std,
                       damping_scale=self.damping_scale, friction_scale=self.friction_scale)
-        _positive(where, payload_radius=self.payload_radius, link_mass_scale=self.link_mass_scale)
+        check_positive(where, payload_radius=self.payload_radius, link_mass_scale=self.link_mass_scale)
         for link, scale in self.link_scales.items():
-            _positive(f"{where}.link_scales", **{link: scale})
+            check_positive(f"{where}.link_scales", **{link: scale})
         for i, change in enumerate(self.payload_changes):
-            _non_negative(f"{where}.payload_changes[{i}]", time=change.time, mass=change.mass)
+            check_non_negative(f"{where}.payload_changes[{i}]", time=change.time, mass=change.mass)
         times = [c.time for c in self.payload_changes]
         if times != sorted(times):
             raise ConfigError(f"{where}.payload_changes: times must increase, got {times}")
@@ -106,20 +106,20 @@ class Uncertainty:
             raise ConfigError(f"{where}.actuator_gain_error: {self.actuator_gain_error} leaves no torque")
 
 
-def _finite(where: str, **values) -> None:
+def check_finite(where: str, **values) -> None:
     for name, value in values.items():
         for v in value if isinstance(value, tuple) else (value,):
             if not math.isfinite(v):
                 raise ConfigError(f"{where}.{name}: {value} is not finite")
 
 
-def _positive(where: str, **values) -> None:
+def check_positive(where: str, **values) -> None:
     for name, value in values.items():
         if not (math.isfinite(value) and value > 0):
             raise ConfigError(f"{where}.{name}: must be positive, got {value}")
 
 
-def _non_negative(where: str, **values) -> None:
+def check_non_negative(where: str, **values) -> None:
     for name, value in values.items():
         if not (math.isfinite(value) and value >= 0):
             raise ConfigError(f"{where}.{name}: must be >= 0, got {value}")

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ConfigError, _non_negative, _positive
+from .config import ConfigError, check_non_negative, check_positive
 from .dynamics import ArmDynamics
 
 
@@ -24,8 +24,8 @@ class ComputedTorqueConfig:
     exploration: float = 0.0
 
     def validate(self, where: str = "controller") -> None:
-        _positive(where, kp=self.kp, kd=self.kd)
-        _non_negative(where, exploration=self.exploration)
+        check_positive(where, kp=self.kp, kd=self.kd)
+        check_non_negative(where, exploration=self.exploration)
         if self.exploration > 1.0:
             raise ConfigError(f"{where}.exploration: {self.exploration} is more than the torque limit")
 

@@ -10,7 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from .controllers import ComputedTorque, ComputedTorqueConfig
+from .datasets.schema import resolve_shapes
 from .dynamics import ArmDynamics
 from .paths import JointReference
 from .plant import Plant
@@ -19,13 +21,8 @@ from .scenarios import Scenario
 
 
 def episode_fields(n: int) -> dict[str, tuple[int, ...]]:
-    """Per-step shape of every recorded field (see docs/dataset-format.md)."""
-    vec = (n,)
-    return {
-        "t": (), "q": vec, "qd": vec, "q_meas": vec, "qd_meas": vec, "tau": vec, "tau_applied": vec,
-        "qdd": vec, "tau_ext": vec, "tau_mismatch": vec, "wrench": (n, 6), "q_ref": vec, "qd_ref": vec,
-        "qdd_ref": vec, "flange_ref": (3,), "flange_pos": (3,), "payload_mass": (),
-    }
+    """Per-step shape of every recorded field: the dataset schema's fields for n joints."""
+    return resolve_shapes(n)
 
 
 @dataclass(frozen=True)
@@ -35,7 +32,14 @@ class EpisodeSpec:
     scenario: Scenario  # already randomised
     seed: int
     dt_ctrl: float
-    controller: ComputedTorqueConfig
+    controller: ComputedTorqueConfig | DynamicInversionConfig
+
+
+def make_controller(dyn: ArmDynamics, config, dt: float, seed: int):
+    """The controller a config describes."""
+    if isinstance(config, DynamicInversionConfig):
+        return AdaptiveDynamicInversion(dyn, config, dt=dt, seed=seed)
+    return ComputedTorque(dyn, config, seed=seed)
 
 
 def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec) -> dict[str, np.ndarray]:
@@ -44,7 +48,7 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
     steps = len(reference.t)
     seeds = np.random.SeedSequence(spec.seed).spawn(2)
     plant = Plant(robot, scenario.uncertainty, scenario.disturbances, spec.dt_ctrl, seed=int(seeds[0].generate_state(1)[0]))
-    controller = ComputedTorque(dyn, spec.controller, seed=int(seeds[1].generate_state(1)[0]))
+    controller = make_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
     plant.reset(reference.q[0], reference.qd[0])
     wrench = plant.schedule(steps)
 

@@ -12,6 +12,9 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
@@ -19,12 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, _positive, to_dict
+from .config import ConfigError, check_positive, to_dict
 from .controllers import ComputedTorqueConfig
-from .datasets import DatasetWriter, config_sha256
+from .datasets import FAILED, DatasetWriter, config_sha256
 from .dynamics import ArmDynamics
 from .episode import EpisodeSpec, episode_fields, run_episode
+from .errors import DmpcError
 from .paths import JointReference, joint_reference
+from .plant import PlantDivergedError
 from .robots.model import RobotModel
 from .scenarios import Randomization, Scenario, load_scenarios
 
@@ -43,7 +48,7 @@ class GenerateConfig:
     def validate(self) -> None:
         if self.episodes < 1:
             raise ConfigError(f"episodes: must be at least 1, got {self.episodes}")
-        _positive("generate", dt_ctrl=self.dt_ctrl)
+        check_positive("generate", dt_ctrl=self.dt_ctrl)
         if not self.max_duration > 0:
             raise ConfigError(f"max_duration: must be positive, got {self.max_duration}")
         self.controller.validate()
@@ -83,9 +88,10 @@ class Plan:
             "mjcf": self.robot.mjcf_path.read_text(),
             "dt_sim": self.robot.timestep,
             "dt_ctrl": self.config.dt_ctrl,
-            "config": {
+            "config": {  # what resuming must match: the MJCF's content too, not only its path
                 "generate": to_dict(self.config),
                 "scenarios": [to_dict(s) for s in self.scenarios],
+                "mjcf_sha256": self.robot.mjcf_sha256,
             },
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
@@ -95,13 +101,18 @@ def plan(config: GenerateConfig) -> Plan:
     """Resolve robot, scenarios and joint references; raises on bad input before anything runs."""
     config.validate()
     robot = RobotModel.from_mjcf(config.robot)
+    substeps = config.dt_ctrl / robot.timestep
+    if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
+        raise ConfigError(f"dt_ctrl: {config.dt_ctrl} s is not a positive multiple of the plant step {robot.timestep} s")
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     references = {s.name: joint_reference(robot, s.path, s.duration, config.dt_ctrl) for s in scenarios}
     episode_scenario, episode_seed = [], []
-    for si in range(len(scenarios)):
+    for si, scenario in enumerate(scenarios):
+        # Seeded by the scenario's name, not its position: `--scenarios f` and `a,f` agree on f.
+        key = zlib.crc32(scenario.name.encode())
         for e in range(config.episodes):
             episode_scenario.append(si)
-            episode_seed.append(int(np.random.SeedSequence([config.seed, si, e]).generate_state(1, np.uint64)[0] >> 1))
+            episode_seed.append(int(np.random.SeedSequence([config.seed, key, e]).generate_state(1, np.uint64)[0] >> 1))
     return Plan(config, robot, scenarios, references, episode_scenario, episode_seed)
 
 
@@ -149,20 +160,23 @@ def run_shard(config: GenerateConfig, out: str, indices: list[int]) -> list[int]
 
 def _run_and_write(p: Plan, dyn: ArmDynamics, writer: DatasetWriter, index: int) -> None:
     reference = p.references[p.scenarios[p.episode_scenario[index]].name]
-    record = run_episode(p.robot, dyn, reference, p.episode_spec(index))
+    try:
+        record = run_episode(p.robot, dyn, reference, p.episode_spec(index))
+    except PlantDivergedError as exc:  # a void episode is recorded as failed; the others go on
+        writer.mark_failed(index, str(exc))
+        return
     writer.write_episode(index, {k: v.astype(np.float32) for k, v in record.items()})
 
 
 def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers: int, on_done) -> None:
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers) as pool:
-        for indices in pool.imap_unordered(_run_shard_star, [(config, out, s) for s in shards]):
-            for index in indices:
-                on_done(index)
-
-
-def _run_shard_star(args) -> list[int]:
-    return run_shard(*args)
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(run_shard, config, out, s) for s in shards]
+        try:
+            for future in as_completed(futures):
+                for index in future.result():
+                    on_done(index)
+        except BrokenProcessPool:
+            raise DmpcError("a worker process died; the episodes done so far are kept: rerun with --resume") from None
 
 
 def _run_shards_on_ray(config, out: str, shards: list[list[int]], address: str, on_done) -> None:
@@ -188,7 +202,7 @@ def run_pending(
     per shard so progress is per episode. Returns the indices run."""
     pending = writer.pending_episodes()
     on_done = on_done or (lambda index: None)
-    out = str(out)
+    out = str(Path(out).resolve())  # workers (and Ray nodes: a shared file system) open it by path
     shards = [[i] for i in pending]
     if ray_address:
         ArmDynamics(p.robot).rollout_problem(1, 1)  # warm the Warp kernel cache once
@@ -219,7 +233,11 @@ def generate(
     if workers < 1:
         raise ConfigError(f"workers: must be at least 1, got {workers}")
     out = Path(out)
-    p = plan(config)
+    p = plan(config)  # every check of the input happens here, before anything is written
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DmpcError(f"cannot create {out.parent}: {exc.strerror or exc}") from None
     writer = open_writer(p, out, resume, overwrite)
     pending = writer.pending_episodes()
     if on_start:
@@ -228,7 +246,8 @@ def generate(
     run_pending(p, writer, out, workers, ray_address, on_done)
     seconds = time.perf_counter() - start
     steps = sum(p.episode_length(i) for i in pending)
-    return {"episodes": p.n_episodes, "ran": len(pending), "seconds": seconds, "steps": steps,
+    failed = {i: writer.failure(i) for i in pending if writer.status()[i] == FAILED}
+    return {"episodes": p.n_episodes, "ran": len(pending), "seconds": seconds, "steps": steps, "failed": failed,
             "episodes_per_s": len(pending) / seconds if seconds > 0 else float("nan"),
             "steps_per_s": steps / seconds if seconds > 0 else float("nan")}
 

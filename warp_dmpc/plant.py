@@ -14,11 +14,16 @@ import mujoco
 import numpy as np
 
 from .config import ConfigError, Uncertainty, WrenchDisturbance
-from .errors import UnknownLinkError
+from .errors import DmpcError, UnknownLinkError
 from .robots.model import RobotModel
 
 PAYLOAD_BODY = "dmpc_payload"
+
+
+class PlantDivergedError(DmpcError):
+    """MuJoCo found a non-finite or huge acceleration (and reset its state): the episode is void."""
 NOISE_SINUSOIDS = 32  # components of the band-limited noise
+_BAD_QACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
 
 class WrenchProfile:
@@ -148,6 +153,7 @@ class Plant:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.qadr] = q
         self.data.qvel[self.dofs] = 0.0 if qd is None else qd
+        self._sim_steps = 0  # time = steps * dt_sim: no drift from adding dt
         self.time = 0.0
         self._xfrc = np.zeros((0, self.model.nbody, 6))
         self._xfrc_index = 0
@@ -156,6 +162,7 @@ class Plant:
         self.set_payload(self.uncertainty.payload_mass)
         self._pending_payload = list(self.uncertainty.payload_changes)
         self._next_payload_time = -math.inf
+        self._apply_payload_changes()
         mujoco.mj_forward(self.model, self.data)
 
     @property
@@ -196,15 +203,16 @@ class Plant:
 
     def schedule(self, control_steps: int) -> np.ndarray:
         """Precompute the wrenches of the next `control_steps` steps from the current time (so a
-        step costs little more than mj_step) and return them per control step: [steps, n, 6]."""
-        times = self.time + self.robot.timestep * np.arange(control_steps * self.substeps)
+        step costs little more than mj_step) and return them per control step, [steps, n, 6]:
+        the mean over each step's substeps, which is what acts on the arm over the step."""
+        times = (self._sim_steps + np.arange(control_steps * self.substeps)) * self.robot.timestep
         wrench = self.link_wrenches(times)
         self._xfrc = np.zeros((len(times), self.model.nbody, 6))
         self._xfrc[:, self.robot.link_body_ids] = wrench
         self._xfrc_index = 0
         self._noise = self._draw_noise(control_steps)
         self._step_index = 0
-        return wrench[:: self.substeps].copy()
+        return wrench.reshape(control_steps, self.substeps, self.robot.n, 6).mean(axis=1)
 
     def step(self, tau_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Apply the commanded torque [n] for one control step (held over the substeps).
@@ -220,8 +228,6 @@ class Plant:
         np.minimum(tau, self._limit, out=tau)
         qdd = None
         for _ in range(self.substeps):
-            if self.time >= self._next_payload_time:
-                self._apply_payload_changes()
             i = self._xfrc_index
             if i < len(self._xfrc):
                 d.xfrc_applied[:] = self._xfrc[i]
@@ -230,8 +236,15 @@ class Plant:
                 d.xfrc_applied[:] = 0.0
                 self._xfrc_index = i + 1
             mujoco.mj_step(self.model, d)
+            if d.warning[_BAD_QACC].number:
+                raise PlantDivergedError(
+                    f"the simulation diverged at t = {self.time:.3f} s (MuJoCo: non-finite or huge acceleration)"
+                )
             qdd = self._qacc_view.copy() if qdd is None else qdd + self._qacc_view
-            self.time += self._dt_sim
+            self._sim_steps += 1
+            self.time = self._sim_steps * self._dt_sim
+            if self.time >= self._next_payload_time:  # due changes hold from this instant on
+                self._apply_payload_changes()
         if self.substeps > 1:
             qdd /= self.substeps
         self._step_index += 1

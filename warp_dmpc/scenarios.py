@@ -25,8 +25,8 @@ from .config import (
     PayloadChange,
     Uncertainty,
     WrenchDisturbance,
-    _non_negative,
-    _positive,
+    check_non_negative,
+    check_positive,
     from_dict,
     load_toml,
     to_dict,
@@ -90,7 +90,7 @@ class Scenario:
 
     def validate(self, robot: RobotModel) -> None:
         where = f"scenario {self.name!r}"
-        _positive(where, duration=self.duration)
+        check_positive(where, duration=self.duration)
         self.path.validate()
         self.uncertainty.validate(f"{where}.uncertainty")
         for i, d in enumerate(self.disturbances):
@@ -123,7 +123,7 @@ class Randomization:
             lo, hi = getattr(self, name)
             if not (0 <= lo <= hi):
                 raise ConfigError(f"{where}.{name}: expected 0 <= low <= high, got {[lo, hi]}")
-        _non_negative(where, onset_jitter=self.onset_jitter, gain_error=self.gain_error)
+        check_non_negative(where, onset_jitter=self.onset_jitter, gain_error=self.gain_error)
 
     def apply(self, scenario: Scenario, rng: np.random.Generator) -> Scenario:
         """One random variation of `scenario` (the nominal one when every range is a point)."""

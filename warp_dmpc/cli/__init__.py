@@ -218,10 +218,6 @@ def generate(
         cfg = replace(cfg, controller=replace(cfg.controller, exploration=exploration))
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise DmpcError(f"cannot create {out.parent}: {exc.strerror or exc}") from None
     columns = [TextColumn("episodes"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
                TimeElapsedColumn()]
     import time
@@ -252,6 +248,10 @@ def generate(
         f"{out}: {summary['episodes']} episodes ({summary['ran']} run now) in {summary['seconds']:.1f} s, "
         f"{summary['episodes_per_s']:.2f} episodes/s, {summary['steps_per_s']:,.0f} steps/s"
     )
+    for index, reason in summary["failed"].items():
+        typer.echo(f"error: episode {index} failed: {reason}", err=True)
+    if summary["failed"]:
+        raise typer.Exit(1)
 
 
 @dataset_app.command("info")

@@ -157,6 +157,13 @@ def mjcf_sha256(mjcf_text: str) -> str:
     return hashlib.sha256(mjcf_text.encode("utf-8")).hexdigest()
 
 
+def resolve_shapes(n: int, links: int | None = None, names=None) -> dict[str, tuple[int, ...]]:
+    """Per-step shapes of the FIELDS `names` (default all) for an arm of n joints and `links`
+    links (default n): the symbols "n" and "L" made numbers."""
+    sizes = {"n": n, "L": n if links is None else links}
+    return {name: tuple(sizes.get(d, d) for d in FIELDS[name].shape) for name in (names or FIELDS)}
+
+
 def field_attrs(fields: dict[str, tuple[int, ...]],
                 overrides: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:  # fmt: skip
     """The `fields` root attribute: {name: {"shape": [...], "unit": ..., "description": ...}}.

@@ -485,6 +485,10 @@ class DatasetWriter:
         except OSError as e:
             raise DatasetError(f"cannot write episode {i} to {self.path}: {_one_line(e)}") from None
 
+    def failure(self, index: int) -> str:
+        """The message a failed episode was marked with ("" for the others)."""
+        return str(self._g()["meta/failure"][self._check_index(index)])
+
     def mark_failed(self, index: int, message: str) -> None:
         """Mark episode `index` failed with a one-line message (kept in meta/failure)."""
         i = self._check_index(index)

@@ -1,0 +1,178 @@
+"""The self-adaptive dynamic inversion: observer, update laws, controller, on the MuJoCo plant."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from warp_dmpc.adaptive import (
+    AdaptiveDynamicInversion,
+    DynamicInversionConfig,
+    NetworkConfig,
+    UncertaintyNet,
+    UpdateLaw,
+    UpdateLawConfig,
+)
+from warp_dmpc.config import ConfigError, Uncertainty, WrenchDisturbance
+from warp_dmpc.episode import EpisodeSpec, run_episode
+from warp_dmpc.paths import PathSpec, joint_reference
+from warp_dmpc.plant import Plant
+from warp_dmpc.scenarios import Scenario
+
+CIRCLE = PathSpec(kind="circle", plane="xz", radius=0.1, period=4.0, start_time=0.2, ramp_time=0.5)
+
+
+def _run(robots, cpu_dynamics, uncertainty=Uncertainty(), disturbances=(), config=DynamicInversionConfig(),
+         duration=3.0, robot="ur5e"):
+    """Closed loop of the adaptive controller on the plant, with its per-step diagnostics."""
+    r, dyn = robots[robot], cpu_dynamics[robot]
+    ref = joint_reference(r, CIRCLE, duration, 1e-3)
+    plant = Plant(r, uncertainty, disturbances, seed=1)
+    plant.reset(ref.q[0], ref.qd[0])
+    plant.schedule(len(ref.t))
+    ctrl = AdaptiveDynamicInversion(dyn, config)
+    q_err, obs_err, loss = [], [], []
+    for k in range(len(ref.t)):
+        q, qd = plant.measure()
+        tau, info = ctrl.step(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
+        q_err.append(np.abs(q - ref.q[k]).max())
+        obs_err.append(np.abs(info.observer_error[r.n:]).max())
+        loss.append(info.loss)
+        plant.step(tau)
+    return np.array(q_err), np.array(obs_err), np.array(loss), ctrl
+
+
+def test_exact_model_tracks_within_1e_4_rad(robots, cpu_dynamics):
+    q_err, obs_err, _, ctrl = _run(robots, cpu_dynamics, duration=2.0)
+    assert q_err.max() < 1e-4
+    assert obs_err.max() < 5e-5  # rad/s: only the discretisation of the plant step
+    assert ctrl.faults == 0 and ctrl.saturated_steps == 0
+
+
+def test_observer_error_vanishes_for_a_payload(robots, cpu_dynamics):
+    """A 2 kg payload (unknown to the model): the observer's velocity error and the tracking
+    error shrink as f_hat learns it; without adaptation they stay."""
+    u = Uncertainty(payload_mass=2.0)
+    q_err, obs_err, loss, _ = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0)
+    q0, obs0, loss0, _ = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0,
+                              config=DynamicInversionConfig(adapt=False))
+    late = slice(3000, 4000)
+    assert obs_err[late].mean() < 0.1 * obs0[late].mean()
+    assert q_err[late].max() < 0.1 * q0[late].max()
+    assert loss[late].mean() < 0.01 * loss0[late].mean()  # the sign law lowers the observer loss
+
+
+def test_observer_error_vanishes_for_a_constant_wrench(robots, cpu_dynamics):
+    d = (WrenchDisturbance("forearm_link", "step", force=(0.0, 0.0, -40.0), start=0.5),)
+    q_err, obs_err, loss, _ = _run(robots, cpu_dynamics, disturbances=d, duration=4.0)
+    assert obs_err[3500:].max() < 0.1 * obs_err[500:1000].max()
+    assert q_err[3500:].max() < 1e-3
+
+
+def test_weights_stay_bounded_and_finite_under_a_1000_newton_impulse(robots, cpu_dynamics):
+    d = (WrenchDisturbance("forearm_link", "impulse_train", force=(0.0, 1000.0, 0.0), start=1.0, period=10.0, width=0.05),)
+    config = DynamicInversionConfig(update=UpdateLawConfig(rate=1e-3, bound=5.0))
+    q_err, _, _, ctrl = _run(robots, cpu_dynamics, disturbances=d, config=config, duration=2.0)
+    for p in ctrl.net.parameters():
+        assert torch.isfinite(p).all() and torch.linalg.vector_norm(p) <= 5.0 + 1e-9
+    assert np.isfinite(q_err).all()
+
+
+def test_observer_kernel_and_loss_gradient_match_torch_autograd(robots, cpu_dynamics, rng):
+    """The one-step sensitivity route (grad -dt P e pushed through f_hat) equals autograd of
+    L(W) = 1/2 e^T P e with x_hat_next(W) written out in torch; the Warp observer kernel gives
+    the same x_hat_next."""
+    r = robots["ur5e"]
+    n = r.n
+    ctrl = AdaptiveDynamicInversion(cpu_dynamics["ur5e"], DynamicInversionConfig(
+        network=NetworkConfig(hidden_layers=3, width=16)))
+    with torch.no_grad():
+        for p in ctrl.net.parameters():
+            p.normal_(0, 0.3)
+    q, qd = r.home_q + rng.normal(0, 0.1, n), rng.normal(0, 0.5, n)
+    ref = (r.home_q, np.zeros(n), np.zeros(n))
+    tau, _ = ctrl.step(q, qd, *ref)
+    x, x_hat_next = np.concatenate([q, qd]), ctrl.x_hat.copy()
+    # the same prediction in torch
+    o, dt = ctrl.config.observer, ctrl.dt
+    gain = torch.tensor(np.concatenate([np.full(n, o.gain_q), np.full(n, o.gain_qd)]))
+    xt = torch.from_numpy(x)
+    qdd_model = torch.from_numpy(cpu_dynamics["ur5e"].forward_dynamics(q[None], qd[None], tau[None])[0])
+    f = ctrl.net(xt)
+    drift = torch.cat([xt[n:], qdd_model + f])
+    pred = xt + dt * drift  # x_hat = x at the first step
+    np.testing.assert_allclose(pred.detach().numpy(), x_hat_next, rtol=0, atol=1e-12)
+    # the next measurement, and the loss gradient both ways
+    x_next = x + rng.normal(0, 1e-3, 2 * n)
+    weight = torch.tensor(np.concatenate([np.full(n, o.weight_q), np.full(n, o.weight_qd)]))
+    loss = 0.5 * ((torch.from_numpy(x_next) - pred) ** 2 * weight).sum()
+    ctrl.net.zero_grad()
+    loss.backward()
+    autograd = [p.grad.clone() for p in ctrl.net.parameters()]
+    ctrl.net.zero_grad()
+    e = x_next - x_hat_next
+    ctrl.net(xt).backward(torch.from_numpy(-dt * (weight.numpy()[n:] * e[n:])))
+    for a, b in zip(autograd, (p.grad for p in ctrl.net.parameters())):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
+
+
+def test_update_laws_do_what_they_say():
+    net = UncertaintyNet(2, NetworkConfig(hidden_layers=2, width=8))
+    params = list(net.parameters())
+    for p in params:
+        p.grad = torch.randn_like(p)
+    before = [p.detach().clone() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6)).step()
+    for b, p in zip(before, params):
+        torch.testing.assert_close(p - b, -1e-3 * torch.sign(p.grad))
+    before = [p.detach().clone() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="gradient", rate=1e-2, bound=1e6)).step()
+    for b, p in zip(before, params):
+        torch.testing.assert_close(p - b, -1e-2 * p.grad)
+    with torch.no_grad():
+        params[0].mul_(100.0)
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=0.5)).step()
+    assert all(torch.linalg.vector_norm(p) <= 0.5 + 1e-12 for p in params)
+    before = [p.detach().clone() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6, bound_mode="sigma", sigma=0.1)).step()
+    for b, p in zip(before, params):
+        torch.testing.assert_close(p, (b - 1e-3 * torch.sign(p.grad)) * 0.9)
+    UpdateLaw(params, UpdateLawConfig(law="adam", rate=1e-3)).step()
+    assert all(torch.isfinite(p).all() for p in params)
+
+
+def test_non_finite_measurement_and_output_hold_a_safe_torque(robots, cpu_dynamics):
+    r = robots["ur5e"]
+    ctrl = AdaptiveDynamicInversion(cpu_dynamics["ur5e"])
+    ref = (r.home_q, np.zeros(r.n), np.zeros(r.n))
+    tau, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
+    assert not info.fault and np.all(np.isfinite(tau))
+    bad = r.home_q.copy()
+    bad[2] = np.nan
+    held, info = ctrl.step(bad, np.zeros(r.n), *ref)
+    assert info.fault == "non-finite measurement"
+    np.testing.assert_array_equal(held, tau)
+    with torch.no_grad():
+        ctrl.net.head.bias.fill_(np.inf)
+    held, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
+    assert info.fault == "non-finite network output" and np.all(np.isfinite(held))
+    assert ctrl.faults == 2
+
+
+def test_adaptive_controller_in_an_episode(robots, cpu_dynamics):
+    """The same controller runs inside the episode loop (what generate and evaluate use)."""
+    r = robots["ur5e"]
+    s = Scenario("x", 1.0, CIRCLE, (WrenchDisturbance("forearm_link", "step", force=(0, 0, -40), start=0.3),))
+    ref = joint_reference(r, s.path, s.duration, 1e-3)
+    rec = run_episode(r, cpu_dynamics["ur5e"], ref, EpisodeSpec(s, 3, 1e-3, DynamicInversionConfig()))
+    assert np.all(np.isfinite(rec["tau"])) and np.abs(rec["q"] - rec["q_ref"]).max() < 0.05
+
+
+def test_bad_adaptive_config():
+    with pytest.raises(ConfigError, match="update.law: unknown 'newton'"):
+        DynamicInversionConfig(update=UpdateLawConfig(law="newton")).validate()
+    with pytest.raises(ConfigError, match="network.activation: unknown 'sigmoidal'"):
+        DynamicInversionConfig(network=NetworkConfig(activation="sigmoidal")).validate()
+    with pytest.raises(ConfigError, match="lam: must be positive"):
+        replace(DynamicInversionConfig(), lam=0.0).validate()

@@ -1,0 +1,299 @@
+"""Self-adaptive dynamic inversion (METHOD sections 3 to 5, after Lutes et al.).
+
+A deep network f_hat(x) learns, while the arm moves, the acceleration the nominal model gets
+wrong. Its training signal is the error of a modified state observer (a Warp kernel) that runs the
+nominal model plus f_hat: e = x - x_hat obeys e' = f_check - f_hat - K_o e, so e -> 0 as
+f_hat -> f_check, with no acceleration measurement. Every control step the observer loss
+L = 1/2 e^T P e is differentiated through the one-step sensitivity of x_hat to f_hat and the
+weights move by an update law: the sign of the gradient (the paper's), the plain gradient, or Adam.
+
+Controller (residual mode):  u = M(q) (qdd_d - Lambda (qd - qd_d) - Gamma s - f_hat) + h(q, qd)
+with s = (qd - qd_d) + Lambda (q - q_d): with f_hat = f_check the error obeys s' = -Gamma s.
+In `full` mode the network estimates the whole drift: u = M(q) (qdd_d - ... - f_hat).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+from torch import nn
+
+from .config import ConfigError, check_non_negative, check_positive
+from .dynamics import ArmDynamics
+from .kernels.observer import observer_step_kernel
+
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "softplus": nn.Softplus}
+MODES = ("residual", "full")
+LAWS = ("sign", "gradient", "adam")
+BOUNDS = ("projection", "sigma")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    hidden_layers: int = 4
+    width: int = 64
+    activation: str = "tanh"
+    mode: str = "residual"  # residual: qdd = a_nominal(x, u) + f_hat(x); full: qdd = M^-1 u + f_hat(x)
+    output_scale: float = 10.0  # rad/s^2 per unit of the network's output
+
+    def validate(self, where: str = "network") -> None:
+        if self.hidden_layers < 1 or self.width < 1:
+            raise ConfigError(f"{where}: hidden_layers and width must be >= 1, got {self.hidden_layers}, {self.width}")
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(f"{where}.activation: unknown {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}")
+        if self.mode not in MODES:
+            raise ConfigError(f"{where}.mode: unknown {self.mode!r}; expected one of {', '.join(MODES)}")
+        check_positive(where, output_scale=self.output_scale)
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    gain_q: float = 40.0  # 1/s, K_o on the position rows
+    gain_qd: float = 40.0  # 1/s, K_o on the velocity rows
+    weight_q: float = 0.0  # P on the position rows of the loss
+    weight_qd: float = 1.0  # P on the velocity rows (where f_hat acts)
+
+    def validate(self, where: str = "observer") -> None:
+        check_positive(where, gain_q=self.gain_q, gain_qd=self.gain_qd)
+        check_non_negative(where, weight_q=self.weight_q, weight_qd=self.weight_qd)
+
+
+@dataclass(frozen=True)
+class UpdateLawConfig:
+    law: str = "sign"
+    rate: float = 2e-5  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
+    bound: float = 20.0  # Frobenius norm bound of every parameter tensor
+    bound_mode: str = "projection"  # projection onto the bound, or sigma-modification (leakage)
+    sigma: float = 1e-3  # leakage rate of sigma-modification, per step, as a fraction of eta
+    dead_zone: float = 1e-5  # rad/s: no update while every observer velocity error is below this
+    # (the sign of a vanishing gradient is still +-1: without a dead zone the weights random-walk)
+
+    def validate(self, where: str = "update") -> None:
+        if self.law not in LAWS:
+            raise ConfigError(f"{where}.law: unknown {self.law!r}; expected one of {', '.join(LAWS)}")
+        if self.bound_mode not in BOUNDS:
+            raise ConfigError(f"{where}.bound_mode: unknown {self.bound_mode!r}; expected one of {', '.join(BOUNDS)}")
+        check_positive(where, rate=self.rate, bound=self.bound)
+        check_non_negative(where, sigma=self.sigma, dead_zone=self.dead_zone)
+
+
+@dataclass(frozen=True)
+class DynamicInversionConfig:
+    lam: float = 20.0  # 1/s, Lambda in s = e_dot + Lambda e
+    gamma: float = 20.0  # 1/s, Gamma in s' = -Gamma s
+    adapt: bool = True  # False: the same controller with f_hat frozen at zero (nominal computed torque)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    update: UpdateLawConfig = field(default_factory=UpdateLawConfig)
+
+    def validate(self, where: str = "controller") -> None:
+        check_positive(where, lam=self.lam, gamma=self.gamma)
+        self.network.validate(f"{where}.network")
+        self.observer.validate(f"{where}.observer")
+        self.update.validate(f"{where}.update")
+
+
+class UncertaintyNet(nn.Module):
+    """f_hat(x): an MLP from (sin q, cos q, qd) to n joint accelerations.
+
+    The last layer starts at zero, so adaptation starts from the nominal model."""
+
+    def __init__(self, n: int, config: NetworkConfig = NetworkConfig(), seed: int = 0):
+        super().__init__()
+        config.validate()
+        generator = torch.Generator().manual_seed(seed)
+        sizes = [3 * n] + [config.width] * config.hidden_layers
+        layers: list[nn.Module] = []
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            linear = nn.Linear(a, b, dtype=torch.float64)
+            with torch.no_grad():
+                bound = 1.0 / math.sqrt(a)
+                linear.weight.uniform_(-bound, bound, generator=generator)
+                linear.bias.uniform_(-bound, bound, generator=generator)
+            layers += [linear, ACTIVATIONS[config.activation]()]
+        head = nn.Linear(sizes[-1], n, dtype=torch.float64)
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
+        self.body = nn.Sequential(*layers)
+        self.head = head
+        self.scale = config.output_scale
+        self.n = n
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        q, qd = x[..., : self.n], x[..., self.n :]
+        return torch.cat([torch.sin(q), torch.cos(q), qd], dim=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [..., 2n] -> acceleration estimate [..., n] (rad/s^2)."""
+        return self.scale * self.head(self.body(self.features(x)))
+
+    def linear_layers(self) -> list[nn.Linear]:
+        return [m for m in self.body if isinstance(m, nn.Linear)] + [self.head]
+
+
+class UpdateLaw:
+    """W <- Proj(W - eta sign(dL/dW)) (sign), W - eta dL/dW (gradient), or Adam; per tensor."""
+
+    def __init__(self, params: list[nn.Parameter], config: UpdateLawConfig):
+        config.validate()
+        self.params, self.config = params, config
+        self.adam = torch.optim.Adam(params, lr=config.rate) if config.law == "adam" else None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        c = self.config
+        if self.adam is not None:
+            self.adam.step()
+        for p in self.params:
+            if p.grad is None:
+                continue
+            if c.law == "sign":
+                p.sub_(c.rate * torch.sign(p.grad))
+            elif c.law == "gradient":
+                p.sub_(c.rate * p.grad)
+            if c.bound_mode == "sigma":
+                p.mul_(1.0 - c.sigma)
+            else:
+                norm = torch.linalg.vector_norm(p)
+                if norm > c.bound:
+                    p.mul_(c.bound / norm)
+
+
+@dataclass
+class StepInfo:
+    """What one control step of the adaptive controller did."""
+
+    observer_error: np.ndarray  # [2n] x - x_hat at this step
+    loss: float  # 1/2 e^T P e
+    f_hat: np.ndarray  # [n] the estimate used for this step's torque
+    saturated: bool  # some joint torque was at its limit
+    fault: str = ""  # why this step held a safe torque, if it did
+
+
+class AdaptiveDynamicInversion:
+    """The online loop's controller: observer update, f_hat update, torque, in one call per step.
+
+    Call with the measurement and the reference of step k; returns the torque for step k. The
+    torque is saturated at the actuator limits and the observer integrates the saturated torque
+    (the applied one), so saturation never feeds a wrong training signal (anti-windup)."""
+
+    def __init__(self, dyn: ArmDynamics, config: DynamicInversionConfig = DynamicInversionConfig(),
+                 dt: float | None = None, seed: int = 0):
+        config.validate()
+        if dyn.device != "cpu":
+            raise ConfigError(f"the controllers run on the CPU device, got dynamics on {dyn.device!r}")
+        self.dyn, self.config, self.n = dyn, config, dyn.n
+        self.dt = dyn.robot.timestep if dt is None else dt
+        n = self.n
+        self.net = UncertaintyNet(n, config.network, seed)
+        self.law = UpdateLaw(list(self.net.parameters()), config.update)
+        self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
+        o = config.observer
+        self.weight = np.concatenate([np.full(n, o.weight_q), np.full(n, o.weight_qd)])
+        # Warp arrays of the per-step kernels, with numpy views (CPU) as the transfer.
+        self._point = dyn.point_evaluation(1)
+        self._point.wrench.zero_()
+        self._px, self._pqdd, self._ptau = (a.numpy()[0, 0] for a in (self._point.x, self._point.qdd, self._point.tau))
+        self._mass = self._point.mass_matrix.numpy()[0]
+        arrays = {name: wp.zeros((1, size), dtype=wp.float64) for name, size in
+                  (("x", 2 * n), ("x_hat", 2 * n), ("qdd", n), ("f_hat", n), ("x_hat_next", 2 * n))}
+        gain = wp.array(np.concatenate([np.full(n, o.gain_q), np.full(n, o.gain_qd)]), dtype=wp.float64)
+        self._obs = {k: v.numpy()[0] for k, v in arrays.items()}
+        self._observer = wp.launch(
+            observer_step_kernel, (1, 2 * n),
+            [arrays["x"], arrays["x_hat"], arrays["qdd"], arrays["f_hat"], gain, wp.float64(self.dt)],
+            [arrays["x_hat_next"]], record_cmd=True,
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        self.x_hat: np.ndarray | None = None  # observer prediction for the coming step
+        self._f_prev: torch.Tensor | None = None  # f_hat(x_prev) with its graph, for the update
+        self.last_safe_tau = np.zeros(self.n)
+        self.saturated_steps = 0
+        self.steps = 0
+        self.faults = 0
+
+    def _model_acceleration(self, q, qd, tau) -> np.ndarray:
+        """The model's acceleration at (q, qd, tau): nominal forward dynamics (residual mode) or
+        M^-1 tau (full mode, which learns the rest)."""
+        if self.config.network.mode == "residual":
+            n = self.n
+            self._px[:n], self._px[n:] = q, qd
+            self._ptau[:] = tau
+            self._point.launch_forward_dynamics()
+            return self._pqdd.copy()
+        return np.linalg.solve(self._mass_matrix(q), tau)
+
+    def _mass_matrix(self, q) -> np.ndarray:
+        self._px[: self.n] = q
+        self._point.launch_mass_matrix()
+        return self._mass.copy()
+
+    def _torque(self, q, qd, qdd_cmd) -> np.ndarray:
+        """u = M qdd_cmd + h (residual) or M qdd_cmd (full), from the nominal Warp model."""
+        n = self.n
+        if self.config.network.mode == "full":
+            return self._mass_matrix(q) @ qdd_cmd
+        self._px[:n], self._px[n:] = q, qd
+        self._pqdd[:] = qdd_cmd
+        self._point.launch_inverse_dynamics()
+        return self._ptau.copy()
+
+    def __call__(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
+        return self.step(q, qd, q_ref, qd_ref, qdd_ref)[0]
+
+    def step(self, q, qd, q_ref, qd_ref, qdd_ref) -> tuple[np.ndarray, StepInfo]:
+        n, c = self.n, self.config
+        x = np.concatenate([q, qd])
+        self.steps += 1
+        if not np.all(np.isfinite(x)):
+            return self._hold("non-finite measurement")
+        e = np.zeros(2 * n) if self.x_hat is None else x - self.x_hat
+        loss = 0.5 * float(e @ (self.weight * e))
+        if c.adapt and self._f_prev is not None and np.abs(e[n:]).max() >= c.update.dead_zone:
+            # dL/df_hat(x_prev) through the one-step sensitivity dx_hat/df_hat = dt [0; I].
+            grad_f = -self.dt * (self.weight[n:] * e[n:])
+            self.net.zero_grad(set_to_none=False)
+            self._f_prev.backward(torch.from_numpy(grad_f))
+            self.law.step()
+        xt = torch.from_numpy(x)
+        if c.adapt:
+            f_t = self.net(xt)
+            f_hat = f_t.detach().numpy().copy()
+        else:
+            f_t, f_hat = None, np.zeros(n)
+        if not np.all(np.isfinite(f_hat)):
+            self._f_prev = None
+            return self._hold("non-finite network output")
+        err, derr = q - q_ref, qd - qd_ref
+        s = derr + c.lam * err
+        qdd_cmd = qdd_ref - c.lam * derr - c.gamma * s - f_hat
+        tau = self._torque(q, qd, qdd_cmd)
+        if not np.all(np.isfinite(tau)):
+            return self._hold("non-finite torque")
+        tau_sat = np.clip(tau, -self.limit, self.limit)
+        saturated = bool(np.any(tau_sat != tau))
+        self.saturated_steps += saturated
+        # Observer prediction for the next step, with the torque actually applied.
+        obs = self._obs
+        obs["x"][:] = x
+        obs["x_hat"][:] = x if self.x_hat is None else self.x_hat
+        obs["qdd"][:] = self._model_acceleration(q, qd, tau_sat)
+        obs["f_hat"][:] = f_hat
+        self._observer.launch()
+        self.x_hat = obs["x_hat_next"].copy()
+        self._f_prev = f_t
+        self.last_safe_tau = tau_sat
+        return tau_sat, StepInfo(e, loss, f_hat, saturated)
+
+    def _hold(self, reason: str) -> tuple[np.ndarray, StepInfo]:
+        """Hold the last safe torque; skip learning this step and restart the observer."""
+        self.faults += 1
+        self.x_hat, self._f_prev = None, None
+        n = self.n
+        return self.last_safe_tau.copy(), StepInfo(np.zeros(2 * n), 0.0, np.zeros(n), False, fault=reason)
