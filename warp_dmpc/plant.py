@@ -95,6 +95,8 @@ class Plant:
         self._dt_sim = robot.timestep
         self._qfrc_view = self.data.qfrc_applied[self.dofs]
         self._qacc_view = self.data.qacc[self.dofs]
+        self._qpos_view, self._qvel_view = self.data.qpos[self.qadr], self.data.qvel[self.dofs]
+        self._bad_qacc = self.data.warning[_BAD_QACC]  # a view: MuJoCo counts diverged steps here
         rng = np.random.default_rng(seed)
         self.noise_rng = np.random.default_rng(rng.integers(2**63))
         self.disturbances = []  # (link index, profile)
@@ -176,7 +178,7 @@ class Plant:
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
         """(q, qd) as the sensors report them, with the measurement noise (drawn per control
         step: within a schedule from its precomputed draws, outside one afresh)."""
-        q, qd = self.data.qpos[self.qadr], self.data.qvel[self.dofs]
+        q, qd = self._qpos_view, self._qvel_view
         if self._step_index < len(self._noise):
             noise = self._noise[self._step_index]
             return q + noise[0], qd + noise[1]
@@ -236,7 +238,7 @@ class Plant:
                 d.xfrc_applied[:] = 0.0
                 self._xfrc_index = i + 1
             mujoco.mj_step(self.model, d)
-            if d.warning[_BAD_QACC].number:
+            if self._bad_qacc.number:
                 raise PlantDivergedError(
                     f"the simulation diverged at t = {self.time:.3f} s (MuJoCo: non-finite or huge acceleration)"
                 )
