@@ -9,6 +9,7 @@ import torch
 from warp_dmpc.adaptive import (
     AdaptiveDynamicInversion,
     DynamicInversionConfig,
+    FastMLP,
     NetworkConfig,
     UncertaintyNet,
     UpdateLaw,
@@ -74,8 +75,9 @@ def test_weights_stay_bounded_and_finite_under_a_1000_newton_impulse(robots, cpu
     d = (WrenchDisturbance("forearm_link", "impulse_train", force=(0.0, 1000.0, 0.0), start=1.0, period=10.0, width=0.05),)
     config = DynamicInversionConfig(update=UpdateLawConfig(rate=1e-3, bound=5.0))
     q_err, _, _, ctrl = _run(robots, cpu_dynamics, disturbances=d, config=config, duration=2.0)
-    for p in ctrl.net.parameters():
+    for p in ctrl.net.parameters():  # the torch module sees the online updates (shared memory)
         assert torch.isfinite(p).all() and torch.linalg.vector_norm(p) <= 5.0 + 1e-9
+    assert any(torch.linalg.vector_norm(p) > 0 for p in ctrl.net.head.parameters())
     assert np.isfinite(q_err).all()
 
 
@@ -110,36 +112,54 @@ def test_observer_kernel_and_loss_gradient_match_torch_autograd(robots, cpu_dyna
     ctrl.net.zero_grad()
     loss.backward()
     autograd = [p.grad.clone() for p in ctrl.net.parameters()]
-    ctrl.net.zero_grad()
     e = x_next - x_hat_next
-    ctrl.net(xt).backward(torch.from_numpy(-dt * (weight.numpy()[n:] * e[n:])))
-    for a, b in zip(autograd, (p.grad for p in ctrl.net.parameters())):
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
+    ctrl.mlp.forward(x)  # the controller's own (numpy) pass
+    fast = ctrl.mlp.backward(-dt * (weight.numpy()[n:] * e[n:]))
+    assert len(fast) == len(autograd)
+    for a, b in zip(autograd, fast):
+        np.testing.assert_allclose(b, a.numpy(), rtol=1e-10, atol=1e-14)
 
 
-def test_update_laws_do_what_they_say():
-    net = UncertaintyNet(2, NetworkConfig(hidden_layers=2, width=8))
-    params = list(net.parameters())
-    for p in params:
-        p.grad = torch.randn_like(p)
-    before = [p.detach().clone() for p in params]
-    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6)).step()
-    for b, p in zip(before, params):
-        torch.testing.assert_close(p - b, -1e-3 * torch.sign(p.grad))
-    before = [p.detach().clone() for p in params]
-    UpdateLaw(params, UpdateLawConfig(law="gradient", rate=1e-2, bound=1e6)).step()
-    for b, p in zip(before, params):
-        torch.testing.assert_close(p - b, -1e-2 * p.grad)
+@pytest.mark.parametrize("activation", ["tanh", "relu", "elu", "silu", "softplus"])
+def test_fast_mlp_matches_the_torch_module(activation, rng):
+    net = UncertaintyNet(3, NetworkConfig(hidden_layers=3, width=10, activation=activation))
     with torch.no_grad():
-        params[0].mul_(100.0)
-    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=0.5)).step()
-    assert all(torch.linalg.vector_norm(p) <= 0.5 + 1e-12 for p in params)
-    before = [p.detach().clone() for p in params]
-    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6, bound_mode="sigma", sigma=0.1)).step()
-    for b, p in zip(before, params):
-        torch.testing.assert_close(p, (b - 1e-3 * torch.sign(p.grad)) * 0.9)
-    UpdateLaw(params, UpdateLawConfig(law="adam", rate=1e-3)).step()
-    assert all(torch.isfinite(p).all() for p in params)
+        for p in net.parameters():
+            p.normal_(0, 0.5)
+    mlp = FastMLP(net, activation)
+    x = rng.normal(0, 1, 6)
+    xt = torch.from_numpy(x)
+    out = net(xt)
+    np.testing.assert_allclose(mlp.forward(x), out.detach().numpy(), rtol=1e-12, atol=1e-12)
+    seed = rng.normal(0, 1, 3)
+    out.backward(torch.from_numpy(seed))
+    for a, b in zip((p.grad for p in net.parameters()), mlp.backward(seed)):
+        np.testing.assert_allclose(b, a.numpy(), rtol=1e-9, atol=1e-12)
+
+
+def test_update_laws_do_what_they_say(rng):
+    params = [rng.normal(0, 1, (4, 3)), rng.normal(0, 1, 4)]
+    grads = [rng.normal(0, 1, (4, 3)), rng.normal(0, 1, 4)]
+    before = [p.copy() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6)).step(grads)
+    for b, p, g in zip(before, params, grads):
+        np.testing.assert_allclose(p - b, -1e-3 * np.sign(g), atol=1e-15)
+    before = [p.copy() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="gradient", rate=1e-2, bound=1e6)).step(grads)
+    for b, p, g in zip(before, params, grads):
+        np.testing.assert_allclose(p - b, -1e-2 * g, atol=1e-15)
+    params[0] *= 100.0
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=0.5)).step(grads)
+    assert all(np.linalg.norm(p) <= 0.5 + 1e-12 for p in params)
+    before = [p.copy() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6, bound_mode="sigma", sigma=0.1)).step(grads)
+    for b, p, g in zip(before, params, grads):
+        np.testing.assert_allclose(p, (b - 1e-3 * np.sign(g)) * 0.9)
+    # Adam's first step moves every weight by about the rate, against its gradient's sign
+    before = [p.copy() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="adam", rate=1e-3, bound=1e6)).step(grads)
+    for b, p, g in zip(before, params, grads):
+        np.testing.assert_allclose(p - b, -1e-3 * np.sign(g), rtol=1e-4)
 
 
 def test_non_finite_measurement_and_output_hold_a_safe_torque(robots, cpu_dynamics):

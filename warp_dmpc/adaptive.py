@@ -135,32 +135,108 @@ class UncertaintyNet(nn.Module):
         return [m for m in self.body if isinstance(m, nn.Linear)] + [self.head]
 
 
-class UpdateLaw:
-    """W <- Proj(W - eta sign(dL/dW)) (sign), W - eta dL/dW (gradient), or Adam; per tensor."""
+class FastMLP:
+    """The online forward and backward pass of an `UncertaintyNet`, in numpy on views of its
+    torch parameters (so every update is the torch module's too).
 
-    def __init__(self, params: list[nn.Parameter], config: UpdateLawConfig):
+    One sample per call: torch's per-operation overhead (about 0.7 ms for a forward, backward
+    and update of a 4 x 64 network) would leave no room in a 1 ms control step; these few
+    matrix-vector products take tens of microseconds. Checked against torch autograd in tests."""
+
+    def __init__(self, net: UncertaintyNet, activation: str):
+        layers = net.linear_layers()
+        self.weights = [layer.weight.detach().numpy() for layer in layers]  # views, [out, in]
+        self.biases = [layer.bias.detach().numpy() for layer in layers]
+        self.params = [p for pair in zip(self.weights, self.biases) for p in pair]
+        self.activation, self.scale, self.n = activation, net.scale, net.n
+        self._inputs: list[np.ndarray] = []  # the input of every layer, from the last forward
+        self._outputs: list[np.ndarray] = []  # every hidden layer's activation output
+
+    def _act(self, z: np.ndarray) -> np.ndarray:
+        a = self.activation
+        if a == "tanh":
+            return np.tanh(z)
+        if a == "relu":
+            return np.maximum(z, 0.0)
+        if a == "elu":
+            return np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))
+        if a == "silu":
+            return z / (1.0 + np.exp(-z))
+        return np.logaddexp(0.0, z)  # softplus
+
+    def _act_grad(self, z: np.ndarray, y: np.ndarray) -> np.ndarray:
+        a = self.activation
+        if a == "tanh":
+            return 1.0 - y * y
+        if a == "relu":
+            return (z > 0).astype(z.dtype)
+        if a == "elu":
+            return np.where(z > 0, 1.0, y + 1.0)
+        sig = 1.0 / (1.0 + np.exp(-z))
+        return sig * (1.0 + z * (1.0 - sig)) if a == "silu" else sig
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        """f_hat(x) [n] for x [2n]; keeps what `backward` needs."""
+        n = self.n
+        h = np.concatenate([np.sin(x[:n]), np.cos(x[:n]), x[n:]])
+        self._inputs, self._pre, self._outputs = [], [], []
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            self._inputs.append(h)
+            z = w @ h + b
+            h = self._act(z)
+            self._pre.append(z)
+            self._outputs.append(h)
+        self._inputs.append(h)
+        return self.scale * (self.weights[-1] @ h + self.biases[-1])
+
+    def backward(self, grad_out: np.ndarray) -> list[np.ndarray]:
+        """Gradients [dW_0, db_0, dW_1, ...] of grad_out . f_hat at the last forward's input."""
+        g = self.scale * grad_out
+        grads: list[np.ndarray] = []
+        for layer in range(len(self.weights) - 1, -1, -1):
+            grads += [np.outer(g, self._inputs[layer]), g]
+            if layer > 0:
+                g = (self.weights[layer].T @ g) * self._act_grad(self._pre[layer - 1], self._outputs[layer - 1])
+        # grads were collected from the last layer back: reorder to (W0, b0, W1, b1, ...)
+        pairs = [grads[i : i + 2] for i in range(0, len(grads), 2)][::-1]
+        return [t for pair in pairs for t in pair]
+
+
+class UpdateLaw:
+    """W <- Proj(W - eta sign(dL/dW)) (sign), W - eta dL/dW (gradient), or Adam; per tensor,
+    in place on numpy arrays (the torch parameters' views)."""
+
+    ADAM_BETAS = (0.9, 0.999)
+    ADAM_EPS = 1e-8
+
+    def __init__(self, params: list[np.ndarray], config: UpdateLawConfig):
         config.validate()
         self.params, self.config = params, config
-        self.adam = torch.optim.Adam(params, lr=config.rate) if config.law == "adam" else None
+        self._m = [np.zeros_like(p) for p in params] if config.law == "adam" else []
+        self._v = [np.zeros_like(p) for p in params] if config.law == "adam" else []
+        self._t = 0
 
-    @torch.no_grad()
-    def step(self) -> None:
+    def step(self, grads: list[np.ndarray]) -> None:
         c = self.config
-        if self.adam is not None:
-            self.adam.step()
-        for p in self.params:
-            if p.grad is None:
-                continue
+        self._t += 1
+        for i, (p, g) in enumerate(zip(self.params, grads)):
             if c.law == "sign":
-                p.sub_(c.rate * torch.sign(p.grad))
+                p -= c.rate * np.sign(g)
             elif c.law == "gradient":
-                p.sub_(c.rate * p.grad)
-            if c.bound_mode == "sigma":
-                p.mul_(1.0 - c.sigma)
+                p -= c.rate * g
             else:
-                norm = torch.linalg.vector_norm(p)
+                b1, b2 = self.ADAM_BETAS
+                self._m[i] = b1 * self._m[i] + (1 - b1) * g
+                self._v[i] = b2 * self._v[i] + (1 - b2) * g * g
+                m_hat = self._m[i] / (1 - b1**self._t)
+                v_hat = self._v[i] / (1 - b2**self._t)
+                p -= c.rate * m_hat / (np.sqrt(v_hat) + self.ADAM_EPS)
+            if c.bound_mode == "sigma":
+                p *= 1.0 - c.sigma
+            else:
+                norm = np.linalg.norm(p)
                 if norm > c.bound:
-                    p.mul_(c.bound / norm)
+                    p *= c.bound / norm
 
 
 @dataclass
@@ -190,7 +266,10 @@ class AdaptiveDynamicInversion:
         self.dt = dyn.robot.timestep if dt is None else dt
         n = self.n
         self.net = UncertaintyNet(n, config.network, seed)
-        self.law = UpdateLaw(list(self.net.parameters()), config.update)
+        self.mlp = FastMLP(self.net, config.network.activation)
+        self.law = UpdateLaw(self.mlp.params, config.update)
+        self.record_gradients = False  # when True, `gradient_norms` gets each update's per-layer norms
+        self.gradient_norms: list[np.ndarray] = []
         self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
         o = config.observer
         self.weight = np.concatenate([np.full(n, o.weight_q), np.full(n, o.weight_qd)])
@@ -212,7 +291,7 @@ class AdaptiveDynamicInversion:
 
     def reset(self) -> None:
         self.x_hat: np.ndarray | None = None  # observer prediction for the coming step
-        self._f_prev: torch.Tensor | None = None  # f_hat(x_prev) with its graph, for the update
+        self._have_forward = False  # the MLP holds the forward pass of x_prev, for the update
         self.last_safe_tau = np.zeros(self.n)
         self.saturated_steps = 0
         self.steps = 0
@@ -255,20 +334,16 @@ class AdaptiveDynamicInversion:
             return self._hold("non-finite measurement")
         e = np.zeros(2 * n) if self.x_hat is None else x - self.x_hat
         loss = 0.5 * float(e @ (self.weight * e))
-        if c.adapt and self._f_prev is not None and np.abs(e[n:]).max() >= c.update.dead_zone:
+        if c.adapt and self._have_forward and np.abs(e[n:]).max() >= c.update.dead_zone:
             # dL/df_hat(x_prev) through the one-step sensitivity dx_hat/df_hat = dt [0; I].
-            grad_f = -self.dt * (self.weight[n:] * e[n:])
-            self.net.zero_grad(set_to_none=False)
-            self._f_prev.backward(torch.from_numpy(grad_f))
-            self.law.step()
-        xt = torch.from_numpy(x)
-        if c.adapt:
-            f_t = self.net(xt)
-            f_hat = f_t.detach().numpy().copy()
-        else:
-            f_t, f_hat = None, np.zeros(n)
+            grads = self.mlp.backward(-self.dt * (self.weight[n:] * e[n:]))
+            if self.record_gradients:
+                self.gradient_norms.append(np.array([np.linalg.norm(g) for g in grads[0::2]]))
+            self.law.step(grads)
+        f_hat = self.mlp.forward(x) if c.adapt else np.zeros(n)
+        self._have_forward = c.adapt
         if not np.all(np.isfinite(f_hat)):
-            self._f_prev = None
+            self._have_forward = False
             return self._hold("non-finite network output")
         err, derr = q - q_ref, qd - qd_ref
         s = derr + c.lam * err
@@ -287,13 +362,12 @@ class AdaptiveDynamicInversion:
         obs["f_hat"][:] = f_hat
         self._observer.launch()
         self.x_hat = obs["x_hat_next"].copy()
-        self._f_prev = f_t
         self.last_safe_tau = tau_sat
         return tau_sat, StepInfo(e, loss, f_hat, saturated)
 
     def _hold(self, reason: str) -> tuple[np.ndarray, StepInfo]:
         """Hold the last safe torque; skip learning this step and restart the observer."""
         self.faults += 1
-        self.x_hat, self._f_prev = None, None
+        self.x_hat, self._have_forward = None, False
         n = self.n
         return self.last_safe_tau.copy(), StepInfo(np.zeros(2 * n), 0.0, np.zeros(n), False, fault=reason)
