@@ -196,3 +196,23 @@ def test_bad_adaptive_config():
         DynamicInversionConfig(network=NetworkConfig(activation="sigmoidal")).validate()
     with pytest.raises(ConfigError, match="lam: must be positive"):
         replace(DynamicInversionConfig(), lam=0.0).validate()
+
+
+def test_numpy_and_torch_learning_give_the_same_controller(robots, cpu_dynamics):
+    """The fast numpy pass and torch autograd (the benchmark's baseline) update identically."""
+    u = Uncertainty(payload_mass=2.0)
+    runs = []
+    for learning in ("numpy", "torch"):
+        r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+        ref = joint_reference(r, CIRCLE, 0.3, 1e-3)
+        plant = Plant(r, u, seed=1)
+        plant.reset(ref.q[0], ref.qd[0])
+        ctrl = AdaptiveDynamicInversion(dyn, learning=learning)
+        taus = []
+        for k in range(len(ref.t)):
+            tau = ctrl(*plant.measure(), ref.q[k], ref.qd[k], ref.qdd[k])
+            taus.append(tau)
+            plant.step(tau)
+        runs.append(np.array(taus))
+    np.testing.assert_allclose(runs[0], runs[1], rtol=1e-9, atol=1e-9)
+    assert np.abs(runs[0]).max() > 0

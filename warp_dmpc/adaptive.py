@@ -258,8 +258,12 @@ class AdaptiveDynamicInversion:
     (the applied one), so saturation never feeds a wrong training signal (anti-windup)."""
 
     def __init__(self, dyn: ArmDynamics, config: DynamicInversionConfig = DynamicInversionConfig(),
-                 dt: float | None = None, seed: int = 0):
+                 dt: float | None = None, seed: int = 0, learning: str = "numpy"):
+        """learning: "numpy" (the fast pass) or "torch" (autograd: the benchmark's baseline)."""
         config.validate()
+        if learning not in ("numpy", "torch"):
+            raise ConfigError(f"learning: expected 'numpy' or 'torch', got {learning!r}")
+        self.learning = learning
         if dyn.device != "cpu":
             raise ConfigError(f"the controllers run on the CPU device, got dynamics on {dyn.device!r}")
         self.dyn, self.config, self.n = dyn, config, dyn.n
@@ -336,11 +340,11 @@ class AdaptiveDynamicInversion:
         loss = 0.5 * float(e @ (self.weight * e))
         if c.adapt and self._have_forward and np.abs(e[n:]).max() >= c.update.dead_zone:
             # dL/df_hat(x_prev) through the one-step sensitivity dx_hat/df_hat = dt [0; I].
-            grads = self.mlp.backward(-self.dt * (self.weight[n:] * e[n:]))
+            grads = self._gradients(-self.dt * (self.weight[n:] * e[n:]))
             if self.record_gradients:
                 self.gradient_norms.append(np.array([np.linalg.norm(g) for g in grads[0::2]]))
             self.law.step(grads)
-        f_hat = self.mlp.forward(x) if c.adapt else np.zeros(n)
+        f_hat = self._forward(x) if c.adapt else np.zeros(n)
         self._have_forward = c.adapt
         if not np.all(np.isfinite(f_hat)):
             self._have_forward = False
@@ -364,6 +368,20 @@ class AdaptiveDynamicInversion:
         self.x_hat = obs["x_hat_next"].copy()
         self.last_safe_tau = tau_sat
         return tau_sat, StepInfo(e, loss, f_hat, saturated)
+
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        if self.learning == "numpy":
+            return self.mlp.forward(x)
+        self._f_torch = self.net(torch.from_numpy(x))
+        return self._f_torch.detach().numpy().copy()
+
+    def _gradients(self, grad_f: np.ndarray) -> list[np.ndarray]:
+        """dL/dW of every parameter (W0, b0, W1, ...) for dL/df_hat = grad_f at the last forward."""
+        if self.learning == "numpy":
+            return self.mlp.backward(grad_f)
+        self.net.zero_grad(set_to_none=False)
+        self._f_torch.backward(torch.from_numpy(grad_f))
+        return [p.grad.numpy() for p in self.net.parameters()]
 
     def _hold(self, reason: str) -> tuple[np.ndarray, StepInfo]:
         """Hold the last safe torque; skip learning this step and restart the observer."""

@@ -161,3 +161,44 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     for row in rows:
         row["speedup_vs_1_worker"] = row["steady_episodes_per_s"] / rows[0]["steady_episodes_per_s"]
     return rows
+
+
+def bench_control(robot_name: str = "ur5e", steps: int = 3000) -> list[dict]:
+    """Latency of one adaptive control step (observer, f_hat update, torque) on one core, in the
+    closed loop of scenario a (the plant's step is not timed), against the same step with the
+    network's forward, backward and update through torch autograd."""
+    import torch
+
+    from .adaptive import AdaptiveDynamicInversion
+    from .paths import joint_reference
+    from .plant import Plant
+    from .scenarios import builtin_scenarios
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        robot = RobotModel.from_mjcf(robot_name)
+        dyn = ArmDynamics(robot)
+        scenario = builtin_scenarios(robot)["a"]
+        ref = joint_reference(robot, scenario.path, min(scenario.duration, steps * robot.timestep), robot.timestep)
+        rows = []
+        for learning in ("numpy", "torch"):
+            ctrl = AdaptiveDynamicInversion(dyn, learning=learning)
+            plant = Plant(robot, scenario.uncertainty, scenario.disturbances)
+            plant.reset(ref.q[0], ref.qd[0])
+            plant.schedule(len(ref.t))
+            latency = np.zeros(len(ref.t))
+            for k in range(len(ref.t)):
+                q, qd = plant.measure()
+                start = time.perf_counter()
+                tau = ctrl(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
+                latency[k] = time.perf_counter() - start
+                plant.step(tau)
+            us = latency[10:] * 1e6  # the first steps load and warm everything
+            rows.append({"learning": learning, "steps": len(us), "p50_us": float(np.percentile(us, 50)),
+                         "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())})
+    finally:
+        torch.set_num_threads(threads)
+    for row in rows:
+        row["p99_vs_torch"] = row["p99_us"] / rows[-1]["p99_us"]
+    return rows

@@ -186,6 +186,30 @@ def bench_generate_cmd(
                                "rows": rows, "plant_step": step})
 
 
+@bench_app.command("control")
+@handle_errors
+def bench_control_cmd(
+    robot: str = typer.Option("ur5e", help="Robot to control."),
+    steps: int = typer.Option(3000, min=100, help="Control steps of scenario a to time."),
+    json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
+) -> None:
+    """p50 and p99 latency of the adaptive control step on one core, vs the same step in plain torch."""
+    _quiet_warp()
+    from ..bench import bench_control
+
+    rows = bench_control(robot, steps)
+    table = Table(title=f"Adaptive dynamic inversion step, {robot}, scenario a, one core")
+    for h in ("network pass", "steps", "p50 us", "p99 us", "max us", "p99 / torch"):
+        table.add_column(h, justify="right")
+    for r in rows:
+        label = "numpy on torch's weights" if r["learning"] == "numpy" else "torch autograd (baseline)"
+        table.add_row(label, str(r["steps"]), f"{r['p50_us']:.0f}", f"{r['p99_us']:.0f}", f"{r['max_us']:.0f}",
+                      f"{r['p99_vs_torch']:.2f}x")
+    console.print(table)
+    if json_path is not None:
+        write_json(json_path, {"benchmark": "control", "robot": robot, "rows": rows})
+
+
 @app.command()
 @handle_errors
 def generate(
