@@ -65,7 +65,7 @@ class ObserverConfig:
 @dataclass(frozen=True)
 class UpdateLawConfig:
     law: str = "sign"
-    rate: float = 2e-5  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
+    rate: float = 2e-3  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
     bound: float = 20.0  # Frobenius norm bound of every parameter tensor
     bound_mode: str = "projection"  # projection onto the bound, or sigma-modification (leakage)
     sigma: float = 1e-3  # leakage rate of sigma-modification, per step, as a fraction of eta

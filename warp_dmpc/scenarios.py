@@ -158,11 +158,19 @@ class Randomization:
 NO_RANDOMIZATION = Randomization((1.0, 1.0), 0.0, (1.0, 1.0), (1.0, 1.0), (1.0, 1.0), 0.0)
 
 
+UR5E_MOVING_MASS = 16.9949  # kg: the forces and payloads of the table are the UR5e's
+
+
 def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
-    """The six scenarios of METHOD section 9 for `robot`, keyed "a" to "f"."""
+    """The six scenarios of METHOD section 9 for `robot`, keyed "a" to "f".
+
+    The table's forces and payloads are the UR5e's; another arm gets them scaled by its moving
+    mass (the Panda: x0.99, the 2 kg planar arm: x0.12), so that each task stays within the
+    arm's torque limits as it does for the UR5e."""
     paths = default_paths(robot)
+    k = 1.0 if robot.name == "ur5e" else robot.total_mass / UR5E_MOVING_MASS
     link = lambda role: role_link(robot, role)  # noqa: E731
-    force = lambda f: in_motion_plane(robot, f)  # noqa: E731
+    force = lambda f: tuple(k * c for c in in_motion_plane(robot, f))  # noqa: E731
     return {
         "a": Scenario("a", 8.0, paths["a"],
                       (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),),
@@ -176,15 +184,15 @@ def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
                       description="square, vertical plane; 60 N impulses of 50 ms every 1.5 s on the upper arm"),
         "d": Scenario("d", 8.0, paths["d"],
                       (WrenchDisturbance(link("shoulder"), "ramp", force=force((50, 0, 0)), ramp_time=2.0, start=1.5),),
-                      Uncertainty(payload_changes=(PayloadChange(3.0, 2.0),)),
+                      Uncertainty(payload_changes=(PayloadChange(3.0, 2.0 * k),)),
                       description="helix; force ramping to 50 N on the shoulder, 2 kg payload from t = 3 s"),
         "e": Scenario("e", via_duration(paths["e"]), paths["e"],
                       (WrenchDisturbance(link("wrist_1"), "step", force=force((0, 20, 0)), start=1.0),),
-                      Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0),)),
+                      Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0 * k),)),
                       description="pick and place through four via points; 3 kg picked at the second, 20 N on wrist 1"),
         "f": Scenario("f", 8.0, paths["f"],
-                      (WrenchDisturbance("*", "noise", force=(25.0, 25.0, 25.0), bandwidth=2.0, start=1.0),),
-                      Uncertainty(damping_scale=2.0, friction_loss=0.5),
+                      (WrenchDisturbance("*", "noise", force=(25.0 * k, 25.0 * k, 25.0 * k), bandwidth=2.0, start=1.0),),
+                      Uncertainty(damping_scale=2.0, friction_loss=0.5 * k),
                       description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
     }
 

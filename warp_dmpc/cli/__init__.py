@@ -26,6 +26,9 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks: each prints a table; --json FILE writes the same figures.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+experiment_app = typer.Typer(help="The experiments behind the claims: each writes tables and figures to --out.",
+                             no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
 dataset_app = typer.Typer(help="Inspect, validate and pack datasets (directories, .zarr.zip, http(s)/s3 URLs).",
                           no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
@@ -184,6 +187,65 @@ def bench_generate_cmd(
     if json_path is not None:
         write_json(json_path, {"benchmark": "generate", "robot": robot, "cpu_count": os.cpu_count(),
                                "rows": rows, "plant_step": step})
+
+
+@experiment_app.command("adaptive")
+@handle_errors
+def experiment_adaptive(
+    robot: str = typer.Option("ur5e", help="Robot."),
+    scenarios: str = typer.Option("a,b,c,d,e,f", help="Built-in scenarios or a scenario TOML file."),
+    law: str = typer.Option("sign", help="Update law: sign, gradient or adam."),
+    rate: float = typer.Option(None, help="Update rate eta [default: the law's default]."),
+    out: Path = typer.Option(Path("runs/adaptive"), help="Folder for results.json, results.md, tracking_error.png."),
+) -> None:
+    """Adaptive dynamic inversion vs the same controller without adaptation, on the scenarios."""
+    _quiet_warp()
+    from dataclasses import replace
+
+    from ..adaptive import DynamicInversionConfig, UpdateLawConfig
+    from ..experiments import adaptive_vs_nominal
+
+    update = UpdateLawConfig(law=law) if rate is None else UpdateLawConfig(law=law, rate=rate)
+    config = replace(DynamicInversionConfig(), update=update)
+    config.validate()
+    adaptive_vs_nominal(robot, scenarios, out, config, on_done=lambda s, c: console.print(f"scenario {s}: {c} done"))
+    console.print((out / "results.md").read_text())
+    console.print(f"figures and tables in {out}")
+
+
+@experiment_app.command("gradients")
+@handle_errors
+def experiment_gradients(
+    robot: str = typer.Option("ur5e", help="Robot."),
+    scenario: str = typer.Option("a", help="Built-in scenario."),
+    hidden_layers: int = typer.Option(6, min=1, help="Hidden layers of f_hat."),
+    width: int = typer.Option(32, min=1, help="Neurons per hidden layer."),
+    duration: float = typer.Option(4.0, help="Seconds."),
+    out: Path = typer.Option(Path("runs/gradients"), help="Folder for gradients.json, gradients.md, gradient_flow.png."),
+) -> None:
+    """Per-layer gradient norms of a deep f_hat: the plain gradient law at several rates vs the sign law."""
+    _quiet_warp()
+    from ..experiments import gradient_flow
+
+    if not duration > 0:
+        raise DmpcError(f"duration: must be positive, got {duration}")
+    gradient_flow(robot, scenario, hidden_layers, width, out, duration)
+    console.print((out / "gradients.md").read_text())
+
+
+@experiment_app.command("full-mode")
+@handle_errors
+def experiment_full_mode(
+    robots: str = typer.Option("planar2,ur5e", help="Robots, comma-separated."),
+    scenario: str = typer.Option("a", help="Built-in scenario."),
+    out: Path = typer.Option(Path("runs/full_mode"), help="Folder for full_mode.json and full_mode.md."),
+) -> None:
+    """The model-free ("full") mode of f_hat against the residual mode and no adaptation."""
+    _quiet_warp()
+    from ..experiments import full_mode
+
+    full_mode(tuple(r.strip() for r in robots.split(",") if r.strip()), scenario, out)
+    console.print((out / "full_mode.md").read_text())
 
 
 @bench_app.command("control")

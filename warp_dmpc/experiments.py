@@ -1,0 +1,212 @@
+"""Experiments behind the adaptive controller's claims: each writes a table (JSON, Markdown) and
+figures into a run directory, from one call (and one `dmpc experiment` command)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .adaptive import DynamicInversionConfig, NetworkConfig, UpdateLawConfig
+from .config import to_dict
+from .dynamics import ArmDynamics
+from .episode import EpisodeSpec, run_episode
+from .errors import DmpcError
+from .metrics import flange_error, tracking_metrics
+from .paths import joint_reference
+from .robots.model import RobotModel
+from .scenarios import load_scenarios
+
+
+def _out_dir(out) -> Path:
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DmpcError(f"cannot create {out}: {exc.strerror or exc}") from None
+    return out
+
+
+def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
+                        config: DynamicInversionConfig = DynamicInversionConfig(), seed: int = 0,
+                        on_done=None) -> dict:
+    """Each scenario under the adaptive dynamic inversion and under the same controller without
+    adaptation (nominal computed torque): tracking metrics, a table and Fig. 2-style plots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = _out_dir(out)
+    robot = RobotModel.from_mjcf(robot_name)
+    dyn = ArmDynamics(robot)
+    chosen = load_scenarios(scenarios, robot)
+    controllers = {"nominal": replace(config, adapt=False), "adaptive": config}
+    rows, curves = [], {}
+    for s in chosen:
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        for label, ctrl in controllers.items():
+            record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, ctrl))
+            m = tracking_metrics(record, s.onsets, robot.torque_limit)
+            rows.append({"scenario": s.name, "controller": label, **m})
+            curves[(s.name, label)] = (record["t"], flange_error(record))
+            if on_done:
+                on_done(s.name, label)
+    for s in chosen:
+        nominal, adaptive = (next(r for r in rows if r["scenario"] == s.name and r["controller"] == c)
+                             for c in ("nominal", "adaptive"))
+        adaptive["final_rms_ratio_vs_nominal"] = nominal["final_rms_mm"] / max(adaptive["final_rms_mm"], 1e-12)
+
+    cols = min(3, len(chosen))
+    fig, axes = plt.subplots((len(chosen) + cols - 1) // cols, cols, figsize=(4.5 * cols, 3.2 * ((len(chosen) + cols - 1) // cols)),
+                             squeeze=False)
+    for ax, s in zip(axes.flat, chosen):
+        for label, style in (("nominal", "--"), ("adaptive", "-")):
+            t, e = curves[(s.name, label)]
+            ax.semilogy(t, np.maximum(e * 1e3, 1e-4), style, label=label)
+        for onset in s.onsets:
+            ax.axvline(onset, color="k", lw=0.6, alpha=0.5)
+        ax.set_title(f"({s.name}) {s.description.split(';')[0]}", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("flange error [mm]")
+    for ax in list(axes.flat)[len(chosen):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "tracking_error.png", dpi=120)
+    plt.close(fig)
+
+    result = {"robot": robot.name, "config": to_dict(config), "rows": rows}
+    (out / "results.json").write_text(json.dumps(result, indent=2, default=float))
+    (out / "results.md").write_text(_markdown(rows))
+    return result
+
+
+def _markdown(rows: list[dict]) -> str:
+    head = "| scenario | controller | RMS mm | max mm | final-window RMS mm | recovery after each onset s | saturation |\n"
+    head += "|---|---|---|---|---|---|---|\n"
+    lines = []
+    for r in rows:
+        rec = ", ".join("never" if not np.isfinite(x) else f"{x:.2f}" for x in r["recovery_s"]) or "-"
+        lines.append(f"| {r['scenario']} | {r['controller']} | {r['rms_mm']:.3f} | {r['max_mm']:.3f} | "
+                     f"{r['final_rms_mm']:.4f} | {rec} | {r['saturation']:.3f} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: int = 6, width: int = 32,
+                  out="runs/gradients", duration: float = 4.0, seed: int = 0,
+                  gradient_rates=(1e-2, 1e2, 1e4, 1e6)) -> dict:
+    """The vanishing/exploding-gradient claim: one deep f_hat (same initial weights, same plant)
+    trained online with the plain gradient law at several rates and with the sign law; per-layer
+    gradient norms over time and the tracking error, plotted and tabulated."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .adaptive import AdaptiveDynamicInversion
+    from .plant import Plant, PlantDivergedError
+
+    out = _out_dir(out)
+    robot = RobotModel.from_mjcf(robot_name)
+    dyn = ArmDynamics(robot)
+    s = replace(load_scenarios(scenario, robot)[0], duration=duration)
+    ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+    network = NetworkConfig(hidden_layers=hidden_layers, width=width)
+    laws = {f"gradient {rate:g}": UpdateLawConfig(law="gradient", rate=rate, bound=1e12) for rate in gradient_rates}
+    laws["sign"] = UpdateLawConfig(law="sign")
+    runs = {}
+    for name, law in laws.items():
+        ctrl = AdaptiveDynamicInversion(dyn, DynamicInversionConfig(network=network, update=law), seed=seed)
+        ctrl.record_gradients = True
+        plant = Plant(robot, s.uncertainty, s.disturbances, seed=seed)
+        plant.reset(ref.q[0], ref.qd[0])
+        plant.schedule(len(ref.t))
+        q_log = np.full((len(ref.t), robot.n), np.nan)
+        diverged = ""
+        for k in range(len(ref.t)):
+            q, qd = plant.measure()
+            q_log[k] = plant.q
+            try:
+                plant.step(ctrl(q, qd, ref.q[k], ref.qd[k], ref.qdd[k]))
+            except PlantDivergedError as exc:
+                diverged = str(exc)
+                break
+        steps = int(np.isfinite(q_log[:, 0]).sum())
+        error = np.full(len(ref.t), np.nan)
+        error[:steps] = np.linalg.norm(dyn.kinematics(q_log[:steps]).flange_pos - ref.flange_pos[:steps], axis=1)
+        norms = np.array(ctrl.gradient_norms) if ctrl.gradient_norms else np.zeros((0, hidden_layers + 1))
+        runs[name] = {"error": error, "norms": norms, "diverged": diverged, "faults": ctrl.faults}
+
+    fig, axes = plt.subplots(1, len(laws) + 1, figsize=(3.6 * (len(laws) + 1), 3.6))
+    for ax, name in zip(axes[:-1], laws):
+        norms = runs[name]["norms"]
+        for layer in range(norms.shape[1]):
+            ax.semilogy(np.maximum(norms[:, layer], 1e-30), lw=0.7, label=f"layer {layer + 1}")
+        ax.set_title(f"{name}: gradient norms", fontsize=9)
+        ax.set_xlabel("update")
+    axes[0].legend(fontsize=6, ncol=2)
+    for name in laws:
+        axes[-1].semilogy(ref.t, np.maximum(runs[name]["error"] * 1e3, 1e-4), lw=0.8, label=name)
+    axes[-1].set_title("flange error [mm]", fontsize=9)
+    axes[-1].set_xlabel("t [s]")
+    axes[-1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "gradient_flow.png", dpi=120)
+    plt.close(fig)
+
+    table = []
+    for name in laws:
+        norms, error = runs[name]["norms"], runs[name]["error"]
+        finite = norms[np.all(np.isfinite(norms), axis=1)] if len(norms) else norms
+        median = np.median(finite, axis=0) if len(finite) else np.full(hidden_layers + 1, np.nan)
+        final = error[int(0.75 * len(error)):]
+        table.append({
+            "law": name,
+            "median_grad_norm_per_layer": median.tolist(),
+            "max_grad_norm": float(np.nanmax(norms)) if len(norms) else float("nan"),
+            "first_to_last_layer_ratio": float(median[0] / median[-1]) if median[-1] > 0 else float("nan"),
+            "final_rms_mm": float(np.sqrt(np.mean(final**2)) * 1e3),
+            "max_mm": float(np.nanmax(error) * 1e3),
+            "diverged": runs[name]["diverged"],
+            "held_steps": runs[name]["faults"],
+        })
+    result = {"robot": robot.name, "scenario": s.name, "hidden_layers": hidden_layers, "width": width, "rows": table}
+    (out / "gradients.json").write_text(json.dumps(result, indent=2))
+    lines = ["| law | median gradient norm, layer 1 ... output | largest gradient norm | final-window RMS mm | max mm | outcome |",
+             "|---|---|---|---|---|---|"]
+    for r in table:
+        norms = " ".join(f"{v:.1e}" for v in r["median_grad_norm_per_layer"])
+        outcome = r["diverged"] or (f"held a safe torque {r['held_steps']} times" if r["held_steps"] else "ran")
+        lines.append(f"| {r['law']} | {norms} | {r['max_grad_norm']:.1e} | {r['final_rms_mm']:.3f} | "
+                     f"{r['max_mm']:.2f} | {outcome} |")
+    (out / "gradients.md").write_text("\n".join(lines) + "\n")
+    return result
+
+
+def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mode", duration: float = 8.0,
+              seed: int = 0) -> dict:
+    """The `full` ("model-free") mode: f_hat learns the whole drift, B from the nominal mass
+    matrix; compared with the residual mode and with no adaptation on the same scenario."""
+    out = _out_dir(out)
+    rows = []
+    for name in robots:
+        robot = RobotModel.from_mjcf(name)
+        dyn = ArmDynamics(robot)
+        s = replace(load_scenarios(scenario, robot)[0], duration=duration)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        for label, config in (
+            ("no adaptation", DynamicInversionConfig(adapt=False)),
+            ("residual", DynamicInversionConfig()),
+            ("full", DynamicInversionConfig(network=NetworkConfig(mode="full"))),
+        ):
+            record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, config))
+            rows.append({"robot": name, "mode": label, **tracking_metrics(record, s.onsets, robot.torque_limit)})
+    (out / "full_mode.json").write_text(json.dumps({"scenario": scenario, "rows": rows}, indent=2, default=float))
+    lines = ["| robot | f_hat mode | RMS mm | max mm | final-window RMS mm | saturation |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['robot']} | {r['mode']} | {r['rms_mm']:.3f} | {r['max_mm']:.2f} | {r['final_rms_mm']:.4f} | {r['saturation']:.3f} |")
+    (out / "full_mode.md").write_text("\n".join(lines) + "\n")
+    return {"scenario": scenario, "rows": rows}

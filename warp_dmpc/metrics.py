@@ -1,0 +1,49 @@
+"""Tracking metrics of an episode record: what the paper's claims are measured with."""
+
+from __future__ import annotations
+
+import numpy as np
+
+RECOVERY_THRESHOLD = 2e-3  # m: "back within 2 mm"
+FINAL_FRACTION = 0.25  # the final window: the last quarter of the run
+
+
+def flange_error(record: dict) -> np.ndarray:
+    """[T] distance between the flange and its reference (m)."""
+    return np.linalg.norm(record["flange_pos"] - record["flange_ref"], axis=1)
+
+
+def recovery_times(t: np.ndarray, error: np.ndarray, onsets, threshold: float = RECOVERY_THRESHOLD) -> list[float]:
+    """Per onset: the time after it until the error is below `threshold` for good (until the next
+    onset or the end); 0 if it never left, inf if it never came back."""
+    onsets = sorted(onsets)
+    times = []
+    for i, onset in enumerate(onsets):
+        end = onsets[i + 1] if i + 1 < len(onsets) else np.inf
+        window = (t >= onset) & (t < end)
+        above = np.flatnonzero(window & (error > threshold))
+        if len(above) == 0:
+            times.append(0.0)
+        elif above[-1] + 1 >= len(t) or not window[above[-1] + 1]:
+            times.append(float("inf"))  # still above at the end of its window
+        else:
+            times.append(float(t[above[-1] + 1] - onset))
+    return times
+
+
+def tracking_metrics(record: dict, onsets=(), torque_limit=None, threshold: float = RECOVERY_THRESHOLD) -> dict:
+    """RMS, max and final-window RMS of the flange error (mm), recovery time after each onset (s),
+    and the fraction of steps with a torque at its limit."""
+    error = flange_error(record)
+    t = record["t"]
+    final = error[int((1 - FINAL_FRACTION) * len(error)) :]
+    recovery = recovery_times(t, error, onsets, threshold)
+    return {
+        "rms_mm": float(np.sqrt(np.mean(error**2)) * 1e3),
+        "max_mm": float(error.max() * 1e3),
+        "final_rms_mm": float(np.sqrt(np.mean(final**2)) * 1e3),
+        "recovery_s": recovery,
+        "worst_recovery_s": max(recovery) if recovery else 0.0,
+        "saturation": 0.0 if torque_limit is None
+        else float(np.mean(np.any(np.abs(record["tau"]) >= np.asarray(torque_limit) - 1e-9, axis=1))),
+    }
