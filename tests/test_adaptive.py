@@ -47,7 +47,7 @@ def _run(robots, cpu_dynamics, uncertainty=Uncertainty(), disturbances=(), confi
 def test_exact_model_tracks_within_1e_4_rad(robots, cpu_dynamics):
     q_err, obs_err, _, ctrl = _run(robots, cpu_dynamics, duration=2.0)
     assert q_err.max() < 1e-4
-    assert obs_err.max() < 5e-5  # rad/s: only the discretisation of the plant step
+    assert obs_err.max() < 1e-3  # rad/s: the sign law chattering at its fixed step around the dead zone
     assert ctrl.faults == 0 and ctrl.saturated_steps == 0
 
 
@@ -216,3 +216,19 @@ def test_numpy_and_torch_learning_give_the_same_controller(robots, cpu_dynamics)
         runs.append(np.array(taus))
     np.testing.assert_allclose(runs[0], runs[1], rtol=1e-9, atol=1e-9)
     assert np.abs(runs[0]).max() > 0
+
+
+def test_observer_kernel_is_batched(rng):
+    """K observers in one launch: each row follows the documented update."""
+    import warp as wp
+
+    from warp_dmpc.kernels.observer import observer_step_kernel
+
+    K, n, dt = 5, 3, 1e-3
+    x, x_hat = rng.normal(0, 1, (K, 2 * n)), rng.normal(0, 1, (K, 2 * n))
+    qdd, f_hat, gain = rng.normal(0, 1, (K, n)), rng.normal(0, 1, (K, n)), rng.uniform(10, 50, 2 * n)
+    out = wp.zeros((K, 2 * n), dtype=wp.float64)
+    arrays = [wp.array(a, dtype=wp.float64) for a in (x, x_hat, qdd, f_hat)]
+    wp.launch(observer_step_kernel, (K, 2 * n), [*arrays, wp.array(gain, dtype=wp.float64), wp.float64(dt)], [out])
+    drift = np.concatenate([x[:, n:], qdd + f_hat], axis=1)
+    np.testing.assert_allclose(out.numpy(), x_hat + dt * (drift + gain * (x - x_hat)), rtol=0, atol=1e-14)

@@ -65,12 +65,13 @@ class ObserverConfig:
 @dataclass(frozen=True)
 class UpdateLawConfig:
     law: str = "sign"
-    rate: float = 2e-3  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
+    rate: float = 1e-3  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
     bound: float = 20.0  # Frobenius norm bound of every parameter tensor
     bound_mode: str = "projection"  # projection onto the bound, or sigma-modification (leakage)
     sigma: float = 1e-3  # leakage rate of sigma-modification, per step, as a fraction of eta
-    dead_zone: float = 1e-5  # rad/s: no update while every observer velocity error is below this
-    # (the sign of a vanishing gradient is still +-1: without a dead zone the weights random-walk)
+    dead_zone: float = 1e-4  # rad/s: no update while every observer velocity error is below this
+    # (the sign of a vanishing gradient is still +-1: without a dead zone the weights random-walk;
+    # 1e-4 rad/s sits above the residual of the plant's discrete step, about 2e-5 rad/s)
 
     def validate(self, where: str = "update") -> None:
         if self.law not in LAWS:
