@@ -247,6 +247,22 @@ def _is_dataset_dir(path: Path) -> bool:
         return False
 
 
+def _move_into_place(tmp: Path, dst: Path, replace: bool) -> None:
+    """Rename the finished folder `tmp` to `dst`; with `replace`, the old `dst` is moved aside
+    first and put back if the rename fails, so a failure never loses it."""
+    if not replace:
+        os.rename(tmp, dst)
+        return
+    old = dst.absolute().parent / f".{dst.name}.{uuid.uuid4().hex[:12]}.old"
+    os.rename(dst, old)
+    try:
+        os.rename(tmp, dst)
+    except OSError:
+        os.rename(old, dst)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
 class DatasetWriter:
     """Writes the episodes of one dataset folder, possibly from several processes at once.
 
@@ -371,17 +387,7 @@ class DatasetWriter:
         tmp = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.creating"
         try:
             _build_skeleton(tmp, root_attrs, fields, lengths, chunk_len, scenarios, seeds)
-            if replace_existing:
-                old = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.old"
-                os.rename(path, old)
-                try:
-                    os.rename(tmp, path)
-                except OSError:
-                    os.rename(old, path)  # put the old one back
-                    raise
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, path)
+            _move_into_place(tmp, path, replace_existing)
         except OSError as e:
             shutil.rmtree(tmp, ignore_errors=True)
             raise DatasetError(f"cannot create dataset {path}: {_one_line(e)}") from None
@@ -996,17 +1002,7 @@ def unpack(zip_path: str | os.PathLike, directory: str | os.PathLike, *,
                 with zf.open(info) as fin, open(target, "wb") as fout:
                     shutil.copyfileobj(fin, fout, 1 << 20)
             open_dataset(tmp).close()  # it must be a dataset before it takes the name
-            if dst.exists():
-                old = parent / f".{dst.name}.{uuid.uuid4().hex[:12]}.old"
-                os.rename(dst, old)
-                try:
-                    os.rename(tmp, dst)
-                except OSError:
-                    os.rename(old, dst)
-                    raise
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, dst)
+            _move_into_place(tmp, dst, dst.exists())
         except OSError as e:
             shutil.rmtree(tmp, ignore_errors=True)
             raise DatasetError(f"cannot unpack to {dst}: {_one_line(e)}") from None
