@@ -18,16 +18,21 @@ def _central_difference(fn, x, eps):
     return grad
 
 
+def _rollout_inputs(robot, K, T, seed, rng):
+    """Random x0 [K, 2n], torques [K, T, n] around a random state's, wrenches [K, T, n, 6]."""
+    s = random_states(robot, K, seed=seed)
+    x0 = np.concatenate([s["q"], s["qd"]], 1)
+    tau = 0.2 * s["tau"][:, None] + rng.normal(0, 1, (K, T, robot.n))
+    return x0, tau, rng.normal(0, 5, (K, T, robot.n, 6))
+
+
 @pytest.mark.parametrize("name", ["ur5e", "panda"])
 def test_rollout_adjoints_match_finite_differences(robots, name, rng):
     """Gradient of a quadratic rollout cost w.r.t. x0, every torque and every wrench."""
     r = robots[name]
     dyn = ArmDynamics(r)
     K, T, n = 2, 12, r.n
-    s = random_states(r, K, seed=11)
-    x0 = np.concatenate([s["q"], s["qd"]], 1)
-    tau = 0.2 * s["tau"][:, None] + rng.normal(0, 1, (K, T, n))
-    wrench = rng.normal(0, 5, (K, T, n, 6))
+    x0, tau, wrench = _rollout_inputs(r, K, T, 11, rng)
     weight = rng.normal(0, 1, (K, T + 1, 2 * n))
     problem = dyn.rollout_problem(K, T)
 
@@ -128,10 +133,7 @@ def test_hand_written_rollout_adjoint_matches_warp_tape(robots, rng):
     r = robots["panda"]
     dyn = ArmDynamics(r)
     K, T, n = 3, 8, r.n
-    s = random_states(r, K, seed=13)
-    x0 = np.concatenate([s["q"], s["qd"]], 1)
-    tau = 0.2 * s["tau"][:, None] + rng.normal(0, 1, (K, T, n))
-    wrench = rng.normal(0, 5, (K, T, n, 6))
+    x0, tau, wrench = _rollout_inputs(r, K, T, 13, rng)
     seed = rng.normal(0, 1, (K, T + 1, 2 * n))
 
     problem = dyn.rollout_problem(K, T)
