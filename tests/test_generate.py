@@ -294,6 +294,20 @@ def test_generate_refuses_an_existing_dataset_and_keeps_it(tmp_path):
     assert result.exit_code == 2 and "config" in result.output
 
 
+def test_generate_with_the_adaptive_controller(tmp_path):
+    out = tmp_path / "adaptive.zarr"
+    result = runner.invoke(app, ["generate", "--out", str(out), "--scenarios", "a", "--episodes", "1",
+                                 "--max-duration", "3", "--controller", "adaptive"])
+    assert result.exit_code == 0, result.output
+    with open_dataset(out) as ds:
+        assert "lam" in ds.attrs["config"]["generate"]["controller"]
+        ep = ds.episode(0)
+    error = np.linalg.norm(ep["flange_pos"] - ep["flange_ref"], axis=1)
+    assert error[2500:].max() < 1e-3  # adapted to the forearm force that starts at 2 s
+    bad = runner.invoke(app, ["generate", "--out", str(tmp_path / "x.zarr"), "--controller", "pid"])
+    assert bad.exit_code == 2 and "unknown controller 'pid'" in bad.output
+
+
 def test_dataset_cli_info_validate_pack(tmp_path):
     out = tmp_path / "d.zarr"
     generate(SMALL, out)

@@ -281,7 +281,8 @@ def generate(
     episodes: int = typer.Option(None, help="Episodes per scenario [default: 4]."),
     seed: int = typer.Option(None, help="Seed of every random choice [default: 0]."),
     max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
-    exploration: float = typer.Option(None, help="Exploration noise, fraction of the torque limit [default: 0.02]."),
+    controller: str = typer.Option(None, help="Behaviour controller: computed-torque or adaptive [default: computed-torque]."),
+    exploration: float = typer.Option(None, help="Exploration noise of computed torque, fraction of the torque limit [default: 0.02]."),
     config: Path = typer.Option(None, help="A generate config TOML; the options above override it."),
     workers: int = typer.Option(1, min=1, help="Processes running episodes."),
     ray_address: str = typer.Option(None, help="Run the episodes on this Ray cluster ('local' starts one)."),
@@ -300,7 +301,17 @@ def generate(
     cfg = from_dict(GenerateConfig, load_toml(config), str(config)) if config else GenerateConfig()
     overrides = {"robot": robot, "scenarios": scenarios, "episodes": episodes, "seed": seed, "max_duration": max_duration}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    from ..adaptive import DynamicInversionConfig
+    from ..controllers import ComputedTorqueConfig
+
+    if controller is not None:
+        choices = {"computed-torque": ComputedTorqueConfig(exploration=0.02), "adaptive": DynamicInversionConfig()}
+        if controller not in choices:
+            raise DmpcError(f"unknown controller {controller!r}: expected one of {', '.join(choices)}")
+        cfg = replace(cfg, controller=choices[controller])
     if exploration is not None:
+        if not isinstance(cfg.controller, ComputedTorqueConfig):
+            raise DmpcError("--exploration applies to the computed-torque controller only")
         cfg = replace(cfg, controller=replace(cfg.controller, exploration=exploration))
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
