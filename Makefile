@@ -15,14 +15,15 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 # The main job on its built-in default. It grows with the project: today the robot models, the
-# dynamics check against MuJoCo, a small disturbed-trajectory dataset of the six scenarios, and
-# the dynamics benchmark.
+# dynamics check against MuJoCo, a small disturbed-trajectory dataset of the six scenarios, the
+# adaptive controller against the non-adaptive one, and the dynamics benchmark.
 demo: setup
 	$(BIN)/dmpc robots
 	$(BIN)/dmpc check ur5e --json runs/demo/check_ur5e.json
 	$(BIN)/dmpc generate --out runs/demo/dataset.zarr --episodes 2 --max-duration 4 --workers 2 --overwrite
 	$(BIN)/dmpc dataset validate runs/demo/dataset.zarr
 	$(BIN)/dmpc dataset info runs/demo/dataset.zarr --json runs/demo/dataset_info.json
+	$(BIN)/dmpc experiment adaptive --scenarios a,d --out runs/demo/adaptive
 	$(BIN)/dmpc bench dynamics --json runs/demo/bench_dynamics.json
 
 test: setup

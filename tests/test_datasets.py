@@ -457,3 +457,11 @@ def test_opening_non_datasets_refused(tmp_path):
         with pytest.raises(DatasetError, match=msg) as e:
             open_dataset(path)
         one_line(e.value)
+
+
+def test_create_removes_the_temporary_folder_of_a_killed_create(tmp_path):
+    stale = tmp_path / ".d.zarr.0123456789ab.creating"
+    (stale / "data").mkdir(parents=True)
+    w = DatasetWriter.create(tmp_path / "d.zarr", attrs=attrs(), fields=FIELDS, episode_lengths=LENGTHS,
+                             scenarios=SCENARIOS, seeds=SEEDS)
+    assert w.n_episodes == 3 and not stale.exists()

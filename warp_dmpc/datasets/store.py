@@ -384,6 +384,8 @@ class DatasetWriter:
         if not parent.is_dir():
             raise DatasetError(f"cannot create dataset {path}: folder {parent} does not exist")
 
+        for stale in parent.glob(f".{path.name}.*.creating"):  # left by a create that was killed
+            shutil.rmtree(stale, ignore_errors=True)
         tmp = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.creating"
         try:
             _build_skeleton(tmp, root_attrs, fields, lengths, chunk_len, scenarios, seeds)
