@@ -232,3 +232,16 @@ def test_observer_kernel_is_batched(rng):
     wp.launch(observer_step_kernel, (K, 2 * n), [*arrays, wp.array(gain, dtype=wp.float64), wp.float64(dt)], [out])
     drift = np.concatenate([x[:, n:], qdd + f_hat], axis=1)
     np.testing.assert_allclose(out.numpy(), x_hat + dt * (drift + gain * (x - x_hat)), rtol=0, atol=1e-14)
+
+
+def test_controllers_own_their_arrays(robots, cpu_dynamics):
+    """Other single-sample calls on the same ArmDynamics (with a wrench) leave a controller alone."""
+    from warp_dmpc.controllers import ComputedTorque
+
+    r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+    ref = (r.home_q, np.zeros(r.n), np.zeros(r.n))
+    for make in (lambda: AdaptiveDynamicInversion(dyn), lambda: ComputedTorque(dyn)):
+        clean = make()(r.home_q, np.zeros(r.n), *ref)
+        ctrl = make()
+        dyn.inverse_dynamics(r.home_q[None], np.zeros((1, r.n)), np.zeros((1, r.n)), np.full((1, r.n, 6), 50.0))
+        np.testing.assert_array_equal(ctrl(r.home_q, np.zeros(r.n), *ref), clean)

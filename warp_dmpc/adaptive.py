@@ -23,7 +23,7 @@ import warp as wp
 from torch import nn
 
 from .config import ConfigError, check_non_negative, check_positive
-from .dynamics import ArmDynamics
+from .dynamics import ArmDynamics, PointEvaluation
 from .kernels.observer import observer_step_kernel
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "softplus": nn.Softplus}
@@ -279,8 +279,8 @@ class AdaptiveDynamicInversion:
         o = config.observer
         self.weight = np.concatenate([np.full(n, o.weight_q), np.full(n, o.weight_qd)])
         # Warp arrays of the per-step kernels, with numpy views (CPU) as the transfer.
-        self._point = dyn.point_evaluation(1)
-        self._point.wrench.zero_()
+        # Its own single-sample arrays (not the ArmDynamics cache, which other calls overwrite).
+        self._point = PointEvaluation(dyn.model, 1, dyn.n, dyn.device)
         self._px, self._pqdd, self._ptau = (a.numpy()[0, 0] for a in (self._point.x, self._point.qdd, self._point.tau))
         self._mass = self._point.mass_matrix.numpy()[0]
         arrays = {name: wp.zeros((1, size), dtype=wp.float64) for name, size in

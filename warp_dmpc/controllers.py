@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import ConfigError, check_non_negative, check_positive
-from .dynamics import ArmDynamics
+from .dynamics import ArmDynamics, PointEvaluation
 
 
 @dataclass(frozen=True)
@@ -42,12 +42,12 @@ class ComputedTorque:
         self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
         self.noise_scale = config.exploration * np.where(np.isfinite(self.limit), self.limit, 0.0)
         self.rng = np.random.default_rng(seed)
-        self._point = dyn.point_evaluation(1)
+        # Its own single-sample arrays (not the ArmDynamics cache, which other calls overwrite).
+        self._point = PointEvaluation(dyn.model, 1, dyn.n, dyn.device)
         # Views into the Warp arrays (CPU): writing them is the whole input transfer.
         self._x = self._point.x.numpy()[0, 0]
         self._qdd = self._point.qdd.numpy()[0, 0]
         self._tau = self._point.tau.numpy()[0, 0]
-        self._point.wrench.zero_()
 
     def __call__(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
         """Joint torque [n], saturated at the torque limits."""
