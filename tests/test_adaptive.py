@@ -64,6 +64,15 @@ def test_observer_error_vanishes_for_a_payload(robots, cpu_dynamics):
     assert loss[late].mean() < 0.01 * loss0[late].mean()  # the sign law lowers the observer loss
 
 
+def test_observer_error_vanishes_for_a_constant_torque_offset(robots, cpu_dynamics):
+    """A constant 3 N m actuator bias on every joint: the analytic case, f_check = M^-1 d."""
+    u = Uncertainty(torque_offset=3.0)
+    q_err, obs_err, loss, _ = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0)
+    q0, obs0, _, _ = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0, config=DynamicInversionConfig(adapt=False))
+    late = slice(3000, 4000)
+    assert obs_err[late].mean() < 0.1 * obs0[late].mean() and q_err[late].max() < 0.1 * q0[late].max()
+
+
 def test_observer_error_vanishes_for_a_constant_wrench(robots, cpu_dynamics):
     d = (WrenchDisturbance("forearm_link", "step", force=(0.0, 0.0, -40.0), start=0.5),)
     q_err, obs_err, loss, _ = _run(robots, cpu_dynamics, disturbances=d, duration=4.0)
@@ -74,9 +83,11 @@ def test_observer_error_vanishes_for_a_constant_wrench(robots, cpu_dynamics):
 def test_weights_stay_bounded_and_finite_under_a_1000_newton_impulse(robots, cpu_dynamics):
     d = (WrenchDisturbance("forearm_link", "impulse_train", force=(0.0, 1000.0, 0.0), start=1.0, period=10.0, width=0.05),)
     config = DynamicInversionConfig(update=UpdateLawConfig(rate=1e-3, bound=5.0))
-    q_err, _, _, ctrl = _run(robots, cpu_dynamics, disturbances=d, config=config, duration=2.0)
+    q_err, _, _, ctrl = _run(robots, cpu_dynamics, disturbances=d, config=config, duration=3.0)
     for p in ctrl.net.parameters():  # the torch module sees the online updates (shared memory)
         assert torch.isfinite(p).all() and torch.linalg.vector_norm(p) <= 5.0 + 1e-9
+    assert q_err[1000:1100].max() > 0.1  # the impulse really threw the arm off ...
+    assert q_err[2800:].max() < 1e-3  # ... and the controller brought it back
     assert any(torch.linalg.vector_norm(p) > 0 for p in ctrl.net.head.parameters())
     assert np.isfinite(q_err).all()
 
@@ -126,7 +137,7 @@ def test_fast_mlp_matches_the_torch_module(activation, rng):
     with torch.no_grad():
         for p in net.parameters():
             p.normal_(0, 0.5)
-    mlp = FastMLP(net, activation)
+    mlp = FastMLP(net)
     x = rng.normal(0, 1, 6)
     xt = torch.from_numpy(x)
     out = net(xt)
@@ -153,8 +164,8 @@ def test_update_laws_do_what_they_say(rng):
     assert all(np.linalg.norm(p) <= 0.5 + 1e-12 for p in params)
     before = [p.copy() for p in params]
     UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6, bound_mode="sigma", sigma=0.1)).step(grads)
-    for b, p, g in zip(before, params, grads):
-        np.testing.assert_allclose(p, (b - 1e-3 * np.sign(g)) * 0.9)
+    for b, p, g in zip(before, params, grads):  # W - eta (sign(g) + sigma W'), W' the stepped W
+        np.testing.assert_allclose(p, (b - 1e-3 * np.sign(g)) * (1 - 1e-3 * 0.1))
     # Adam's first step moves every weight by about the rate, against its gradient's sign
     before = [p.copy() for p in params]
     UpdateLaw(params, UpdateLawConfig(law="adam", rate=1e-3, bound=1e6)).step(grads)
@@ -162,22 +173,30 @@ def test_update_laws_do_what_they_say(rng):
         np.testing.assert_allclose(p - b, -1e-3 * np.sign(g), rtol=1e-4)
 
 
-def test_non_finite_measurement_and_output_hold_a_safe_torque(robots, cpu_dynamics):
+def test_non_finite_input_and_weights_are_caught_and_the_run_goes_on(robots, cpu_dynamics):
     r = robots["ur5e"]
     ctrl = AdaptiveDynamicInversion(cpu_dynamics["ur5e"])
     ref = (r.home_q, np.zeros(r.n), np.zeros(r.n))
-    tau, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
-    assert not info.fault and np.all(np.isfinite(tau))
     bad = r.home_q.copy()
     bad[2] = np.nan
+    # a fault before any good step holds gravity compensation at the reference
+    held, info = ctrl.step(bad, np.zeros(r.n), *ref)
+    gravity = cpu_dynamics["ur5e"].bias_forces(r.home_q[None], np.zeros((1, r.n)))[0]
+    assert info.fault == "non-finite measurement"
+    np.testing.assert_allclose(held, gravity, atol=1e-9)
+    tau, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
+    assert not info.fault and np.all(np.isfinite(tau))
     held, info = ctrl.step(bad, np.zeros(r.n), *ref)
     assert info.fault == "non-finite measurement"
-    np.testing.assert_array_equal(held, tau)
+    np.testing.assert_array_equal(held, tau)  # then the last safe torque
+    # NaN weights: the network falls back to its initial weights (f_hat = 0) and learning goes on
     with torch.no_grad():
-        ctrl.net.head.bias.fill_(np.inf)
-    held, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
-    assert info.fault == "non-finite network output" and np.all(np.isfinite(held))
-    assert ctrl.faults == 2
+        ctrl.net.body[0].weight.fill_(np.nan)
+    tau2, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
+    assert info.fault == "non-finite network output: weights reset" and np.all(np.isfinite(tau2))
+    assert np.all(info.f_hat == 0) and all(torch.isfinite(p).all() for p in ctrl.net.parameters())
+    tau3, info = ctrl.step(r.home_q + 1e-3, np.zeros(r.n), *ref)
+    assert not info.fault and np.all(np.isfinite(tau3)) and ctrl.faults == 3
 
 
 def test_adaptive_controller_in_an_episode(robots, cpu_dynamics):

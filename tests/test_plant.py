@@ -78,6 +78,8 @@ def test_model_errors_are_applied(robots):
     np.testing.assert_allclose(plant.model.dof_frictionloss, 0.3)
     tau_applied, _ = plant.step(np.full(r.n, 10.0))
     np.testing.assert_allclose(tau_applied, 11.0)
+    biased = Plant(r, Uncertainty(torque_offset=-2.0))
+    np.testing.assert_allclose(biased.step(np.full(r.n, 10.0))[0], 8.0)
     tau_applied, _ = plant.step(np.full(r.n, 1000.0))
     np.testing.assert_allclose(tau_applied, r.torque_limit)  # saturated at the actuator limit
 

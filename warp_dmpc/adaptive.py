@@ -68,7 +68,7 @@ class UpdateLawConfig:
     rate: float = 1e-3  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
     bound: float = 20.0  # Frobenius norm bound of every parameter tensor
     bound_mode: str = "projection"  # projection onto the bound, or sigma-modification (leakage)
-    sigma: float = 1e-3  # leakage rate of sigma-modification, per step, as a fraction of eta
+    sigma: float = 0.01  # sigma-modification: W <- W - eta (update + sigma W), on every update
     dead_zone: float = 1e-4  # rad/s: no update while every observer velocity error is below this
     # (the sign of a vanishing gradient is still +-1: without a dead zone the weights random-walk;
     # 1e-4 rad/s sits above the residual of the plant's discrete step, about 2e-5 rad/s)
@@ -122,6 +122,7 @@ class UncertaintyNet(nn.Module):
         self.body = nn.Sequential(*layers)
         self.head = head
         self.scale = config.output_scale
+        self.activation = config.activation
         self.n = n
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
@@ -144,13 +145,15 @@ class FastMLP:
     and update of a 4 x 64 network) would leave no room in a 1 ms control step; these few
     matrix-vector products take tens of microseconds. Checked against torch autograd in tests."""
 
-    def __init__(self, net: UncertaintyNet, activation: str):
+    def __init__(self, net: UncertaintyNet):
         layers = net.linear_layers()
+        activation = net.activation
         self.weights = [layer.weight.detach().numpy() for layer in layers]  # views, [out, in]
         self.biases = [layer.bias.detach().numpy() for layer in layers]
         self.params = [p for pair in zip(self.weights, self.biases) for p in pair]
         self.activation, self.scale, self.n = activation, net.scale, net.n
         self._inputs: list[np.ndarray] = []  # the input of every layer, from the last forward
+        self._pre: list[np.ndarray] = []  # every hidden layer's pre-activation
         self._outputs: list[np.ndarray] = []  # every hidden layer's activation output
 
     def _act(self, z: np.ndarray) -> np.ndarray:
@@ -233,7 +236,7 @@ class UpdateLaw:
                 v_hat = self._v[i] / (1 - b2**self._t)
                 p -= c.rate * m_hat / (np.sqrt(v_hat) + self.ADAM_EPS)
             if c.bound_mode == "sigma":
-                p *= 1.0 - c.sigma
+                p *= 1.0 - c.rate * c.sigma
             else:
                 norm = np.linalg.norm(p)
                 if norm > c.bound:
@@ -271,8 +274,9 @@ class AdaptiveDynamicInversion:
         self.dt = dyn.robot.timestep if dt is None else dt
         n = self.n
         self.net = UncertaintyNet(n, config.network, seed)
-        self.mlp = FastMLP(self.net, config.network.activation)
+        self.mlp = FastMLP(self.net)
         self.law = UpdateLaw(self.mlp.params, config.update)
+        self._initial_params = [p.copy() for p in self.mlp.params]  # the fallback: f_hat = 0
         self.record_gradients = False  # when True, `gradient_norms` gets each update's per-layer norms
         self.gradient_norms: list[np.ndarray] = []
         self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
@@ -295,34 +299,37 @@ class AdaptiveDynamicInversion:
         self.reset()
 
     def reset(self) -> None:
+        """Restart the observer and the counters for a new run; the weights (what the network has
+        learned) are kept."""
         self.x_hat: np.ndarray | None = None  # observer prediction for the coming step
         self._have_forward = False  # the MLP holds the forward pass of x_prev, for the update
-        self.last_safe_tau = np.zeros(self.n)
+        self.last_safe_tau: np.ndarray | None = None  # None: hold gravity compensation
         self.saturated_steps = 0
         self.steps = 0
+        self.updates = 0
         self.faults = 0
 
-    def _model_acceleration(self, q, qd, tau) -> np.ndarray:
+    def _model_acceleration(self, q, qd, tau, mass=None) -> np.ndarray:
         """The model's acceleration at (q, qd, tau): nominal forward dynamics (residual mode) or
-        M^-1 tau (full mode, which learns the rest)."""
+        M^-1 tau (full mode, which learns the rest; `mass` is M(q) when already known)."""
         if self.config.network.mode == "residual":
             n = self.n
             self._px[:n], self._px[n:] = q, qd
             self._ptau[:] = tau
             self._point.launch_forward_dynamics()
             return self._pqdd.copy()
-        return np.linalg.solve(self._mass_matrix(q), tau)
+        return np.linalg.solve(self._mass_matrix(q) if mass is None else mass, tau)
 
     def _mass_matrix(self, q) -> np.ndarray:
         self._px[: self.n] = q
         self._point.launch_mass_matrix()
         return self._mass.copy()
 
-    def _torque(self, q, qd, qdd_cmd) -> np.ndarray:
+    def _torque(self, q, qd, qdd_cmd, mass=None) -> np.ndarray:
         """u = M qdd_cmd + h (residual) or M qdd_cmd (full), from the nominal Warp model."""
         n = self.n
         if self.config.network.mode == "full":
-            return self._mass_matrix(q) @ qdd_cmd
+            return mass @ qdd_cmd
         self._px[:n], self._px[n:] = q, qd
         self._pqdd[:] = qdd_cmd
         self._point.launch_inverse_dynamics()
@@ -336,26 +343,37 @@ class AdaptiveDynamicInversion:
         x = np.concatenate([q, qd])
         self.steps += 1
         if not np.all(np.isfinite(x)):
-            return self._hold("non-finite measurement")
+            return self._hold("non-finite measurement", q_ref)
         e = np.zeros(2 * n) if self.x_hat is None else x - self.x_hat
         loss = 0.5 * float(e @ (self.weight * e))
+        fault = ""
         if c.adapt and self._have_forward and np.abs(e[n:]).max() >= c.update.dead_zone:
             # dL/df_hat(x_prev) through the one-step sensitivity dx_hat/df_hat = dt [0; I].
             grads = self._gradients(-self.dt * (self.weight[n:] * e[n:]))
-            if self.record_gradients:
-                self.gradient_norms.append(np.array([np.linalg.norm(g) for g in grads[0::2]]))
-            self.law.step(grads)
+            if all(np.all(np.isfinite(g)) for g in grads):
+                if self.record_gradients:
+                    self.gradient_norms.append(np.array([np.linalg.norm(g) for g in grads[0::2]]))
+                self.law.step(grads)
+                self.updates += 1
+            else:  # skip the update: the weights stay as they were
+                fault = "non-finite gradient: update skipped"
+                self.faults += 1
         f_hat = self._forward(x) if c.adapt else np.zeros(n)
         self._have_forward = c.adapt
         if not np.all(np.isfinite(f_hat)):
-            self._have_forward = False
-            return self._hold("non-finite network output")
+            # Fall back to the nominal model (f_hat = 0: the initial weights) and go on learning.
+            for p, p0 in zip(self.mlp.params, self._initial_params):
+                p[...] = p0
+            f_hat = self._forward(x)
+            fault = "non-finite network output: weights reset"
+            self.faults += 1
         err, derr = q - q_ref, qd - qd_ref
         s = derr + c.lam * err
         qdd_cmd = qdd_ref - c.lam * derr - c.gamma * s - f_hat
-        tau = self._torque(q, qd, qdd_cmd)
+        mass = self._mass_matrix(q) if c.network.mode == "full" else None
+        tau = self._torque(q, qd, qdd_cmd, mass)
         if not np.all(np.isfinite(tau)):
-            return self._hold("non-finite torque")
+            return self._hold("non-finite torque", q_ref)
         tau_sat = np.clip(tau, -self.limit, self.limit)
         saturated = bool(np.any(tau_sat != tau))
         self.saturated_steps += saturated
@@ -363,12 +381,12 @@ class AdaptiveDynamicInversion:
         obs = self._obs
         obs["x"][:] = x
         obs["x_hat"][:] = x if self.x_hat is None else self.x_hat
-        obs["qdd"][:] = self._model_acceleration(q, qd, tau_sat)
+        obs["qdd"][:] = self._model_acceleration(q, qd, tau_sat, mass)
         obs["f_hat"][:] = f_hat
         self._observer.launch()
         self.x_hat = obs["x_hat_next"].copy()
         self.last_safe_tau = tau_sat
-        return tau_sat, StepInfo(e, loss, f_hat, saturated)
+        return tau_sat, StepInfo(e, loss, f_hat, saturated, fault)
 
     def _forward(self, x: np.ndarray) -> np.ndarray:
         if self.learning == "numpy":
@@ -384,9 +402,15 @@ class AdaptiveDynamicInversion:
         self._f_torch.backward(torch.from_numpy(grad_f))
         return [p.grad.numpy() for p in self.net.parameters()]
 
-    def _hold(self, reason: str) -> tuple[np.ndarray, StepInfo]:
-        """Hold the last safe torque; skip learning this step and restart the observer."""
+    def _hold(self, reason: str, q_ref) -> tuple[np.ndarray, StepInfo]:
+        """Hold the last safe torque (gravity compensation at the reference if there is none yet);
+        skip learning this step and restart the observer."""
         self.faults += 1
         self.x_hat, self._have_forward = None, False
         n = self.n
+        if self.last_safe_tau is None:
+            self._px[:n], self._px[n:] = q_ref, 0.0
+            self._pqdd[:] = 0.0
+            self._point.launch_inverse_dynamics()
+            self.last_safe_tau = np.clip(self._ptau, -self.limit, self.limit)
         return self.last_safe_tau.copy(), StepInfo(np.zeros(2 * n), 0.0, np.zeros(n), False, fault=reason)

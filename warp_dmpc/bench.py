@@ -163,10 +163,11 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     return rows
 
 
-def bench_control(robot_name: str = "ur5e", steps: int = 3000) -> list[dict]:
+def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     """Latency of one adaptive control step (observer, f_hat update, torque) on one core, in the
     closed loop of scenario a (the plant's step is not timed), against the same step with the
-    network's forward, backward and update through torch autograd."""
+    network's forward, backward and update through torch autograd. Steps inside the dead zone
+    skip the backward pass and the update: the figures over the update steps alone are given too."""
     import torch
 
     from .adaptive import AdaptiveDynamicInversion
@@ -188,15 +189,21 @@ def bench_control(robot_name: str = "ur5e", steps: int = 3000) -> list[dict]:
             plant.reset(ref.q[0], ref.qd[0])
             plant.schedule(len(ref.t))
             latency = np.zeros(len(ref.t))
+            updated = np.zeros(len(ref.t), dtype=bool)
             for k in range(len(ref.t)):
                 q, qd = plant.measure()
+                before = ctrl.updates
                 start = time.perf_counter()
                 tau = ctrl(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
                 latency[k] = time.perf_counter() - start
+                updated[k] = ctrl.updates > before
                 plant.step(tau)
-            us = latency[10:] * 1e6  # the first steps load and warm everything
+            us, upd = latency[10:] * 1e6, updated[10:]  # the first steps load and warm everything
             rows.append({"learning": learning, "steps": len(us), "p50_us": float(np.percentile(us, 50)),
-                         "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())})
+                         "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
+                         "update_fraction": float(upd.mean()),
+                         "update_p50_us": float(np.percentile(us[upd], 50)) if upd.any() else float("nan"),
+                         "update_p99_us": float(np.percentile(us[upd], 99)) if upd.any() else float("nan")})
     finally:
         torch.set_num_threads(threads)
     for row in rows:

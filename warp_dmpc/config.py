@@ -85,12 +85,14 @@ class Uncertainty:
     damping_scale: float = 1.0  # joint damping times this
     friction_loss: float = 0.0  # N m of dry friction added to every joint
     friction_scale: float = 1.0  # the model's own friction loss times this
-    actuator_gain_error: float = 0.0  # applied torque = (1 + error) * command
+    actuator_gain_error: float = 0.0  # applied torque = (1 + error) * command + offset
+    torque_offset: float = 0.0  # N m, a constant actuator bias on every joint
     q_noise_std: float = 0.0  # rad, measurement noise
     qd_noise_std: float = 0.0  # rad/s
 
     def validate(self, where: str = "uncertainty") -> None:
-        check_finite(where, payload_com=self.payload_com, actuator_gain_error=self.actuator_gain_error)
+        check_finite(where, payload_com=self.payload_com, actuator_gain_error=self.actuator_gain_error,
+                     torque_offset=self.torque_offset)
         check_non_negative(where, payload_mass=self.payload_mass, friction_loss=self.friction_loss,
                       q_noise_std=self.q_noise_std, qd_noise_std=self.qd_noise_std,
                       damping_scale=self.damping_scale, friction_scale=self.friction_scale)

@@ -59,10 +59,15 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
         q_m, qd_m = plant.measure()
         rec["q_meas"][k], rec["qd_meas"][k] = q_m, qd_m
         rec["payload_mass"][k] = plant.payload_mass
-        tau = controller(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
+        if isinstance(controller, AdaptiveDynamicInversion):
+            tau, info = controller.step(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
+            rec["fault"][k] = bool(info.fault)
+        else:
+            tau = controller(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
         rec["tau"][k] = tau
         rec["tau_applied"][k], rec["qdd"][k] = plant.step(tau)
 
+    rec["saturated"][:] = np.any(np.abs(rec["tau"]) >= robot.torque_limit - 1e-9, axis=1)
     rec["t"][:] = reference.t
     rec["wrench"][:] = wrench
     rec["q_ref"][:], rec["qd_ref"][:], rec["qdd_ref"][:] = reference.q, reference.qd, reference.qdd

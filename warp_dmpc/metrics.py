@@ -46,4 +46,5 @@ def tracking_metrics(record: dict, onsets=(), torque_limit=None, threshold: floa
         "worst_recovery_s": max(recovery) if recovery else 0.0,
         "saturation": 0.0 if torque_limit is None
         else float(np.mean(np.any(np.abs(record["tau"]) >= np.asarray(torque_limit) - 1e-9, axis=1))),
+        "faults": int(np.sum(record["fault"])) if "fault" in record else 0,
     }

@@ -92,6 +92,7 @@ class Plant:
         self._limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, np.inf)
         self._neg_limit = -self._limit
         self._gain = 1.0 + uncertainty.actuator_gain_error
+        self._offset = uncertainty.torque_offset
         self._dt_sim = robot.timestep
         self._qfrc_view = self.data.qfrc_applied[self.dofs]
         self._qacc_view = self.data.qacc[self.dofs]
@@ -224,8 +225,8 @@ class Plant:
         the hot loop of data generation: slices instead of fancy indexing, no temporaries."""
         d = self.data
         tau = self._qfrc_view  # the torque is clipped in place in MuJoCo's own buffer
-        if self._gain != 1.0:
-            tau_cmd = np.multiply(tau_cmd, self._gain)
+        if self._gain != 1.0 or self._offset != 0.0:
+            tau_cmd = np.multiply(tau_cmd, self._gain) + self._offset
         np.maximum(tau_cmd, self._neg_limit, out=tau)
         np.minimum(tau, self._limit, out=tau)
         qdd = None

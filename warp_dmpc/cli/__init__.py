@@ -195,7 +195,7 @@ def experiment_adaptive(
     robot: str = typer.Option("ur5e", help="Robot."),
     scenarios: str = typer.Option("a,b,c,d,e,f", help="Built-in scenarios or a scenario TOML file."),
     law: str = typer.Option("sign", help="Update law: sign, gradient or adam."),
-    rate: float = typer.Option(None, help="Update rate eta [default: the law's default]."),
+    rate: float = typer.Option(None, help="Update rate eta [default: 1e-3, tuned for the sign law; the plain gradient needs about 100]."),
     out: Path = typer.Option(Path("runs/adaptive"), help="Folder for results.json, results.md, tracking_error.png."),
 ) -> None:
     """Adaptive dynamic inversion vs the same controller without adaptation, on the scenarios."""
@@ -252,7 +252,7 @@ def experiment_full_mode(
 @handle_errors
 def bench_control_cmd(
     robot: str = typer.Option("ur5e", help="Robot to control."),
-    steps: int = typer.Option(3000, min=100, help="Control steps of scenario a to time."),
+    steps: int = typer.Option(6000, min=100, help="Control steps of scenario a to time (its force starts at 2 s)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
     """p50 and p99 latency of the adaptive control step on one core, vs the same step in plain torch."""
@@ -261,12 +261,14 @@ def bench_control_cmd(
 
     rows = bench_control(robot, steps)
     table = Table(title=f"Adaptive dynamic inversion step, {robot}, scenario a, one core")
-    for h in ("network pass", "steps", "p50 us", "p99 us", "max us", "p99 / torch"):
+    for h in ("network pass", "steps", "p50 us", "p99 us", "max us", "p99 / torch", "update steps",
+              "p50 us (updates)", "p99 us (updates)"):
         table.add_column(h, justify="right")
     for r in rows:
         label = "numpy on torch's weights" if r["learning"] == "numpy" else "torch autograd (baseline)"
         table.add_row(label, str(r["steps"]), f"{r['p50_us']:.0f}", f"{r['p99_us']:.0f}", f"{r['max_us']:.0f}",
-                      f"{r['p99_vs_torch']:.2f}x")
+                      f"{r['p99_vs_torch']:.2f}x", f"{r['update_fraction']:.0%}", f"{r['update_p50_us']:.0f}",
+                      f"{r['update_p99_us']:.0f}")
     console.print(table)
     if json_path is not None:
         write_json(json_path, {"benchmark": "control", "robot": robot, "rows": rows})

@@ -72,6 +72,8 @@ FIELDS: dict[str, FieldSpec] = {
     "flange_ref": FieldSpec((3,), "m", "flange position reference in the world frame"),
     "flange_pos": FieldSpec((3,), "m", "true flange position in the world frame"),
     "payload_mass": FieldSpec((), "kg", "payload mass on the flange"),
+    "saturated": FieldSpec((), "1", "1 where a commanded torque was at its limit"),
+    "fault": FieldSpec((), "1", "1 where the controller caught a fault (non-finite input, output or gradient)"),
 }
 
 #: Fields every dataset must have: the ones training transitions are made of.
