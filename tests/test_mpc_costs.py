@@ -1,0 +1,88 @@
+"""The MPC's rollout cost kernels: values, adjoints against finite differences, tightening."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_dmpc.config import ConfigError
+from warp_dmpc.mpc import CostConfig, RolloutCost, tightening
+
+
+def _plan(robot, K, N, rng, speed=0.5):
+    n = robot.n
+    x = np.concatenate([robot.home_q + rng.normal(0, 0.05, (K, N + 1, n)), rng.uniform(-speed, speed, (K, N + 1, n))], 2)
+    v = rng.normal(0, 5, (K, N, n))
+    reference = x + rng.normal(0, 0.01, x.shape)
+    return x, v, reference, x[:, -1] + rng.normal(0, 0.01, (K, 2 * n)), rng.normal(0, 5, (K, n))
+
+
+def test_cost_inside_the_constraints_is_the_quadratic_form(robots, rng):
+    r = robots["planar2"]
+    cfg = CostConfig()
+    x, v, ref, xz, vz = _plan(r, 3, 4, rng)
+    cost = RolloutCost(r, cfg, 3, 4).evaluate(x, v, ref, xz, vz)
+    n = r.n
+    q_w = np.concatenate([np.full(n, cfg.q_weight), np.full(n, cfg.qd_weight)])
+    expected = ((x[:, :4] - ref[:, :4]) ** 2 * q_w).sum((1, 2)) + cfg.r_weight * ((v - vz[:, None]) ** 2).sum((1, 2))
+    expected += cfg.offset_weight * ((xz - ref[:, 4]) ** 2).sum(1)
+    np.testing.assert_allclose(cost, expected, rtol=1e-12)
+
+
+def test_cost_adjoints_match_finite_differences(robots, rng):
+    """With the position, speed, torque and terminal-set penalties all active."""
+    r = robots["ur5e"]
+    cfg = CostConfig(w_bar=0.05, alpha=0.01, mu=50.0)
+    K, N = 2, 5
+    x, v, ref, xz, vz = _plan(r, K, N, rng, speed=3.3)  # beyond pi rad/s on some joints
+    v[0, 1, 0] = 160.0  # beyond the 150 N m limit
+    x[1, 2, 2] = 3.2  # beyond the elbow's pi
+    c = RolloutCost(r, cfg, K, N)
+    c.set_inputs(x, v, ref, xz, vz)
+    tape = wp.Tape()
+    with tape:
+        c.launch()
+    assert np.all(c.terminal_violation.numpy() > 0) and c.violation.numpy().max() > 0
+    tape.backward(grads={c.cost: wp.array(np.ones(K), dtype=wp.float64)})
+    grads = [a.grad.numpy().copy() for a in (c.x, c.v, c.x_zeta, c.v_zeta)]
+    inputs = [x, v, xz, vz]
+
+    def total(args):
+        return c.evaluate(args[0], args[1], ref, args[2], args[3]).sum()
+
+    for which, (arr, grad) in enumerate(zip(inputs, grads)):
+        for idx in list(np.ndindex(arr.shape))[:: max(1, arr.size // 40)]:
+            plus = [a.copy() for a in inputs]
+            minus = [a.copy() for a in inputs]
+            plus[which][idx] += 1e-6
+            minus[which][idx] -= 1e-6
+            fd = (total(plus) - total(minus)) / 2e-6
+            assert grad[idx] == pytest.approx(fd, rel=1e-5, abs=1e-4), (which, idx)
+
+
+def test_constraints_tighten_along_the_horizon_and_with_w_bar(robots):
+    """A plan at 97% of the speed limit: feasible without tightening; with w_bar the stage
+    margin (1 - rho^i)/(1 - rho) w_bar grows along the horizon and cuts it off from the stage
+    the formula says."""
+    r = robots["ur5e"]
+    K, N, n = 1, 10, r.n
+    x = np.zeros((K, N + 1, 2 * n))
+    x[..., :n] = r.home_q
+    x[..., n:] = 0.97 * r.velocity_limit
+    args = (x, np.zeros((K, N, n)), x.copy(), x[:, -1], np.zeros((K, n)))
+    slack = 0.03 * np.pi
+    for w_bar in (0.0, 0.02, 0.05):
+        cfg = CostConfig(w_bar=w_bar)
+        c = RolloutCost(r, cfg, K, N)
+        c.evaluate(*args)
+        violation = c.violation.numpy()[0]
+        np.testing.assert_allclose(violation, -slack + tightening(cfg, np.arange(N)), atol=1e-12)
+        expected_first = np.argmax(tightening(cfg, np.arange(N)) > slack) if w_bar else None
+        violated = np.flatnonzero(violation > 0)
+        assert (violated[0] if len(violated) else None) == (expected_first if expected_first else None)
+
+
+def test_bad_cost_config():
+    with pytest.raises(ConfigError, match="rho: must be in \\(0, 1\\)"):
+        CostConfig(rho=1.0).validate()
+    with pytest.raises(ConfigError, match="alpha: must be positive"):
+        CostConfig(alpha=0.0).validate()
