@@ -86,3 +86,40 @@ def test_bad_cost_config():
         CostConfig(rho=1.0).validate()
     with pytest.raises(ConfigError, match="alpha: must be positive"):
         CostConfig(alpha=0.0).validate()
+
+
+def test_gradient_mpc_objective_gradients_and_a_solve(robots):
+    """The solver's gradients (rollout adjoint + cost Tape + setpoint Jacobian) against central
+    differences, and a solve that lowers the objective, respects the torque bounds and shifts."""
+    from warp_dmpc.dynamics import ArmDynamics
+    from warp_dmpc.mpc import GradientMPC, SolverConfig
+
+    r = robots["planar2"]
+    mpc = GradientMPC(ArmDynamics(r), CostConfig(), SolverConfig(horizon=10, dt_mpc=0.01, iterations=25))
+    n = r.n
+    x0 = np.concatenate([r.home_q, np.zeros(n)])
+    ref = np.tile(np.concatenate([r.home_q + np.array([0.1, -0.05]), np.zeros(n)]), (11, 1))
+    v, qz = mpc.v + 1.0, mpc.q_zeta + 0.01
+    _, gv, gq = mpc.objective(x0, ref, v, qz)
+    for idx in [(0, 0), (4, 1), (8, 0)]:
+        e = np.zeros_like(v)
+        e[idx] = 1e-4
+        fd = (mpc.objective(x0, ref, v + e, qz, False)[0] - mpc.objective(x0, ref, v - e, qz, False)[0]) / 2e-4
+        assert gv[idx] == pytest.approx(fd, rel=1e-5, abs=1e-6)
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = 1e-5
+        fd = (mpc.objective(x0, ref, v, qz + e, False)[0] - mpc.objective(x0, ref, v, qz - e, False)[0]) / 2e-5
+        assert gq[j] == pytest.approx(fd, rel=1e-5)
+    before = mpc.objective(x0, ref, mpc.v, mpc.q_zeta, False)[0]
+    result = mpc.solve(x0, ref)
+    assert result.cost < 0.7 * before and result.violation < 0
+    assert np.all(np.abs(result.controls) <= r.torque_limit + 1e-12)
+    np.testing.assert_array_equal(mpc.v[:-1], result.controls[1:])  # warm start for the next solve
+
+
+def test_solver_refuses_a_step_that_does_not_fit_the_plant(robots):
+    from warp_dmpc.mpc import SolverConfig
+
+    with pytest.raises(ConfigError, match="dt_mpc: 0.0025 s is not a multiple of the plant step"):
+        SolverConfig(dt_mpc=0.0025).validate(robots["ur5e"])

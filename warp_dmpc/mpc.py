@@ -117,3 +117,124 @@ class RolloutCost:
         self.set_inputs(x, v, reference, x_zeta, v_zeta)
         self.launch()
         return self.cost.numpy().copy()
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """The gradient MPC's horizon, step and budget."""
+
+    horizon: int = 30  # N stages
+    dt_mpc: float = 0.01  # s per stage, a multiple of the plant step (controls are held over it)
+    iterations: int = 20  # fixed budget per solve
+    rate_torque: float = 2.0  # Adam step on the controls, N m
+    rate_setpoint: float = 0.02  # Adam step on the setpoint's joint angles, rad
+
+    def validate(self, robot: RobotModel, where: str = "solver") -> None:
+        if self.horizon < 1 or self.iterations < 1:
+            raise ConfigError(f"{where}: horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
+        check_positive(where, dt_mpc=self.dt_mpc, rate_torque=self.rate_torque, rate_setpoint=self.rate_setpoint)
+        hold = self.dt_mpc / robot.timestep
+        if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
+            raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the plant step {robot.timestep} s")
+
+
+@dataclass
+class SolveResult:
+    control: np.ndarray  # [n] the first planned control: u_L
+    state: np.ndarray  # [2n] the first planned state after it: x_d
+    plan: np.ndarray  # [N+1, 2n] planned states at the stages
+    controls: np.ndarray  # [N, n]
+    setpoint: np.ndarray  # [2n] x_zeta
+    cost: float
+    violation: float  # largest tightened-constraint value over the plan (> 0: violated)
+    terminal_violation: float
+    seconds: float
+
+
+class GradientMPC:
+    """Robust tracking MPC solved by gradient steps through the Warp rollout and cost adjoints.
+
+    Decision variables: the controls of the N stages and the setpoint's joint angles q_zeta (its
+    velocity is zero and its control the gravity torque at q_zeta: the steady-state condition
+    holds by construction). Adam steps with the torques projected onto their bounds; warm start
+    from the previous plan shifted by one stage."""
+
+    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: SolverConfig = SolverConfig()):
+        import time
+
+        self._time = time
+        robot = dyn.robot
+        solver.validate(robot)
+        self.dyn, self.robot, self.n = dyn, robot, robot.n
+        self.solver, self.cost_config = solver, cost
+        self.N = solver.horizon
+        self.hold = int(round(solver.dt_mpc / robot.timestep))
+        self.rollout = dyn.rollout_problem(1, self.N * self.hold)
+        self.cost = RolloutCost(robot, cost, 1, self.N)
+        self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, 1e9)
+        self._eps = 1e-6
+        self.reset(robot.home_q)
+
+    def reset(self, q) -> None:
+        n = self.n
+        g = self.dyn.bias_forces(np.asarray(q)[None], np.zeros((1, n)))[0]
+        self.v = np.tile(g, (self.N, 1))
+        self.q_zeta = np.array(q, dtype=np.float64)
+        self._adam = [np.zeros_like(self.v), np.zeros_like(self.v), np.zeros(n), np.zeros(n), 0]
+
+    def _gravity_and_jacobian(self, q):
+        """g(q) [n] and dg/dq [n, n] by central differences in one batched launch."""
+        n, eps = self.n, self._eps
+        points = np.vstack([q, q + eps * np.eye(n), q - eps * np.eye(n)])
+        g = self.dyn.bias_forces(points, np.zeros_like(points))
+        return g[0], ((g[1 : n + 1] - g[n + 1 :]) / (2 * eps)).T
+
+    def objective(self, x0, reference, v, q_zeta, gradients: bool = True):
+        """(cost, d/dv [N, n], d/dq_zeta [n]) of a plan; reference [N+1, 2n]."""
+        n, N, hold = self.n, self.N, self.hold
+        x = self.rollout.forward(np.asarray(x0)[None], np.repeat(v, hold, axis=0)[None])
+        g, dg = self._gravity_and_jacobian(q_zeta)
+        x_zeta = np.concatenate([q_zeta, np.zeros(n)])
+        c = self.cost
+        c.set_inputs(x[:, ::hold], v[None], np.asarray(reference)[None], x_zeta[None], g[None])
+        if not gradients:
+            c.launch()
+            return float(c.cost.numpy()[0]), None, None
+        tape = wp.Tape()
+        with tape:
+            c.launch()
+        tape.backward(grads={c.cost: wp.array(np.ones(1), dtype=wp.float64, device=c.device)})
+        seed = np.zeros_like(x)
+        seed[:, ::hold] = c.x.grad.numpy()
+        _, g_tau, _ = self.rollout.backward(seed)
+        grad_v = c.v.grad.numpy()[0] + g_tau[0].reshape(N, hold, n).sum(axis=1)
+        grad_q = c.x_zeta.grad.numpy()[0, :n] + dg.T @ c.v_zeta.grad.numpy()[0]
+        value = float(c.cost.numpy()[0])
+        tape.zero()
+        return value, grad_v, grad_q
+
+    def solve(self, x0, reference) -> SolveResult:
+        """Plan from the measured state x0 [2n] along reference [N+1, 2n]."""
+        start = self._time.perf_counter()
+        s, (m_v, v_v, m_q, v_q, t) = self.solver, self._adam
+        b1, b2, eps = 0.9, 0.999, 1e-8
+        for _ in range(s.iterations):
+            _, gv, gq = self.objective(x0, reference, self.v, self.q_zeta)
+            t += 1
+            m_v, v_v = b1 * m_v + (1 - b1) * gv, b2 * v_v + (1 - b2) * gv * gv
+            m_q, v_q = b1 * m_q + (1 - b1) * gq, b2 * v_q + (1 - b2) * gq * gq
+            self.v = self.v - s.rate_torque * (m_v / (1 - b1**t)) / (np.sqrt(v_v / (1 - b2**t)) + eps)
+            self.q_zeta = self.q_zeta - s.rate_setpoint * (m_q / (1 - b1**t)) / (np.sqrt(v_q / (1 - b2**t)) + eps)
+            self.v = np.clip(self.v, -self.limit, self.limit)  # projection onto the torque bounds
+        self._adam = [m_v, v_v, m_q, v_q, t]
+        cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=False)
+        plan = self.rollout.x.numpy()[0, :: self.hold].copy()
+        result = SolveResult(
+            control=self.v[0].copy(), state=plan[1].copy(), plan=plan, controls=self.v.copy(),
+            setpoint=np.concatenate([self.q_zeta, np.zeros(self.n)]), cost=cost,
+            violation=float(self.cost.violation.numpy().max()),
+            terminal_violation=float(self.cost.terminal_violation.numpy()[0]),
+            seconds=self._time.perf_counter() - start,
+        )
+        self.v = np.vstack([self.v[1:], self.v[-1:]])  # warm start: the plan shifted by a stage
+        return result
