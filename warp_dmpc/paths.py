@@ -677,6 +677,13 @@ def via_duration(spec: PathSpec, hold: float = 1.0) -> float:
     return spec.start_time + len(spec.points) * spec.segment_time + hold
 
 
+def motion_plane_normal(robot: RobotModel) -> np.ndarray | None:
+    """The common joint axis (world frame, at home) of a planar arm (n < 6, all axes parallel),
+    the normal of its plane of motion; None for other arms."""
+    task = _Task(robot)
+    return task.normal if task.kind == "plane" else None
+
+
 def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
     """The six paths of METHOD section 9 for `robot`, keyed "a" to "f".
 
@@ -719,5 +726,5 @@ def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
 
 __all__ = [
     "DEFAULT_DURATIONS", "JointReference", "KINDS", "PLANES", "PathError", "PathSpec", "cartesian_path",
-    "default_paths", "joint_reference", "via_duration",
+    "default_paths", "joint_reference", "motion_plane_normal", "via_duration",
 ]

@@ -31,7 +31,7 @@ from .config import (
     load_toml,
     to_dict,
 )
-from .paths import PathSpec, default_paths, via_duration
+from .paths import PathSpec, default_paths, motion_plane_normal, via_duration
 from .robots.model import RobotModel
 
 # Which link plays which role in the scenario table, per shipped robot; other arms by position.
@@ -51,32 +51,17 @@ def role_link(robot: RobotModel, role: str) -> str:
     return robot.link_names[int(round(_ROLE_FRACTION[role] * (robot.n - 1)))]
 
 
-def planar_axis(robot: RobotModel) -> np.ndarray | None:
-    """The common joint axis (world frame, at home) of a planar arm, or None."""
-    axes = robot_axes_at_home(robot)
-    if np.all(np.abs(np.abs(axes @ axes[0]) - 1.0) < 1e-9):
-        return axes[0]
-    return None
-
-
-def robot_axes_at_home(robot: RobotModel) -> np.ndarray:
-    from .dynamics import ArmDynamics
-
-    kin = ArmDynamics(robot).kinematics(robot.home_q[None])
-    return np.einsum("nij,nj->ni", kin.link_rot[0], robot.joint_axis)
-
-
-def in_motion_plane(robot: RobotModel, force) -> tuple[float, float, float]:
-    """A force direction a planar arm can feel: its component along the joint axis is turned
-    into the plane's horizontal direction (a 3-D arm gets the force as given)."""
+def in_motion_plane(plane_normal: np.ndarray | None, force) -> tuple[float, float, float]:
+    """A force direction a planar arm (joint axes all along `plane_normal`) can feel: its
+    component along the axis is turned into the plane's horizontal direction; a 3-D arm
+    (`plane_normal` None) gets the force as given."""
     force = np.asarray(force, dtype=np.float64)
-    axis = planar_axis(robot)
-    if axis is None:
+    if plane_normal is None:
         return tuple(force)
-    along = force @ axis
-    horizontal = np.cross(axis, [0.0, 0.0, 1.0])
+    along = force @ plane_normal
+    horizontal = np.cross(plane_normal, [0.0, 0.0, 1.0])
     horizontal = horizontal / np.linalg.norm(horizontal) if np.linalg.norm(horizontal) > 1e-9 else np.array([1.0, 0, 0])
-    return tuple(force - along * axis + along * horizontal)
+    return tuple(force - along * plane_normal + along * horizontal)
 
 
 @dataclass(frozen=True)
@@ -170,7 +155,8 @@ def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
     paths = default_paths(robot)
     k = 1.0 if robot.name == "ur5e" else robot.total_mass / UR5E_MOVING_MASS
     link = lambda role: role_link(robot, role)  # noqa: E731
-    force = lambda f: tuple(k * c for c in in_motion_plane(robot, f))  # noqa: E731
+    normal = motion_plane_normal(robot)
+    force = lambda f: tuple(k * c for c in in_motion_plane(normal, f))  # noqa: E731
     return {
         "a": Scenario("a", 8.0, paths["a"],
                       (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),),
