@@ -176,11 +176,17 @@ class GradientMPC:
         self.reset(robot.home_q)
 
     def reset(self, q) -> None:
+        """Start over from holding q: the gravity torque at every stage, the setpoint at q."""
+        from .adaptive import UpdateLaw, UpdateLawConfig
+
         n = self.n
         g = self.dyn.bias_forces(np.asarray(q)[None], np.zeros((1, n)))[0]
         self.v = np.tile(g, (self.N, 1))
         self.q_zeta = np.array(q, dtype=np.float64)
-        self._adam = [np.zeros_like(self.v), np.zeros_like(self.v), np.zeros(n), np.zeros(n), 0]
+        # Adam, in place on the decision variables; the projection onto the torque bounds is ours.
+        unbounded = dict(law="adam", bound=1e300)
+        self._laws = (UpdateLaw([self.v], UpdateLawConfig(rate=self.solver.rate_torque, **unbounded)),
+                      UpdateLaw([self.q_zeta], UpdateLawConfig(rate=self.solver.rate_setpoint, **unbounded)))
 
     def _gravity_and_jacobian(self, q):
         """g(q) [n] and dg/dq [n, n] by central differences in one batched launch."""
@@ -216,17 +222,12 @@ class GradientMPC:
     def solve(self, x0, reference) -> SolveResult:
         """Plan from the measured state x0 [2n] along reference [N+1, 2n]."""
         start = self._time.perf_counter()
-        s, (m_v, v_v, m_q, v_q, t) = self.solver, self._adam
-        b1, b2, eps = 0.9, 0.999, 1e-8
-        for _ in range(s.iterations):
+        torque_law, setpoint_law = self._laws
+        for _ in range(self.solver.iterations):
             _, gv, gq = self.objective(x0, reference, self.v, self.q_zeta)
-            t += 1
-            m_v, v_v = b1 * m_v + (1 - b1) * gv, b2 * v_v + (1 - b2) * gv * gv
-            m_q, v_q = b1 * m_q + (1 - b1) * gq, b2 * v_q + (1 - b2) * gq * gq
-            self.v = self.v - s.rate_torque * (m_v / (1 - b1**t)) / (np.sqrt(v_v / (1 - b2**t)) + eps)
-            self.q_zeta = self.q_zeta - s.rate_setpoint * (m_q / (1 - b1**t)) / (np.sqrt(v_q / (1 - b2**t)) + eps)
-            self.v = np.clip(self.v, -self.limit, self.limit)  # projection onto the torque bounds
-        self._adam = [m_v, v_v, m_q, v_q, t]
+            torque_law.step([gv])
+            setpoint_law.step([gq])
+            np.clip(self.v, -self.limit, self.limit, out=self.v)  # projection onto the torque bounds
         cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=False)
         plan = self.rollout.x.numpy()[0, :: self.hold].copy()
         result = SolveResult(
@@ -236,5 +237,5 @@ class GradientMPC:
             terminal_violation=float(self.cost.terminal_violation.numpy()[0]),
             seconds=self._time.perf_counter() - start,
         )
-        self.v = np.vstack([self.v[1:], self.v[-1:]])  # warm start: the plan shifted by a stage
+        self.v[:-1] = self.v[1:].copy()  # warm start: the plan shifted by a stage (in place: Adam holds it)
         return result
