@@ -42,13 +42,17 @@ def make_controller(dyn: ArmDynamics, config, dt: float, seed: int):
     return ComputedTorque(dyn, config, seed=seed)
 
 
-def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec) -> dict[str, np.ndarray]:
-    """Run one episode and return its record: {field: array [T, *shape]} (float64)."""
+def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec,
+                controller=None) -> dict[str, np.ndarray]:
+    """Run one episode and return its record: {field: array [T, *shape]} (float64).
+
+    `controller`: one already built (to inspect it afterwards); by default the spec's, seeded."""
     scenario = spec.scenario
     steps = len(reference.t)
     seeds = np.random.SeedSequence(spec.seed).spawn(2)
     plant = Plant(robot, scenario.uncertainty, scenario.disturbances, spec.dt_ctrl, seed=int(seeds[0].generate_state(1)[0]))
-    controller = make_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
+    if controller is None:
+        controller = make_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
     plant.reset(reference.q[0], reference.qd[0])
     wrench = plant.schedule(steps)
 

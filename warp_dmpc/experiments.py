@@ -107,7 +107,7 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     import matplotlib.pyplot as plt
 
     from .adaptive import AdaptiveDynamicInversion
-    from .plant import Plant, PlantDivergedError
+    from .plant import PlantDivergedError
 
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
@@ -119,24 +119,15 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     laws["sign"] = UpdateLawConfig(law="sign")
     runs = {}
     for name, law in laws.items():
-        ctrl = AdaptiveDynamicInversion(dyn, DynamicInversionConfig(network=network, update=law), seed=seed)
+        config = DynamicInversionConfig(network=network, update=law)
+        ctrl = AdaptiveDynamicInversion(dyn, config, seed=seed)  # the same initial weights for every law
         ctrl.record_gradients = True
-        plant = Plant(robot, s.uncertainty, s.disturbances, seed=seed)
-        plant.reset(ref.q[0], ref.qd[0])
-        plant.schedule(len(ref.t))
-        q_log = np.full((len(ref.t), robot.n), np.nan)
-        diverged = ""
-        for k in range(len(ref.t)):
-            q, qd = plant.measure()
-            q_log[k] = plant.q
-            try:
-                plant.step(ctrl(q, qd, ref.q[k], ref.qd[k], ref.qdd[k]))
-            except PlantDivergedError as exc:
-                diverged = str(exc)
-                break
-        steps = int(np.isfinite(q_log[:, 0]).sum())
-        error = np.full(len(ref.t), np.nan)
-        error[:steps] = np.linalg.norm(dyn.kinematics(q_log[:steps]).flange_pos - ref.flange_pos[:steps], axis=1)
+        diverged, error = "", np.full(len(ref.t), np.nan)
+        try:
+            record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, config), controller=ctrl)
+            error = flange_error(record)
+        except PlantDivergedError as exc:
+            diverged = str(exc)
         norms = np.array(ctrl.gradient_norms) if ctrl.gradient_norms else np.zeros((0, hidden_layers + 1))
         runs[name] = {"error": error, "norms": norms, "diverged": diverged, "faults": ctrl.faults}
 
