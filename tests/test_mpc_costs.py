@@ -31,7 +31,7 @@ def test_cost_inside_the_constraints_is_the_quadratic_form(robots, rng):
 def test_cost_adjoints_match_finite_differences(robots, rng):
     """With the position, speed, torque and terminal-set penalties all active."""
     r = robots["ur5e"]
-    cfg = CostConfig(w_bar=0.05, alpha=0.01, mu=50.0)
+    cfg = CostConfig(q_weight=1e4, w_bar=0.05, alpha=0.01, mu=50.0)
     K, N = 2, 5
     x, v, ref, xz, vz = _plan(r, K, N, rng, speed=3.3)  # beyond pi rad/s on some joints
     v[0, 1, 0] = 160.0  # beyond the 150 N m limit

@@ -123,6 +123,7 @@ class UncertaintyNet(nn.Module):
         self.head = head
         self.scale = config.output_scale
         self.activation = config.activation
+        self.mode = config.mode
         self.n = n
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
@@ -213,9 +214,12 @@ class UpdateLaw:
     ADAM_BETAS = (0.9, 0.999)
     ADAM_EPS = 1e-8
 
-    def __init__(self, params: list[np.ndarray], config: UpdateLawConfig):
+    def __init__(self, params: list[np.ndarray], config: UpdateLawConfig, scales: list | None = None):
+        """scales: per parameter, an array (broadcast to it) multiplying its step: a diagonal
+        preconditioner (the MPC steps each joint's torque in proportion to its inertia)."""
         config.validate()
         self.params, self.config = params, config
+        self.scales = [1.0] * len(params) if scales is None else scales
         self._m = [np.zeros_like(p) for p in params] if config.law == "adam" else []
         self._v = [np.zeros_like(p) for p in params] if config.law == "adam" else []
         self._t = 0
@@ -224,23 +228,32 @@ class UpdateLaw:
         c = self.config
         self._t += 1
         for i, (p, g) in enumerate(zip(self.params, grads)):
+            rate = c.rate * self.scales[i]
             if c.law == "sign":
-                p -= c.rate * np.sign(g)
+                p -= rate * np.sign(g)
             elif c.law == "gradient":
-                p -= c.rate * g
+                p -= rate * g
             else:
                 b1, b2 = self.ADAM_BETAS
                 self._m[i] = b1 * self._m[i] + (1 - b1) * g
                 self._v[i] = b2 * self._v[i] + (1 - b2) * g * g
                 m_hat = self._m[i] / (1 - b1**self._t)
                 v_hat = self._v[i] / (1 - b2**self._t)
-                p -= c.rate * m_hat / (np.sqrt(v_hat) + self.ADAM_EPS)
-            if c.bound_mode == "sigma":
+                p -= rate * m_hat / (np.sqrt(v_hat) + self.ADAM_EPS)
+            if c.bound_mode == "sigma":  # (the leak is not preconditioned)
                 p *= 1.0 - c.rate * c.sigma
             else:
                 norm = np.linalg.norm(p)
                 if norm > c.bound:
                     p *= c.bound / norm
+
+
+    def shift(self, i: int) -> None:
+        """Advance parameter i's Adam moments by one row along axis 0, the last row repeated
+        (a receding horizon shifts its plan, and the moments must stay with their stages)."""
+        for moments in (self._m, self._v):
+            if moments:
+                moments[i][:-1] = moments[i][1:].copy()
 
 
 @dataclass

@@ -289,7 +289,7 @@ class ArmDynamics:
         self.device = device
         self.model = chain_model(robot, device)
         self._points: dict[tuple[int, bool], PointEvaluation] = {}
-        self._rollouts: dict[tuple[int, int, bool], RolloutProblem] = {}
+        self._rollouts: dict[tuple[int, int, bool, float], RolloutProblem] = {}
 
     def point_evaluation(self, K: int, requires_grad: bool = False) -> PointEvaluation:
         """The cached single-instant kernels for K samples. With requires_grad the arrays carry
@@ -299,19 +299,22 @@ class ArmDynamics:
             self._points[key] = PointEvaluation(self.model, K, self.n, self.device, requires_grad)
         return self._points[key]
 
-    def rollout_problem(self, K: int, horizon: int, implicit_damping: bool | None = None) -> RolloutProblem:
-        """The cached problem of K rollouts over `horizon` steps (allocated on first use).
+    def rollout_problem(self, K: int, horizon: int, implicit_damping: bool | None = None,
+                        dt: float | None = None) -> RolloutProblem:
+        """The cached problem of K rollouts over `horizon` steps of dt (allocated on first use).
 
-        implicit_damping: None follows the MJCF (MuJoCo's Euler unless eulerdamp is disabled)."""
+        implicit_damping: None follows the MJCF (MuJoCo's Euler unless eulerdamp is disabled).
+        dt: None is the MJCF's timestep (the plant's); an MPC steps its model at its own dt_mpc."""
         if implicit_damping is None:
             implicit_damping = self.robot.implicit_damping
+        dt = self.robot.timestep if dt is None else float(dt)
         if K < 1 or horizon < 1:
             raise ShapeError(f"rollout needs K >= 1 and horizon >= 1, got K={K}, horizon={horizon}")
-        key = (K, horizon, implicit_damping)
+        if not (np.isfinite(dt) and dt > 0):
+            raise ShapeError(f"rollout needs a positive finite dt, got {dt}")
+        key = (K, horizon, implicit_damping, dt)
         if key not in self._rollouts:
-            self._rollouts[key] = RolloutProblem(
-                self.model, K, horizon, self.n, self.robot.timestep, self.device, implicit_damping
-            )
+            self._rollouts[key] = RolloutProblem(self.model, K, horizon, self.n, dt, self.device, implicit_damping)
         return self._rollouts[key]
 
     def _evaluate(self, launch: str, outputs: tuple[str, ...], q, qd=None, tau=None, qdd=None, wrench=None):
@@ -394,8 +397,10 @@ class _RolloutFunction(torch.autograd.Function):
         return None, to(g_x0), to(g_tau), (to(g_wrench) if ctx.has_wrench else None)
 
 
-def rollout_torch(dyn: ArmDynamics, x0: torch.Tensor, tau: torch.Tensor, wrench: torch.Tensor | None = None) -> torch.Tensor:
-    """Differentiable rollout: x [K, T+1, 2n] from x0 [K, 2n], tau [K, T, n], wrench [K, T, n, 6].
+def rollout_torch(dyn: ArmDynamics, x0: torch.Tensor, tau: torch.Tensor, wrench: torch.Tensor | None = None,
+                  dt: float | None = None) -> torch.Tensor:
+    """Differentiable rollout: x [K, T+1, 2n] from x0 [K, 2n], tau [K, T, n], wrench [K, T, n, 6],
+    in steps of dt (None: the model's timestep).
 
     Gradients flow to x0, tau and wrench through the Warp adjoint (computed in float64).
     """
@@ -404,5 +409,5 @@ def rollout_torch(dyn: ArmDynamics, x0: torch.Tensor, tau: torch.Tensor, wrench:
             raise ShapeError(f"{name}: expected a torch tensor, got {type(value).__name__}")
     if tau.ndim != 3:
         raise ShapeError(f"tau: expected shape [K, T, {dyn.n}], got {list(tau.shape)}")
-    problem = dyn.rollout_problem(tau.shape[0], tau.shape[1])
+    problem = dyn.rollout_problem(tau.shape[0], tau.shape[1], dt=dt)
     return _RolloutFunction.apply(problem, x0, tau, wrench)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from .cascade import CascadeConfig, CascadeController
 from .controllers import ComputedTorque, ComputedTorqueConfig
 from .datasets.schema import resolve_shapes
 from .dynamics import ArmDynamics
@@ -32,11 +33,13 @@ class EpisodeSpec:
     scenario: Scenario  # already randomised
     seed: int
     dt_ctrl: float
-    controller: ComputedTorqueConfig | DynamicInversionConfig
+    controller: ComputedTorqueConfig | DynamicInversionConfig | CascadeConfig
 
 
 def make_controller(dyn: ArmDynamics, config, dt: float, seed: int):
     """The controller a config describes."""
+    if isinstance(config, CascadeConfig):
+        return CascadeController(dyn, config, dt=dt, seed=seed)
     if isinstance(config, DynamicInversionConfig):
         return AdaptiveDynamicInversion(dyn, config, dt=dt, seed=seed)
     return ComputedTorque(dyn, config, seed=seed)
@@ -55,6 +58,8 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
         controller = make_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
     plant.reset(reference.q[0], reference.qd[0])
     wrench = plant.schedule(steps)
+    if isinstance(controller, CascadeController):
+        controller.begin(reference)
 
     n = robot.n
     rec = {name: np.zeros((steps, *shape)) for name, shape in episode_fields(n).items()}
@@ -63,7 +68,10 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
         q_m, qd_m = plant.measure()
         rec["q_meas"][k], rec["qd_meas"][k] = q_m, qd_m
         rec["payload_mass"][k] = plant.payload_mass
-        if isinstance(controller, AdaptiveDynamicInversion):
+        if isinstance(controller, CascadeController):
+            tau, info = controller.step(k, q_m, qd_m)
+            rec["fault"][k] = bool(info.fault)
+        elif isinstance(controller, AdaptiveDynamicInversion):
             tau, info = controller.step(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
             rec["fault"][k] = bool(info.fault)
         else:

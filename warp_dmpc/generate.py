@@ -24,6 +24,7 @@ import numpy as np
 
 from .config import ConfigError, check_positive, to_dict
 from .adaptive import DynamicInversionConfig
+from .cascade import CascadeConfig
 from .controllers import ComputedTorqueConfig
 from .datasets import FAILED, DatasetWriter, config_sha256
 from .dynamics import ArmDynamics
@@ -43,8 +44,9 @@ class GenerateConfig:
     seed: int = 0
     dt_ctrl: float = 0.001  # s, a multiple of the model's timestep
     max_duration: float = float("inf")  # s, cuts every scenario short (quick runs)
-    # the behaviour controller: computed torque with exploration, or the adaptive dynamic inversion
-    controller: ComputedTorqueConfig | DynamicInversionConfig = ComputedTorqueConfig(exploration=0.02)
+    # the behaviour controller: computed torque with exploration, the adaptive dynamic inversion,
+    # or the full cascade (robust MPC + adaptive dynamic inversion)
+    controller: ComputedTorqueConfig | DynamicInversionConfig | CascadeConfig = ComputedTorqueConfig(exploration=0.02)
     randomization: Randomization = field(default_factory=Randomization)
 
     def validate(self) -> None:

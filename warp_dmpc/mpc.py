@@ -4,7 +4,7 @@ solver, the constants' estimation and the cascade build on it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -19,7 +19,7 @@ from .robots.model import RobotModel
 class CostConfig:
     """Weights of the rollout cost and the robustness constants (see kernels/costs.py)."""
 
-    q_weight: float = 1e4  # on joint position errors, 1/rad^2
+    q_weight: float = 1e6  # on joint position errors, 1/rad^2
     qd_weight: float = 1.0  # on joint velocity errors, s^2/rad^2
     r_weight: float = 1e-4  # on the control's distance to the setpoint's, 1/(N m)^2
     offset_weight: float = 1e5  # T: on the setpoint's distance to the reference's end
@@ -90,6 +90,16 @@ class RolloutCost:
         self.x_zeta, self.v_zeta = zeros((K, 2 * n)), zeros((K, n))
         self.cost, self.violation = zeros(K), zeros((K, horizon))
         self.energy, self.terminal_violation = zeros(K), zeros(K)
+        self.constraint = zeros((K, horizon, 4 * n))
+        self.multiplier = wp.zeros((K, horizon, 4 * n), dtype=wp.float64, device=device)
+        self.terminal_multiplier = wp.zeros(K, dtype=wp.float64, device=device)
+
+    def views(self) -> tuple[np.ndarray, ...]:
+        """numpy views of the inputs x, v, reference, x_zeta, v_zeta (CPU only): writing them is
+        the whole transfer, with no checks (the solvers' fast path; `set_inputs` checks)."""
+        if self.device != "cpu":
+            raise ConfigError("RolloutCost.views: only on the CPU device")
+        return tuple(a.numpy() for a in (self.x, self.v, self.reference, self.x_zeta, self.v_zeta))
 
     def set_inputs(self, x, v, reference, x_zeta, v_zeta) -> None:
         K, N, n = self.K, self.N, self.n
@@ -99,18 +109,58 @@ class RolloutCost:
         self.x_zeta.assign(_as_float64("x_zeta", x_zeta, (K, 2 * n)))
         self.v_zeta.assign(_as_float64("v_zeta", v_zeta, (K, n)))
 
-    def launch(self) -> None:
-        """Evaluate on the arrays as they are (record it on a wp.Tape for the adjoints)."""
+    def _launch_args(self):
+        """(kernel, dim, inputs, outputs) of the three kernels, in order."""
+        p = self.params
+        return (
+            (kern.stage_cost_kernel, (self.K, self.N), [p, self.x, self.v, self.reference, self.v_zeta, self.multiplier],
+             [self.cost, self.violation, self.constraint]),
+            (kern.terminal_energy_kernel, (self.K, 2 * self.n), [p, self.x, self.reference, self.x_zeta, self.N],
+             [self.cost, self.energy]),
+            (kern.terminal_set_kernel, self.K, [p, self.energy, self.N, self.terminal_multiplier],
+             [self.cost, self.terminal_violation]),
+        )
+
+    def _reset_outputs(self) -> None:
         for arr in (self.cost, self.energy):
             arr.zero_()
         self.violation.fill_(-np.inf)
-        p, d = self.params, self.device
-        wp.launch(kern.stage_cost_kernel, (self.K, self.N), [p, self.x, self.v, self.reference, self.v_zeta],
-                  [self.cost, self.violation], device=d)
-        wp.launch(kern.terminal_energy_kernel, (self.K, 2 * self.n), [p, self.x, self.reference, self.x_zeta, self.N],
-                  [self.cost, self.energy], device=d)
-        wp.launch(kern.terminal_set_kernel, self.K, [p, self.energy, self.N], [self.cost, self.terminal_violation],
-                  device=d)
+
+    def launch(self) -> None:
+        """Evaluate on the arrays as they are (plain launches: record them on a wp.Tape for the
+        adjoints, or use `launch_recorded` and `backward`)."""
+        self._reset_outputs()
+        for kernel, dim, inputs, outputs in self._launch_args():
+            wp.launch(kernel, dim, inputs, outputs, device=self.device)
+
+    def _record(self) -> None:
+        tape = wp.Tape()  # only for its mapping of arguments to their adjoints
+        adj = lambda args: [tape.get_adjoint(a) for a in args]  # noqa: E731
+        self._forward = [wp.launch(k, dim, i, o, device=self.device, record_cmd=True)
+                         for k, dim, i, o in self._launch_args()]
+        self._adjoint = [wp.launch(k, dim, i, o, adj(i), adj(o), device=self.device, adjoint=True, record_cmd=True)
+                         for k, dim, i, o in reversed(self._launch_args())]
+        self._grads = [a.grad for a in (self.x, self.v, self.reference, self.x_zeta, self.v_zeta, self.energy,
+                                        self.cost, self.violation, self.constraint, self.terminal_violation)]
+
+    def launch_recorded(self) -> None:
+        """`launch` through launches recorded once (no per-call argument packing)."""
+        if not hasattr(self, "_forward"):
+            self._record()
+        self._reset_outputs()
+        for launch in self._forward:
+            launch.launch()
+
+    def backward(self) -> None:
+        """d(sum of cost)/d(inputs) into x.grad, v.grad, x_zeta.grad, v_zeta.grad (and
+        reference.grad) at the last `launch_recorded`."""
+        if not hasattr(self, "_adjoint"):
+            self._record()
+        for grad in self._grads:
+            grad.zero_()
+        self.cost.grad.fill_(1.0)
+        for launch in self._adjoint:
+            launch.launch()
 
     def evaluate(self, x, v, reference, x_zeta, v_zeta) -> np.ndarray:
         """cost [K] of the plans."""
@@ -119,23 +169,74 @@ class RolloutCost:
         return self.cost.numpy().copy()
 
 
+RESIDUALS = ("linear", "exact")
+
+
 @dataclass(frozen=True)
 class SolverConfig:
     """The gradient MPC's horizon, step and budget."""
 
     horizon: int = 30  # N stages
-    dt_mpc: float = 0.01  # s per stage, a multiple of the plant step (controls are held over it)
-    iterations: int = 20  # fixed budget per solve
-    rate_torque: float = 2.0  # Adam step on the controls, N m
+    dt_mpc: float = 0.01  # s per stage: one Euler step of the model, a multiple of the control step
+    iterations: int = 10  # fixed budget per solve
+    rate_acceleration: float = 1.0  # Adam step on the controls, rad/s^2 (times each joint's
+    # inertia diag M(q) at the solve's start: a wrist and a shoulder move alike, as they should)
     rate_setpoint: float = 0.02  # Adam step on the setpoint's joint angles, rad
+    residual: str = "linear"  # how f_hat enters the rollout (see model_rollout.py): linear | exact
+    relinearise: bool = False  # linear: expand f_hat about every iterate (True) or once per solve, about
+    # the warm start (False: at 100 Hz the warm start is within a few iterations' steps of the solution)
+    multipliers: bool = True  # augmented Lagrangian: update the multipliers after every solve
 
-    def validate(self, robot: RobotModel, where: str = "solver") -> None:
+    def validate(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "solver") -> None:
         if self.horizon < 1 or self.iterations < 1:
             raise ConfigError(f"{where}: horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
-        check_positive(where, dt_mpc=self.dt_mpc, rate_torque=self.rate_torque, rate_setpoint=self.rate_setpoint)
-        hold = self.dt_mpc / robot.timestep
-        if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
-            raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the plant step {robot.timestep} s")
+        check_positive(where, dt_mpc=self.dt_mpc, rate_acceleration=self.rate_acceleration, rate_setpoint=self.rate_setpoint)
+        if self.residual not in RESIDUALS:
+            raise ConfigError(f"{where}.residual: unknown {self.residual!r}; expected one of {', '.join(RESIDUALS)}")
+        for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
+            if step is None:
+                continue
+            hold = self.dt_mpc / step
+            if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
+                raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the {name} {step} s")
+
+
+def check_feasible(robot: RobotModel, config: CostConfig, horizon: int) -> None:
+    """Refuse constants whose tightening leaves no admissible state or control at the last stage,
+    or no terminal set: the MPC could only ever report violations."""
+    margin = float(tightening(config, horizon))
+    n = robot.n
+    for j in range(n):
+        lo, hi = robot.joint_range[j]
+        if np.isfinite(hi - lo) and 2 * config.c_q * margin >= hi - lo:
+            raise ConfigError(f"infeasible limits: joint {j}'s position range {hi - lo:.3g} rad is used up by the "
+                              f"tightening 2 c_q w_bar (1 - rho^N)/(1 - rho) = {2 * config.c_q * margin:.3g} rad")
+        for name, limit, c in (("speed", robot.velocity_limit[j], config.c_qd), ("torque", robot.torque_limit[j], config.c_tau)):
+            if np.isfinite(limit) and c * margin >= limit:
+                raise ConfigError(f"infeasible limits: joint {j}'s {name} limit {limit:.3g} is used up by the "
+                                  f"tightening c w_bar (1 - rho^N)/(1 - rho) = {c * margin:.3g}")
+    if margin >= config.alpha:
+        raise ConfigError(f"infeasible limits: the terminal set is empty (alpha {config.alpha:.3g} <= the "
+                          f"tightening at stage N {margin:.3g}); lower w_bar or raise alpha")
+
+
+def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, limit: np.ndarray) -> np.ndarray:
+    """[N, n]: the stage controls under which the model would follow the reference's stages
+    reference [N+1, 2n] (its inverse dynamics, f_hat taken off the acceleration), clipped."""
+    n = dyn.n
+    q, qd = reference[:-1, :n], reference[:-1, n:]
+    qdd = (reference[1:, n:] - qd) / dt
+    if net is not None:
+        from .model_rollout import network_jacobian
+
+        qdd = qdd - network_jacobian(net, reference[:-1])[0]
+    return np.clip(dyn.inverse_dynamics(q, qd, qdd), -limit, limit)
+
+
+def joint_inertia(dyn, q: np.ndarray) -> np.ndarray:
+    """diag M(q) [n] (armature included): the torque per rad/s^2 of each joint alone, the scale
+    of the solvers' torque steps and noise."""
+    return np.diagonal(dyn.mass_matrix(np.asarray(q, dtype=np.float64)[None])[0]).copy()
 
 
 @dataclass
@@ -149,93 +250,180 @@ class SolveResult:
     violation: float  # largest tightened-constraint value over the plan (> 0: violated)
     terminal_violation: float
     seconds: float
+    timing: dict = field(default_factory=dict)  # seconds per phase of the solve
 
 
 class GradientMPC:
     """Robust tracking MPC solved by gradient steps through the Warp rollout and cost adjoints.
 
-    Decision variables: the controls of the N stages and the setpoint's joint angles q_zeta (its
-    velocity is zero and its control the gravity torque at q_zeta: the steady-state condition
-    holds by construction). Adam steps with the torques projected onto their bounds; warm start
-    from the previous plan shifted by one stage."""
+    Decision variables: the controls of the N stages and the setpoint's joint angles q_zeta. Its
+    velocity is zero and its control the model's steady torque v_zeta(q) = g(q) - M(q) f_hat(q, 0),
+    so x_zeta = F(x_zeta, v_zeta) holds by construction. Per solve: a fixed number of Adam steps,
+    the torques projected onto their bounds after each; then one augmented-Lagrangian multiplier
+    update; the plan and the multipliers shifted by a stage warm-start the next solve.
 
-    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: SolverConfig = SolverConfig()):
+    `net`: the learned f_hat (the inner loop's network, shared: it keeps learning between solves),
+    or None for the nominal model. `terminal_value`: None, or a callable x_N [2n] -> (V, dV/dx_N)
+    added to the objective (the value function of METHOD section 7)."""
+
+    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: SolverConfig = SolverConfig(),
+                 net=None, dt_ctrl: float | None = None, terminal_value=None):
         import time
+
+        from .model_rollout import ModelRollout
 
         self._time = time
         robot = dyn.robot
-        solver.validate(robot)
-        self.dyn, self.robot, self.n = dyn, robot, robot.n
-        self.solver, self.cost_config = solver, cost
+        solver.validate(robot, dt_ctrl)
+        cost.validate()
+        check_feasible(robot, cost, solver.horizon)
+        if net is not None and net.n != robot.n:
+            raise ConfigError(f"the learned model is for a {net.n}-joint arm, {robot.name} has {robot.n} joints")
+        self.dyn, self.robot, self.n, self.net = dyn, robot, robot.n, net
+        self.solver, self.cost_config, self.terminal_value = solver, cost, terminal_value
         self.N = solver.horizon
-        self.hold = int(round(solver.dt_mpc / robot.timestep))
-        self.rollout = dyn.rollout_problem(1, self.N * self.hold)
+        self.model = ModelRollout(dyn, 1, self.N, solver.dt_mpc, net, residual=solver.residual)
         self.cost = RolloutCost(robot, cost, 1, self.N)
+        self._multiplier = self.cost.multiplier.numpy()  # views: the multipliers live in the kernel's arrays
+        self._terminal_multiplier = self.cost.terminal_multiplier.numpy()
+        self._cost_inputs = self.cost.views()
         self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, 1e9)
         self._eps = 1e-6
         self.reset(robot.home_q)
 
     def reset(self, q) -> None:
-        """Start over from holding q: the gravity torque at every stage, the setpoint at q."""
+        """Start over from holding q: the steady torque at every stage, the setpoint at q, no
+        multipliers."""
         from .adaptive import UpdateLaw, UpdateLawConfig
 
-        n = self.n
-        g = self.dyn.bias_forces(np.asarray(q)[None], np.zeros((1, n)))[0]
-        self.v = np.tile(g, (self.N, 1))
         self.q_zeta = np.array(q, dtype=np.float64)
+        self.v = np.tile(self._steady_torque(self.q_zeta[None])[0], (self.N, 1))
+        self.plan = None  # the last solve's states: the next linearisation point
+        self._fresh = True  # no plan yet: the first solve starts from the reference's feedforward
+        self._multiplier[...] = 0.0
+        self._terminal_multiplier[...] = 0.0
         # Adam, in place on the decision variables; the projection onto the torque bounds is ours.
         unbounded = dict(law="adam", bound=1e300)
-        self._laws = (UpdateLaw([self.v], UpdateLawConfig(rate=self.solver.rate_torque, **unbounded)),
+        self._inertia = np.ones(self.n)  # the torque step's scale per joint, refreshed every solve
+        self._laws = (UpdateLaw([self.v], UpdateLawConfig(rate=self.solver.rate_acceleration, **unbounded),
+                                scales=[self._inertia]),
                       UpdateLaw([self.q_zeta], UpdateLawConfig(rate=self.solver.rate_setpoint, **unbounded)))
 
-    def _gravity_and_jacobian(self, q):
-        """g(q) [n] and dg/dq [n, n] by central differences in one batched launch."""
-        n, eps = self.n, self._eps
-        points = np.vstack([q, q + eps * np.eye(n), q - eps * np.eye(n)])
-        g = self.dyn.bias_forces(points, np.zeros_like(points))
-        return g[0], ((g[1 : n + 1] - g[n + 1 :]) / (2 * eps)).T
+    def _steady_torque(self, q: np.ndarray) -> np.ndarray:
+        """v_zeta(q) [P, n] for joint angles q [P, n]: the torque that holds q still in the model."""
+        zeros = np.zeros_like(q)
+        torque = self.dyn.bias_forces(q, zeros)
+        if self.net is not None:
+            from .model_rollout import network_jacobian
 
-    def objective(self, x0, reference, v, q_zeta, gradients: bool = True):
-        """(cost, d/dv [N, n], d/dq_zeta [n]) of a plan; reference [N+1, 2n]."""
-        n, N, hold = self.n, self.N, self.hold
-        x = self.rollout.forward(np.asarray(x0)[None], np.repeat(v, hold, axis=0)[None])
-        g, dg = self._gravity_and_jacobian(q_zeta)
-        x_zeta = np.concatenate([q_zeta, np.zeros(n)])
+            f_hat, _ = network_jacobian(self.net, np.concatenate([q, zeros], axis=1))
+            torque = torque - np.einsum("pij,pj->pi", self.dyn.mass_matrix(q), f_hat)
+        return torque
+
+    def _steady_torque_and_jacobian(self, q):
+        """(q, v_zeta(q) [n], dv_zeta/dq [n, n]) by central differences, in one batch."""
+        n, eps = self.n, self._eps
+        q = np.array(q, dtype=np.float64)
+        g = self._steady_torque(np.vstack([q, q + eps * np.eye(n), q - eps * np.eye(n)]))
+        return q, g[0], ((g[1 : n + 1] - g[n + 1 :]) / (2 * eps)).T
+
+    def objective(self, x0, reference, v, q_zeta, gradients: bool = True, timing: dict | None = None,
+                  steady=None):
+        """(cost, d/dv [N, n], d/dq_zeta [n]) of a plan; reference [N+1, 2n]. With the linear
+        residual, f_hat is expanded about the model's current linearisation point. `steady`:
+        (q0, v_zeta(q0), dv_zeta/dq(q0)) to expand the steady torque about (default: at q_zeta)."""
+        clock = self._time.perf_counter
+        timing = {} if timing is None else timing
+
+        def tick(name, start):
+            now = clock()
+            timing[name] = timing.get(name, 0.0) + now - start
+            return now
+
+        n, N = self.n, self.N
+        t = clock()
+        x = self.model.forward(np.asarray(x0)[None], np.asarray(v)[None])
+        t = tick("rollout", t)
+        q0, vz0, dvz = self._steady_torque_and_jacobian(q_zeta) if steady is None else steady
+        cx, cv, cref, cxz, cvz = self._cost_inputs
+        cx[0], cv[0], cref[0] = x[0], v, reference
+        cxz[0, :n], cxz[0, n:] = q_zeta, 0.0
+        cvz[0] = vz0 + dvz @ (q_zeta - q0)
         c = self.cost
-        c.set_inputs(x[:, ::hold], v[None], np.asarray(reference)[None], x_zeta[None], g[None])
+        extra, seed_terminal = 0.0, None
+        if self.terminal_value is not None:
+            extra, seed_terminal = self.terminal_value(x[0, N].copy())
+        c.launch_recorded()
         if not gradients:
-            c.launch()
-            return float(c.cost.numpy()[0]), None, None
-        tape = wp.Tape()
-        with tape:
-            c.launch()
-        tape.backward(grads={c.cost: wp.array(np.ones(1), dtype=wp.float64, device=c.device)})
-        seed = np.zeros_like(x)
-        seed[:, ::hold] = c.x.grad.numpy()
-        _, g_tau, _ = self.rollout.backward(seed)
-        grad_v = c.v.grad.numpy()[0] + g_tau[0].reshape(N, hold, n).sum(axis=1)
-        grad_q = c.x_zeta.grad.numpy()[0, :n] + dg.T @ c.v_zeta.grad.numpy()[0]
-        value = float(c.cost.numpy()[0])
-        tape.zero()
+            tick("cost", t)
+            return float(c.cost.numpy()[0]) + float(extra), None, None
+        c.backward()
+        seed = c.x.grad.numpy()
+        if seed_terminal is not None:
+            seed[0, N] += seed_terminal
+        grad_v = c.v.grad.numpy()[0].copy()
+        grad_q = c.x_zeta.grad.numpy()[0, :n] + dvz.T @ c.v_zeta.grad.numpy()[0]
+        value = float(c.cost.numpy()[0]) + float(extra)
+        t = tick("cost", t)
+        _, g_tau = self.model.backward(seed)
+        grad_v += g_tau[0]
+        tick("adjoint", t)
         return value, grad_v, grad_q
 
     def solve(self, x0, reference) -> SolveResult:
-        """Plan from the measured state x0 [2n] along reference [N+1, 2n]."""
-        start = self._time.perf_counter()
+        """Plan from the measured state x0 [2n] along reference [N+1, 2n] (stage times)."""
+        clock = self._time.perf_counter
+        start = clock()
+        x0 = _as_float64("x0", x0, (2 * self.n,))
+        reference = _as_float64("reference", reference, (self.N + 1, 2 * self.n))
+        timing: dict[str, float] = {}
         torque_law, setpoint_law = self._laws
-        for _ in range(self.solver.iterations):
-            _, gv, gq = self.objective(x0, reference, self.v, self.q_zeta)
+        linear = self.net is not None and self.solver.residual == "linear"
+        if linear and self.plan is None:
+            self.plan = reference.copy()
+        t = clock()
+        # The controls that would follow the reference in the model: the whole first guess, and
+        # the new last stage of every warm start (instead of repeating the stage before it).
+        feedforward = reference_feedforward(self.dyn, reference, self.solver.dt_mpc, self.net, self.limit)
+        self._inertia[...] = joint_inertia(self.dyn, x0[: self.n])
+        if self._fresh:
+            self.v[...] = feedforward
+            self._fresh = False
+        else:
+            self.v[-1] = feedforward[-1]
+        # v_zeta to first order about the solve's first setpoint (it moves by a few rate_setpoint)
+        steady = self._steady_torque_and_jacobian(self.q_zeta)
+        if linear:
+            self.model.linearise(self.plan)
+        timing["linearise"] = clock() - t
+        for it in range(self.solver.iterations):
+            if linear and self.solver.relinearise and it > 0:
+                t = clock()
+                self.model.linearise(self.model.x_view[0])
+                timing["linearise"] += clock() - t
+            _, gv, gq = self.objective(x0, reference, self.v, self.q_zeta, timing=timing, steady=steady)
+            t = clock()
             torque_law.step([gv])
             setpoint_law.step([gq])
             np.clip(self.v, -self.limit, self.limit, out=self.v)  # projection onto the torque bounds
-        cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=False)
-        plan = self.rollout.x.numpy()[0, :: self.hold].copy()
+            timing["update"] = timing.get("update", 0.0) + clock() - t
+        cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=False, timing=timing, steady=steady)
+        plan = self.model.x_view[0].copy()
+        constraint = self.cost.constraint.numpy()[0]
+        terminal = float(self.cost.terminal_violation.numpy()[0])
         result = SolveResult(
             control=self.v[0].copy(), state=plan[1].copy(), plan=plan, controls=self.v.copy(),
             setpoint=np.concatenate([self.q_zeta, np.zeros(self.n)]), cost=cost,
-            violation=float(self.cost.violation.numpy().max()),
-            terminal_violation=float(self.cost.terminal_violation.numpy()[0]),
-            seconds=self._time.perf_counter() - start,
+            violation=float(constraint.max()), terminal_violation=terminal, seconds=0.0, timing=timing,
         )
-        self.v[:-1] = self.v[1:].copy()  # warm start: the plan shifted by a stage (in place: Adam holds it)
+        if self.solver.multipliers:  # lambda <- max(0, lambda + mu g), then shifted with the plan
+            mu = self.cost_config.mu
+            np.maximum(self._multiplier[0] + mu * constraint, 0.0, out=self._multiplier[0])
+            self._terminal_multiplier[0] = max(0.0, self._terminal_multiplier[0] + mu * terminal)
+            self._multiplier[0, :-1] = self._multiplier[0, 1:].copy()
+        # warm start: the plan shifted by a stage (in place: Adam holds the arrays)
+        self.v[:-1] = self.v[1:].copy()  # the last stage is refilled from the next reference
+        torque_law.shift(0)
+        self.plan = np.vstack([plan[1:], plan[-1:]])
+        result.seconds = clock() - start
         return result

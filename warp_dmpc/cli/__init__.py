@@ -283,7 +283,7 @@ def generate(
     episodes: int = typer.Option(None, help="Episodes per scenario [default: 4]."),
     seed: int = typer.Option(None, help="Seed of every random choice [default: 0]."),
     max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
-    controller: str = typer.Option(None, help="Behaviour controller: computed-torque or adaptive [default: computed-torque]."),
+    controller: str = typer.Option(None, help="Behaviour controller: computed-torque, adaptive, or cascade (robust MPC + adaptive inversion) [default: computed-torque]."),
     exploration: float = typer.Option(None, help="Exploration noise of computed torque, fraction of the torque limit [default: 0.02]."),
     config: Path = typer.Option(None, help="A generate config TOML; the options above override it."),
     workers: int = typer.Option(1, min=1, help="Processes running episodes."),
@@ -304,10 +304,12 @@ def generate(
     overrides = {"robot": robot, "scenarios": scenarios, "episodes": episodes, "seed": seed, "max_duration": max_duration}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     from ..adaptive import DynamicInversionConfig
+    from ..cascade import CascadeConfig
     from ..controllers import ComputedTorqueConfig
 
     if controller is not None:
-        choices = {"computed-torque": ComputedTorqueConfig(exploration=0.02), "adaptive": DynamicInversionConfig()}
+        choices = {"computed-torque": ComputedTorqueConfig(exploration=0.02), "adaptive": DynamicInversionConfig(),
+                   "cascade": CascadeConfig()}
         if controller not in choices:
             raise DmpcError(f"unknown controller {controller!r}: expected one of {', '.join(choices)}")
         cfg = replace(cfg, controller=choices[controller])

@@ -4,13 +4,15 @@ Over a rollout x [K, N+1, 2n], v [K, N, n] with an artificial setpoint (x_zeta, 
 
   J = sum_i ||x_i - r_i||_Q^2 + ||v_i - v_zeta||_R^2              tracking, i = 0 .. N-1
     + ||x_zeta - r_N||_T^2                                          setpoint offset
-    + mu/2 sum_i sum_j max(0, g_j(x_i, v_i) + margin_i c_j)^2       tightened constraints
-    + mu/2 max(0, sqrt(||x_N - x_zeta||_P^2) + margin_N - alpha)^2  terminal set
+    + sum_i sum_j psi(g_j(x_i, v_i) + margin_i c_j, lambda_ij)      tightened constraints
+    + psi(sqrt(||x_N - x_zeta||_P^2) + margin_N - alpha, lambda_N)  terminal set
 
-with margin_i = (1 - rho^i) / (1 - rho) w_bar, and g_j the joint position, speed and torque
-limits written as g <= 0. The penalties are the quadratic (outer) part of an augmented
-Lagrangian; multipliers are the solver's business. One thread per (sample, stage): each adds its
-terms to cost[k] with atomic adds, which keeps the Tape adjoint exact with no loop-carried locals.
+with margin_i = (1 - rho^i) / (1 - rho) w_bar, g_j the joint position (upper, lower), speed and
+torque limits written as g <= 0, and psi(g, l) = (max(0, l + mu g)^2 - l^2) / (2 mu) the augmented
+Lagrangian term of an inequality (Nocedal and Wright 17.4; l = 0: the quadratic penalty). The
+solver owns the multipliers lambda >= 0 and updates them from the `constraint` values written here.
+One thread per (sample, stage): each adds its terms to cost[k] with atomic adds, which keeps the
+Tape adjoint exact with no loop-carried locals.
 """
 
 import warp as wp
@@ -46,9 +48,9 @@ def tightening(params: CostParams, i: int):
 
 
 @wp.func
-def violation_penalty(g: wp.float64, mu: wp.float64):
-    over = wp.max(g, F64(0.0))
-    return F64(0.5) * mu * over * over
+def lagrangian_term(g: wp.float64, lam: wp.float64, mu: wp.float64):
+    over = wp.max(lam + mu * g, F64(0.0))
+    return F64(0.5) * (over * over - lam * lam) / mu
 
 
 @wp.kernel
@@ -58,8 +60,10 @@ def stage_cost_kernel(
     v: wp.array3d(dtype=wp.float64),  # [K, N, n]
     reference: wp.array3d(dtype=wp.float64),  # [K, N+1, 2n]
     v_zeta: wp.array2d(dtype=wp.float64),  # [K, n]
+    multiplier: wp.array3d(dtype=wp.float64),  # [K, N, 4n] lambda of (upper, lower, speed, torque) x joint
     cost: wp.array(dtype=wp.float64),  # [K] accumulated
     violation: wp.array2d(dtype=wp.float64),  # [K, N] largest tightened-constraint violation of each stage
+    constraint: wp.array3d(dtype=wp.float64),  # [K, N, 4n] the tightened constraint values g
 ):
     """Tracking and tightened-constraint terms of stage i; launched over (K, N)."""
     k, i = wp.tid()
@@ -78,11 +82,17 @@ def stage_cost_kernel(
         g_lo = params.q_min[j] - q + params.c_q[j] * margin
         g_qd = wp.abs(qd) - params.qd_max[j] + params.c_qd[j] * margin
         g_tau = wp.abs(u) - params.tau_max[j] + params.c_tau[j] * margin
+        mu = params.mu
         wp.atomic_add(
             cost, k,
-            violation_penalty(g_hi, params.mu) + violation_penalty(g_lo, params.mu)
-            + violation_penalty(g_qd, params.mu) + violation_penalty(g_tau, params.mu),
+            lagrangian_term(g_hi, multiplier[k, i, j], mu) + lagrangian_term(g_lo, multiplier[k, i, n + j], mu)
+            + lagrangian_term(g_qd, multiplier[k, i, 2 * n + j], mu)
+            + lagrangian_term(g_tau, multiplier[k, i, 3 * n + j], mu),
         )
+        constraint[k, i, j] = g_hi
+        constraint[k, i, n + j] = g_lo
+        constraint[k, i, 2 * n + j] = g_qd
+        constraint[k, i, 3 * n + j] = g_tau
         wp.atomic_max(violation, k, i, wp.max(wp.max(g_hi, g_lo), wp.max(g_qd, g_tau)))
 
 
@@ -109,6 +119,7 @@ def terminal_set_kernel(
     params: CostParams,
     energy: wp.array(dtype=wp.float64),  # [K] V_delta
     horizon: int,
+    multiplier: wp.array(dtype=wp.float64),  # [K] lambda of the terminal set
     cost: wp.array(dtype=wp.float64),  # [K] accumulated
     terminal_violation: wp.array(dtype=wp.float64),  # [K] sqrt(V_delta) + margin_N - alpha
 ):
@@ -116,4 +127,4 @@ def terminal_set_kernel(
     k = wp.tid()
     g = wp.sqrt(energy[k] + F64(1e-12)) + tightening(params, horizon) - params.alpha
     terminal_violation[k] = g
-    wp.atomic_add(cost, k, violation_penalty(g, params.mu))
+    wp.atomic_add(cost, k, lagrangian_term(g, multiplier[k], params.mu))

@@ -1,0 +1,153 @@
+"""The paper's full cascade (METHOD sections 5 and 6): a robust tracking MPC replanned every
+dt_mpc gives the desired motion x_d and its control u_L; the self-adaptive dynamic inversion runs
+every control step, tracks x_d on the real plant, and keeps learning f_hat through its observer.
+The MPC plans on the nominal model plus that same f_hat (the network is shared, not copied).
+
+Between replans the inner loop tracks the plan's first stage as a constant-acceleration arc from
+the measured state: q_d = q + qd s + a s^2 / 2, qd_d = qd + a s, qdd_d = a, with
+a = (qd_1 - qd_0) / dt_mpc, the model's acceleration under u_L (so the inversion's feedforward
+M qdd_d + h - M f_hat is u_L itself at the replan).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, StepInfo
+from .config import ConfigError
+from .dynamics import ArmDynamics
+from .model_rollout import ModelRollout
+from .mpc import CostConfig, GradientMPC, SolverConfig
+from .mppi import MPPI, MPPIConfig
+from .paths import JointReference
+
+PLANNERS = ("gradient", "mppi")
+
+
+@dataclass(frozen=True)
+class CascadeConfig:
+    """MPC planner + adaptive dynamic inversion. `inner.adapt = False` gives the robust MPC
+    without adaptation (the inner loop is then nominal computed torque on the plan)."""
+
+    planner: str = "gradient"  # the gradient MPC, or MPPI on the same rollout and cost kernels
+    cost: CostConfig = field(default_factory=CostConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    inner: DynamicInversionConfig = field(default_factory=DynamicInversionConfig)
+    learned_plan: bool = True  # plan on nominal + f_hat (False: on the nominal model only)
+
+    @property
+    def dt_mpc(self) -> float:
+        return self.solver.dt_mpc if self.planner == "gradient" else self.mppi.dt_mpc
+
+    @property
+    def horizon(self) -> int:
+        return self.solver.horizon if self.planner == "gradient" else self.mppi.horizon
+
+    def validate(self, where: str = "controller") -> None:
+        if self.planner not in PLANNERS:
+            raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
+        self.cost.validate(f"{where}.cost")
+        self.inner.validate(f"{where}.inner")
+        if self.inner.network.mode != "residual":
+            raise ConfigError(f"{where}.inner.network.mode: the MPC plans with a residual f_hat; got "
+                              f"{self.inner.network.mode!r}")
+
+
+@dataclass
+class CascadeStats:
+    """What the planner did over a run: one entry per replan."""
+
+    solve_seconds: list[float] = field(default_factory=list)
+    violation: list[float] = field(default_factory=list)  # largest tightened-constraint value of each plan
+    terminal_violation: list[float] = field(default_factory=list)
+    cost: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        s = np.asarray(self.solve_seconds)
+        if len(s) == 0:
+            return {"replans": 0}
+        return {
+            "replans": len(s),
+            "solve_p50_ms": float(np.percentile(s, 50) * 1e3),
+            "solve_p99_ms": float(np.percentile(s, 99) * 1e3),
+            "plans_violating": int(np.sum(np.asarray(self.violation) > 1e-9)),
+            "worst_plan_violation": float(np.max(self.violation)),
+        }
+
+
+class CascadeController:
+    """Call `begin(reference)` once per episode, then `step(k, q, qd)` at every control step k."""
+
+    def __init__(self, dyn: ArmDynamics, config: CascadeConfig = CascadeConfig(), dt: float | None = None,
+                 seed: int = 0, terminal_value=None):
+        config.validate()
+        robot = dyn.robot
+        self.dt = robot.timestep if dt is None else float(dt)
+        hold = config.dt_mpc / self.dt
+        if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
+            raise ConfigError(f"controller.dt_mpc: {config.dt_mpc} s is not a multiple of the control step {self.dt} s")
+        self.hold = int(round(hold))
+        self.dyn, self.config, self.n = dyn, config, robot.n
+        self.inner = AdaptiveDynamicInversion(dyn, config.inner, dt=self.dt, seed=seed)
+        net = self.inner.net if (config.learned_plan and config.inner.adapt) else None
+        N = config.horizon
+        if config.planner == "gradient":
+            self.planner = GradientMPC(dyn, config.cost, config.solver, net=net, dt_ctrl=self.dt,
+                                       terminal_value=terminal_value)
+            self._linearised: list[ModelRollout] = []  # the gradient MPC expands f_hat itself
+        else:
+            m = config.mppi
+            m.validate(robot)
+            rollouts = [ModelRollout(dyn, K, N, m.dt_mpc, net, residual="linear") for K in (m.samples, 1)]
+            self.planner = MPPI(dyn, config.cost, m, rollout=rollouts[0], plan_rollout=rollouts[1], net=net)
+            self._linearised = rollouts if net is not None else []
+        self.reference: JointReference | None = None
+        self.stats = CascadeStats()
+
+    def begin(self, reference: JointReference) -> None:
+        """A new episode along `reference` (at the control step): planner and observer restart,
+        the network keeps what it learned."""
+        if len(reference.t) > 1 and abs((reference.t[1] - reference.t[0]) - self.dt) > 1e-9:
+            raise ConfigError(f"the reference's step {reference.t[1] - reference.t[0]} s is not the control step {self.dt} s")
+        self.reference = reference
+        self.planner.reset(reference.q[0])
+        self.inner.reset()
+        self.stats = CascadeStats()
+        self._plan = None  # (k at the replan, x_0, qd_0, a)
+        self._last_states = None
+
+    def _stage_reference(self, k: int) -> np.ndarray:
+        r = self.reference
+        idx = np.minimum(k + self.hold * np.arange(self.config.horizon + 1), len(r.t) - 1)
+        return np.concatenate([r.q[idx], r.qd[idx]], axis=1)
+
+    def _replan(self, k: int, x: np.ndarray) -> None:
+        for rollout in self._linearised:  # MPPI: f_hat expanded about the previous mean plan
+            rollout.linearise(np.tile(x, (self.config.horizon + 1, 1)) if self._last_states is None else self._last_states)
+        result = self.planner.solve(x, self._stage_reference(k))
+        st = self.stats
+        st.solve_seconds.append(result.seconds)
+        st.violation.append(result.violation)
+        st.terminal_violation.append(result.terminal_violation)
+        st.cost.append(result.cost)
+        n = self.n
+        accel = (result.plan[1, n:] - result.plan[0, n:]) / self.config.dt_mpc
+        self._plan = (k, result.plan[0, :n].copy(), result.plan[0, n:].copy(), accel)
+        self._last_states = np.vstack([result.plan[1:], result.plan[-1:]])
+
+    def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
+        """The torque of control step k from the measurement (q, qd)."""
+        if self.reference is None:
+            raise ConfigError("CascadeController.step: call begin(reference) first")
+        x = np.concatenate([q, qd])
+        if (self._plan is None or k - self._plan[0] >= self.hold) and np.all(np.isfinite(x)):
+            self._replan(k, x)
+        if self._plan is None:  # no finite measurement yet: the inner loop holds a safe torque
+            r = self.reference
+            return self.inner.step(q, qd, r.q[k], r.qd[k], r.qdd[k])
+        k0, q0, qd0, a = self._plan
+        s = (k - k0) * self.dt
+        return self.inner.step(q, qd, q0 + qd0 * s + 0.5 * a * s * s, qd0 + a * s, a)

@@ -1,0 +1,377 @@
+"""The robust MPC's constants rho, w_bar, c_j and alpha, estimated from data (METHOD section 6).
+
+The tube is measured in V_delta(x, z) = ||x - z||_P^2 with P = diag(p_q I, p_qd I) (`metric_weights`):
+- rho: the inner closed loop's contraction, sqrt(V_delta) after one MPC stage <= rho * before
+  (`estimate_rho`: simulated on the nominal model from perturbed data states, saturation counted);
+- w_bar: the MPC model's one-step error ||x_next - F(x, v)||_P on held-out transitions (`estimate_w_bar`);
+- c_j: Lipschitz constants of the limits in the P metric, |g_j(x) - g_j(z)| <= c_j ||x - z||_P
+  (`lipschitz_constants`), so g_j + c_j (1 - rho^i)/(1 - rho) w_bar <= 0 keeps the real state inside;
+- alpha: the terminal set's size, the largest that keeps the tightened limits around every
+  setpoint (`estimate_alpha`).
+`estimate_constants` runs the four and returns a `RobustConstants`, saved as JSON with the model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, check_positive
+from .dynamics import ArmDynamics, _as_float64
+from .errors import ShapeError
+from .robots.model import RobotModel
+
+_FLOATS = ("rho", "w_bar", "alpha", "p_q", "p_qd", "dt_mpc")
+_ARRAYS = ("c_q", "c_qd", "c_tau")
+
+
+@dataclass(frozen=True)
+class RobustConstants:
+    """The constants of one trained model; `procedure` records how each was obtained."""
+
+    rho: float
+    w_bar: float
+    alpha: float
+    c_q: tuple[float, ...]  # per joint
+    c_qd: tuple[float, ...]
+    c_tau: tuple[float, ...]
+    p_q: float  # P = diag(p_q I_n, p_qd I_n)
+    p_qd: float
+    dt_mpc: float
+    horizon: int  # N of alpha's margin (1 - rho^N) / (1 - rho) w_bar
+    robot: str
+    procedure: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.c_q)
+
+    def tightening(self, i) -> np.ndarray:
+        """(1 - rho^i) / (1 - rho) w_bar: the tube's radius at stage i."""
+        return (1.0 - self.rho ** np.asarray(i, dtype=np.float64)) / (1.0 - self.rho) * self.w_bar
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.update({k: list(getattr(self, k)) for k in _ARRAYS}, procedure=_plain(self.procedure))
+        return d
+
+    @classmethod
+    def from_dict(cls, data) -> RobustConstants:
+        where = "robust_constants"
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
+        names = [f for f in cls.__dataclass_fields__]
+        for key in data:
+            if key not in names:
+                raise ConfigError(f"{where}.{key}: unknown key; expected one of {', '.join(names)}")
+        for key in names[:-1]:
+            if key not in data:
+                raise ConfigError(f"{where}.{key}: missing")
+
+        def number(key, value):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"{where}.{key}: expected a finite number, got {value!r}")
+            return float(value)
+
+        kw = {k: number(k, data[k]) for k in _FLOATS}
+        n = len(data["c_q"]) if isinstance(data["c_q"], list) else 0
+        for k in _ARRAYS:
+            v = data[k]
+            if not isinstance(v, list) or len(v) != n or n == 0:
+                raise ConfigError(f"{where}.{k}: expected a list of n = {n or '>= 1'} numbers, got {v!r}")
+            kw[k] = tuple(number(f"{k}[{j}]", x) for j, x in enumerate(v))
+            if min(kw[k]) < 0:
+                raise ConfigError(f"{where}.{k}: must be >= 0, got {list(kw[k])}")
+        if not 0.0 < kw["rho"] < 1.0:
+            raise ConfigError(f"{where}.rho: must be in (0, 1), got {kw['rho']}")
+        if kw["w_bar"] < 0:
+            raise ConfigError(f"{where}.w_bar: must be >= 0, got {kw['w_bar']}")
+        for k in ("alpha", "p_q", "p_qd", "dt_mpc"):
+            if kw[k] <= 0:
+                raise ConfigError(f"{where}.{k}: must be positive, got {kw[k]}")
+        if isinstance(data["horizon"], bool) or not isinstance(data["horizon"], int) or data["horizon"] < 1:
+            raise ConfigError(f"{where}.horizon: expected an integer >= 1, got {data['horizon']!r}")
+        if not isinstance(data["robot"], str):
+            raise ConfigError(f"{where}.robot: expected a string, got {data['robot']!r}")
+        if not isinstance(data.get("procedure", {}), dict):
+            raise ConfigError(f"{where}.procedure: expected a table, got {data['procedure']!r}")
+        return cls(horizon=data["horizon"], robot=data["robot"], procedure=data.get("procedure", {}), **kw)
+
+    def save(self, path: str | Path) -> Path:
+        """Write JSON atomically: a temp file in the same folder, then os.replace (no torn file)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> RobustConstants:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"robust constants file not found: {path}") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{path}: not a robust constants file ({str(exc).splitlines()[0]})") from None
+        try:
+            return cls.from_dict(data)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+
+
+def _plain(value):
+    """JSON-safe plain data: numpy to Python, non-finite floats as strings (strict JSON has none)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else str(float(value))
+    return value
+
+
+def metric_weights(lam: float) -> tuple[float, float]:
+    """P = diag(lam^2, 1) per joint: ||(e, e_dot)||_P^2 = (lam e)^2 + e_dot^2.
+
+    The inner loop drives the composite error s = e_dot + lam e, to which a position error e and a
+    velocity error lam e contribute alike; weighing them alike makes both parts rad/s and gives
+    |s_j| <= sqrt(2) ||(e_j, e_dot_j)||_P, so the tube bounds the tracking error the loop sees."""
+    check_positive("metric", lam=lam)
+    return float(lam) ** 2, 1.0
+
+
+def _weights(n: int, p_q: float, p_qd: float) -> np.ndarray:
+    check_positive("metric", p_q=p_q, p_qd=p_qd)
+    return np.concatenate([np.full(n, float(p_q)), np.full(n, float(p_qd))])
+
+
+def _p_norm(d: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return np.sqrt((d * d * w).sum(-1))
+
+
+def _ratio(name: str, big: float, small: float) -> int:
+    k = round(big / small)
+    if k < 1 or abs(k * small - big) > 1e-9 * big:
+        raise ConfigError(f"{name}: {big} s is not a positive multiple of {small} s")
+    return k
+
+
+def linear_transition(lam: float, gamma: float, t: float) -> np.ndarray:
+    """exp(A t) of one joint's unsaturated error, A = [[0, 1], [-lam gamma, -(lam + gamma)]] on
+    (e, e_dot) (s' = -gamma s, e' = -lam e + s); eigenvalues -lam and -gamma."""
+    a = np.array([[0.0, 1.0], [-lam * gamma, -(lam + gamma)]])
+    if abs(lam - gamma) < 1e-9 * max(lam, gamma):  # repeated eigenvalue: e^{-lam t} ((1 + lam t) I + t A)
+        return math.exp(-lam * t) * ((1.0 + lam * t) * np.eye(2) + t * a)
+    ea, eb = math.exp(-lam * t), math.exp(-gamma * t)  # Sylvester's formula with a = -lam, b = -gamma
+    return (-gamma * ea + lam * eb) / (lam - gamma) * np.eye(2) + (eb - ea) / (lam - gamma) * a
+
+
+def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_mpc: float, states,
+                 p_q: float, p_qd: float, perturbation=(0.02, 0.1), samples: int = 256,
+                 seed: int = 0) -> tuple[float, dict]:
+    """rho: the worst P-norm contraction of the inner closed loop over one MPC stage.
+
+    For sample states x_ref = (q_r, qd_r) (rows of `states`, e.g. the dataset's) the reference is
+    the constant-velocity one x_d(t) = (q_r + qd_r t, qd_r), qdd_d = 0: what an MPC stage looks like
+    between its knots, and it keeps the Coriolis load of the data's speeds. The nominal model starts
+    at x_ref + d and runs the dynamic inversion with f_hat = 0,
+    u = M(q)(qdd_d - lam (qd - qd_d) - gamma s) + h(q, qd) (one inverse-dynamics call), saturated
+    at the torque limit and held for dt_ctrl over `timestep` semi-implicit Euler substeps, for
+    dt_mpc. rho = max ||e(dt_mpc)||_P / ||e(0)||_P. Half the perturbations d are Gaussian (std
+    `perturbation` rad, rad/s); half lie along the unsaturated linear loop's worst direction (per
+    joint, random sign and size), so sampling cannot miss the worst case where nothing saturates.
+    The perturbations should reach as far as the tube (w_bar / (1 - rho)): rho holds where measured.
+    Raises ConfigError when rho >= 1."""
+    check_positive("rho", lam=lam, gamma=gamma, dt_ctrl=dt_ctrl, dt_mpc=dt_mpc)
+    robot, n = dyn.robot, dyn.n
+    steps, sub = _ratio("dt_mpc", dt_mpc, dt_ctrl), _ratio("dt_ctrl", dt_ctrl, robot.timestep)
+    states = _as_float64("states", states, (-1, 2 * n))
+    w = _weights(n, p_q, p_qd)
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(len(states), samples, replace=False) if len(states) > samples else np.arange(len(states))
+    ref = np.concatenate([states[rows], states[rows]])
+    B = len(ref)
+    std_q, std_qd = perturbation
+    d_random = rng.normal(size=(B // 2, 2 * n)) * np.repeat([std_q, std_qd], n)
+    s = np.sqrt([p_q, p_qd])
+    phi = linear_transition(lam, gamma, dt_mpc)
+    worst = np.linalg.svd(s[:, None] * phi / s[None, :])[2][0] / s  # (dq, dqd) of the top singular vector
+    size = math.hypot(math.sqrt(p_q) * std_q, math.sqrt(p_qd) * std_qd) * rng.normal(size=(B - B // 2, n, 1))
+    d_worst = (size * worst).transpose(0, 2, 1).reshape(-1, 2 * n)
+    x = ref + np.concatenate([d_random, d_worst])
+    q, qd = x[:, :n].copy(), x[:, n:].copy()
+    q_r, qd_r = ref[:, :n], ref[:, n:]
+    limit = robot.torque_limit
+    e0 = _p_norm(x - ref, w)
+    h, t, saturated = robot.timestep, 0.0, np.zeros(B, dtype=bool)
+    for _ in range(steps):
+        e, ed = q - (q_r + qd_r * t), qd - qd_r
+        u = dyn.inverse_dynamics(q, qd, -lam * ed - gamma * (ed + lam * e))
+        saturated |= np.any(np.abs(u) > limit, axis=1)
+        u = np.clip(u, -limit, limit)
+        for _ in range(sub):
+            qd += h * dyn.forward_dynamics(q, qd, u)
+            q += h * qd
+            t += h
+    ratio = _p_norm(np.concatenate([q - (q_r + qd_r * t), qd - qd_r], 1), w) / e0
+    rho = float(ratio.max())
+    info = {"samples": B, "states": int(len(rows)), "perturbation": list(perturbation), "seed": seed,
+            "reference": "constant velocity from each sample state, qdd_d = 0", "controls_per_stage": steps,
+            "substeps": sub, "max_ratio": rho, "mean_ratio": float(ratio.mean()),
+            "saturated_fraction": float(saturated.mean()),
+            "linear_rate": float(np.linalg.norm(s[:, None] * phi / s[None, :], 2))}
+    if not (math.isfinite(rho) and rho < 1.0):
+        raise ConfigError(f"rho: {rho:.4g} >= 1: the inner loop does not contract over dt_mpc = {dt_mpc} s in the "
+                          f"P metric (lam = {lam}, gamma = {gamma}; saturated in {info['saturated_fraction']:.0%})")
+    return rho, info
+
+
+def stage_transitions(x, u, hold: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x_i, v_i, x_{i+1}) of MPC stages of `hold` control steps from one control-rate episode.
+
+    x [T, 2n] are the states at the control steps and u [T, n] (or [T-1, n]) the torques applied
+    from each; v_i is the mean torque over the stage: the MPC holds one torque per stage, and the
+    mean is the constant torque of the same impulse. Rows with NaN raise NonFiniteError."""
+    if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
+        raise ShapeError(f"hold: expected an integer >= 1, got {hold!r}")
+    u = _as_float64("u", u, (-1, -1))
+    n = u.shape[1]
+    x = _as_float64("x", x, (-1, 2 * n))
+    T = len(x)
+    if len(u) not in (T, T - 1):
+        raise ShapeError(f"u: expected {T} or {T - 1} rows (one per state of x), got {len(u)}")
+    m = (T - 1) // hold
+    if m < 1:
+        raise ShapeError(f"x: {T} states hold no stage of {hold} steps")
+    v = u[: m * hold].reshape(m, hold, n).mean(1)
+    return x[: m * hold : hold].copy(), v, x[hold : (m + 1) * hold : hold].copy()
+
+
+def estimate_w_bar(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], x, v, x_next, p_q: float,
+                   p_qd: float, quantile: float = 1.0) -> tuple[float, dict]:
+    """w_bar = the `quantile` (default 1: the max) of ||x_next - predict(x, v)||_P over held-out
+    transitions; `predict` is the MPC model's one-step map over dt_mpc, [B, 2n], [B, n] -> [B, 2n]."""
+    v = _as_float64("v", v, (-1, -1))
+    B, n = v.shape
+    x, x_next = _as_float64("x", x, (B, 2 * n)), _as_float64("x_next", x_next, (B, 2 * n))
+    if B == 0:
+        raise ShapeError("x: no held-out transitions")
+    if not 0.0 < quantile <= 1.0:
+        raise ConfigError(f"w_bar.quantile: must be in (0, 1], got {quantile}")
+    pred = _as_float64("predict(x, v)", predict(x, v), (B, 2 * n))
+    err = _p_norm(x_next - pred, _weights(n, p_q, p_qd))
+    w_bar = float(np.quantile(err, quantile))
+    return w_bar, {"transitions": B, "quantile": quantile, "max": float(err.max()), "mean": float(err.mean()),
+                   "median": float(np.median(err))}
+
+
+def lipschitz_constants(dyn: ArmDynamics, lam: float, gamma: float, states, p_q: float, p_qd: float,
+                        qdd=None, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(c_q, c_qd, c_tau) [n] each: |g_j(x) - g_j(z)| <= c_j ||x - z||_P for the position, speed and
+    torque limits.
+
+    Position q_j - q_max (or q_min - q_j) is linear in q_j: |dq_j| <= ||d||_P / sqrt(p_q), so
+    c_q = 1/sqrt(p_q); likewise c_qd = 1/sqrt(p_qd) for |qd_j| - qd_max.
+    Torque: the inner loop applies u(x) = ID(q, qd, qdd_d - (lam + gamma)(qd - qd_d) - lam gamma (q - q_d))
+    (ID = M qdd + h) around the plan's z = x_d, where u(z) = v. To first order in d = x - z,
+    u(x) - v = J d with J = [dID/dq - lam gamma M, dID/dqd - (lam + gamma) M] (dID/dqdd = M), and by
+    Cauchy-Schwarz |J_j d| <= ||P^-1/2 J_j^T|| ||d||_P, so
+        c_tau_j = max over states sqrt(sum_k J_jk^2 / P_kk).
+    The feedback part alone is sqrt(sum_k M_jk^2 ((lam gamma)^2 / p_q + (lam + gamma)^2 / p_qd));
+    the model's own variation (gravity's gradient, Coriolis, M(q) qdd_d) comes from central
+    differences of ID at the sample states with qdd_d = `qdd` (default 0). f_hat's variation is not
+    counted (the network is bounded by its update law, not Lipschitz by construction)."""
+    check_positive("lipschitz", lam=lam, gamma=gamma)
+    n = dyn.n
+    states = _as_float64("states", states, (-1, 2 * n))
+    B = len(states)
+    qdd = np.zeros((B, n)) if qdd is None else _as_float64("qdd", qdd, (B, n))
+    w = _weights(n, p_q, p_qd)
+    eye = np.eye(2 * n) * step
+    xs = np.concatenate([states[None] + eye[:, None], states[None] - eye[:, None]]).reshape(-1, 2 * n)
+    tau = dyn.inverse_dynamics(xs[:, :n], xs[:, n:], np.tile(qdd, (4 * n, 1))).reshape(2, 2 * n, B, n)
+    jac = ((tau[0] - tau[1]) / (2 * step)).transpose(1, 2, 0)  # [B, n, 2n]: dID/dx
+    mass = dyn.mass_matrix(states[:, :n])
+    jac -= np.concatenate([lam * gamma * mass, (lam + gamma) * mass], 2)
+    c_tau = np.sqrt((jac**2 / w).sum(2)).max(0)
+    return np.full(n, 1.0 / math.sqrt(p_q)), np.full(n, 1.0 / math.sqrt(p_qd)), c_tau
+
+
+def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, c_tau, rho: float, w_bar: float,
+                   horizon: int) -> tuple[float, dict]:
+    """alpha: the largest radius such that every x with ||x - x_zeta||_P <= alpha around each
+    setpoint x_zeta = (q_s, 0) keeps the limits tightened by the full margin t_N = (1 - rho^N)/(1 - rho) w_bar:
+        alpha = min over setpoints, joints and limits of (margin_j - c_j t_N) / c_j,
+    margins q_max - q_s, q_s - q_min, qd_max, tau_max - |g(q_s)| (g = h(q_s, 0), the setpoint's
+    torque v_zeta); infinite limits impose nothing. Raises ConfigError when alpha <= t_N: then the
+    MPC's terminal set sqrt(V_delta) + t_N <= alpha is empty. `info["invariant"]` says whether
+    alpha >= w_bar / (1 - rho), which keeps that set robustly invariant under the setpoint's loop."""
+    n = robot.n
+    qs = _as_float64("setpoints_q", setpoints_q, (-1, n))
+    if len(qs) == 0:
+        raise ShapeError("setpoints_q: no setpoints")
+    if not 0.0 < rho < 1.0 or not (math.isfinite(w_bar) and w_bar >= 0):
+        raise ConfigError(f"alpha: needs rho in (0, 1) and w_bar >= 0, got rho = {rho}, w_bar = {w_bar}")
+    t_n = (1.0 - rho**horizon) / (1.0 - rho) * w_bar
+    g = dyn.bias_forces(qs, np.zeros_like(qs))
+    zeros = np.zeros_like(qs)
+    limits = {  # name: (margin [S, n], c [n])
+        "upper position": (robot.joint_range[:, 1] - qs, c_q), "lower position": (qs - robot.joint_range[:, 0], c_q),
+        "speed": (robot.velocity_limit + zeros, c_qd), "torque": (robot.torque_limit - np.abs(g), c_tau)}
+    best, info = (math.inf, None, None, None), {"tightening_N": t_n, "setpoints": len(qs), "horizon": horizon}
+    for name, (margin, c) in limits.items():
+        c = np.broadcast_to(np.asarray(c, dtype=np.float64), (n,))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(np.isfinite(margin), margin / c - t_n, np.inf)
+        info[f"alpha_{name.replace(' ', '_')}"] = float(a.min())
+        s, j = np.unravel_index(np.argmin(a), a.shape)
+        if a[s, j] < best[0]:
+            best = (float(a[s, j]), name, int(j), int(s))
+    alpha, name, j, s = best
+    if not math.isfinite(alpha):
+        raise ConfigError("alpha: no finite limit bounds the terminal set")
+    info.update(limiting=f"{name} of joint {j} at setpoint {s}", invariant=alpha >= w_bar / (1.0 - rho))
+    if alpha <= t_n:
+        raise ConfigError(f"alpha: {alpha:.4g} <= t_N = {t_n:.4g} at the {name} limit of joint {robot.joint_names[j]} "
+                          f"(setpoint {s}): the tightened constraints leave no terminal set: w_bar too large "
+                          "or setpoints at the limits")
+    return alpha, info
+
+
+def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_mpc: float, horizon: int,
+                       states, predict, held_out, setpoints_q, quantile: float = 1.0, seed: int = 0,
+                       perturbation=(0.02, 0.1)) -> RobustConstants:
+    """All four from data: rho from `states` (e.g. the dataset's), w_bar from held_out = (x, v, x_next)
+    under `predict`, c_j at `states`, alpha around `setpoints_q`. The procedure records the tube's
+    radius w_bar / (1 - rho) next to the perturbations' P-size: rho is only measured out to the latter."""
+    p_q, p_qd = metric_weights(lam)
+    rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed)
+    w_bar, w_info = estimate_w_bar(predict, *held_out, p_q, p_qd, quantile)
+    c_q, c_qd, c_tau = lipschitz_constants(dyn, lam, gamma, states, p_q, p_qd)
+    alpha, a_info = estimate_alpha(dyn.robot, dyn, setpoints_q, c_q, c_qd, c_tau, rho, w_bar, horizon)
+    rho_info.update(tube_radius=w_bar / (1.0 - rho), perturbation_radius=math.sqrt(
+        dyn.n * (p_q * perturbation[0] ** 2 + p_qd * perturbation[1] ** 2)))
+    procedure = {"metric": "P = diag(lam^2 I, I)", "lam": lam, "gamma": gamma, "dt_ctrl": dt_ctrl, "rho": rho_info,
+                 "w_bar": w_info, "alpha": a_info,
+                 "c": {"states": len(states), "torque": "inner-loop Jacobian at the states, qdd_d = 0"}}
+    return RobustConstants(rho, w_bar, alpha, tuple(map(float, c_q)), tuple(map(float, c_qd)), tuple(map(float, c_tau)),
+                           p_q, p_qd, float(dt_mpc), int(horizon), dyn.robot.name, _plain(procedure))

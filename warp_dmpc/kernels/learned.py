@@ -1,0 +1,265 @@
+"""Warp kernels of the MPC's prediction model: the nominal dynamics plus the learned f_hat.
+
+x(i+1) = Euler(x(i), a_nominal(x(i), v(i)) + f_hat(x(i))), one semi-implicit Euler step of dt_mpc
+per stage. f_hat is the `UncertaintyNet` MLP, its weights copied from torch into one flat array.
+The forward rollout and its adjoint are one launch each, with the horizon inside (at K = 1 a launch
+per stage would cost more than the stage). f_hat enters either exactly (the MLP, `NetParams`) or to
+first order about a plan (`LinearResidual`, far cheaper per stage). Both are written by hand and not differentiated by Warp,
+so locals may carry across loop iterations and the module is built without backward code.
+Only `@wp.func`, `@wp.struct` and `@wp.kernel` live here; `warp_dmpc.model_rollout` launches them.
+"""
+
+import warp as wp
+
+from .dynamics import (
+    ChainModel,
+    Workspace,
+    articulated_body_accelerations,
+    inverse_mass_solve,
+    rnea_reverse,
+    rnea_torques,
+    ws_row,
+)
+
+wp.set_module_options({"enable_backward": False})
+
+F64 = wp.float64
+
+# Activation codes, in the order of `warp_dmpc.adaptive.ACTIVATIONS`.
+TANH, RELU, ELU, SILU, SOFTPLUS = 0, 1, 2, 3, 4
+
+
+@wp.struct
+class NetParams:
+    """An MLP from the features (sin q, cos q, qd) [3n] to f_hat [n]; layers = 0: no network.
+
+    Layer l maps sizes[l] inputs to sizes[l+1] outputs; its weights (row-major [out, in]) start at
+    weights[offsets[l]] and its biases follow them. Every layer's input is kept in the `post`
+    scratch at act_offsets[l] (the features at 0), the hidden pre-activations in `pre` likewise."""
+
+    weights: wp.array(dtype=wp.float64)
+    offsets: wp.array(dtype=int)  # [L]
+    sizes: wp.array(dtype=int)  # [L + 1]
+    act_offsets: wp.array(dtype=int)  # [L]
+    layers: int
+    activation: int
+    scale: wp.float64  # rad/s^2 per unit of the last layer's output
+
+
+@wp.func
+def activate(code: int, z: wp.float64):
+    if code == TANH:
+        return wp.tanh(z)
+    if code == RELU:
+        return wp.max(z, F64(0.0))
+    if code == ELU:
+        if z > F64(0.0):
+            return z
+        return wp.exp(z) - F64(1.0)
+    if code == SILU:
+        return z / (F64(1.0) + wp.exp(-z))
+    return wp.log(F64(1.0) + wp.exp(-wp.abs(z))) + wp.max(z, F64(0.0))  # softplus, overflow-safe
+
+
+@wp.func
+def activation_slope(code: int, z: wp.float64, y: wp.float64):
+    if code == TANH:
+        return F64(1.0) - y * y
+    if code == RELU:
+        if z > F64(0.0):
+            return F64(1.0)
+        return F64(0.0)
+    if code == ELU:
+        if z > F64(0.0):
+            return F64(1.0)
+        return y + F64(1.0)
+    sig = F64(1.0) / (F64(1.0) + wp.exp(-z))
+    if code == SILU:
+        return sig * (F64(1.0) + z * (F64(1.0) - sig))
+    return sig
+
+
+@wp.func
+def mlp_forward(
+    net: NetParams,
+    x: wp.array3d(dtype=wp.float64),
+    k: int,
+    t: int,
+    n: int,
+    pre: wp.array3d(dtype=wp.float64),  # [K, T, H]
+    post: wp.array3d(dtype=wp.float64),  # [K, T, H]
+    f_hat: wp.array3d(dtype=wp.float64),  # [K, T, n] out
+):
+    for i in range(n):
+        post[k, t, i] = wp.sin(x[k, t, i])
+        post[k, t, n + i] = wp.cos(x[k, t, i])
+        post[k, t, 2 * n + i] = x[k, t, n + i]
+    last = net.layers - 1
+    for l in range(net.layers):
+        fan_in = net.sizes[l]
+        fan_out = net.sizes[l + 1]
+        w0 = net.offsets[l]
+        b0 = w0 + fan_in * fan_out
+        a_in = net.act_offsets[l]
+        a_out = a_in + fan_in
+        for o in range(fan_out):
+            z = net.weights[b0 + o]
+            row = w0 + o * fan_in
+            for i in range(fan_in):
+                z += net.weights[row + i] * post[k, t, a_in + i]
+            if l == last:
+                f_hat[k, t, o] = net.scale * z
+            else:
+                pre[k, t, a_out + o] = z
+                post[k, t, a_out + o] = activate(net.activation, z)
+
+
+@wp.func
+def mlp_vjp(
+    net: NetParams,
+    x: wp.array3d(dtype=wp.float64),
+    k: int,
+    t: int,
+    n: int,
+    pre: wp.array3d(dtype=wp.float64),
+    post: wp.array3d(dtype=wp.float64),
+    f_bar: wp.array3d(dtype=wp.float64),  # [K, T, n] the adjoint of f_hat[k, t]
+    buf: wp.array3d(dtype=wp.float64),  # [K, 2, widest layer] scratch
+    adj_x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] out: f_bar^T df_hat/dx added at t
+):
+    cur = int(0)
+    for o in range(n):
+        buf[k, 0, o] = net.scale * f_bar[k, t, o]
+    for j in range(net.layers):
+        l = net.layers - 1 - j
+        fan_in = net.sizes[l]
+        fan_out = net.sizes[l + 1]
+        w0 = net.offsets[l]
+        a_in = net.act_offsets[l]
+        nxt = 1 - cur
+        for i in range(fan_in):
+            g = F64(0.0)
+            for o in range(fan_out):
+                g += net.weights[w0 + o * fan_in + i] * buf[k, cur, o]
+            if l > 0:  # through the activation that produced this layer's input
+                g = g * activation_slope(net.activation, pre[k, t, a_in + i], post[k, t, a_in + i])
+            buf[k, nxt, i] = g
+        cur = nxt
+    for i in range(n):
+        q = x[k, t, i]
+        adj_x[k, t, i] = adj_x[k, t, i] + buf[k, cur, i] * wp.cos(q) - buf[k, cur, n + i] * wp.sin(q)
+        adj_x[k, t, n + i] = adj_x[k, t, n + i] + buf[k, cur, 2 * n + i]
+
+
+@wp.struct
+class LinearResidual:
+    """f_hat to first order about a plan, stage by stage, shared by every sample:
+    f_hat(x, t) = f[t] + J[t] (x - x_ref[t]). `active` = 0: not used."""
+
+    active: int
+    x_ref: wp.array2d(dtype=wp.float64)  # [T, 2n]
+    f: wp.array2d(dtype=wp.float64)  # [T, n]
+    jac: wp.array3d(dtype=wp.float64)  # [T, n, 2n]
+
+
+@wp.func
+def linear_residual(lin: LinearResidual, x: wp.array3d(dtype=wp.float64), k: int, t: int, n: int,
+                    f_hat: wp.array3d(dtype=wp.float64)):
+    for o in range(n):
+        f = lin.f[t, o]
+        for j in range(2 * n):
+            f += lin.jac[t, o, j] * (x[k, t, j] - lin.x_ref[t, j])
+        f_hat[k, t, o] = f
+
+
+@wp.func
+def linear_residual_vjp(lin: LinearResidual, k: int, t: int, n: int, f_bar: wp.array3d(dtype=wp.float64),
+                        adj_x: wp.array3d(dtype=wp.float64)):
+    for j in range(2 * n):
+        g = F64(0.0)
+        for o in range(n):
+            g += lin.jac[t, o, j] * f_bar[k, t, o]
+        adj_x[k, t, j] = adj_x[k, t, j] + g
+
+
+@wp.kernel
+def model_rollout_kernel(
+    model: ChainModel,
+    net: NetParams,
+    lin: LinearResidual,
+    x0: wp.array2d(dtype=wp.float64),  # [K, 2n]
+    tau: wp.array3d(dtype=wp.float64),  # [K, T, n]
+    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n] known wrenches (usually zero)
+    dt: wp.float64,
+    implicit_damping_dt: wp.float64,
+    horizon: int,
+    ws: Workspace,
+    qdd_nominal: wp.array3d(dtype=wp.float64),  # [K, T, n] out
+    f_hat: wp.array3d(dtype=wp.float64),  # [K, T, n] out (zero without a network)
+    pre: wp.array3d(dtype=wp.float64),  # [K, T, H] out
+    post: wp.array3d(dtype=wp.float64),  # [K, T, H] out
+    x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] out
+):
+    k = wp.tid()
+    n = model.n
+    for i in range(2 * n):
+        x[k, 0, i] = x0[k, i]
+    for t in range(horizon):
+        articulated_body_accelerations(model, x, tau, wrench, implicit_damping_dt, ws, k, t, qdd_nominal)
+        if net.layers > 0:
+            mlp_forward(net, x, k, t, n, pre, post, f_hat)
+        elif lin.active != 0:
+            linear_residual(lin, x, k, t, n, f_hat)
+        for i in range(n):
+            qd_next = x[k, t, n + i] + dt * (qdd_nominal[k, t, i] + f_hat[k, t, i])
+            x[k, t + 1, n + i] = qd_next
+            x[k, t + 1, i] = x[k, t, i] + dt * qd_next
+
+
+@wp.kernel
+def model_rollout_adjoint_kernel(
+    model: ChainModel,
+    net: NetParams,
+    lin: LinearResidual,
+    x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] the forward pass's
+    qdd_nominal: wp.array3d(dtype=wp.float64),  # [K, T, n] the forward pass's
+    wrench: wp.array3d(dtype=wp.spatial_vectord),
+    ws: Workspace,  # the forward pass's scratch
+    pre: wp.array3d(dtype=wp.float64),
+    post: wp.array3d(dtype=wp.float64),
+    dt: wp.float64,
+    horizon: int,
+    adj_x: wp.array3d(dtype=wp.float64),  # [K, T+1, 2n] in: seeds on every state; out: their adjoints
+    adj_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] out
+    adj_wrench: wp.array3d(dtype=wp.spatial_vectord),  # [K, T, n] out
+    adj_x0: wp.array2d(dtype=wp.float64),  # [K, 2n] out
+    acc_bar: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch: adjoint of the total acceleration
+    neg_lambda: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch
+    rnea_tau: wp.array3d(dtype=wp.float64),  # [K, T, n] scratch
+    buf: wp.array3d(dtype=wp.float64),  # [K, 2, widest layer] scratch
+):
+    """The whole rollout in reverse. Per stage: the Euler step; f_hat's vector-Jacobian product;
+    the nominal acceleration's as in `rollout_step_adjoint_kernel` (tau_bar = (M + h D)^-1 a_bar,
+    (q, qd, w)_bar = -tau_bar^T dID/d(q, qd, w) on the stored kinematics)."""
+    k = wp.tid()
+    n = model.n
+    for j in range(horizon):
+        t = horizon - 1 - j
+        for i in range(n):
+            adj_q_next = adj_x[k, t + 1, i]
+            adj_qd_next = adj_x[k, t + 1, n + i] + dt * adj_q_next
+            adj_x[k, t, i] = adj_x[k, t, i] + adj_q_next
+            adj_x[k, t, n + i] = adj_x[k, t, n + i] + adj_qd_next
+            acc_bar[k, t, i] = dt * adj_qd_next
+            adj_tau[k, t, i] = dt * adj_qd_next
+        if net.layers > 0:
+            mlp_vjp(net, x, k, t, n, pre, post, acc_bar, buf, adj_x)
+        elif lin.active != 0:
+            linear_residual_vjp(lin, k, t, n, acc_bar, adj_x)
+        inverse_mass_solve(ws, ws_row(ws, k, t), n, adj_tau, k, t)
+        for i in range(n):
+            neg_lambda[k, t, i] = -adj_tau[k, t, i]
+        rnea_torques(model, x, qdd_nominal, wrench, ws, k, t, rnea_tau)
+        rnea_reverse(model, x, qdd_nominal, wrench, ws, k, t, neg_lambda, adj_x, adj_wrench)
+    for i in range(2 * n):
+        adj_x0[k, i] = adj_x[k, 0, i]
