@@ -24,8 +24,14 @@ def _linear_rate(lam, gamma, dt):
     """The P-induced norm of the exact transition matrix of e' = -lam e + s, s' = -gamma s."""
     a = torch.tensor([[0.0, 1.0], [-lam * gamma, -(lam + gamma)]], dtype=torch.float64)
     phi = torch.linalg.matrix_exp(a * dt).numpy()
-    s = np.diag([lam, 1.0])  # P^1/2 of metric_weights
+    p_q, p_qd, p_x = rc.metric_weights(lam)
+    s = np.linalg.cholesky(np.array([[p_q, p_x], [p_x, p_qd]])).T  # ||d||_P = ||s d||
     return np.linalg.norm(s @ phi @ np.linalg.inv(s), 2), phi
+
+
+def _metric(lam):
+    p_q, p_qd, p_x = rc.metric_weights(lam)
+    return dict(p_q=p_q, p_qd=p_qd, p_x=p_x)
 
 
 @pytest.mark.parametrize("lam, gamma", [(20.0, 20.0), (10.0, 10.0), (15.0, 25.0)])
@@ -34,9 +40,10 @@ def test_rho_matches_the_linear_rate_when_nothing_saturates(robots, cpu_dynamics
     rate, phi = _linear_rate(lam, gamma, 0.05)
     np.testing.assert_allclose(rc.linear_transition(lam, gamma, 0.05), phi, atol=1e-12)
     rho, info = rc.estimate_rho(cpu_dynamics["planar2"], lam, gamma, 0.002, 0.05, _states(r, rng),
-                                *rc.metric_weights(lam), perturbation=SMALL)
+                                **_metric(lam), perturbation=SMALL)
     assert info["saturated_fraction"] == 0.0
-    assert rho == pytest.approx(rate, rel=0.02) and info["linear_rate"] == pytest.approx(rate, rel=1e-12)
+    # within 4%: the loop is discrete (torques held over dt_ctrl), the analysis continuous
+    assert rho == pytest.approx(rate, rel=0.04) and info["linear_rate"] == pytest.approx(rate, rel=1e-12)
 
 
 def test_rho_grows_with_smaller_gains_and_counts_saturation(robots, cpu_dynamics, rng):
@@ -44,7 +51,7 @@ def test_rho_grows_with_smaller_gains_and_counts_saturation(robots, cpu_dynamics
     states = _states(r, rng)
 
     def rho(gain, d=SMALL, dynamics=dyn):
-        return rc.estimate_rho(dynamics, gain, gain, 0.002, 0.05, states, *rc.metric_weights(gain), perturbation=d)
+        return rc.estimate_rho(dynamics, gain, gain, 0.002, 0.05, states, **_metric(gain), perturbation=d)
 
     values = [rho(g)[0] for g in (20.0, 10.0, 5.0)]
     assert values[0] < values[1] < values[2] < 1.0
@@ -89,7 +96,7 @@ def test_stage_transitions_cut_an_episode_into_stages(rng):
 
 def test_c_tau_matches_the_finite_difference_of_the_inner_loop_torque(robots, cpu_dynamics):
     dyn, lam, gamma = cpu_dynamics["planar2"], 20.0, 15.0
-    p_q, p_qd = rc.metric_weights(lam)
+    p_q, p_qd, p_x = rc.metric_weights(lam)
     x_d = np.array([0.4, 1.3, 0.7, -0.5])  # the plan's state; qdd_d = 0
     n = 2
 
@@ -99,13 +106,17 @@ def test_c_tau_matches_the_finite_difference_of_the_inner_loop_torque(robots, cp
 
     h = 1e-5
     jac = np.stack([(torque(x_d + h * d) - torque(x_d - h * d)) / (2 * h) for d in np.eye(2 * n)], 1)
-    expected = np.sqrt((jac**2 / np.repeat([p_q, p_qd], n)).sum(1))
-    c_q, c_qd, c_tau = rc.lipschitz_constants(dyn, lam, gamma, x_d[None], p_q, p_qd)
+    block = np.array([[p_q, p_x], [p_x, p_qd]])
+    P = np.kron(block, np.eye(n))  # (q, qd) ordering: joint j's block at (j, n + j)
+    expected = np.sqrt(np.einsum("ji,ik,jk->j", jac, np.linalg.inv(P), jac))
+    c_q, c_qd, c_tau = rc.lipschitz_constants(dyn, lam, gamma, x_d[None], p_q, p_qd, p_x=p_x)
     np.testing.assert_allclose(c_tau, expected, rtol=1e-6)
-    np.testing.assert_allclose(c_q, 1 / lam) and np.testing.assert_allclose(c_qd, 1.0)
+    # P^-1's diagonal blocks: [[1/lam^2, -1/lam], [-1/lam, 2]]
+    np.testing.assert_allclose(c_q, 1 / lam) and np.testing.assert_allclose(c_qd, np.sqrt(2.0))
     # The feedback term alone (the docstring's closed form) is most of it; gravity's gradient the rest.
     mass = dyn.mass_matrix(x_d[None, :n])[0]
-    feedback = np.sqrt((mass**2).sum(1) * ((lam * gamma) ** 2 / p_q + (lam + gamma) ** 2 / p_qd))
+    r = np.array([lam * gamma, lam + gamma])
+    feedback = np.sqrt((mass**2).sum(1) * (r @ np.linalg.inv(block) @ r))
     np.testing.assert_allclose(c_tau, feedback, rtol=0.1)
 
 

@@ -209,3 +209,101 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     for row in rows:
         row["p99_vs_torch"] = row["p99_us"] / rows[-1]["p99_us"]
     return rows
+
+
+def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10, replans: int = 200) -> dict:
+    """Replan latency of the gradient MPC with a learned f_hat (a 4 x 64 tanh network with a
+    non-zero head, as after training), one core, along scenario a's reference at 100 Hz, each
+    replan from the previous plan's first stage; broken into its phases. MPPI runs next to it
+    with the sample count that gives it the same median time per replan (the same budget). And
+    the rollout's forward plus backward pass three ways: f_hat linearised in the Warp kernel,
+    f_hat's MLP in the Warp kernel, and through the torch bridge (one Warp step per stage)."""
+    import torch
+
+    from .adaptive import NetworkConfig, UncertaintyNet
+    from .model_rollout import ModelRollout, torch_bridge_rollout
+    from .mpc import CostConfig, GradientMPC, SolverConfig
+    from .mppi import MPPI, MPPIConfig
+    from .paths import joint_reference
+    from .scenarios import builtin_scenarios
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        robot = RobotModel.from_mjcf(robot_name)
+        dyn, n = ArmDynamics(robot), robot.n
+        net = UncertaintyNet(n, NetworkConfig(), seed=0)
+        with torch.no_grad():
+            net.head.weight.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(1))
+        dt = 0.01
+        hold = int(round(dt / robot.timestep))
+        scenario = builtin_scenarios(robot)["a"]
+        duration = (replans + horizon + 2) * dt
+        path_ref = joint_reference(robot, scenario.path, min(scenario.duration, duration), robot.timestep)
+        stages = np.concatenate([path_ref.q[::hold], path_ref.qd[::hold]], axis=1)
+        if len(stages) < replans + horizon + 1:
+            stages = np.concatenate([stages, np.repeat(stages[-1:], replans + horizon + 1 - len(stages), axis=0)])
+
+        def run(planner, before=None):
+            x, seconds, phases = stages[0].copy(), [], {}
+            for k in range(replans):
+                start = time.perf_counter()
+                if before is not None:
+                    before(x)
+                res = planner.solve(x, stages[k : k + horizon + 1])
+                seconds.append(time.perf_counter() - start)
+                for name, value in res.timing.items():
+                    phases[name] = phases.get(name, 0.0) + value
+                x = res.state
+            ms = np.asarray(seconds[5:]) * 1e3  # the first replans warm the caches
+            return {"replans": len(ms), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+                    "max_ms": float(ms.max()), "phases_ms": {k: v / replans * 1e3 for k, v in phases.items()}}
+
+        rows = []
+        for label, residual, model in (("gradient, f_hat linearised", "linear", net),
+                                       ("gradient, f_hat MLP in kernel", "exact", net),
+                                       ("gradient, nominal model", "linear", None)):
+            mpc = GradientMPC(dyn, CostConfig(), SolverConfig(horizon=horizon, iterations=iterations, residual=residual),
+                              net=model)
+            rows.append({"planner": label, "iterations": iterations, **run(mpc)})
+        target = rows[0]["p50_ms"]
+
+        def mppi(samples):
+            roll = ModelRollout(dyn, samples, horizon, dt, net, residual="linear")
+            plan = ModelRollout(dyn, 1, horizon, dt, net, residual="linear")
+            planner = MPPI(dyn, CostConfig(), MPPIConfig(samples=samples, horizon=horizon, dt_mpc=dt), roll, plan, net=net)
+
+            def expand(x):  # f_hat about the warm-started mean plan, as the cascade does
+                for r in (roll, plan):
+                    r.linearise(np.tile(x, (horizon + 1, 1)) if plan.x_view is None else plan.x_view[0])
+            return planner, expand
+
+        probe = run(*mppi(64))
+        samples = int(np.clip(round(64 * target / probe["p50_ms"] / 8) * 8, 8, 1024))
+        rows.append({"planner": f"MPPI, same budget ({samples} samples)", "samples": samples, **run(*mppi(samples))})
+
+        passes = []
+        x0 = stages[:1]
+        tau = np.repeat(dyn.bias_forces(stages[:1, :n], np.zeros((1, n)))[:, None], horizon, axis=1)
+        seed = np.ones((1, horizon + 1, 2 * n))
+        for label, residual in (("Warp kernel, f_hat linearised", "linear"), ("Warp kernel, f_hat MLP", "exact")):
+            roll = ModelRollout(dyn, 1, horizon, dt, net, residual=residual)
+            roll.linearise(np.tile(x0[0], (horizon + 1, 1)))
+            roll.forward(x0, tau)
+            roll.backward(seed)
+            start = time.perf_counter()
+            for _ in range(100):
+                roll.forward(x0, tau)
+                roll.backward(seed)
+            passes.append({"rollout": label, "forward_backward_us": (time.perf_counter() - start) / 100 * 1e6})
+        x0_t, tau_t = torch.tensor(x0, requires_grad=True), torch.tensor(tau, requires_grad=True)
+        torch_bridge_rollout(dyn, net, x0_t, tau_t, dt).sum().backward()
+        start = time.perf_counter()
+        for _ in range(10):
+            torch_bridge_rollout(dyn, net, x0_t, tau_t, dt).sum().backward()
+        passes.append({"rollout": "torch bridge (baseline)", "forward_backward_us": (time.perf_counter() - start) / 10 * 1e6})
+        for p in passes:
+            p["speedup_vs_torch_bridge"] = passes[-1]["forward_backward_us"] / p["forward_backward_us"]
+    finally:
+        torch.set_num_threads(threads)
+    return {"robot": robot.name, "horizon": horizon, "dt_mpc": dt, "rows": rows, "rollout_passes": passes}

@@ -3,10 +3,15 @@ dt_mpc gives the desired motion x_d and its control u_L; the self-adaptive dynam
 every control step, tracks x_d on the real plant, and keeps learning f_hat through its observer.
 The MPC plans on the nominal model plus that same f_hat (the network is shared, not copied).
 
-Between replans the inner loop tracks the plan's first stage as a constant-acceleration arc from
-the measured state: q_d = q + qd s + a s^2 / 2, qd_d = qd + a s, qdd_d = a, with
-a = (qd_1 - qd_0) / dt_mpc, the model's acceleration under u_L (so the inversion's feedforward
-M qdd_d + h - M f_hat is u_L itself at the replan).
+The MPC plans from the desired state z (tube MPC, Mayne et al. 2005; Koehler et al.): the inner
+loop keeps the real state x in a tube around z, which is what the tightening's rho and w_bar
+describe, and its feedback (not the MPC's iterations) rejects the disturbances between replans.
+When x leaves the tube (||x - z||_P > `reset_radius`, e.g. after an impulse the model cannot
+know), z restarts at the measurement. `replan_from = "measured"` always plans from x instead.
+
+Between replans the inner loop tracks the plan's first stage as a constant-acceleration arc:
+q_d = q_0 + qd_0 s + a s^2 / 2, qd_d = qd_0 + a s, qdd_d = a, with a = (qd_1 - qd_0) / dt_mpc, the
+model's acceleration under u_L (so the inversion's feedforward M qdd_d + h - M f_hat is u_L).
 """
 
 from __future__ import annotations
@@ -36,7 +41,12 @@ class CascadeConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     inner: DynamicInversionConfig = field(default_factory=DynamicInversionConfig)
-    learned_plan: bool = True  # plan on nominal + f_hat (False: on the nominal model only)
+    learned_plan: bool = False  # plan on nominal + f_hat (the inner loop's, shared); False: on the
+    # nominal model, which the inner loop makes the plant follow (measured: the online-learned
+    # f_hat is right only near the states it just saw, and planning with it over 0.3 s tracks
+    # 4-35x worse; see docs/results/mpc)
+    replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
+    reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
 
     @property
     def dt_mpc(self) -> float:
@@ -47,6 +57,10 @@ class CascadeConfig:
         return self.solver.horizon if self.planner == "gradient" else self.mppi.horizon
 
     def validate(self, where: str = "controller") -> None:
+        if self.replan_from not in ("desired", "measured"):
+            raise ConfigError(f"{where}.replan_from: expected 'desired' or 'measured', got {self.replan_from!r}")
+        if not self.reset_radius > 0:
+            raise ConfigError(f"{where}.reset_radius: must be positive, got {self.reset_radius}")
         if self.planner not in PLANNERS:
             raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
         self.cost.validate(f"{where}.cost")
@@ -64,6 +78,8 @@ class CascadeStats:
     violation: list[float] = field(default_factory=list)  # largest tightened-constraint value of each plan
     terminal_violation: list[float] = field(default_factory=list)
     cost: list[float] = field(default_factory=list)
+    resets: int = 0  # replans from the measurement because it left the tube
+    faults: int = 0  # solves that stopped on a non-finite value (the previous plan went on)
 
     def summary(self) -> dict[str, float]:
         s = np.asarray(self.solve_seconds)
@@ -75,6 +91,8 @@ class CascadeStats:
             "solve_p99_ms": float(np.percentile(s, 99) * 1e3),
             "plans_violating": int(np.sum(np.asarray(self.violation) > 1e-9)),
             "worst_plan_violation": float(np.max(self.violation)),
+            "tube_resets": self.resets,
+            "solver_faults": self.faults,
         }
 
 
@@ -124,11 +142,37 @@ class CascadeController:
         idx = np.minimum(k + self.hold * np.arange(self.config.horizon + 1), len(r.t) - 1)
         return np.concatenate([r.q[idx], r.qd[idx]], axis=1)
 
+    def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, qd_d, qdd_d) at step k on the current plan's first-stage arc."""
+        k0, q0, qd0, a = self._plan
+        s = (k - k0) * self.dt
+        return q0 + qd0 * s + 0.5 * a * s * s, qd0 + a * s, a
+
+    def _tube_distance(self, d: np.ndarray) -> float:
+        c, n = self.config.cost, self.n
+        e, ed = d[:n], d[n:]
+        return float(np.sqrt(np.sum(c.terminal_weight * e * e + 2 * c.terminal_weight_cross * e * ed
+                                    + c.terminal_weight_qd * ed * ed)))
+
     def _replan(self, k: int, x: np.ndarray) -> None:
+        start = x
+        if self._plan is not None and self.config.replan_from == "desired":
+            q_d, qd_d, _ = self._desired(k)
+            z = np.concatenate([q_d, qd_d])
+            if self._tube_distance(x - z) <= self.config.reset_radius:
+                start = z
+            else:
+                self.stats.resets += 1
         for rollout in self._linearised:  # MPPI: f_hat expanded about the previous mean plan
             rollout.linearise(np.tile(x, (self.config.horizon + 1, 1)) if self._last_states is None else self._last_states)
-        result = self.planner.solve(x, self._stage_reference(k))
+        result = self.planner.solve(start, self._stage_reference(k))
         st = self.stats
+        if result.fault or not np.all(np.isfinite(result.plan)):
+            st.faults += 1
+            if self._plan is not None:  # keep following the last good plan's arc
+                return
+            self.planner.reset(self.reference.q[min(k, len(self.reference.t) - 1)])
+            result = self.planner.solve(start, self._stage_reference(k))
         st.solve_seconds.append(result.seconds)
         st.violation.append(result.violation)
         st.terminal_violation.append(result.terminal_violation)
@@ -148,6 +192,4 @@ class CascadeController:
         if self._plan is None:  # no finite measurement yet: the inner loop holds a safe torque
             r = self.reference
             return self.inner.step(q, qd, r.q[k], r.qd[k], r.qdd[k])
-        k0, q0, qd0, a = self._plan
-        s = (k - k0) * self.dt
-        return self.inner.step(q, qd, q0 + qd0 * s + 0.5 * a * s * s, qd0 + a * s, a)
+        return self.inner.step(q, qd, *self._desired(k))

@@ -47,6 +47,7 @@ class RobustConstants:
     dt_mpc: float
     horizon: int  # N of alpha's margin (1 - rho^N) / (1 - rho) w_bar
     robot: str
+    p_x: float = 0.0  # P's cross term per joint: V = sum_j p_q e_j^2 + 2 p_x e_j e_dot_j + p_qd e_dot_j^2
     procedure: dict = field(default_factory=dict)
 
     @property
@@ -71,7 +72,7 @@ class RobustConstants:
         for key in data:
             if key not in names:
                 raise ConfigError(f"{where}.{key}: unknown key; expected one of {', '.join(names)}")
-        for key in names[:-1]:
+        for key in (k for k in names if k not in ("p_x", "procedure")):
             if key not in data:
                 raise ConfigError(f"{where}.{key}: missing")
 
@@ -81,6 +82,9 @@ class RobustConstants:
             return float(value)
 
         kw = {k: number(k, data[k]) for k in _FLOATS}
+        kw["p_x"] = number("p_x", data.get("p_x", 0.0))
+        if kw["p_q"] * kw["p_qd"] <= kw["p_x"] ** 2:
+            raise ConfigError(f"{where}: P is not positive definite (p_q p_qd <= p_x^2)")
         n = len(data["c_q"]) if isinstance(data["c_q"], list) else 0
         for k in _ARRAYS:
             v = data[k]
@@ -149,23 +153,36 @@ def _plain(value):
     return value
 
 
-def metric_weights(lam: float) -> tuple[float, float]:
-    """P = diag(lam^2, 1) per joint: ||(e, e_dot)||_P^2 = (lam e)^2 + e_dot^2.
+def metric_weights(lam: float) -> tuple[float, float, float]:
+    """(p_q, p_qd, p_x) of V = sum_j (lam e_j)^2 + s_j^2, s = e_dot + lam e: P_j = [[2 lam^2, lam], [lam, 1]].
 
-    The inner loop drives the composite error s = e_dot + lam e, to which a position error e and a
-    velocity error lam e contribute alike; weighing them alike makes both parts rad/s and gives
-    |s_j| <= sqrt(2) ||(e_j, e_dot_j)||_P, so the tube bounds the tracking error the loop sees."""
+    The inner loop's error is triangular in (e, s): s' = -gamma s, e' = -lam e + s, and this metric
+    contracts at every step size (for lam = gamma = 20 by 0.905 over 10 ms). A diagonal P cannot:
+    a critically damped loop first grows in any diagonal metric (0.9986 over 10 ms at best, and
+    saturation pushes it past 1). Both parts are rad/s, and |s_j| <= ||(e_j, e_dot_j)||_P."""
     check_positive("metric", lam=lam)
-    return float(lam) ** 2, 1.0
+    return 2.0 * float(lam) ** 2, 1.0, float(lam)
 
 
-def _weights(n: int, p_q: float, p_qd: float) -> np.ndarray:
+def _metric(p_q: float, p_qd: float, p_x: float = 0.0) -> tuple[float, float, float]:
     check_positive("metric", p_q=p_q, p_qd=p_qd)
-    return np.concatenate([np.full(n, float(p_q)), np.full(n, float(p_qd))])
+    if p_q * p_qd <= p_x * p_x:
+        raise ConfigError(f"metric: P is not positive definite (p_q p_qd = {p_q * p_qd:.4g} <= p_x^2 = {p_x * p_x:.4g})")
+    return float(p_q), float(p_qd), float(p_x)
 
 
-def _p_norm(d: np.ndarray, w: np.ndarray) -> np.ndarray:
-    return np.sqrt((d * d * w).sum(-1))
+def _p_norm(d: np.ndarray, metric: tuple[float, float, float]) -> np.ndarray:
+    """||d||_P over the last axis (positions then velocities), per-joint 2 x 2 blocks of P."""
+    p_q, p_qd, p_x = metric
+    n = d.shape[-1] // 2
+    e, ed = d[..., :n], d[..., n:]
+    return np.sqrt((p_q * e * e + 2.0 * p_x * e * ed + p_qd * ed * ed).sum(-1))
+
+
+def _block_cholesky(metric) -> np.ndarray:
+    """L with P_j = L L^T for one joint's block: ||d_j||_P = ||L^T d_j||."""
+    p_q, p_qd, p_x = metric
+    return np.linalg.cholesky(np.array([[p_q, p_x], [p_x, p_qd]]))
 
 
 def _ratio(name: str, big: float, small: float) -> int:
@@ -187,7 +204,7 @@ def linear_transition(lam: float, gamma: float, t: float) -> np.ndarray:
 
 def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_mpc: float, states,
                  p_q: float, p_qd: float, perturbation=(0.02, 0.1), samples: int = 256,
-                 seed: int = 0) -> tuple[float, dict]:
+                 seed: int = 0, p_x: float = 0.0) -> tuple[float, dict]:
     """rho: the worst P-norm contraction of the inner closed loop over one MPC stage.
 
     For sample states x_ref = (q_r, qd_r) (rows of `states`, e.g. the dataset's) the reference is
@@ -205,17 +222,19 @@ def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_
     robot, n = dyn.robot, dyn.n
     steps, sub = _ratio("dt_mpc", dt_mpc, dt_ctrl), _ratio("dt_ctrl", dt_ctrl, robot.timestep)
     states = _as_float64("states", states, (-1, 2 * n))
-    w = _weights(n, p_q, p_qd)
+    w = _metric(p_q, p_qd, p_x)
     rng = np.random.default_rng(seed)
     rows = rng.choice(len(states), samples, replace=False) if len(states) > samples else np.arange(len(states))
     ref = np.concatenate([states[rows], states[rows]])
     B = len(ref)
     std_q, std_qd = perturbation
     d_random = rng.normal(size=(B // 2, 2 * n)) * np.repeat([std_q, std_qd], n)
-    s = np.sqrt([p_q, p_qd])
+    chol = _block_cholesky(w)
     phi = linear_transition(lam, gamma, dt_mpc)
-    worst = np.linalg.svd(s[:, None] * phi / s[None, :])[2][0] / s  # (dq, dqd) of the top singular vector
-    size = math.hypot(math.sqrt(p_q) * std_q, math.sqrt(p_qd) * std_qd) * rng.normal(size=(B - B // 2, n, 1))
+    scaled = chol.T @ phi @ np.linalg.inv(chol.T)  # the transition in coordinates where P is I
+    worst = np.linalg.solve(chol.T, np.linalg.svd(scaled)[2][0])  # (dq, dqd) of the top singular vector
+    worst /= _p_norm(worst, w)
+    size = _p_norm(np.array([std_q, std_qd]), w) * rng.normal(size=(B - B // 2, n, 1))
     d_worst = (size * worst).transpose(0, 2, 1).reshape(-1, 2 * n)
     x = ref + np.concatenate([d_random, d_worst])
     q, qd = x[:, :n].copy(), x[:, n:].copy()
@@ -238,7 +257,7 @@ def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_
             "reference": "constant velocity from each sample state, qdd_d = 0", "controls_per_stage": steps,
             "substeps": sub, "max_ratio": rho, "mean_ratio": float(ratio.mean()),
             "saturated_fraction": float(saturated.mean()),
-            "linear_rate": float(np.linalg.norm(s[:, None] * phi / s[None, :], 2))}
+            "linear_rate": float(np.linalg.norm(scaled, 2))}
     if not (math.isfinite(rho) and rho < 1.0):
         raise ConfigError(f"rho: {rho:.4g} >= 1: the inner loop does not contract over dt_mpc = {dt_mpc} s in the "
                           f"P metric (lam = {lam}, gamma = {gamma}; saturated in {info['saturated_fraction']:.0%})")
@@ -267,7 +286,7 @@ def stage_transitions(x, u, hold: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def estimate_w_bar(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], x, v, x_next, p_q: float,
-                   p_qd: float, quantile: float = 1.0) -> tuple[float, dict]:
+                   p_qd: float, quantile: float = 1.0, p_x: float = 0.0) -> tuple[float, dict]:
     """w_bar = the `quantile` (default 1: the max) of ||x_next - predict(x, v)||_P over held-out
     transitions; `predict` is the MPC model's one-step map over dt_mpc, [B, 2n], [B, n] -> [B, 2n]."""
     v = _as_float64("v", v, (-1, -1))
@@ -278,24 +297,24 @@ def estimate_w_bar(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], x, v
     if not 0.0 < quantile <= 1.0:
         raise ConfigError(f"w_bar.quantile: must be in (0, 1], got {quantile}")
     pred = _as_float64("predict(x, v)", predict(x, v), (B, 2 * n))
-    err = _p_norm(x_next - pred, _weights(n, p_q, p_qd))
+    err = _p_norm(x_next - pred, _metric(p_q, p_qd, p_x))
     w_bar = float(np.quantile(err, quantile))
     return w_bar, {"transitions": B, "quantile": quantile, "max": float(err.max()), "mean": float(err.mean()),
                    "median": float(np.median(err))}
 
 
 def lipschitz_constants(dyn: ArmDynamics, lam: float, gamma: float, states, p_q: float, p_qd: float,
-                        qdd=None, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        qdd=None, step: float = 1e-6, p_x: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(c_q, c_qd, c_tau) [n] each: |g_j(x) - g_j(z)| <= c_j ||x - z||_P for the position, speed and
     torque limits.
 
-    Position q_j - q_max (or q_min - q_j) is linear in q_j: |dq_j| <= ||d||_P / sqrt(p_q), so
-    c_q = 1/sqrt(p_q); likewise c_qd = 1/sqrt(p_qd) for |qd_j| - qd_max.
+    With P's per-joint block B = [[p_q, p_x], [p_x, p_qd]], a linear g = r^T d has the constant
+    sqrt(r^T P^-1 r) (Cauchy-Schwarz in the P inner product). Position q_j - q_max (or q_min - q_j):
+    c_q = sqrt((B^-1)_qq) = sqrt(p_qd / det B); speed |qd_j| - qd_max: c_qd = sqrt(p_q / det B).
     Torque: the inner loop applies u(x) = ID(q, qd, qdd_d - (lam + gamma)(qd - qd_d) - lam gamma (q - q_d))
     (ID = M qdd + h) around the plan's z = x_d, where u(z) = v. To first order in d = x - z,
     u(x) - v = J d with J = [dID/dq - lam gamma M, dID/dqd - (lam + gamma) M] (dID/dqdd = M), and by
-    Cauchy-Schwarz |J_j d| <= ||P^-1/2 J_j^T|| ||d||_P, so
-        c_tau_j = max over states sqrt(sum_k J_jk^2 / P_kk).
+    Cauchy-Schwarz |J_j d| <= ||P^-1/2 J_j^T|| ||d||_P, so c_tau_j = max over states sqrt(J_j P^-1 J_j^T).
     The feedback part alone is sqrt(sum_k M_jk^2 ((lam gamma)^2 / p_q + (lam + gamma)^2 / p_qd));
     the model's own variation (gravity's gradient, Coriolis, M(q) qdd_d) comes from central
     differences of ID at the sample states with qdd_d = `qdd` (default 0). f_hat's variation is not
@@ -305,26 +324,31 @@ def lipschitz_constants(dyn: ArmDynamics, lam: float, gamma: float, states, p_q:
     states = _as_float64("states", states, (-1, 2 * n))
     B = len(states)
     qdd = np.zeros((B, n)) if qdd is None else _as_float64("qdd", qdd, (B, n))
-    w = _weights(n, p_q, p_qd)
+    p_q, p_qd, p_x = _metric(p_q, p_qd, p_x)
+    det = p_q * p_qd - p_x * p_x
     eye = np.eye(2 * n) * step
     xs = np.concatenate([states[None] + eye[:, None], states[None] - eye[:, None]]).reshape(-1, 2 * n)
     tau = dyn.inverse_dynamics(xs[:, :n], xs[:, n:], np.tile(qdd, (4 * n, 1))).reshape(2, 2 * n, B, n)
     jac = ((tau[0] - tau[1]) / (2 * step)).transpose(1, 2, 0)  # [B, n, 2n]: dID/dx
     mass = dyn.mass_matrix(states[:, :n])
     jac -= np.concatenate([lam * gamma * mass, (lam + gamma) * mass], 2)
-    c_tau = np.sqrt((jac**2 / w).sum(2)).max(0)
-    return np.full(n, 1.0 / math.sqrt(p_q)), np.full(n, 1.0 / math.sqrt(p_qd)), c_tau
+    a, b = jac[..., :n], jac[..., n:]  # per joint k: the q_k and qd_k entries
+    c_tau = np.sqrt(((p_qd * a * a - 2.0 * p_x * a * b + p_q * b * b) / det).sum(2)).max(0)
+    return np.full(n, math.sqrt(p_qd / det)), np.full(n, math.sqrt(p_q / det)), c_tau
 
 
 def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, c_tau, rho: float, w_bar: float,
-                   horizon: int) -> tuple[float, dict]:
+                   horizon: int, tighten_torque: bool = True) -> tuple[float, dict]:
     """alpha: the largest radius such that every x with ||x - x_zeta||_P <= alpha around each
     setpoint x_zeta = (q_s, 0) keeps the limits tightened by the full margin t_N = (1 - rho^N)/(1 - rho) w_bar:
         alpha = min over setpoints, joints and limits of (margin_j - c_j t_N) / c_j,
     margins q_max - q_s, q_s - q_min, qd_max, tau_max - |g(q_s)| (g = h(q_s, 0), the setpoint's
     torque v_zeta); infinite limits impose nothing. Raises ConfigError when alpha <= t_N: then the
     MPC's terminal set sqrt(V_delta) + t_N <= alpha is empty. `info["invariant"]` says whether
-    alpha >= w_bar / (1 - rho), which keeps that set robustly invariant under the setpoint's loop."""
+    alpha >= w_bar / (1 - rho), which keeps that set robustly invariant under the setpoint's loop.
+    tighten_torque=False leaves the torque limit to the actuators' saturation (c_tau = 0): with a
+    stiff inner loop c_tau is large (its feedback gain times the inertia), and a tube of any
+    useful size then leaves no torque at all."""
     n = robot.n
     qs = _as_float64("setpoints_q", setpoints_q, (-1, n))
     if len(qs) == 0:
@@ -336,7 +360,9 @@ def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, 
     zeros = np.zeros_like(qs)
     limits = {  # name: (margin [S, n], c [n])
         "upper position": (robot.joint_range[:, 1] - qs, c_q), "lower position": (qs - robot.joint_range[:, 0], c_q),
-        "speed": (robot.velocity_limit + zeros, c_qd), "torque": (robot.torque_limit - np.abs(g), c_tau)}
+        "speed": (robot.velocity_limit + zeros, c_qd)}
+    if tighten_torque:
+        limits["torque"] = (robot.torque_limit - np.abs(g), c_tau)
     best, info = (math.inf, None, None, None), {"tightening_N": t_n, "setpoints": len(qs), "horizon": horizon}
     for name, (margin, c) in limits.items():
         c = np.broadcast_to(np.asarray(c, dtype=np.float64), (n,))
@@ -359,19 +385,81 @@ def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, 
 
 def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_mpc: float, horizon: int,
                        states, predict, held_out, setpoints_q, quantile: float = 1.0, seed: int = 0,
-                       perturbation=(0.02, 0.1)) -> RobustConstants:
+                       perturbation=(0.02, 0.1), tighten_torque: bool = True) -> RobustConstants:
     """All four from data: rho from `states` (e.g. the dataset's), w_bar from held_out = (x, v, x_next)
     under `predict`, c_j at `states`, alpha around `setpoints_q`. The procedure records the tube's
     radius w_bar / (1 - rho) next to the perturbations' P-size: rho is only measured out to the latter."""
-    p_q, p_qd = metric_weights(lam)
-    rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed)
-    w_bar, w_info = estimate_w_bar(predict, *held_out, p_q, p_qd, quantile)
-    c_q, c_qd, c_tau = lipschitz_constants(dyn, lam, gamma, states, p_q, p_qd)
-    alpha, a_info = estimate_alpha(dyn.robot, dyn, setpoints_q, c_q, c_qd, c_tau, rho, w_bar, horizon)
-    rho_info.update(tube_radius=w_bar / (1.0 - rho), perturbation_radius=math.sqrt(
-        dyn.n * (p_q * perturbation[0] ** 2 + p_qd * perturbation[1] ** 2)))
-    procedure = {"metric": "P = diag(lam^2 I, I)", "lam": lam, "gamma": gamma, "dt_ctrl": dt_ctrl, "rho": rho_info,
+    p_q, p_qd, p_x = metric_weights(lam)
+    rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed, p_x=p_x)
+    w_bar, w_info = estimate_w_bar(predict, *held_out, p_q, p_qd, quantile, p_x=p_x)
+    c_q, c_qd, c_tau = lipschitz_constants(dyn, lam, gamma, states, p_q, p_qd, p_x=p_x)
+    if not tighten_torque:
+        c_tau = np.zeros_like(c_tau)
+    alpha, a_info = estimate_alpha(dyn.robot, dyn, setpoints_q, c_q, c_qd, c_tau, rho, w_bar, horizon, tighten_torque)
+    rho_info.update(tube_radius=w_bar / (1.0 - rho), perturbation_radius=float(
+        _p_norm(np.repeat(np.asarray(perturbation, dtype=np.float64), dyn.n), (p_q, p_qd, p_x))))
+    procedure = {"metric": "V = sum_j (lam e_j)^2 + (e_dot_j + lam e_j)^2", "lam": lam, "gamma": gamma, "dt_ctrl": dt_ctrl, "rho": rho_info,
                  "w_bar": w_info, "alpha": a_info,
                  "c": {"states": len(states), "torque": "inner-loop Jacobian at the states, qdd_d = 0"}}
     return RobustConstants(rho, w_bar, alpha, tuple(map(float, c_q)), tuple(map(float, c_qd)), tuple(map(float, c_tau)),
-                           p_q, p_qd, float(dt_mpc), int(horizon), dyn.robot.name, _plain(procedure))
+                           p_q, p_qd, float(dt_mpc), int(horizon), dyn.robot.name, p_x, _plain(procedure))
+
+
+def model_predictor(dyn: ArmDynamics, dt_mpc: float, net=None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The MPC's one-stage map F(x, v) as a batched callable: the nominal Warp model plus f_hat
+    (exact, the MLP in the kernel), one Euler step of dt_mpc (model_rollout.ModelRollout)."""
+    from .model_rollout import ModelRollout
+
+    def predict(x, v):
+        rollout = ModelRollout(dyn, len(x), 1, dt_mpc, net, residual="exact")
+        return rollout.forward(x, np.asarray(v)[:, None]).copy()[:, 1]
+
+    return predict
+
+
+def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, dt_mpc: float, horizon: int,
+                           net=None, holdout: float = 0.25, quantile: float = 1.0, max_states: int = 256,
+                           seed: int = 0, tighten_torque: bool = True) -> RobustConstants:
+    """The documented procedure on a trajectory dataset (`datasets.open_dataset`):
+
+    1. its done episodes are cut into MPC stages (`stage_transitions` on the measured-free true
+       state (q, qd) and the applied torque); the last `holdout` of the episodes (at least one)
+       is held out, and w_bar is the `quantile` of the model's one-stage error over their stages;
+    2. rho and the c_j are measured at up to `max_states` states drawn from the other episodes;
+    3. alpha is taken around setpoints at the reference's joint angles of every episode.
+    `net`: the learned f_hat the MPC plans with (None: the nominal model, so w_bar bounds the
+    whole disturbance)."""
+    robot = dyn.robot
+    if dataset.attrs.get("robot") != robot.name:
+        raise ConfigError(f"{dataset.url}: a dataset of {dataset.attrs.get('robot')!r}, not {robot.name!r}")
+    dt_ctrl = float(dataset.attrs["dt_ctrl"])
+    hold = _ratio("dt_mpc", dt_mpc, dt_ctrl)
+    episodes = dataset.done_episodes()
+    if len(episodes) < 2:
+        raise ConfigError(f"{dataset.url}: needs at least 2 done episodes (one held out), has {len(episodes)}")
+    if not 0.0 < holdout < 1.0:
+        raise ConfigError(f"holdout: must be in (0, 1), got {holdout}")
+    n_out = max(1, int(round(holdout * len(episodes))))
+    fit, held = episodes[:-n_out], episodes[-n_out:]
+    fields = ["q", "qd", "tau_applied", "q_ref"]
+    stages, states, setpoints = [], [], []
+    for i in episodes:
+        e = dataset.episode(i, fields)
+        x = np.concatenate([e["q"], e["qd"]], axis=1).astype(np.float64)
+        setpoints.append(e["q_ref"][:: max(1, len(x) // 16)])
+        if i in held:
+            stages.append(stage_transitions(x, e["tau_applied"], hold))
+        else:
+            states.append(x)
+    rng = np.random.default_rng(seed)
+    states = np.concatenate(states)
+    states = states[rng.choice(len(states), size=min(max_states, len(states)), replace=False)]
+    held_out = tuple(np.concatenate(part) for part in zip(*stages))
+    constants = estimate_constants(dyn, lam, gamma, dt_ctrl, dt_mpc, horizon, states, model_predictor(dyn, dt_mpc, net),
+                                   held_out, np.concatenate(setpoints).astype(np.float64), quantile=quantile, seed=seed,
+                                   tighten_torque=tighten_torque)
+    procedure = dict(constants.procedure, dataset=str(dataset.url), episodes_fit=fit, episodes_held_out=held,
+                     stages_held_out=int(len(held_out[0])), model="nominal" if net is None else "nominal + f_hat")
+    from dataclasses import replace
+
+    return replace(constants, procedure=_plain(procedure))

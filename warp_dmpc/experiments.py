@@ -201,3 +201,94 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
         lines.append(f"| {r['robot']} | {r['mode']} | {r['rms_mm']:.3f} | {r['max_mm']:.2f} | {r['final_rms_mm']:.4f} | {r['saturation']:.3f} |")
     (out / "full_mode.md").write_text("\n".join(lines) + "\n")
     return {"scenario": scenario, "rows": rows}
+
+
+def _constraint_violations(robot: RobotModel, record: dict) -> dict:
+    """What the plant did outside the original limits: steps past a joint range or speed limit,
+    and the largest excess of each."""
+    q, qd = record["q"], record["qd"]
+    lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
+    over_q = np.maximum(q - hi, lo - q)
+    over_qd = np.abs(qd) - robot.velocity_limit
+    return {"position_violation_steps": int(np.sum(np.any(over_q > 0, axis=1))),
+            "speed_violation_steps": int(np.sum(np.any(over_qd > 0, axis=1))),
+            "worst_position_excess_rad": float(max(over_q.max(), 0.0)),
+            "worst_speed_excess_rad_s": float(max(over_qd.max(), 0.0))}
+
+
+def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/mpc", seed: int = 0,
+                   max_duration: float = float("inf"), controllers: dict | None = None, on_done=None) -> dict:
+    """The cascade (robust MPC + self-adaptive dynamic inversion) against the robust MPC without
+    adaptation, MPPI on the same kernels and inner loop, the cascade planning with f_hat, and the
+    adaptive inversion alone on the reference: tracking, recovery, saturation, limits, solve times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .cascade import CascadeConfig, CascadeController
+    from .episode import make_controller
+    from .mpc import SolverConfig
+
+    out = _out_dir(out)
+    robot = RobotModel.from_mjcf(robot_name)
+    dyn = ArmDynamics(robot)
+    chosen = [replace(s, duration=min(s.duration, max_duration)) for s in load_scenarios(scenarios, robot)]
+    if controllers is None:
+        controllers = {
+            "cascade": CascadeConfig(),
+            "mpc, no adaptation": CascadeConfig(inner=DynamicInversionConfig(adapt=False)),
+            "mppi + adaptive inner": CascadeConfig(planner="mppi"),
+            "cascade, f_hat in plan": CascadeConfig(learned_plan=True, solver=SolverConfig(residual="exact")),
+            "adaptive inversion alone": DynamicInversionConfig(),
+        }
+    rows, curves = [], {}
+    for s in chosen:
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        for label, cfg in controllers.items():
+            ctrl = make_controller(dyn, cfg, robot.timestep, seed)
+            import time
+
+            start = time.perf_counter()
+            record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, cfg), controller=ctrl)
+            wall = time.perf_counter() - start
+            row = {"scenario": s.name, "controller": label, **tracking_metrics(record, s.onsets, robot.torque_limit),
+                   **_constraint_violations(robot, record), "real_time_factor": s.duration / wall}
+            if isinstance(ctrl, CascadeController):
+                row.update(ctrl.stats.summary())
+            rows.append(row)
+            curves[(s.name, label)] = (record["t"], flange_error(record))
+            if on_done:
+                on_done(s.name, label)
+    cols = min(3, len(chosen))
+    nrows = (len(chosen) + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.8 * cols, 3.3 * nrows), squeeze=False)
+    for ax, s in zip(axes.flat, chosen):
+        for label in controllers:
+            t, e = curves[(s.name, label)]
+            ax.semilogy(t, np.maximum(e * 1e3, 1e-4), lw=0.9, label=label)
+        for onset in s.onsets:
+            ax.axvline(onset, color="k", lw=0.6, alpha=0.5)
+        ax.set_title(f"({s.name}) {s.description.split(';')[0]}", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("flange error [mm]")
+    for ax in list(axes.flat)[len(chosen):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "tracking_error.png", dpi=120)
+    plt.close(fig)
+    result = {"robot": robot.name, "seed": seed, "max_duration": max_duration,
+              "controllers": {k: to_dict(v) for k, v in controllers.items()}, "rows": rows}
+    (out / "mpc.json").write_text(json.dumps(result, indent=2, default=str))
+    keys = ("rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation", "position_violation_steps",
+            "speed_violation_steps", "solve_p50_ms", "solve_p99_ms", "real_time_factor")
+    lines = ["| scenario | controller | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 2)]
+    for r in rows:
+        cells = []
+        for k in keys:
+            v = r.get(k, "")
+            cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
+        lines.append(f"| {r['scenario']} | {r['controller']} | " + " | ".join(cells) + " |")
+    (out / "mpc.md").write_text("\n".join(lines) + "\n")
+    return result

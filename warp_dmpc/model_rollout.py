@@ -54,7 +54,7 @@ def net_params(net: UncertaintyNet | None, device: str = "cpu") -> tuple[kern.Ne
     return p, scratch, max(sizes)
 
 
-RESIDUALS = ("exact", "linear")
+RESIDUALS = ("exact", "linear", "frozen")
 
 
 def network_jacobian(net: UncertaintyNet, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +109,10 @@ class ModelRollout:
             raise ShapeError(f"rollout needs K >= 1 and horizon >= 1, got K={K}, horizon={horizon}")
         if residual not in RESIDUALS:
             raise ShapeError(f"residual: expected one of {', '.join(RESIDUALS)}, got {residual!r}")
+        if net is not None and net.mode != "residual":
+            raise ShapeError("the MPC's model needs a residual-mode network (f_hat on top of the nominal model)")
+        if dyn.device != "cpu":  # the inputs and outputs travel through numpy views of the arrays
+            raise ShapeError(f"ModelRollout runs on the CPU device, got dynamics on {dyn.device!r}")
         if implicit_damping is None:
             implicit_damping = dyn.robot.implicit_damping
         self.dyn, self.net, self.K, self.N, self.n, self.dt = dyn, net, K, horizon, dyn.n, float(dt)
@@ -116,7 +120,7 @@ class ModelRollout:
         K, N, n, device = self.K, self.N, self.n, dyn.device
         self.params, width, widest = net_params(net if self.residual == "exact" else None, device)
         lin = kern.LinearResidual()
-        lin.active = int(self.residual == "linear")
+        lin.active = int(self.residual in ("linear", "frozen"))
         lin.x_ref, lin.f, lin.jac = (wp.zeros(shape, dtype=wp.float64, device=device)
                                      for shape in ((N, 2 * n), (N, n), (N, n, 2 * n)))
         self.linear = lin
@@ -157,13 +161,15 @@ class ModelRollout:
             np.concatenate([t.detach().numpy().ravel() for t in self._torch_params], out=self._weights)
 
     def linearise(self, x_ref) -> None:
-        """Expand f_hat about the stage states x_ref [N(+1), 2n] (the linear residual only)."""
-        if self.residual != "linear":
+        """Expand f_hat about the stage states x_ref [N(+1), 2n]: to first order (linear) or to
+        zeroth (frozen: f_hat(xr_i) as a known acceleration per stage, no Jacobian)."""
+        if self.residual not in ("linear", "frozen"):
             return
         x_ref = np.asarray(x_ref)[: self.N]
         xr, f, jac = self._lin_views
         xr[...] = x_ref
-        f[...], jac[...] = network_jacobian(self.net, x_ref)
+        f[...], j = network_jacobian(self.net, x_ref)
+        jac[...] = j if self.residual == "linear" else 0.0
 
     def forward(self, x0, tau) -> np.ndarray:
         """States [K, N+1, 2n] from x0 [K, 2n] under the stage controls tau [K, N, n] (a view:
@@ -175,7 +181,8 @@ class ModelRollout:
         return self.x_view
 
     def backward(self, grad_x) -> tuple[np.ndarray, np.ndarray]:
-        """(d/dx0 [K, 2n], d/dtau [K, N, n]) of sum(grad_x * x) at the last forward's inputs."""
+        """(d/dx0 [K, 2n], d/dtau [K, N, n]) of sum(grad_x * x) at the last forward's inputs
+        (views, overwritten by the next call)."""
         self.adj_x_view[...] = grad_x
         self._backward.launch()
         return self.adj_x0.numpy(), self.adj_tau.numpy()

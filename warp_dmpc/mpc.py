@@ -23,22 +23,56 @@ class CostConfig:
     qd_weight: float = 1.0  # on joint velocity errors, s^2/rad^2
     r_weight: float = 1e-4  # on the control's distance to the setpoint's, 1/(N m)^2
     offset_weight: float = 1e5  # T: on the setpoint's distance to the reference's end
-    terminal_weight: float = 1.0  # P of the terminal set
+    # The terminal metric P and the c_j default to those of the inner loop's metric for
+    # lam = 20 (constants.metric_weights: V = sum (lam e)^2 + (e_dot + lam e)^2); estimated
+    # constants (`with_constants`) replace them and rho, w_bar, alpha.
+    terminal_weight: float = 800.0  # P of the terminal set on the joint positions (p_q = 2 lam^2)
+    terminal_weight_qd: float = 1.0  # on the joint velocities (p_qd)
+    terminal_weight_cross: float = 20.0  # P's cross term per joint (p_x = lam): 2 p_x e_j e_dot_j
     rho: float = 0.9  # contraction rate of the inner closed loop per MPC step
     w_bar: float = 0.0  # bound on the one-step prediction error (0: no tightening)
-    alpha: float = 1.0  # terminal set size
-    c_q: float = 1.0  # tightening constants c_j of the position, speed and torque limits
-    c_qd: float = 1.0
-    c_tau: float = 1.0
-    mu: float = 1e4  # penalty weight of the constraints
+    alpha: float = 2.0  # terminal set size (P-norm, rad/s): room for a moving reference's speed at
+    # stage N around the steady setpoint; the setpoint keeps c_q alpha from the position limits
+    # tightening constants c_j of the position, speed and torque limits: one value or one per joint
+    c_q: float | tuple[float, ...] = 0.05  # 1/lam: the metric's position Lipschitz constant
+    c_qd: float | tuple[float, ...] = 1.4142135623730951  # sqrt(2)
+    c_tau: float | tuple[float, ...] = 0.0  # none by default: the actuators saturate
+    mu: float = 1e7  # penalty weight of the stage constraints (above the position weight, or they lose)
+    terminal_mu: float = 1e4  # of the terminal set: soft, since a moving reference's stage N is
+    # never at rest; stiff, it fights the tracking terms and stalls the gradient steps
 
     def validate(self, where: str = "cost") -> None:
         check_non_negative(where, q_weight=self.q_weight, qd_weight=self.qd_weight, r_weight=self.r_weight,
                            offset_weight=self.offset_weight, terminal_weight=self.terminal_weight,
-                           w_bar=self.w_bar, c_q=self.c_q, c_qd=self.c_qd, c_tau=self.c_tau)
-        check_positive(where, alpha=self.alpha, mu=self.mu)
+                           terminal_weight_qd=self.terminal_weight_qd, w_bar=self.w_bar)
+        for name in ("c_q", "c_qd", "c_tau"):
+            values = np.atleast_1d(np.asarray(getattr(self, name), dtype=np.float64))
+            if not np.all(np.isfinite(values) & (values >= 0)):
+                raise ConfigError(f"{where}.{name}: must be finite and >= 0, got {getattr(self, name)}")
+        check_positive(where, alpha=self.alpha, mu=self.mu, terminal_mu=self.terminal_mu)
+        if self.terminal_weight_cross ** 2 > self.terminal_weight * self.terminal_weight_qd:
+            raise ConfigError(f"{where}: the terminal metric P is not positive semidefinite (p_x^2 > p_q p_qd)")
         if not 0.0 < self.rho < 1.0:
             raise ConfigError(f"{where}.rho: must be in (0, 1), got {self.rho}")
+
+    def per_joint(self, name: str, n: int) -> np.ndarray:
+        """c_q, c_qd or c_tau as [n] (a single value serves every joint)."""
+        values = np.asarray(getattr(self, name), dtype=np.float64)
+        if values.ndim == 0:
+            return np.full(n, float(values))
+        if values.shape != (n,):
+            raise ConfigError(f"cost.{name}: {len(values)} values for a {n}-joint arm")
+        return values
+
+    def with_constants(self, constants) -> "CostConfig":
+        """These weights with the estimated robustness constants (a `constants.RobustConstants`):
+        rho, w_bar, alpha, the c_j and the terminal metric P."""
+        from dataclasses import replace
+
+        return replace(self, rho=constants.rho, w_bar=constants.w_bar, alpha=constants.alpha,
+                       c_q=tuple(constants.c_q), c_qd=tuple(constants.c_qd), c_tau=tuple(constants.c_tau),
+                       terminal_weight=constants.p_q, terminal_weight_qd=constants.p_qd,
+                       terminal_weight_cross=constants.p_x)
 
 
 def tightening(config: CostConfig, i: np.ndarray) -> np.ndarray:
@@ -62,11 +96,13 @@ def cost_params(robot: RobotModel, config: CostConfig, device: str = "cpu") -> k
     p.q_weight = arr(np.concatenate([np.full(n, config.q_weight), np.full(n, config.qd_weight)]))
     p.r_weight = arr(np.full(n, config.r_weight))
     p.t_weight = arr(np.concatenate([np.full(n, config.offset_weight), np.full(n, config.offset_weight)]))
-    p.p_weight = arr(np.full(2 * n, config.terminal_weight))
+    p.p_weight = arr(np.concatenate([np.full(n, config.terminal_weight), np.full(n, config.terminal_weight_qd)]))
+    p.p_cross = arr(np.full(n, config.terminal_weight_cross))
     p.q_min, p.q_max = arr(finite(robot.joint_range[:, 0], -big)), arr(finite(robot.joint_range[:, 1]))
     p.qd_max, p.tau_max = arr(finite(robot.velocity_limit)), arr(finite(robot.torque_limit))
-    p.c_q, p.c_qd, p.c_tau = arr(np.full(n, config.c_q)), arr(np.full(n, config.c_qd)), arr(np.full(n, config.c_tau))
-    p.rho, p.w_bar, p.alpha, p.mu = (wp.float64(v) for v in (config.rho, config.w_bar, config.alpha, config.mu))
+    p.c_q, p.c_qd, p.c_tau = (arr(config.per_joint(name, n)) for name in ("c_q", "c_qd", "c_tau"))
+    p.rho, p.w_bar, p.alpha, p.mu, p.terminal_mu = (
+        wp.float64(v) for v in (config.rho, config.w_bar, config.alpha, config.mu, config.terminal_mu))
     return p
 
 
@@ -169,7 +205,7 @@ class RolloutCost:
         return self.cost.numpy().copy()
 
 
-RESIDUALS = ("linear", "exact")
+RESIDUALS = ("linear", "frozen", "exact")
 
 
 @dataclass(frozen=True)
@@ -201,17 +237,40 @@ class SolverConfig:
                 raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the {name} {step} s")
 
 
+def check_constants(constants, robot: RobotModel, dt_mpc: float) -> None:
+    """Refuse constants estimated for another robot or MPC step."""
+    if constants.robot != robot.name or constants.n != robot.n:
+        raise ConfigError(f"the robust constants are for {constants.robot!r} ({constants.n} joints), "
+                          f"not {robot.name!r} ({robot.n} joints)")
+    if abs(constants.dt_mpc - dt_mpc) > 1e-12:
+        raise ConfigError(f"the robust constants were estimated for dt_mpc = {constants.dt_mpc} s, the MPC steps {dt_mpc} s")
+
+
+def setpoint_bounds(robot: RobotModel, config: CostConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The artificial setpoint's admissible joint angles: every state of the terminal set around
+    it, ||x - x_zeta||_P <= alpha, keeps the position limits, so q_zeta stays c_q alpha inside
+    them (Koehler et al.'s setpoint set; infinite limits stay infinite)."""
+    margin = config.per_joint("c_q", robot.n) * config.alpha
+    lo, hi = robot.joint_range[:, 0] + margin, robot.joint_range[:, 1] - margin
+    if np.any(lo > hi):
+        j = int(np.argmax(lo > hi))
+        raise ConfigError(f"infeasible limits: joint {j}'s range leaves no setpoint c_q alpha = {margin[j]:.3g} rad "
+                          "inside it; lower alpha")
+    return lo, hi
+
+
 def check_feasible(robot: RobotModel, config: CostConfig, horizon: int) -> None:
     """Refuse constants whose tightening leaves no admissible state or control at the last stage,
     or no terminal set: the MPC could only ever report violations."""
     margin = float(tightening(config, horizon))
     n = robot.n
+    c_q, c_qd, c_tau = (config.per_joint(name, n) for name in ("c_q", "c_qd", "c_tau"))
     for j in range(n):
         lo, hi = robot.joint_range[j]
-        if np.isfinite(hi - lo) and 2 * config.c_q * margin >= hi - lo:
+        if np.isfinite(hi - lo) and 2 * c_q[j] * margin >= hi - lo:
             raise ConfigError(f"infeasible limits: joint {j}'s position range {hi - lo:.3g} rad is used up by the "
-                              f"tightening 2 c_q w_bar (1 - rho^N)/(1 - rho) = {2 * config.c_q * margin:.3g} rad")
-        for name, limit, c in (("speed", robot.velocity_limit[j], config.c_qd), ("torque", robot.torque_limit[j], config.c_tau)):
+                              f"tightening 2 c_q w_bar (1 - rho^N)/(1 - rho) = {2 * c_q[j] * margin:.3g} rad")
+        for name, limit, c in (("speed", robot.velocity_limit[j], c_qd[j]), ("torque", robot.torque_limit[j], c_tau[j])):
             if np.isfinite(limit) and c * margin >= limit:
                 raise ConfigError(f"infeasible limits: joint {j}'s {name} limit {limit:.3g} is used up by the "
                                   f"tightening c w_bar (1 - rho^N)/(1 - rho) = {c * margin:.3g}")
@@ -251,6 +310,7 @@ class SolveResult:
     terminal_violation: float
     seconds: float
     timing: dict = field(default_factory=dict)  # seconds per phase of the solve
+    fault: str = ""  # why the iterations stopped early (the plan is then the best finite one)
 
 
 class GradientMPC:
@@ -267,7 +327,9 @@ class GradientMPC:
     added to the objective (the value function of METHOD section 7)."""
 
     def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: SolverConfig = SolverConfig(),
-                 net=None, dt_ctrl: float | None = None, terminal_value=None):
+                 net=None, dt_ctrl: float | None = None, terminal_value=None, constants=None):
+        """constants: a `constants.RobustConstants` estimated for this robot and dt_mpc; it
+        replaces the cost's rho, w_bar, alpha, c_j and P."""
         import time
 
         from .model_rollout import ModelRollout
@@ -275,6 +337,9 @@ class GradientMPC:
         self._time = time
         robot = dyn.robot
         solver.validate(robot, dt_ctrl)
+        if constants is not None:
+            check_constants(constants, robot, solver.dt_mpc)
+            cost = cost.with_constants(constants)
         cost.validate()
         check_feasible(robot, cost, solver.horizon)
         if net is not None and net.n != robot.n:
@@ -284,6 +349,7 @@ class GradientMPC:
         self.N = solver.horizon
         self.model = ModelRollout(dyn, 1, self.N, solver.dt_mpc, net, residual=solver.residual)
         self.cost = RolloutCost(robot, cost, 1, self.N)
+        self._setpoint_lo, self._setpoint_hi = setpoint_bounds(robot, cost)
         self._multiplier = self.cost.multiplier.numpy()  # views: the multipliers live in the kernel's arrays
         self._terminal_multiplier = self.cost.terminal_multiplier.numpy()
         self._cost_inputs = self.cost.views()
@@ -296,7 +362,7 @@ class GradientMPC:
         multipliers."""
         from .adaptive import UpdateLaw, UpdateLawConfig
 
-        self.q_zeta = np.array(q, dtype=np.float64)
+        self.q_zeta = np.clip(np.array(q, dtype=np.float64), *setpoint_bounds(self.robot, self.cost_config))
         self.v = np.tile(self._steady_torque(self.q_zeta[None])[0], (self.N, 1))
         self.plan = None  # the last solve's states: the next linearisation point
         self._fresh = True  # no plan yet: the first solve starts from the reference's feedforward
@@ -378,7 +444,7 @@ class GradientMPC:
         reference = _as_float64("reference", reference, (self.N + 1, 2 * self.n))
         timing: dict[str, float] = {}
         torque_law, setpoint_law = self._laws
-        linear = self.net is not None and self.solver.residual == "linear"
+        linear = self.net is not None and self.solver.residual in ("linear", "frozen")
         if linear and self.plan is None:
             self.plan = reference.copy()
         t = clock()
@@ -395,18 +461,28 @@ class GradientMPC:
         steady = self._steady_torque_and_jacobian(self.q_zeta)
         if linear:
             self.model.linearise(self.plan)
-        timing["linearise"] = clock() - t
+        timing["expand"] = clock() - t
+        fault = ""
         for it in range(self.solver.iterations):
             if linear and self.solver.relinearise and it > 0:
                 t = clock()
                 self.model.linearise(self.model.x_view[0])
-                timing["linearise"] += clock() - t
-            _, gv, gq = self.objective(x0, reference, self.v, self.q_zeta, timing=timing, steady=steady)
+                timing["expand"] += clock() - t
+            value, gv, gq = self.objective(x0, reference, self.v, self.q_zeta, timing=timing, steady=steady)
+            if not (np.isfinite(value) and np.all(np.isfinite(gv)) and np.all(np.isfinite(gq))):
+                fault = f"non-finite cost or gradient at iteration {it}: stopped there"
+                break
+            kept = (self.v.copy(), self.q_zeta.copy())  # the last finite iterate
             t = clock()
             torque_law.step([gv])
             setpoint_law.step([gq])
             np.clip(self.v, -self.limit, self.limit, out=self.v)  # projection onto the torque bounds
+            np.clip(self.q_zeta, self._setpoint_lo, self._setpoint_hi, out=self.q_zeta)  # and the setpoint's
             timing["update"] = timing.get("update", 0.0) + clock() - t
+            if not (np.all(np.isfinite(self.v)) and np.all(np.isfinite(self.q_zeta))):
+                self.v[...], self.q_zeta[...] = kept
+                fault = f"non-finite step at iteration {it}: stopped there"
+                break
         cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=False, timing=timing, steady=steady)
         plan = self.model.x_view[0].copy()
         constraint = self.cost.constraint.numpy()[0]
@@ -415,11 +491,11 @@ class GradientMPC:
             control=self.v[0].copy(), state=plan[1].copy(), plan=plan, controls=self.v.copy(),
             setpoint=np.concatenate([self.q_zeta, np.zeros(self.n)]), cost=cost,
             violation=float(constraint.max()), terminal_violation=terminal, seconds=0.0, timing=timing,
+            fault=fault,
         )
         if self.solver.multipliers:  # lambda <- max(0, lambda + mu g), then shifted with the plan
             mu = self.cost_config.mu
             np.maximum(self._multiplier[0] + mu * constraint, 0.0, out=self._multiplier[0])
-            self._terminal_multiplier[0] = max(0.0, self._terminal_multiplier[0] + mu * terminal)
             self._multiplier[0, :-1] = self._multiplier[0, 1:].copy()
         # warm start: the plan shifted by a stage (in place: Adam holds the arrays)
         self.v[:-1] = self.v[1:].copy()  # the last stage is refilled from the next reference

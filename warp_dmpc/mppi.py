@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import ConfigError, check_non_negative, check_positive
 from .errors import NonFiniteError
-from .mpc import CostConfig, RolloutCost, SolveResult, joint_inertia, reference_feedforward
+from .mpc import CostConfig, RolloutCost, SolveResult, joint_inertia, reference_feedforward, setpoint_bounds
 from .robots.model import RobotModel
 
 
@@ -71,6 +71,7 @@ class MPPI:
             plan_rollout = dyn.rollout_problem(1, N, dt=config.dt_mpc) if rollout is None else self.rollout
         self.plan_rollout = plan_rollout
         self.cost = RolloutCost(robot, cost, K, N)
+        self._setpoint_lo, self._setpoint_hi = setpoint_bounds(robot, cost)
         self.plan_cost = RolloutCost(robot, cost, 1, N)
         self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, 1e9)
         self.net = net  # the learned f_hat the rollouts use (for the feedforward guess), or None
@@ -96,7 +97,7 @@ class MPPI:
         self._fresh = True
 
     def _setpoint(self, reference) -> None:
-        q_end = reference[-1, : self.n]
+        q_end = np.clip(reference[-1, : self.n], self._setpoint_lo, self._setpoint_hi)
         if self._end_q is None or not np.array_equal(q_end, self._end_q):
             self._end_q = q_end.copy()
             self._zeta[:, : self.n], self._zeta[:, self.n :] = q_end, 0.0

@@ -274,6 +274,39 @@ def bench_control_cmd(
         write_json(json_path, {"benchmark": "control", "robot": robot, "rows": rows})
 
 
+@bench_app.command("mpc")
+@handle_errors
+def bench_mpc_cmd(
+    robot: str = typer.Option("ur5e", help="Robot to plan for."),
+    horizon: int = typer.Option(30, min=1, help="Stages N."),
+    iterations: int = typer.Option(10, min=1, help="Gradient steps per replan."),
+    replans: int = typer.Option(200, min=10, help="Replans to time."),
+    json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
+) -> None:
+    """Replan latency of the gradient MPC with a learned f_hat, by phase, next to MPPI at the same budget."""
+    _quiet_warp()
+    from ..bench import bench_mpc
+
+    result = bench_mpc(robot, horizon, iterations, replans)
+    table = Table(title=f"MPC replan, {robot}, N = {horizon}, dt_mpc = {result['dt_mpc']} s, one core")
+    phases = ("expand", "rollout", "cost", "adjoint", "update")
+    for h in ("planner", "p50 ms", "p99 ms", "max ms", *[f"{p} ms" for p in phases]):
+        table.add_column(h, justify="right")
+    for r in result["rows"]:
+        ph = r["phases_ms"]
+        table.add_row(r["planner"], f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}", f"{r['max_ms']:.2f}",
+                      *[f"{ph[p]:.2f}" if p in ph else "" for p in phases])
+    console.print(table)
+    passes = Table(title=f"Rollout forward + backward, N = {horizon}, one sample")
+    for h in ("implementation", "us", "vs torch bridge"):
+        passes.add_column(h, justify="right")
+    for p in result["rollout_passes"]:
+        passes.add_row(p["rollout"], f"{p['forward_backward_us']:.0f}", f"{p['speedup_vs_torch_bridge']:.1f}x")
+    console.print(passes)
+    if json_path is not None:
+        write_json(json_path, {"benchmark": "mpc", **result})
+
+
 @app.command()
 @handle_errors
 def generate(

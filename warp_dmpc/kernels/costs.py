@@ -5,7 +5,7 @@ Over a rollout x [K, N+1, 2n], v [K, N, n] with an artificial setpoint (x_zeta, 
   J = sum_i ||x_i - r_i||_Q^2 + ||v_i - v_zeta||_R^2              tracking, i = 0 .. N-1
     + ||x_zeta - r_N||_T^2                                          setpoint offset
     + sum_i sum_j psi(g_j(x_i, v_i) + margin_i c_j, lambda_ij)      tightened constraints
-    + psi(sqrt(||x_N - x_zeta||_P^2) + margin_N - alpha, lambda_N)  terminal set
+    + psi(sqrt(||x_N - x_zeta||_P^2) + margin_N - alpha, lambda_N)  terminal set (P: per-joint 2x2 blocks)
 
 with margin_i = (1 - rho^i) / (1 - rho) w_bar, g_j the joint position (upper, lower), speed and
 torque limits written as g <= 0, and psi(g, l) = (max(0, l + mu g)^2 - l^2) / (2 mu) the augmented
@@ -28,6 +28,7 @@ class CostParams:
     r_weight: wp.array(dtype=wp.float64)  # [n] diagonal of R
     t_weight: wp.array(dtype=wp.float64)  # [2n] diagonal of T (setpoint offset)
     p_weight: wp.array(dtype=wp.float64)  # [2n] diagonal of P (terminal set)
+    p_cross: wp.array(dtype=wp.float64)  # [n] P's cross terms: P[j, n+j] = P[n+j, j]
     q_min: wp.array(dtype=wp.float64)  # [n]
     q_max: wp.array(dtype=wp.float64)  # [n]
     qd_max: wp.array(dtype=wp.float64)  # [n]
@@ -38,7 +39,8 @@ class CostParams:
     rho: wp.float64  # contraction rate of the inner loop, 0 < rho < 1
     w_bar: wp.float64  # bound on the one-step prediction error
     alpha: wp.float64  # terminal set size
-    mu: wp.float64  # penalty weight
+    mu: wp.float64  # penalty weight of the stage constraints
+    terminal_mu: wp.float64  # of the terminal set
 
 
 @wp.func
@@ -112,6 +114,10 @@ def terminal_energy_kernel(
     wp.atomic_add(cost, k, params.t_weight[j] * d * d)
     e = x[k, horizon, j] - x_zeta[k, j]
     wp.atomic_add(energy, k, params.p_weight[j] * e * e)
+    n = x_zeta.shape[1] / 2
+    if j < n:  # the joint's cross term, once
+        e_qd = x[k, horizon, n + j] - x_zeta[k, n + j]
+        wp.atomic_add(energy, k, F64(2.0) * params.p_cross[j] * e * e_qd)
 
 
 @wp.kernel
@@ -127,4 +133,4 @@ def terminal_set_kernel(
     k = wp.tid()
     g = wp.sqrt(energy[k] + F64(1e-12)) + tightening(params, horizon) - params.alpha
     terminal_violation[k] = g
-    wp.atomic_add(cost, k, lagrangian_term(g, multiplier[k], params.mu))
+    wp.atomic_add(cost, k, lagrangian_term(g, multiplier[k], params.terminal_mu))

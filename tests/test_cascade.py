@@ -1,0 +1,101 @@
+"""The full cascade (robust MPC every dt_mpc + self-adaptive dynamic inversion every control step)
+on planar2: it learns what the model misses, beats the same MPC without adaptation, and runs as a
+controller of `dmpc generate`; bad configurations are refused."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from warp_dmpc.adaptive import DynamicInversionConfig, NetworkConfig
+from warp_dmpc.cascade import CascadeConfig, CascadeController
+from warp_dmpc.config import ConfigError
+from warp_dmpc.datasets import open_dataset
+from warp_dmpc.episode import EpisodeSpec, run_episode
+from warp_dmpc.generate import GenerateConfig, generate
+from warp_dmpc.metrics import tracking_metrics
+from warp_dmpc.mpc import SolverConfig
+from warp_dmpc.paths import joint_reference
+from warp_dmpc.scenarios import load_scenarios
+
+
+@pytest.fixture(scope="module")
+def scenario_a(robots):
+    r = robots["planar2"]
+    s = replace(load_scenarios("a", r)[0], duration=3.0)  # its step force starts at 2 s
+    return s, joint_reference(r, s.path, s.duration, r.timestep)
+
+
+def _run(robots, cpu_dynamics, scenario_a, config):
+    r, dyn = robots["planar2"], cpu_dynamics["planar2"]
+    s, ref = scenario_a
+    ctrl = CascadeController(dyn, config, dt=r.timestep)
+    record = run_episode(r, dyn, ref, EpisodeSpec(s, 0, r.timestep, config), controller=ctrl)
+    return tracking_metrics(record, s.onsets, r.torque_limit), ctrl
+
+
+def test_cascade_learns_what_the_mpc_alone_cannot(robots, cpu_dynamics, scenario_a):
+    """After the force steps on at 2 s the MPC without adaptation sits 8.6 mm off; the cascade
+    comes back to about 1 mm (measured 0.98) within 0.3 s, its replans on time (p99 a few ms)."""
+    adaptive, ctrl = _run(robots, cpu_dynamics, scenario_a, CascadeConfig())
+    nominal, _ = _run(robots, cpu_dynamics, scenario_a, CascadeConfig(inner=DynamicInversionConfig(adapt=False)))
+    assert nominal["final_rms_mm"] > 5.0
+    assert adaptive["final_rms_mm"] < 2.0 and adaptive["final_rms_mm"] < nominal["final_rms_mm"] / 4
+    stats = ctrl.stats.summary()
+    assert stats["replans"] == 300 and stats["solver_faults"] == 0 and stats["plans_violating"] == 0
+    assert ctrl.inner.updates > 100
+
+
+def test_the_plan_starts_from_the_desired_state(robots, cpu_dynamics, scenario_a):
+    """Tube MPC: after the first replan the MPC plans from the inner loop's desired state, not the
+    measurement, unless the measurement left the tube."""
+    r, dyn = robots["planar2"], cpu_dynamics["planar2"]
+    _, ref = scenario_a
+    ctrl = CascadeController(dyn, CascadeConfig(), dt=r.timestep)
+    ctrl.begin(ref)
+    starts = []
+    solve = ctrl.planner.solve
+    ctrl.planner.solve = lambda x0, reference: (starts.append(np.array(x0)), solve(x0, reference))[1]
+    x = np.concatenate([ref.q[0], ref.qd[0]])
+    ctrl.step(0, x[:2], x[2:])
+    for k in range(1, 10):
+        ctrl.step(k, x[:2] + 1e-4, x[2:])  # a measurement slightly off the plan
+    z = np.concatenate(ctrl._desired(10))[:4]
+    ctrl.step(10, x[:2] + 1e-4, x[2:])
+    np.testing.assert_allclose(starts[1], z, atol=1e-12)
+    assert ctrl.stats.resets == 0
+    ctrl.step(20, x[:2] + 0.5, x[2:])  # far outside the tube: restart from the measurement
+    np.testing.assert_allclose(starts[2][:2], x[:2] + 0.5)
+    assert ctrl.stats.resets == 1
+
+
+def test_generate_runs_the_cascade(tmp_path):
+    cfg = GenerateConfig(robot="planar2", scenarios="a", episodes=1, max_duration=0.3, controller=CascadeConfig())
+    generate(cfg, tmp_path / "cascade.zarr")
+    with open_dataset(tmp_path / "cascade.zarr") as ds:
+        e = ds.episode(0, ["q", "q_ref", "tau"])
+        assert ds.attrs["config"]["generate"]["controller"]["planner"] == "gradient"
+    assert np.abs(e["q"] - e["q_ref"]).max() < 0.01 and np.all(np.isfinite(e["tau"]))
+
+
+def test_mppi_runs_in_the_cascade(robots, cpu_dynamics, scenario_a):
+    metrics, ctrl = _run(robots, cpu_dynamics, scenario_a, CascadeConfig(planner="mppi"))
+    assert np.isfinite(metrics["rms_mm"]) and metrics["max_mm"] < 50.0
+    assert ctrl.stats.summary()["replans"] == 300
+
+
+def test_bad_cascade_configs(robots, cpu_dynamics):
+    dyn = cpu_dynamics["planar2"]
+    with pytest.raises(ConfigError, match="planner: unknown 'ilqr'"):
+        CascadeController(dyn, CascadeConfig(planner="ilqr"))
+    with pytest.raises(ConfigError, match="not a multiple of the control step 0.003"):
+        CascadeController(dyn, CascadeConfig(), dt=0.003)
+    with pytest.raises(ConfigError, match="mode: the MPC plans with a residual f_hat"):
+        CascadeController(dyn, CascadeConfig(inner=DynamicInversionConfig(network=NetworkConfig(mode="full"))))
+    with pytest.raises(ConfigError, match="replan_from"):
+        CascadeController(dyn, CascadeConfig(replan_from="sometimes"))
+    with pytest.raises(ConfigError, match="horizon and iterations must be >= 1"):
+        CascadeController(dyn, CascadeConfig(solver=SolverConfig(horizon=0)))
+    ctrl = CascadeController(dyn, CascadeConfig())
+    with pytest.raises(ConfigError, match="call begin"):
+        ctrl.step(0, np.zeros(2), np.zeros(2))
