@@ -16,7 +16,8 @@ setup: $(STAMP)
 
 # The main job on its built-in default. It grows with the project: today the robot models, the
 # dynamics check against MuJoCo, a small disturbed-trajectory dataset of the six scenarios, the
-# adaptive controller against the non-adaptive one, and the dynamics benchmark.
+# adaptive controller against the non-adaptive one, the full cascade (robust MPC + adaptive
+# inversion) against its baselines on scenario a, and the dynamics benchmark.
 demo: setup
 	$(BIN)/dmpc robots
 	$(BIN)/dmpc check ur5e --json runs/demo/check_ur5e.json
@@ -24,6 +25,7 @@ demo: setup
 	$(BIN)/dmpc dataset validate runs/demo/dataset.zarr
 	$(BIN)/dmpc dataset info runs/demo/dataset.zarr --json runs/demo/dataset_info.json
 	$(BIN)/dmpc experiment adaptive --scenarios a,d --out runs/demo/adaptive
+	$(BIN)/dmpc experiment mpc --scenarios a --max-duration 3 --out runs/demo/mpc
 	$(BIN)/dmpc bench dynamics --json runs/demo/bench_dynamics.json
 
 test: setup
@@ -32,6 +34,8 @@ test: setup
 bench: setup
 	$(BIN)/dmpc bench dynamics --json runs/bench/dynamics.json
 	$(BIN)/dmpc bench generate --json runs/bench/generate.json
+	$(BIN)/dmpc bench control --json runs/bench/control.json
+	$(BIN)/dmpc bench mpc --json runs/bench/mpc.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

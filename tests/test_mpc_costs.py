@@ -75,8 +75,8 @@ def test_constraints_tighten_along_the_horizon_and_with_w_bar(robots):
         c = RolloutCost(r, cfg, K, N)
         c.evaluate(*args)
         violation = c.violation.numpy()[0]
-        np.testing.assert_allclose(violation, -slack + tightening(cfg, np.arange(N)), atol=1e-12)
-        expected_first = np.argmax(tightening(cfg, np.arange(N)) > slack) if w_bar else None
+        np.testing.assert_allclose(violation, -slack + cfg.c_qd * tightening(cfg, np.arange(N)), atol=1e-12)
+        expected_first = np.argmax(cfg.c_qd * tightening(cfg, np.arange(N)) > slack) if w_bar else None
         violated = np.flatnonzero(violation > 0)
         assert (violated[0] if len(violated) else None) == (expected_first if expected_first else None)
 

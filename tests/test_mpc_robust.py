@@ -32,7 +32,7 @@ def test_feasible_set_shrinks_as_w_bar_grows(robots, rng):
     assert all(a >= b for a, b in zip(shares, shares[1:])) and shares[-1] < 0.5 * shares[0], shares
     # Beyond some w_bar nothing is left, and the solver says so instead of planning.
     with pytest.raises(ConfigError, match="infeasible limits"):
-        GradientMPC(_dyn(r), CostConfig(w_bar=0.5, rho=0.9, c_tau=10.0, alpha=50.0), SolverConfig(horizon=N))
+        GradientMPC(_dyn(r), CostConfig(w_bar=2.0, rho=0.9, c_tau=10.0, alpha=50.0), SolverConfig(horizon=N))
 
 
 def _dyn(robot, cache={}):
@@ -101,8 +101,8 @@ def test_solver_bad_input(robots):
         GradientMPC(dyn, CostConfig(), SolverConfig(horizon=5), constants=other)
     with pytest.raises(ConfigError, match="residual: unknown"):
         SolverConfig(residual="quadratic").validate(r)
-    with pytest.raises(ConfigError, match="infeasible limits: joint 1's range leaves no setpoint"):
-        GradientMPC(dyn, CostConfig(alpha=3.0), SolverConfig(horizon=5))
+    with pytest.raises(ConfigError, match="infeasible limits: joint 0's range leaves no setpoint"):
+        GradientMPC(dyn, CostConfig(alpha=100.0), SolverConfig(horizon=5))
     x0, ref = np.zeros(4), np.zeros((6, 4))
     mpc = GradientMPC(dyn, CostConfig(), SolverConfig(horizon=5))
     from warp_dmpc.errors import NonFiniteError, ShapeError

@@ -455,9 +455,19 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     states = np.concatenate(states)
     states = states[rng.choice(len(states), size=min(max_states, len(states)), replace=False)]
     held_out = tuple(np.concatenate(part) for part in zip(*stages))
-    constants = estimate_constants(dyn, lam, gamma, dt_ctrl, dt_mpc, horizon, states, model_predictor(dyn, dt_mpc, net),
-                                   held_out, np.concatenate(setpoints).astype(np.float64), quantile=quantile, seed=seed,
-                                   tighten_torque=tighten_torque)
+    try:
+        constants = estimate_constants(dyn, lam, gamma, dt_ctrl, dt_mpc, horizon, states,
+                                       model_predictor(dyn, dt_mpc, net), held_out,
+                                       np.concatenate(setpoints).astype(np.float64), quantile=quantile, seed=seed,
+                                       tighten_torque=tighten_torque)
+    except ConfigError as exc:
+        if "leave no terminal set" not in str(exc):
+            raise
+        p_q, p_qd, p_x = metric_weights(lam)
+        w_bar, _ = estimate_w_bar(model_predictor(dyn, dt_mpc, net), *held_out, p_q, p_qd, quantile, p_x=p_x)
+        raise ConfigError(f"{exc} (the {'nominal' if net is None else 'learned'} model's one-stage error on "
+                          f"these data gives w_bar = {w_bar:.3g}; a learned f_hat, a lower quantile or "
+                          "undisturbed data shrink it)") from None
     procedure = dict(constants.procedure, dataset=str(dataset.url), episodes_fit=fit, episodes_held_out=held,
                      stages_held_out=int(len(held_out[0])), model="nominal" if net is None else "nominal + f_hat")
     from dataclasses import replace

@@ -57,6 +57,16 @@ def net_params(net: UncertaintyNet | None, device: str = "cpu") -> tuple[kern.Ne
 RESIDUALS = ("exact", "linear", "frozen")
 
 
+def network_forward(net: UncertaintyNet, x: np.ndarray) -> np.ndarray:
+    """f_hat [B, n] at the states x [B, 2n], batched in numpy (no Jacobian)."""
+    layers = net.linear_layers()
+    n = net.n
+    h = np.concatenate([np.sin(x[:, :n]), np.cos(x[:, :n]), x[:, n:]], axis=1)
+    for layer in layers[:-1]:
+        h = _activation(net.activation, h @ layer.weight.detach().numpy().T + layer.bias.detach().numpy())[0]
+    return net.scale * (h @ layers[-1].weight.detach().numpy().T + layers[-1].bias.detach().numpy())
+
+
 def network_jacobian(net: UncertaintyNet, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(f_hat [B, n], df_hat/dx [B, n, 2n]) at the states x [B, 2n], batched in numpy (reverse
     mode: n vector-Jacobian products per state, one matrix product per layer)."""

@@ -158,6 +158,12 @@ class RolloutCost:
         )
 
     def _reset_outputs(self) -> None:
+        if self.device == "cpu":
+            if not hasattr(self, "_output_views"):
+                self._output_views = (self.cost.numpy(), self.energy.numpy(), self.violation.numpy())
+            cost, energy, violation = self._output_views
+            cost[...], energy[...], violation[...] = 0.0, 0.0, -np.inf
+            return
         for arr in (self.cost, self.energy):
             arr.zero_()
         self.violation.fill_(-np.inf)
@@ -178,6 +184,7 @@ class RolloutCost:
                          for k, dim, i, o in reversed(self._launch_args())]
         self._grads = [a.grad for a in (self.x, self.v, self.reference, self.x_zeta, self.v_zeta, self.energy,
                                         self.cost, self.violation, self.constraint, self.terminal_violation)]
+        self._grad_views = [g.numpy() for g in self._grads] if self.device == "cpu" else []
 
     def launch_recorded(self) -> None:
         """`launch` through launches recorded once (no per-call argument packing)."""
@@ -192,9 +199,14 @@ class RolloutCost:
         reference.grad) at the last `launch_recorded`."""
         if not hasattr(self, "_adjoint"):
             self._record()
-        for grad in self._grads:
-            grad.zero_()
-        self.cost.grad.fill_(1.0)
+        if self.device == "cpu":  # numpy views: no launch per array
+            for view in self._grad_views:
+                view[...] = 0.0
+            self._grad_views[6][...] = 1.0  # cost.grad: d(sum of cost)/d cost
+        else:
+            for grad in self._grads:
+                grad.zero_()
+            self.cost.grad.fill_(1.0)
         for launch in self._adjoint:
             launch.launch()
 
@@ -286,9 +298,9 @@ def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, limit: np.
     q, qd = reference[:-1, :n], reference[:-1, n:]
     qdd = (reference[1:, n:] - qd) / dt
     if net is not None:
-        from .model_rollout import network_jacobian
+        from .model_rollout import network_forward
 
-        qdd = qdd - network_jacobian(net, reference[:-1])[0]
+        qdd = qdd - network_forward(net, reference[:-1])
     return np.clip(dyn.inverse_dynamics(q, qd, qdd), -limit, limit)
 
 
@@ -380,9 +392,9 @@ class GradientMPC:
         zeros = np.zeros_like(q)
         torque = self.dyn.bias_forces(q, zeros)
         if self.net is not None:
-            from .model_rollout import network_jacobian
+            from .model_rollout import network_forward
 
-            f_hat, _ = network_jacobian(self.net, np.concatenate([q, zeros], axis=1))
+            f_hat = network_forward(self.net, np.concatenate([q, zeros], axis=1))
             torque = torque - np.einsum("pij,pj->pi", self.dyn.mass_matrix(q), f_hat)
         return torque
 

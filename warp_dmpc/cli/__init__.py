@@ -233,6 +233,66 @@ def experiment_gradients(
     console.print((out / "gradients.md").read_text())
 
 
+@experiment_app.command("mpc")
+@handle_errors
+def experiment_mpc(
+    robot: str = typer.Option("ur5e", help="Robot."),
+    scenarios: str = typer.Option("a,b,c,d,e,f", help="Built-in scenarios or a scenario TOML file."),
+    max_duration: float = typer.Option(float("inf"), help="Cut every scenario to at most this many seconds."),
+    out: Path = typer.Option(Path("runs/mpc"), help="Folder for mpc.json, mpc.md, tracking_error.png."),
+) -> None:
+    """The cascade (robust MPC + adaptive inversion) vs the MPC without adaptation, MPPI, and more."""
+    _quiet_warp()
+    from ..experiments import mpc_comparison
+
+    if not max_duration > 0:
+        raise DmpcError(f"max-duration: must be positive, got {max_duration}")
+    mpc_comparison(robot, scenarios, out, max_duration=max_duration,
+                   on_done=lambda s, c: console.print(f"scenario {s}: {c} done"))
+    console.print((out / "mpc.md").read_text())
+    console.print(f"figures and tables in {out}")
+
+
+@app.command()
+@handle_errors
+def constants(
+    dataset: str = typer.Argument(..., help="A dataset (directory, .zarr.zip or URL) of the robot."),
+    out: Path = typer.Option(Path("runs/constants.json"), "--out", "-o", help="JSON file to write."),
+    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: the dataset's]."),
+    dt_mpc: float = typer.Option(0.01, help="The MPC's stage, s."),
+    horizon: int = typer.Option(30, min=1, help="Stages N."),
+    holdout: float = typer.Option(0.25, help="Share of the episodes held out for w_bar."),
+    quantile: float = typer.Option(1.0, help="w_bar is this quantile of the held-out one-stage errors (1: the max)."),
+    tighten_torque: bool = typer.Option(True, help="Tighten the torque limits too (else the actuators saturate)."),
+) -> None:
+    """Estimate the robust MPC's rho, w_bar, c_j and alpha from a dataset (nominal model)."""
+    _quiet_warp()
+    from ..adaptive import DynamicInversionConfig
+    from ..constants import constants_from_dataset
+    from ..datasets import open_dataset
+    from ..dynamics import ArmDynamics
+    from ..robots import RobotModel
+
+    with open_dataset(dataset) as ds:
+        model = RobotModel.from_mjcf(robot or ds.attrs.get("robot", ""))
+        inner = DynamicInversionConfig()
+        result = constants_from_dataset(ds, ArmDynamics(model), inner.lam, inner.gamma, dt_mpc, horizon,
+                                        holdout=holdout, quantile=quantile, tighten_torque=tighten_torque)
+    path = result.save(out)
+    table = Table(title=f"Robust MPC constants, {model.name}, dt_mpc = {dt_mpc} s, N = {horizon}")
+    for h in ("constant", "value", "from"):
+        table.add_column(h)
+    proc = result.procedure
+    table.add_row("rho", f"{result.rho:.4f}", f"worst contraction over {proc['rho']['samples']} perturbed states")
+    table.add_row("w_bar", f"{result.w_bar:.4g}", f"quantile {quantile} of {proc['stages_held_out']} held-out stages")
+    table.add_row("alpha", f"{result.alpha:.4g}", proc["alpha"]["limiting"])
+    table.add_row("c_q", ", ".join(f"{c:.3g}" for c in result.c_q), "position limits' Lipschitz constant in P")
+    table.add_row("c_qd", ", ".join(f"{c:.3g}" for c in result.c_qd), "speed limits'")
+    table.add_row("c_tau", ", ".join(f"{c:.3g}" for c in result.c_tau), "torque limits' under the inner loop")
+    console.print(table)
+    console.print(f"written to {path}")
+
+
 @experiment_app.command("full-mode")
 @handle_errors
 def experiment_full_mode(
