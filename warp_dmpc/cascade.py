@@ -9,13 +9,16 @@ describe, and its feedback (not the MPC's iterations) rejects the disturbances b
 When x leaves the tube (||x - z||_P > `reset_radius`, e.g. after an impulse the model cannot
 know), z restarts at the measurement. `replan_from = "measured"` always plans from x instead.
 
-Between replans the inner loop tracks the plan's first stage as a constant-acceleration arc:
-q_d = q_0 + qd_0 s + a s^2 / 2, qd_d = qd_0 + a s, qdd_d = a, with a = (qd_1 - qd_0) / dt_mpc, the
-model's acceleration under u_L (so the inversion's feedforward M qdd_d + h - M f_hat is u_L).
+Between replans the inner loop tracks the plan stage by stage as constant-acceleration arcs:
+q_d = q_i + qd_i s + a s^2 / 2, qd_d = qd_i + a s, qdd_d = a, with a = (qd_{i+1} - qd_i) / dt_mpc,
+the model's acceleration under the stage's control (with `learned_plan`, the inversion's
+feedforward M qdd_d + h - M f_hat is then u_L, up to implicit damping). An on-time replan starts
+from the plan's own next state; a failed one leaves the inner loop on the last good plan.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,8 +77,8 @@ class CascadeConfig:
 class CascadeStats:
     """What the planner did over a run: one entry per replan."""
 
-    solve_seconds: list[float] = field(default_factory=list)
-    violation: list[float] = field(default_factory=list)  # largest tightened-constraint value of each plan
+    solve_seconds: list[float] = field(default_factory=list)  # each replan's whole time, failed ones too
+    violation: list[float] = field(default_factory=list)  # largest tightened stage-constraint value of each plan
     terminal_violation: list[float] = field(default_factory=list)
     cost: list[float] = field(default_factory=list)
     resets: int = 0  # replans from the measurement because it left the tube
@@ -90,7 +93,10 @@ class CascadeStats:
             "solve_p50_ms": float(np.percentile(s, 50) * 1e3),
             "solve_p99_ms": float(np.percentile(s, 99) * 1e3),
             "plans_violating": int(np.sum(np.asarray(self.violation) > 1e-9)),
-            "worst_plan_violation": float(np.max(self.violation)),
+            "worst_plan_violation": float(np.max(self.violation)) if self.violation else float("nan"),
+            # the terminal set is a soft penalty: how often a plan's end lay outside it
+            "plans_outside_terminal_set": int(np.sum(np.asarray(self.terminal_violation) > 1e-9)),
+            "worst_terminal_violation": float(np.max(self.terminal_violation)) if self.terminal_violation else float("nan"),
             "tube_resets": self.resets,
             "solver_faults": self.faults,
         }
@@ -134,8 +140,8 @@ class CascadeController:
         self.planner.reset(reference.q[0])
         self.inner.reset()
         self.stats = CascadeStats()
-        self._plan = None  # (k at the replan, x_0, qd_0, a)
-        self._last_states = None
+        self._plan = None  # (k at the replan, the plan's states [N+1, 2n])
+        self._next_replan = 0
 
     def _stage_reference(self, k: int) -> np.ndarray:
         r = self.reference
@@ -143,9 +149,15 @@ class CascadeController:
         return np.concatenate([r.q[idx], r.qd[idx]], axis=1)
 
     def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_d, qd_d, qdd_d) at step k on the current plan's first-stage arc."""
-        k0, q0, qd0, a = self._plan
+        """(q_d, qd_d, qdd_d) at step k on the plan: stage i's constant-acceleration arc from its
+        state (past the plan's end, its last stage's arc goes on)."""
+        k0, plan = self._plan
+        n, dt = self.n, self.config.dt_mpc
         s = (k - k0) * self.dt
+        i = min(int(np.floor(s / dt + 1e-9)), len(plan) - 2)
+        s -= i * dt
+        q0, qd0 = plan[i, :n], plan[i, n:]
+        a = (plan[i + 1, n:] - qd0) / dt
         return q0 + qd0 * s + 0.5 * a * s * s, qd0 + a * s, a
 
     def _tube_distance(self, d: np.ndarray) -> float:
@@ -155,41 +167,41 @@ class CascadeController:
                                     + c.terminal_weight_qd * ed * ed)))
 
     def _replan(self, k: int, x: np.ndarray) -> None:
+        clock = time.perf_counter()
+        st = self.stats
+        self._next_replan = k + self.hold  # whatever happens, the next try is a stage later
         start = x
         if self._plan is not None and self.config.replan_from == "desired":
-            q_d, qd_d, _ = self._desired(k)
-            z = np.concatenate([q_d, qd_d])
+            k0, plan = self._plan
+            # on time, the plan's own next state; late (a skipped replan), the arc's point now
+            z = plan[1] if k - k0 == self.hold else np.concatenate(self._desired(k)[:2])
             if self._tube_distance(x - z) <= self.config.reset_radius:
                 start = z
             else:
-                self.stats.resets += 1
+                st.resets += 1
         for rollout in self._linearised:  # MPPI: f_hat expanded about the previous mean plan
-            rollout.linearise(np.tile(x, (self.config.horizon + 1, 1)) if self._last_states is None else self._last_states)
+            rollout.linearise(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
+                              else np.vstack([self._plan[1][1:], self._plan[1][-1:]]))
         result = self.planner.solve(start, self._stage_reference(k))
-        st = self.stats
+        st.solve_seconds.append(time.perf_counter() - clock)
         if result.fault or not np.all(np.isfinite(result.plan)):
             st.faults += 1
-            if self._plan is not None:  # keep following the last good plan's arc
-                return
+            # restart the planner; the inner loop follows the last good plan meanwhile
             self.planner.reset(self.reference.q[min(k, len(self.reference.t) - 1)])
-            result = self.planner.solve(start, self._stage_reference(k))
-        st.solve_seconds.append(result.seconds)
+            return
         st.violation.append(result.violation)
         st.terminal_violation.append(result.terminal_violation)
         st.cost.append(result.cost)
-        n = self.n
-        accel = (result.plan[1, n:] - result.plan[0, n:]) / self.config.dt_mpc
-        self._plan = (k, result.plan[0, :n].copy(), result.plan[0, n:].copy(), accel)
-        self._last_states = np.vstack([result.plan[1:], result.plan[-1:]])
+        self._plan = (k, result.plan.copy())
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""
         if self.reference is None:
             raise ConfigError("CascadeController.step: call begin(reference) first")
         x = np.concatenate([q, qd])
-        if (self._plan is None or k - self._plan[0] >= self.hold) and np.all(np.isfinite(x)):
+        if k >= self._next_replan and np.all(np.isfinite(x)):
             self._replan(k, x)
-        if self._plan is None:  # no finite measurement yet: the inner loop holds a safe torque
+        if self._plan is None:  # no plan yet (no finite measurement, or a failed first solve)
             r = self.reference
             return self.inner.step(q, qd, r.q[k], r.qd[k], r.qdd[k])
         return self.inner.step(q, qd, *self._desired(k))

@@ -1,6 +1,7 @@
 """The robust MPC's constants rho, w_bar, c_j and alpha, estimated from data (METHOD section 6).
 
-The tube is measured in V_delta(x, z) = ||x - z||_P^2 with P = diag(p_q I, p_qd I) (`metric_weights`):
+The tube is measured in V_delta(x, z) = ||x - z||_P^2, P made of per-joint blocks
+[[p_q, p_x], [p_x, p_qd]] on (e_j, e_dot_j) (`metric_weights`):
 - rho: the inner closed loop's contraction, sqrt(V_delta) after one MPC stage <= rho * before
   (`estimate_rho`: simulated on the nominal model from perturbed data states, saturation counted);
 - w_bar: the MPC model's one-step error ||x_next - F(x, v)||_P on held-out transitions (`estimate_w_bar`);
@@ -42,7 +43,7 @@ class RobustConstants:
     c_q: tuple[float, ...]  # per joint
     c_qd: tuple[float, ...]
     c_tau: tuple[float, ...]
-    p_q: float  # P = diag(p_q I_n, p_qd I_n)
+    p_q: float  # P's per-joint block [[p_q, p_x], [p_x, p_qd]] on (e_j, e_dot_j)
     p_qd: float
     dt_mpc: float
     horizon: int  # N of alpha's margin (1 - rho^N) / (1 - rho) w_bar

@@ -8,9 +8,11 @@ Implementations:
   copied from torch by `sync()`; forward and backward are one launch each (kernels/learned.py).
 - `ModelRollout(..., residual="linear")`: f_hat to first order about a plan,
   f_hat(x_i) ~ f_hat(xr_i) + J(xr_i) (x_i - xr_i), with f_hat and J of every stage from one batched
-  numpy pass (`linearise`). The solver re-linearises about its previous iterate each iteration,
-  so at convergence the model is exact to second order in the last step; per stage the kernel does
-  a 2n x n product instead of the network (the MLP pass costs about 30 us a stage on one core).
+  numpy pass (`linearise`). The solver expands about its warm start once per solve (or about every
+  iterate, `SolverConfig.relinearise`: then the model is exact to second order in the last step);
+  per stage the kernel does an n x 2n product instead of the network (whose pass costs about
+  30 us a stage on one core).
+- `ModelRollout(..., residual="frozen")`: f_hat of the expansion point only, no Jacobian.
 - `torch_bridge_rollout`: the nominal step through the `rollout_torch` bridge, f_hat in torch,
   one bridge call per stage, autograd for the gradients. The reference and the speed baseline.
 """

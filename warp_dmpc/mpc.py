@@ -42,6 +42,10 @@ class CostConfig:
     # never at rest; stiff, it fights the tracking terms and stalls the gradient steps
 
     def validate(self, where: str = "cost") -> None:
+        for f in ("q_weight", "qd_weight", "r_weight", "offset_weight", "terminal_weight", "terminal_weight_qd",
+                  "terminal_weight_cross", "rho", "w_bar", "alpha", "mu", "terminal_mu"):
+            if not np.isfinite(getattr(self, f)):
+                raise ConfigError(f"{where}.{f}: must be finite, got {getattr(self, f)}")
         check_non_negative(where, q_weight=self.q_weight, qd_weight=self.qd_weight, r_weight=self.r_weight,
                            offset_weight=self.offset_weight, terminal_weight=self.terminal_weight,
                            terminal_weight_qd=self.terminal_weight_qd, w_bar=self.w_bar)
@@ -230,10 +234,11 @@ class SolverConfig:
     rate_acceleration: float = 1.0  # Adam step on the controls, rad/s^2 (times each joint's
     # inertia diag M(q) at the solve's start: a wrist and a shoulder move alike, as they should)
     rate_setpoint: float = 0.02  # Adam step on the setpoint's joint angles, rad
-    residual: str = "linear"  # how f_hat enters the rollout (see model_rollout.py): linear | exact
+    residual: str = "linear"  # how f_hat enters the rollout (see model_rollout.py): linear | frozen | exact
     relinearise: bool = False  # linear: expand f_hat about every iterate (True) or once per solve, about
     # the warm start (False: at 100 Hz the warm start is within a few iterations' steps of the solution)
-    multipliers: bool = True  # augmented Lagrangian: update the multipliers after every solve
+    multipliers: bool = True  # augmented Lagrangian on the stage constraints: update their multipliers
+    # after every solve (the terminal set is a soft penalty of its own, CostConfig.terminal_mu)
 
     def validate(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "solver") -> None:
         if self.horizon < 1 or self.iterations < 1:
@@ -249,13 +254,16 @@ class SolverConfig:
                 raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the {name} {step} s")
 
 
-def check_constants(constants, robot: RobotModel, dt_mpc: float) -> None:
-    """Refuse constants estimated for another robot or MPC step."""
+def check_constants(constants, robot: RobotModel, dt_mpc: float, horizon: int | None = None) -> None:
+    """Refuse constants estimated for another robot, MPC step or horizon (alpha holds for its N)."""
     if constants.robot != robot.name or constants.n != robot.n:
         raise ConfigError(f"the robust constants are for {constants.robot!r} ({constants.n} joints), "
                           f"not {robot.name!r} ({robot.n} joints)")
     if abs(constants.dt_mpc - dt_mpc) > 1e-12:
         raise ConfigError(f"the robust constants were estimated for dt_mpc = {constants.dt_mpc} s, the MPC steps {dt_mpc} s")
+    if horizon is not None and constants.horizon != horizon:
+        raise ConfigError(f"the robust constants were estimated for a horizon of {constants.horizon} stages, "
+                          f"the MPC plans {horizon}")
 
 
 def setpoint_bounds(robot: RobotModel, config: CostConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -331,8 +339,11 @@ class GradientMPC:
     Decision variables: the controls of the N stages and the setpoint's joint angles q_zeta. Its
     velocity is zero and its control the model's steady torque v_zeta(q) = g(q) - M(q) f_hat(q, 0),
     so x_zeta = F(x_zeta, v_zeta) holds by construction. Per solve: a fixed number of Adam steps,
-    the torques projected onto their bounds after each; then one augmented-Lagrangian multiplier
-    update; the plan and the multipliers shifted by a stage warm-start the next solve.
+    the torques projected onto their bounds and the setpoint into its set after each; then one
+    augmented-Lagrangian update of the stage constraints' multipliers (the terminal set is a soft
+    penalty); the plan, the multipliers and Adam's moments shifted by a stage warm-start the next
+    solve. A solve that meets a non-finite value keeps its last finite iterate and reports it in
+    `fault`; its multipliers are dropped.
 
     `net`: the learned f_hat (the inner loop's network, shared: it keeps learning between solves),
     or None for the nominal model. `terminal_value`: None, or a callable x_N [2n] -> (V, dV/dx_N)
@@ -350,7 +361,7 @@ class GradientMPC:
         robot = dyn.robot
         solver.validate(robot, dt_ctrl)
         if constants is not None:
-            check_constants(constants, robot, solver.dt_mpc)
+            check_constants(constants, robot, solver.dt_mpc, solver.horizon)
             cost = cost.with_constants(constants)
         cost.validate()
         check_feasible(robot, cost, solver.horizon)
@@ -456,6 +467,7 @@ class GradientMPC:
         reference = _as_float64("reference", reference, (self.N + 1, 2 * self.n))
         timing: dict[str, float] = {}
         torque_law, setpoint_law = self._laws
+        self.model.sync()  # the network keeps learning between solves (the exact residual's copy)
         linear = self.net is not None and self.solver.residual in ("linear", "frozen")
         if linear and self.plan is None:
             self.plan = reference.copy()
@@ -499,19 +511,25 @@ class GradientMPC:
         plan = self.model.x_view[0].copy()
         constraint = self.cost.constraint.numpy()[0]
         terminal = float(self.cost.terminal_violation.numpy()[0])
+        if not (np.isfinite(cost) and np.all(np.isfinite(plan)) and np.all(np.isfinite(constraint))):
+            fault = fault or "non-finite plan"
         result = SolveResult(
             control=self.v[0].copy(), state=plan[1].copy(), plan=plan, controls=self.v.copy(),
             setpoint=np.concatenate([self.q_zeta, np.zeros(self.n)]), cost=cost,
             violation=float(constraint.max()), terminal_violation=terminal, seconds=0.0, timing=timing,
             fault=fault,
         )
-        if self.solver.multipliers:  # lambda <- max(0, lambda + mu g), then shifted with the plan
-            mu = self.cost_config.mu
-            np.maximum(self._multiplier[0] + mu * constraint, 0.0, out=self._multiplier[0])
-            self._multiplier[0, :-1] = self._multiplier[0, 1:].copy()
+        if fault:  # nothing of this solve may poison the next: no multipliers, the reference to expand about
+            self._multiplier[...] = 0.0
+            self.plan = None
+        else:
+            if self.solver.multipliers:  # lambda <- max(0, lambda + mu g), then shifted with the plan
+                mu = self.cost_config.mu
+                np.maximum(self._multiplier[0] + mu * constraint, 0.0, out=self._multiplier[0])
+                self._multiplier[0, :-1] = self._multiplier[0, 1:].copy()
+            self.plan = np.vstack([plan[1:], plan[-1:]])
         # warm start: the plan shifted by a stage (in place: Adam holds the arrays)
         self.v[:-1] = self.v[1:].copy()  # the last stage is refilled from the next reference
         torque_law.shift(0)
-        self.plan = np.vstack([plan[1:], plan[-1:]])
         result.seconds = clock() - start
         return result

@@ -8,10 +8,10 @@ serves every robot and cost scale):
 
     w_k ~ exp(-(S_k - S_min) / (lambda (median(S) - S_min)))
 
-The median, not the mean or std: a sample that hits a constraint penalty (mu ~ 1e4) would
-inflate those and flatten the weights. MPPI has no setpoint variable: x_zeta = (q_ref_N, 0) and
-v_zeta = the gravity torque at q_ref_N. The control cost is RolloutCost's R term only (no
-lambda u' Sigma^-1 eps term).
+The median, not the mean or std: a sample that hits a constraint penalty (mu ~ 1e7) would
+inflate those and flatten the weights. MPPI has no setpoint variable: x_zeta = (q_ref_N, 0)
+(kept inside the setpoint set) and v_zeta = the model's steady torque there. The control cost is
+RolloutCost's R term only (no lambda u' Sigma^-1 eps term).
 """
 
 from __future__ import annotations
@@ -98,17 +98,25 @@ class MPPI:
 
     def _setpoint(self, reference) -> None:
         q_end = np.clip(reference[-1, : self.n], self._setpoint_lo, self._setpoint_hi)
-        if self._end_q is None or not np.array_equal(q_end, self._end_q):
+        # (with a network the steady torque changes as it learns: recomputed every solve)
+        if self.net is not None or self._end_q is None or not np.array_equal(q_end, self._end_q):
             self._end_q = q_end.copy()
             self._zeta[:, : self.n], self._zeta[:, self.n :] = q_end, 0.0
-            self._v_zeta[:] = self.dyn.bias_forces(q_end[None], np.zeros((1, self.n)))[0]
+            x_end = np.concatenate([q_end, np.zeros(self.n)])[None]
+            torque = self.dyn.bias_forces(q_end[None], np.zeros((1, self.n)))[0]
+            if self.net is not None:  # the model's steady torque, as the gradient MPC's
+                from .model_rollout import network_forward
+
+                torque = torque - self.dyn.mass_matrix(q_end[None])[0] @ network_forward(self.net, x_end)[0]
+            self._v_zeta[:] = torque
 
     def _weights(self, S: np.ndarray) -> np.ndarray:
-        S = np.where(np.isfinite(S), S, np.inf)  # a diverged sample gets no weight
-        lo = S.min()
-        if not np.isfinite(lo):
+        finite = np.isfinite(S)  # a diverged sample gets no weight
+        if not finite.any():
             raise NonFiniteError("mppi: every sample's rollout or cost is non-finite")
-        w = np.exp(-(S - lo) / (self.config.temperature * (np.median(S) - lo) + 1e-300))
+        lo = S[finite].min()
+        w = np.zeros_like(S)
+        w[finite] = np.exp(-(S[finite] - lo) / (self.config.temperature * (np.median(S[finite]) - lo) + 1e-300))
         return w / w.sum()
 
     def solve(self, x0, reference) -> SolveResult:
@@ -161,7 +169,7 @@ class MPPI:
         pc = self.plan_cost
         cost = float(pc.evaluate(x, self.v[None], reference[None], self._zeta[:1], self._v_zeta[:1])[0])
         t2 = time.perf_counter()
-        plan = x[0]
+        plan = x[0].copy()  # the rollout's arrays are overwritten by the next solve
         result = SolveResult(
             control=self.v[0].copy(), state=plan[1].copy(), plan=plan, controls=self.v.copy(),
             setpoint=self._zeta[0].copy(), cost=cost, violation=float(pc.violation.numpy().max()),
