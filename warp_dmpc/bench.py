@@ -211,7 +211,7 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     return rows
 
 
-def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10, replans: int = 200) -> dict:
+def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10, replans: int = 1000) -> dict:
     """Replan latency of the gradient MPC with a learned f_hat (a 4 x 64 tanh network with a
     non-zero head, as after training), one core, along scenario a's reference at 100 Hz, each
     replan from the previous plan's first stage; broken into its phases. MPPI runs next to it

@@ -340,7 +340,7 @@ def bench_mpc_cmd(
     robot: str = typer.Option("ur5e", help="Robot to plan for."),
     horizon: int = typer.Option(30, min=1, help="Stages N."),
     iterations: int = typer.Option(10, min=1, help="Gradient steps per replan."),
-    replans: int = typer.Option(200, min=10, help="Replans to time."),
+    replans: int = typer.Option(1000, min=10, help="Replans to time (p99 needs many: the machine adds outliers)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
     """Replan latency of the gradient MPC with a learned f_hat, by phase, next to MPPI at the same budget."""
