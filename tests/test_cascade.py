@@ -36,7 +36,8 @@ def _run(robots, cpu_dynamics, scenario_a, config):
 
 def test_cascade_learns_what_the_mpc_alone_cannot(robots, cpu_dynamics, scenario_a):
     """After the force steps on at 2 s the MPC without adaptation sits 8.6 mm off; the cascade
-    comes back to about 1 mm (measured 0.98) within 0.3 s, its replans on time (p99 a few ms)."""
+    learns it away to about 1.4 mm over the last 0.75 s (it is still converging at 3 s), with
+    every replan's solve on time (p99 about 3 ms here) and no fault."""
     adaptive, ctrl = _run(robots, cpu_dynamics, scenario_a, CascadeConfig())
     nominal, _ = _run(robots, cpu_dynamics, scenario_a, CascadeConfig(inner=DynamicInversionConfig(adapt=False)))
     assert nominal["final_rms_mm"] > 5.0

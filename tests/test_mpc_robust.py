@@ -66,9 +66,9 @@ def _closed_loop(dyn, cost, disturbance, steps=300, seed=0, N=20):
 
 def test_estimated_tightening_keeps_the_original_limits(robots):
     """Without tightening the plan rides the elbow's limit and the disturbance pushes it over
-    (measured 2.903 > 2.9). With rho, w_bar and c_j estimated from that run (w_bar from its
-    stage transitions against the MPC's model, torque left to saturation) no seed crosses it;
-    the price is distance (measured 2.45-2.53 rad: the tube is sized for the worst stage)."""
+    (measured 2.912 > 2.9). With rho, w_bar and c_j estimated from that run (w_bar = 0.18 from
+    its stage transitions against the MPC's model, rho = 0.90; torque left to saturation) no seed
+    crosses it: the elbow settles at 2.868 rad, the tube's c_q w_bar margin inside the limit."""
     r = robots["planar2"]
     dyn = _dyn(r)
     limit = r.joint_range[1, 1]
@@ -86,7 +86,7 @@ def test_estimated_tightening_keeps_the_original_limits(robots):
     for seed in range(3):
         elbow, _ = _closed_loop(dyn, CostConfig().with_constants(constants), 0.5, seed=seed)
         assert elbow.max() < limit, seed
-        assert elbow[-50:].mean() > limit - 0.6  # it still goes most of the way
+        assert elbow[-50:].mean() > limit - 0.1  # and it still goes all but the margin's way
 
 
 def test_solver_bad_input(robots):

@@ -9,11 +9,10 @@ describe, and its feedback (not the MPC's iterations) rejects the disturbances b
 When x leaves the tube (||x - z||_P > `reset_radius`, e.g. after an impulse the model cannot
 know), z restarts at the measurement. `replan_from = "measured"` always plans from x instead.
 
-Between replans the inner loop tracks the plan stage by stage as constant-acceleration arcs:
-q_d = q_i + qd_i s + a s^2 / 2, qd_d = qd_i + a s, qdd_d = a, with a = (qd_{i+1} - qd_i) / dt_mpc,
-the model's acceleration under the stage's control (with `learned_plan`, the inversion's
-feedforward M qdd_d + h - M f_hat is then u_L, up to implicit damping). An on-time replan starts
-from the plan's own next state; a failed one leaves the inner loop on the last good plan.
+Between replans the inner loop tracks the plan stage by stage along cubic Hermite segments
+through the planned states (positions and velocities at both ends), so x_d is continuous and an
+on-time replan starts from the plan's own next state; a failed one leaves the inner loop on the
+last good plan.
 """
 
 from __future__ import annotations
@@ -149,16 +148,20 @@ class CascadeController:
         return np.concatenate([r.q[idx], r.qd[idx]], axis=1)
 
     def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_d, qd_d, qdd_d) at step k on the plan: stage i's constant-acceleration arc from its
-        state (past the plan's end, its last stage's arc goes on)."""
+        """(q_d, qd_d, qdd_d) at step k on the plan: the cubic Hermite segment of stage i, which
+        meets the plan's states (q, qd) at both of its knots, so x_d is continuous across stages
+        and replans and an on-time replan's start z is the plan's own next state. Past the plan's
+        end it holds the last state."""
         k0, plan = self._plan
-        n, dt = self.n, self.config.dt_mpc
+        n, h = self.n, self.config.dt_mpc
         s = (k - k0) * self.dt
-        i = min(int(np.floor(s / dt + 1e-9)), len(plan) - 2)
-        s -= i * dt
-        q0, qd0 = plan[i, :n], plan[i, n:]
-        a = (plan[i + 1, n:] - qd0) / dt
-        return q0 + qd0 * s + 0.5 * a * s * s, qd0 + a * s, a
+        i = min(int(np.floor(s / h + 1e-9)), len(plan) - 2)
+        u = min((s - i * h) / h, 1.0)
+        q0, v0, q1, v1 = plan[i, :n], plan[i, n:] * h, plan[i + 1, :n], plan[i + 1, n:] * h
+        q = (2 * u**3 - 3 * u**2 + 1) * q0 + (u**3 - 2 * u**2 + u) * v0 + (3 * u**2 - 2 * u**3) * q1 + (u**3 - u**2) * v1
+        qd = ((6 * u**2 - 6 * u) * q0 + (3 * u**2 - 4 * u + 1) * v0 + (6 * u - 6 * u**2) * q1 + (3 * u**2 - 2 * u) * v1) / h
+        qdd = ((12 * u - 6) * q0 + (6 * u - 4) * v0 + (6 - 12 * u) * q1 + (6 * u - 2) * v1) / (h * h)
+        return q, qd, qdd
 
     def _tube_distance(self, d: np.ndarray) -> float:
         c, n = self.config.cost, self.n
@@ -173,8 +176,7 @@ class CascadeController:
         start = x
         if self._plan is not None and self.config.replan_from == "desired":
             k0, plan = self._plan
-            # on time, the plan's own next state; late (a skipped replan), the arc's point now
-            z = plan[1] if k - k0 == self.hold else np.concatenate(self._desired(k)[:2])
+            z = np.concatenate(self._desired(k)[:2])  # on time: the plan's own next state
             if self._tube_distance(x - z) <= self.config.reset_radius:
                 start = z
             else:
