@@ -181,6 +181,9 @@ def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers:
                     on_done(index)
         except BrokenProcessPool:
             raise DmpcError("a worker process died; the episodes done so far are kept: rerun with --resume") from None
+        except BaseException:  # a stop request: the running shards finish and write, the rest is dropped
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def _run_shards_on_ray(config, out: str, shards: list[list[int]], address: str, on_done) -> None:

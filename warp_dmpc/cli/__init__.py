@@ -429,7 +429,21 @@ def generate(
             done["ran"] += 1
             rate = done["ran"] / max(time.perf_counter() - done["start"], 1e-9)
             progress.update(task, completed=done["n"], rate=f"{rate:.2f} episodes/s")
+            if stop["requested"] and done["n"] < done["total"]:
+                raise KeyboardInterrupt  # here, between episodes: everything written is whole
 
+        # Ctrl-C stops between episodes: a KeyboardInterrupt raised inside the store's I/O can be
+        # swallowed there (the run then goes on to the end); a second Ctrl-C stops at once.
+        import signal
+
+        stop = {"requested": False}
+
+        def request_stop(signum, frame) -> None:
+            if stop["requested"]:
+                raise KeyboardInterrupt
+            stop["requested"] = True
+
+        previous = signal.signal(signal.SIGINT, request_stop)
         try:
             summary = run(cfg, out, workers=workers, resume=resume, overwrite=overwrite, ray_address=ray_address,
                           on_start=on_start, on_done=on_done)
@@ -438,6 +452,8 @@ def generate(
             typer.echo(f"interrupted after {done['n']} of {done['total']} episodes; rerun the same command with --resume",
                        err=True)
             raise typer.Exit(130) from None
+        finally:
+            signal.signal(signal.SIGINT, previous)
     console.print(
         f"{out}: {summary['episodes']} episodes ({summary['ran']} run now) in {summary['seconds']:.1f} s, "
         f"{summary['episodes_per_s']:.2f} episodes/s, {summary['steps_per_s']:,.0f} steps/s"
