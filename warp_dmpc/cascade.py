@@ -105,7 +105,7 @@ class CascadeController:
     """Call `begin(reference)` once per episode, then `step(k, q, qd)` at every control step k."""
 
     def __init__(self, dyn: ArmDynamics, config: CascadeConfig = CascadeConfig(), dt: float | None = None,
-                 seed: int = 0, terminal_value=None):
+                 seed: int = 0, value_term=None):
         config.validate()
         robot = dyn.robot
         self.dt = robot.timestep if dt is None else float(dt)
@@ -119,7 +119,7 @@ class CascadeController:
         N = config.horizon
         if config.planner == "gradient":
             self.planner = GradientMPC(dyn, config.cost, config.solver, net=net, dt_ctrl=self.dt,
-                                       terminal_value=terminal_value)
+                                       value_term=value_term)
             self._linearised: list[ModelRollout] = []  # the gradient MPC expands f_hat itself
         else:
             m = config.mppi

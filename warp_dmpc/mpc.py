@@ -331,6 +331,8 @@ class SolveResult:
     seconds: float
     timing: dict = field(default_factory=dict)  # seconds per phase of the solve
     fault: str = ""  # why the iterations stopped early (the plan is then the best finite one)
+    adjoint: np.ndarray | None = None  # [N+1, 2n] dJ/dx_i along the plan (solve(adjoint=True)): the
+    # gradient of the cost-to-go from each stage, the value function's Sobolev target
 
 
 class GradientMPC:
@@ -346,11 +348,12 @@ class GradientMPC:
     `fault`; its multipliers are dropped.
 
     `net`: the learned f_hat (the inner loop's network, shared: it keeps learning between solves),
-    or None for the nominal model. `terminal_value`: None, or a callable x_N [2n] -> (V, dV/dx_N)
-    added to the objective (the value function of METHOD section 7)."""
+    or None for the nominal model. `value_term`: None, or a callable (states [N+1, 2n], reference
+    [N+1, 2n]) -> (V, dV/dstates [N+1, 2n]) added to the objective: the learned value of METHOD
+    section 7, at stage N only (terminal) or at every stage (running plus terminal)."""
 
     def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: SolverConfig = SolverConfig(),
-                 net=None, dt_ctrl: float | None = None, terminal_value=None, constants=None):
+                 net=None, dt_ctrl: float | None = None, value_term=None, constants=None):
         """constants: a `constants.RobustConstants` estimated for this robot and dt_mpc; it
         replaces the cost's rho, w_bar, alpha, c_j and P."""
         import time
@@ -368,7 +371,7 @@ class GradientMPC:
         if net is not None and net.n != robot.n:
             raise ConfigError(f"the learned model is for a {net.n}-joint arm, {robot.name} has {robot.n} joints")
         self.dyn, self.robot, self.n, self.net = dyn, robot, robot.n, net
-        self.solver, self.cost_config, self.terminal_value = solver, cost, terminal_value
+        self.solver, self.cost_config, self.value_term = solver, cost, value_term
         self.N = solver.horizon
         self.model = ModelRollout(dyn, 1, self.N, solver.dt_mpc, net, residual=solver.residual)
         self.cost = RolloutCost(robot, cost, 1, self.N)
@@ -439,17 +442,17 @@ class GradientMPC:
         cxz[0, :n], cxz[0, n:] = q_zeta, 0.0
         cvz[0] = vz0 + dvz @ (q_zeta - q0)
         c = self.cost
-        extra, seed_terminal = 0.0, None
-        if self.terminal_value is not None:
-            extra, seed_terminal = self.terminal_value(x[0, N].copy())
+        extra, seed_value = 0.0, None
+        if self.value_term is not None:
+            extra, seed_value = self.value_term(x[0].copy(), np.asarray(reference))
         c.launch_recorded()
         if not gradients:
             tick("cost", t)
             return float(c.cost.numpy()[0]) + float(extra), None, None
         c.backward()
         seed = c.x.grad.numpy()
-        if seed_terminal is not None:
-            seed[0, N] += seed_terminal
+        if seed_value is not None:
+            seed[0] += seed_value
         grad_v = c.v.grad.numpy()[0].copy()
         grad_q = c.x_zeta.grad.numpy()[0, :n] + dvz.T @ c.v_zeta.grad.numpy()[0]
         value = float(c.cost.numpy()[0]) + float(extra)
@@ -459,8 +462,9 @@ class GradientMPC:
         tick("adjoint", t)
         return value, grad_v, grad_q
 
-    def solve(self, x0, reference) -> SolveResult:
-        """Plan from the measured state x0 [2n] along reference [N+1, 2n] (stage times)."""
+    def solve(self, x0, reference, adjoint: bool = False) -> SolveResult:
+        """Plan from the measured state x0 [2n] along reference [N+1, 2n] (stage times).
+        adjoint: also return dJ/dx_i at the plan (one more backward pass)."""
         clock = self._time.perf_counter
         start = clock()
         x0 = _as_float64("x0", x0, (2 * self.n,))
@@ -507,8 +511,9 @@ class GradientMPC:
                 self.v[...], self.q_zeta[...] = kept
                 fault = f"non-finite step at iteration {it}: stopped there"
                 break
-        cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=False, timing=timing, steady=steady)
+        cost, _, _ = self.objective(x0, reference, self.v, self.q_zeta, gradients=adjoint, timing=timing, steady=steady)
         plan = self.model.x_view[0].copy()
+        lam = self.model.adj_x_view[0].copy() if adjoint else None
         constraint = self.cost.constraint.numpy()[0]
         terminal = float(self.cost.terminal_violation.numpy()[0])
         if not (np.isfinite(cost) and np.all(np.isfinite(plan)) and np.all(np.isfinite(constraint))):
@@ -517,7 +522,7 @@ class GradientMPC:
             control=self.v[0].copy(), state=plan[1].copy(), plan=plan, controls=self.v.copy(),
             setpoint=np.concatenate([self.q_zeta, np.zeros(self.n)]), cost=cost,
             violation=float(constraint.max()), terminal_violation=terminal, seconds=0.0, timing=timing,
-            fault=fault,
+            fault=fault, adjoint=lam,
         )
         if fault:  # nothing of this solve may poison the next: no multipliers, the reference to expand about
             self._multiplier[...] = 0.0

@@ -1,0 +1,103 @@
+"""The value function's pieces: the torch -> Warp bridge (V_hat's gradient in the MPC's objective,
+against finite differences), the Warp -> torch bridge (the plan's adjoint is the gradient of its
+cost-to-go), the n-step targets, and that Algorithm 1's fit lowers its loss (planar2)."""
+
+import numpy as np
+import pytest
+import torch
+
+from warp_dmpc.config import ConfigError
+from warp_dmpc.mpc import CostConfig, SolverConfig
+from warp_dmpc.paths import joint_reference
+from warp_dmpc.scenarios import load_scenarios
+from warp_dmpc.value import ValueConfig, ValueLearner, ValueNet, ValueTerm, stage_costs
+
+N = 10
+
+
+@pytest.fixture(scope="module")
+def starts(robots):
+    r = robots["planar2"]
+    s = load_scenarios("a", r)[0]
+    ref = joint_reference(r, s.path, s.duration, r.timestep)
+    stages = np.concatenate([ref.q[::10], ref.qd[::10]], 1)
+    rng = np.random.default_rng(0)
+    ks = rng.integers(0, len(stages) - N - 1, 24)
+    x0 = stages[ks] + np.concatenate([rng.normal(0, 0.02, (24, 2)), rng.normal(0, 0.1, (24, 2))], 1)
+    return x0, np.stack([stages[k : k + N + 1] for k in ks])
+
+
+def test_value_gradient_enters_the_mpc_objective(cpu_dynamics, starts):
+    """d objective / d controls with V_hat in it (terminal and running) against central differences."""
+    x0, refs = starts
+    for mode in ("terminal", "running"):
+        learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(mode=mode, value_scale=50.0), CostConfig(),
+                               SolverConfig(horizon=N))
+        mpc = learner.mpc
+        v, qz = mpc.v + 0.5, mpc.q_zeta.copy()
+        value, gv, _ = mpc.objective(x0[0], refs[0], v, qz)
+        plain = learner.term(mpc.model.x_view[0].copy(), refs[0])[0]
+        assert plain > 0 and value > plain
+        for idx in [(0, 0), (5, 1), (9, 0)]:
+            e = np.zeros_like(v)
+            e[idx] = 1e-5
+            fd = (mpc.objective(x0[0], refs[0], v + e, qz, False)[0] - mpc.objective(x0[0], refs[0], v - e, qz, False)[0]) / 2e-5
+            assert gv[idx] == pytest.approx(fd, rel=1e-6), (mode, idx)
+
+
+def test_the_plans_adjoint_is_the_gradient_of_its_cost_to_go(cpu_dynamics, starts):
+    """solve(adjoint=True) returns dJ/dx_i; at stage 0 it equals the objective's finite
+    difference in x0 with the controls held (the Sobolev target the value is fitted to)."""
+    x0, refs = starts
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(value_scale=50.0), CostConfig(), SolverConfig(horizon=N))
+    mpc = learner.mpc
+    result = mpc.solve(x0[0], refs[0], adjoint=True)
+    v, qz = result.controls, result.setpoint[:2]
+    mpc.v[...] = v  # undo the warm-start shift: evaluate the returned plan itself
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = 1e-6
+        fd = (mpc.objective(x0[0] + e, refs[0], v, qz, False)[0] - mpc.objective(x0[0] - e, refs[0], v, qz, False)[0]) / 2e-6
+        assert result.adjoint[0, j] == pytest.approx(fd, rel=1e-5, abs=1e-3 * np.abs(result.adjoint[0]).max())
+
+
+def test_n_step_targets_and_stage_costs(cpu_dynamics, starts):
+    x0, refs = starts
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(n_step=3, value_scale=1.0), CostConfig(),
+                           SolverConfig(horizon=N))
+    plan = refs[0] + 0.01
+    costs = stage_costs(plan, refs[0], learner.cost, learner.config)
+    np.testing.assert_allclose(costs, CostConfig().q_weight * 2e-4 + CostConfig().qd_weight * 2e-4)
+    learner.buffer.add(plan, refs[0], np.arange(N, dtype=float), np.zeros_like(plan))
+    with torch.no_grad():
+        for p in learner.target.parameters():
+            p.zero_()  # V_target = softplus(0) = log 2 everywhere
+    _, _, y, _ = learner._targets(np.zeros(3, dtype=int), np.array([0, 5, 8]))
+    np.testing.assert_allclose(y.numpy(), [0 + 1 + 2 + np.log(2), 5 + 6 + 7 + np.log(2), 8 + 9 + np.log(2)])
+    sparse = ValueConfig(cost="sparse", epsilon=0.05)
+    np.testing.assert_array_equal(stage_costs(plan + np.r_[0.1, 0, 0, 0], refs[0], learner.cost, sparse), np.ones(N))
+    np.testing.assert_array_equal(stage_costs(plan, refs[0], learner.cost, sparse), np.zeros(N))
+    assert ValueLearner(cpu_dynamics["planar2"], sparse, CostConfig(), SolverConfig(horizon=N)).cost.q_weight == 0.0
+
+
+def test_algorithm_1_fit_lowers_its_loss(cpu_dynamics, starts):
+    x0, refs = starts
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(batch_size=64, seed=3), CostConfig(), SolverConfig(horizon=N))
+    learner.collect(x0, refs)
+    assert learner.buffer.size == len(x0) and float(learner.value.scale) > 0
+    history = learner.fit(300)
+    first = np.mean([h["loss"] for h in history[:20]])
+    last = np.mean([h["loss"] for h in history[-20:]])
+    assert last < 0.5 * first, (first, last)
+    assert all(np.isfinite(h["loss"]) for h in history)
+
+
+def test_value_bad_input(cpu_dynamics):
+    with pytest.raises(ConfigError, match="mode: unknown 'always'"):
+        ValueConfig(mode="always").validate()
+    with pytest.raises(ConfigError, match="cost: unknown"):
+        ValueNet(2, ValueConfig(cost="binary"))
+    with pytest.raises(ConfigError, match="replay buffer is empty"):
+        ValueLearner(cpu_dynamics["planar2"], ValueConfig(), CostConfig(), SolverConfig(horizon=N)).fit(1)
+    term = ValueTerm(ValueNet(2, ValueConfig(mode="running")), ValueConfig(mode="running", running_weight=0.5))
+    np.testing.assert_array_equal(term.weights(4), [0.0, 0.5, 0.5, 1.0])

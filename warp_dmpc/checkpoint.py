@@ -1,0 +1,300 @@
+"""Trained-model checkpoints: a folder `NAME.ckpt/` that is data only, never code.
+
+    NAME.ckpt/weights.pt   a flat {str: tensor} dict (torch.save), read with torch.load(weights_only=True)
+    NAME.ckpt/meta.json    everything else, as JSON: schema, kind, robot, dataset hash, configs,
+                           constants, package versions, training progress, a manifest of the tensors
+                           and the SHA-256 of weights.pt
+
+Checkpoints are shared like datasets, so loading one runs nothing from it: weights.pt goes through
+torch's weights-only unpickler (a pickled object of any other class is refused before it is built)
+and must hold tensors only; meta.json is plain JSON. A save writes a hidden sibling folder and
+renames it into place, so a reader sees the old checkpoint or the new one, never half of one.
+
+Reserved tensor keys: "__rng__/<name>" for torch generator states (uint8, `torch_rng_state`).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import pickle
+import re
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import DmpcError
+
+SCHEMA_NAME = "warp-dmpc/checkpoint"
+SCHEMA_VERSION = 1
+WEIGHTS, META = "weights.pt", "meta.json"
+RNG_PREFIX = "__rng__/"
+_BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")  # what a state may name
+
+
+class CheckpointError(DmpcError):
+    """A checkpoint that is missing, corrupt, unsafe, of another schema, robot or dataset."""
+
+
+@dataclass
+class Checkpoint:
+    path: Path
+    tensors: dict[str, torch.Tensor]
+    meta: dict[str, Any]
+
+
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    lines = str(e).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
+
+
+def package_versions() -> dict[str, str | None]:
+    try:
+        from .datasets.store import _package_versions
+    except ImportError:  # the datasets module changed: record torch at least
+        return {"torch": torch.__version__}
+    return _package_versions()
+
+
+def dataset_sha256(dataset) -> str:
+    """The dataset's identity for a checkpoint: SHA-256 of the canonical JSON of its resolved
+    config (attrs["config"], which holds the MJCF hash for generated sets), robot, MJCF hash,
+    episode_ends and status. Cheap (no data is read) and stable across copies, zips and URLs;
+    it changes when episodes are added, finished or fail."""
+    from .datasets.schema import canonical_json
+
+    a = dataset.attrs
+    doc = {"config": a.get("config"), "robot": a.get("robot"), "mjcf_sha256": a.get("mjcf_sha256"),
+           "episode_ends": [int(e) for e in dataset.episode_ends], "status": [int(s) for s in dataset.status]}
+    return hashlib.sha256(canonical_json(doc).encode()).hexdigest()
+
+
+# ---- RNG states as plain data -----------------------------------------------------------------
+
+
+def numpy_rng_state(gen: np.random.Generator) -> dict:
+    """A JSON-able state of a numpy Generator (its bit generator's state dict)."""
+    return json.loads(json.dumps(gen.bit_generator.state, default=int))
+
+
+def numpy_rng(state: dict) -> np.random.Generator:
+    """The Generator of `numpy_rng_state`; only numpy's own bit generators are accepted."""
+    name = state.get("bit_generator") if isinstance(state, dict) else None
+    if name not in _BIT_GENERATORS:
+        raise CheckpointError(f"rng state names bit generator {name!r}; expected one of {', '.join(_BIT_GENERATORS)}")
+    bg = getattr(np.random, name)()
+    try:
+        bg.state = state
+    except (TypeError, ValueError, KeyError) as e:
+        raise CheckpointError(f"rng state for {name} is malformed: {_one_line(e)}") from None
+    return np.random.Generator(bg)
+
+
+def torch_rng_state(gen: torch.Generator | None = None) -> torch.Tensor:
+    """A torch generator's state (default: the global one) as a uint8 tensor, for weights.pt."""
+    return (gen.get_state() if gen is not None else torch.get_rng_state()).clone()
+
+
+# ---- save ---------------------------------------------------------------------------------------
+
+
+def _check_tensors(tensors: dict, where: str) -> dict[str, torch.Tensor]:
+    if not isinstance(tensors, dict):
+        raise CheckpointError(f"{where}: {WEIGHTS} holds a {type(tensors).__name__}, not a dict of tensors")
+    out = {}
+    for k, v in tensors.items():
+        if not isinstance(k, str):
+            raise CheckpointError(f"{where}: {WEIGHTS} has a key {k!r} that is not a string")
+        if not isinstance(v, torch.Tensor) or type(v) not in (torch.Tensor, torch.nn.Parameter) \
+                or v.layout != torch.strided:
+            raise CheckpointError(f"{where}: {WEIGHTS} entry {k!r} is a {type(v).__name__}, not a dense tensor")
+        out[k] = v
+    return out
+
+
+def _manifest(tensors: dict[str, torch.Tensor]) -> dict:
+    return {k: {"dtype": str(v.dtype).removeprefix("torch."), "shape": list(v.shape)} for k, v in tensors.items()}
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _siblings(path: Path, suffix: str) -> list[Path]:
+    return sorted(path.absolute().parent.glob(f".{path.name}.*.{suffix}"), key=lambda p: p.stat().st_mtime)
+
+
+def _recover(path: Path) -> None:
+    """A save killed between its two renames leaves no `path` but the complete old checkpoint
+    moved aside: put it back."""
+    if path.exists():
+        return
+    old = [p for p in _siblings(path, "old") if (p / META).is_file() and (p / WEIGHTS).is_file()]
+    if old:
+        try:
+            os.rename(old[-1], path)
+        except OSError:
+            pass
+
+
+def save_checkpoint(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict) -> Path:
+    """Write a checkpoint folder atomically and return its path.
+
+    tensors: {str: tensor}, saved as compact CPU copies. meta: JSON-able plain data; this adds
+    schema, schema_version, created (unless given), package_versions (unless given), the tensor
+    manifest and weights_sha256. The folder is built as a hidden sibling and renamed into place;
+    an existing checkpoint is moved aside first and removed only once the new one is in place
+    (and put back if that rename fails), so a failed save leaves the previous checkpoint as it was."""
+    path = Path(path).expanduser()
+    where = str(path)
+    tensors = {k: v.detach().cpu().clone().contiguous() for k, v in _check_tensors(tensors, where).items()}
+    meta = dict(meta)
+    meta.update(schema=SCHEMA_NAME, schema_version=SCHEMA_VERSION, tensors=_manifest(tensors))
+    meta.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    meta.setdefault("package_versions", package_versions())
+    parent = path.absolute().parent
+    if not parent.is_dir():
+        raise CheckpointError(f"cannot save checkpoint {where}: folder {parent} does not exist")
+    if path.exists() and not (path.is_dir() and ((path / META).is_file() or not any(path.iterdir()))):
+        raise CheckpointError(f"cannot save checkpoint {where}: it exists and is not a checkpoint folder")
+    _recover(path)
+    for stale in _siblings(path, "saving"):  # left by a save that was killed
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.saving"
+    old = None
+    try:
+        tmp.mkdir()
+        torch.save(tensors, tmp / WEIGHTS)
+        _fsync(tmp / WEIGHTS)
+        meta["weights_sha256"] = _sha256_file(tmp / WEIGHTS)
+        try:
+            text = json.dumps(meta, indent=1, allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"cannot save checkpoint {where}: meta is not JSON-able: {_one_line(e)}") from None
+        with open(tmp / META, "w", encoding="utf-8") as f:
+            f.write(text + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync(tmp)
+        if path.exists():
+            old = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.old"
+            os.rename(path, old)
+        try:
+            os.rename(tmp, path)
+        except OSError:
+            if old is not None:
+                os.rename(old, path)
+                old = None
+            raise
+        _fsync(parent)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise CheckpointError(f"cannot save checkpoint {where}: {_one_line(e)}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+# ---- load ---------------------------------------------------------------------------------------
+
+
+def read_meta(path: str | os.PathLike, expect_schema: int = SCHEMA_VERSION) -> dict:
+    """meta.json of a checkpoint, with its schema checked (no tensor is read)."""
+    path = Path(path).expanduser()
+    where = str(path)
+    _recover(path)
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {where}: no such folder")
+    if not path.is_dir():
+        raise CheckpointError(f"{where} is not a checkpoint: a file, not a NAME.ckpt folder")
+    if not (path / META).is_file():
+        raise CheckpointError(f"{where} is not a checkpoint: {META} is missing")
+    try:
+        meta = json.loads((path / META).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise CheckpointError(f"{where}: {META} is corrupt: {_one_line(e)}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{where}: {META} is corrupt: a {type(meta).__name__}, not an object")
+    if meta.get("schema") != SCHEMA_NAME:
+        raise CheckpointError(f"{where}: schema {meta.get('schema')!r}, not {SCHEMA_NAME!r}")
+    version = meta.get("schema_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise CheckpointError(f"{where}: schema_version {version!r} is not an integer")
+    if version != expect_schema:
+        raise CheckpointError(f"{where}: checkpoint schema version {version}; this warp-dmpc reads version "
+                              f"{expect_schema}: retrain, or use the warp-dmpc that wrote it")
+    return meta
+
+
+def load_checkpoint(path: str | os.PathLike, expect_robot: str | None = None, expect_schema: int = SCHEMA_VERSION,
+                    expect_kind: str | None = None) -> Checkpoint:
+    """Read and check a checkpoint. Raises CheckpointError (one line, naming the path) for a
+    missing folder, a missing or corrupt meta.json or weights.pt, another schema (version), kind
+    or robot, weights that do not match meta.json's hash or manifest, and anything in weights.pt
+    that is not a tensor (refused by the weights-only unpickler before it is built)."""
+    path = Path(path).expanduser()
+    where = str(path)
+    meta = read_meta(path, expect_schema)
+    if expect_kind is not None and meta.get("kind") != expect_kind:
+        raise CheckpointError(f"{where}: a {meta.get('kind')!r} checkpoint, expected {expect_kind!r}")
+    if expect_robot is not None and meta.get("robot") != expect_robot:
+        raise CheckpointError(f"{where}: a checkpoint of robot {meta.get('robot')!r}, not {expect_robot!r}")
+    weights = path / WEIGHTS
+    if not weights.is_file():
+        raise CheckpointError(f"{where}: {WEIGHTS} is missing")
+    if meta.get("weights_sha256") != _sha256_file(weights):
+        raise CheckpointError(f"{where}: {WEIGHTS} does not match the hash in {META} (corrupt or replaced)")
+    try:
+        tensors = torch.load(weights, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        found = re.search(r"GLOBAL (\S+)", str(e))
+        what = f" ({found.group(1)})" if found else ""
+        raise CheckpointError(f"{where}: {WEIGHTS} holds a pickled object that is not a tensor{what}; "
+                              "refused, nothing in it was run") from None
+    except Exception as e:  # a truncated or foreign file
+        raise CheckpointError(f"{where}: {WEIGHTS} is corrupt: {_one_line(e)}") from None
+    tensors = _check_tensors(tensors, where)
+    if _manifest(tensors) != meta.get("tensors"):
+        raise CheckpointError(f"{where}: {WEIGHTS} does not hold the tensors {META} lists")
+    return Checkpoint(path, tensors, meta)
+
+
+def check_dataset(meta: dict, dataset, where: str = "checkpoint") -> None:
+    """Refuse a dataset of another robot, MJCF or content (hash) than the checkpoint's."""
+    a = dataset.attrs
+    if a.get("robot") != meta.get("robot"):
+        raise CheckpointError(f"{where} is for robot {meta.get('robot')!r}; {dataset.url} is a dataset of "
+                              f"{a.get('robot')!r}")
+    sha = (meta.get("dataset") or {}).get("sha256")
+    if sha is not None and sha != dataset_sha256(dataset):
+        raise CheckpointError(f"{where} was trained on dataset {sha[:12]}, not on {dataset.url} "
+                              f"({dataset_sha256(dataset)[:12]})")
+
+
+__all__ = ["SCHEMA_NAME", "SCHEMA_VERSION", "Checkpoint", "CheckpointError", "check_dataset", "dataset_sha256",
+           "load_checkpoint", "numpy_rng", "numpy_rng_state", "package_versions", "read_meta", "save_checkpoint",
+           "torch_rng_state"]

@@ -1,0 +1,249 @@
+"""Deep value learning (METHOD section 7: the paper's Algorithm 1, after Hoeller, Farshidian and
+Hutter, "Deep Value Model Predictive Control", CoRL 2019).
+
+V_hat(x, r) estimates the MPC's cost-to-go beyond its horizon from state x with the reference r at
+that stage. The gradient MPC takes it as its value term (`ValueTerm`): at stage N only
+(terminal) or at every stage as well (running plus terminal). Its gradient dV_hat/dx enters the
+Warp adjoint's seed; that is the bridge from torch into the MPC's tape.
+
+Training (`ValueLearner`), Algorithm 1:
+1. solve the MPC with the current V_hat from start states (the dataset's, then online episodes);
+2. store each plan: its states, reference, stage costs, and the Warp adjoint dJ/dx_i along it
+   (at the optimum the adjoint is the gradient of the cost-to-go: the Sobolev target), the
+   bridge from the rollout back into torch;
+3. fit V_hat to n-step targets y_i = sum_{l=i}^{m-1} c_l + V_target(x_m), m = min(i + n, N),
+   bootstrapped with a Polyak-averaged target network, plus the Sobolev term ||dV_hat/dx - dJ/dx||^2.
+Costs are `dense` (the MPC's tracking cost) or `sparse` (1 outside an epsilon-ball of the
+reference, 0 inside; the MPC then has no dense tracking term and V_hat alone shapes the plan).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from torch import nn
+
+from .adaptive import ACTIVATIONS
+from .config import ConfigError, check_non_negative, check_positive
+from .mpc import CostConfig, GradientMPC, SolverConfig
+
+MODES = ("terminal", "running")
+COSTS = ("dense", "sparse")
+
+
+@dataclass(frozen=True)
+class ValueConfig:
+    hidden_layers: int = 3
+    width: int = 64
+    activation: str = "tanh"
+    mode: str = "terminal"  # terminal: V_hat at stage N; running: at every stage too
+    running_weight: float = 0.1  # running mode: V_hat's weight at stages 1 .. N-1
+    cost: str = "dense"  # dense: the MPC's tracking cost; sparse: 1 outside the epsilon-ball
+    epsilon: float = 0.01  # rad: the sparse cost's ball, on the joint-position error's norm
+    n_step: int = 10  # stages of measured cost before the target network's bootstrap
+    sobolev_weight: float = 0.1  # of the gradient term; both terms are relative errors (below)
+    value_scale: float = 0.0  # V_hat = value_scale * softplus(network); 0: set at the first fit
+    # to the mean horizon cost of the plans collected so far (costs span decades across robots)
+    lr: float = 1e-3
+    batch_size: int = 256
+    target_tau: float = 0.05  # Polyak step of the target network per fit step
+    buffer_size: int = 20000  # plans kept
+    seed: int = 0
+
+    def validate(self, where: str = "value") -> None:
+        if self.hidden_layers < 1 or self.width < 1 or self.n_step < 1 or self.batch_size < 1 or self.buffer_size < 1:
+            raise ConfigError(f"{where}: hidden_layers, width, n_step, batch_size and buffer_size must be >= 1")
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(f"{where}.activation: unknown {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}")
+        if self.mode not in MODES:
+            raise ConfigError(f"{where}.mode: unknown {self.mode!r}; expected one of {', '.join(MODES)}")
+        if self.cost not in COSTS:
+            raise ConfigError(f"{where}.cost: unknown {self.cost!r}; expected one of {', '.join(COSTS)}")
+        check_positive(where, epsilon=self.epsilon, lr=self.lr)
+        check_non_negative(where, running_weight=self.running_weight, sobolev_weight=self.sobolev_weight,
+                           value_scale=self.value_scale)
+        if not 0.0 < self.target_tau <= 1.0:
+            raise ConfigError(f"{where}.target_tau: must be in (0, 1], got {self.target_tau}")
+
+
+class ValueNet(nn.Module):
+    """V_hat(x, r) >= 0 from (sin q, cos q, qd, q - q_r, qd - qd_r), float64."""
+
+    def __init__(self, n: int, config: ValueConfig = ValueConfig()):
+        super().__init__()
+        config.validate()
+        generator = torch.Generator().manual_seed(config.seed)
+        sizes = [5 * n] + [config.width] * config.hidden_layers + [1]
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            linear = nn.Linear(a, b, dtype=torch.float64)
+            with torch.no_grad():
+                bound = 1.0 / np.sqrt(a)
+                linear.weight.uniform_(-bound, bound, generator=generator)
+                linear.bias.uniform_(-bound, bound, generator=generator)
+            layers.append(linear)
+            if i < len(sizes) - 2:
+                layers.append(ACTIVATIONS[config.activation]())
+        self.mlp = nn.Sequential(*layers)
+        self.n = n
+        self.register_buffer("scale", torch.tensor(config.value_scale or 1.0, dtype=torch.float64))
+
+    def forward(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """x, r [..., 2n] -> V_hat [...]."""
+        n = self.n
+        q, qd = x[..., :n], x[..., n:]
+        h = torch.cat([torch.sin(q), torch.cos(q), qd, q - r[..., :n], qd - r[..., n:]], dim=-1)
+        return self.scale * nn.functional.softplus(self.mlp(h)).squeeze(-1)
+
+
+class ValueTerm:
+    """The MPC's value term: (states [N+1, 2n], reference [N+1, 2n]) -> (V, dV/dstates).
+
+    terminal: V_hat(x_N, r_N); running: that plus running_weight * V_hat(x_i, r_i), i = 1 .. N-1
+    (stage 0 is the fixed start). One batched torch pass with autograd per call."""
+
+    def __init__(self, net: ValueNet, config: ValueConfig):
+        self.net, self.config = net, config
+
+    def weights(self, stages: int) -> np.ndarray:
+        w = np.zeros(stages)
+        if self.config.mode == "running":
+            w[1:-1] = self.config.running_weight
+        w[-1] = 1.0
+        return w
+
+    def __call__(self, states: np.ndarray, reference: np.ndarray) -> tuple[float, np.ndarray]:
+        w = self.weights(len(states))
+        rows = np.flatnonzero(w)
+        x = torch.tensor(states[rows], dtype=torch.float64, requires_grad=True)
+        v = self.net(x, torch.as_tensor(reference[rows], dtype=torch.float64))
+        total = (v * torch.as_tensor(w[rows])).sum()
+        (grad,) = torch.autograd.grad(total, x)
+        out = np.zeros_like(states)
+        out[rows] = grad.numpy()
+        return float(total.detach()), out
+
+
+def stage_costs(plan: np.ndarray, reference: np.ndarray, cost: CostConfig, config: ValueConfig) -> np.ndarray:
+    """[N] the cost c_i of stages 0 .. N-1 of a plan [N+1, 2n] that V_hat's targets sum.
+
+    dense: the MPC's tracking term ||x_i - r_i||_Q^2 (its R term, weight 1e-4, and the
+    constraint terms, zero inside the limits, are left out); sparse: 1 outside the epsilon-ball."""
+    n = plan.shape[1] // 2
+    d = plan[:-1] - reference[:-1]
+    if config.cost == "sparse":
+        return (np.linalg.norm(d[:, :n], axis=1) > config.epsilon).astype(np.float64)
+    return cost.q_weight * (d[:, :n] ** 2).sum(1) + cost.qd_weight * (d[:, n:] ** 2).sum(1)
+
+
+class ReplayBuffer:
+    """Whole plans in a ring: states and reference [P, N+1, 2n], stage costs [P, N], adjoints
+    [P, N+1, 2n]."""
+
+    def __init__(self, capacity: int, horizon: int, n: int):
+        self.states = np.zeros((capacity, horizon + 1, 2 * n))
+        self.reference = np.zeros_like(self.states)
+        self.adjoint = np.zeros_like(self.states)
+        self.costs = np.zeros((capacity, horizon))
+        self.capacity, self.size, self.next = capacity, 0, 0
+
+    def add(self, states, reference, costs, adjoint) -> None:
+        i = self.next
+        self.states[i], self.reference[i], self.costs[i], self.adjoint[i] = states, reference, costs, adjoint
+        self.next = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+
+class ValueLearner:
+    """Algorithm 1 around one gradient MPC whose value term is the learner's V_hat.
+
+    `collect(starts, references)` solves from each start and stores the plans; `fit(steps)`
+    takes Adam steps on the n-step and Sobolev losses; `mpc` is the planner (with V_hat) to
+    deploy, e.g. as the cascade's planner."""
+
+    def __init__(self, dyn, config: ValueConfig = ValueConfig(), cost: CostConfig = CostConfig(),
+                 solver: SolverConfig = SolverConfig(), net=None, warm_solves: int = 3):
+        config.validate()
+        if config.cost == "sparse":  # no dense tracking: the value alone steers towards the reference
+            cost = replace(cost, q_weight=0.0, qd_weight=0.0)
+        self.config, self.cost, self.solver, self.n = config, cost, solver, dyn.n
+        self.value = ValueNet(dyn.n, config)
+        self.target = copy.deepcopy(self.value)
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.value.parameters(), lr=config.lr)
+        self.term = ValueTerm(self.value, config)
+        self.mpc = GradientMPC(dyn, cost, solver, net=net, value_term=self.term)
+        self.buffer = ReplayBuffer(config.buffer_size, solver.horizon, dyn.n)
+        self.rng = np.random.default_rng(config.seed)
+        self.warm_solves = warm_solves  # solves per start (warm-started) before its plan is stored
+        self.fit_steps = 0
+
+    def record(self, result, reference: np.ndarray) -> None:
+        """Store one solve's plan (it must carry its adjoint: solve(..., adjoint=True))."""
+        if result.adjoint is None or result.fault:
+            return
+        costs = stage_costs(result.plan, reference, self.cost, self.config)
+        self.buffer.add(result.plan, reference, costs, result.adjoint)
+
+    def collect(self, starts: np.ndarray, references: np.ndarray) -> list[float]:
+        """Plan from each start [S, 2n] along its stage reference [S, N+1, 2n]; returns the costs."""
+        costs = []
+        for x0, ref in zip(starts, references):
+            self.mpc.reset(x0[: self.n])
+            for k in range(self.warm_solves):
+                result = self.mpc.solve(x0, ref, adjoint=k == self.warm_solves - 1)
+            self.record(result, ref)
+            costs.append(result.cost)
+        return costs
+
+    def _targets(self, idx: np.ndarray, stage: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """(x_i, r_i, y_i, dJ/dx_i) of the sampled (plan, stage) pairs; y from the target network."""
+        c, b = self.config, self.buffer
+        N = b.costs.shape[1]
+        end = np.minimum(stage + c.n_step, N)
+        csum = np.concatenate([np.zeros((len(idx), 1)), np.cumsum(b.costs[idx], axis=1)], axis=1)
+        rows = np.arange(len(idx))
+        measured = csum[rows, end] - csum[rows, stage]
+        with torch.no_grad():
+            boot = self.target(torch.from_numpy(b.states[idx, end]), torch.from_numpy(b.reference[idx, end]))
+        y = torch.from_numpy(measured) + boot
+        return (torch.from_numpy(b.states[idx, stage]), torch.from_numpy(b.reference[idx, stage]), y,
+                torch.from_numpy(b.adjoint[idx, stage]))
+
+    def fit(self, steps: int) -> list[dict]:
+        """Adam steps on relative errors, mean (V - y)^2 / mean y^2 + w_s mean ||dV/dx - dJ/dx||^2 /
+        mean ||dJ/dx||^2 (dimensionless, so the weight means the same on every robot and cost);
+        per step the losses, then a Polyak step of the target network."""
+        c, b = self.config, self.buffer
+        if b.size == 0:
+            raise ConfigError("value: the replay buffer is empty: collect plans before fitting")
+        if self.fit_steps == 0 and c.value_scale == 0.0:
+            scale = max(float(b.costs[: b.size].sum(1).mean()), 1e-9)
+            for net in (self.value, self.target):
+                net.scale.fill_(scale)
+        N, history = b.costs.shape[1], []
+        lam_norm = max(float((b.adjoint[: b.size, :-1] ** 2).sum(-1).mean()), 1e-30)
+        for _ in range(steps):
+            idx = self.rng.integers(0, b.size, c.batch_size)
+            stage = self.rng.integers(0, N, c.batch_size)
+            x, r, y, lam = self._targets(idx, stage)
+            x.requires_grad_(True)
+            v = self.value(x, r)
+            (grad,) = torch.autograd.grad(v.sum(), x, create_graph=c.sobolev_weight > 0)
+            value_loss = ((v - y) ** 2).mean() / (y**2).mean().clamp_min(1e-30)
+            sobolev = ((grad - lam) ** 2).sum(-1).mean() / lam_norm
+            loss = value_loss + c.sobolev_weight * sobolev
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            with torch.no_grad():
+                for pt, p in zip(self.target.parameters(), self.value.parameters()):
+                    pt.mul_(1.0 - c.target_tau).add_(c.target_tau * p)
+            self.fit_steps += 1
+            history.append({"step": self.fit_steps, "loss": loss.item(), "value_loss": value_loss.item(),
+                            "sobolev_loss": sobolev.item(), "mae": (v - y).abs().mean().item()})
+        return history
