@@ -82,7 +82,8 @@ def test_n_step_targets_and_stage_costs(cpu_dynamics, starts):
 
 def test_algorithm_1_fit_lowers_its_loss(cpu_dynamics, starts):
     x0, refs = starts
-    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(batch_size=64, seed=3), CostConfig(), SolverConfig(horizon=N))
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(batch_size=64, seed=3, sobolev_weight=0.1), CostConfig(),
+                           SolverConfig(horizon=N))
     learner.collect(x0, refs)
     assert learner.buffer.size == len(x0) and float(learner.value.scale) > 0
     history = learner.fit(300)

@@ -424,8 +424,9 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     """The documented procedure on a trajectory dataset (`datasets.open_dataset`):
 
     1. its done episodes are cut into MPC stages (`stage_transitions` on the measured-free true
-       state (q, qd) and the applied torque); the last `holdout` of the episodes (at least one)
-       is held out, and w_bar is the `quantile` of the model's one-stage error over their stages;
+       state (q, qd) and the applied torque); the last `holdout` of every scenario's episodes
+       (train.split_episodes, f_hat's validation split) is held out, and w_bar is the `quantile`
+       of the model's one-stage error over their stages;
     2. rho and the c_j are measured at up to `max_states` states drawn from the other episodes;
     3. alpha is taken around setpoints at the reference's joint angles of every episode.
     `net`: the learned f_hat the MPC plans with (None: the nominal model, so w_bar bounds the
@@ -440,8 +441,9 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
         raise ConfigError(f"{dataset.url}: needs at least 2 done episodes (one held out), has {len(episodes)}")
     if not 0.0 < holdout < 1.0:
         raise ConfigError(f"holdout: must be in (0, 1), got {holdout}")
-    n_out = max(1, int(round(holdout * len(episodes))))
-    fit, held = episodes[:-n_out], episodes[-n_out:]
+    from .train import split_episodes  # the same hold-out as f_hat's validation
+
+    fit, held = split_episodes(dataset, holdout)
     fields = ["q", "qd", "tau_applied", "q_ref"]
     stages, states, setpoints = [], [], []
     for i in episodes:

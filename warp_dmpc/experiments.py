@@ -292,3 +292,87 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
         lines.append(f"| {r['scenario']} | {r['controller']} | " + " | ".join(cells) + " |")
     (out / "mpc.md").write_text("\n".join(lines) + "\n")
     return result
+
+
+def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/value", rounds: int = 4,
+                    fit_steps: int = 200, seed: int = 0, variants: dict | None = None, on_done=None) -> dict:
+    """The paper's value-function claims, measured (METHOD section 8): the horizon N in
+    {5, 10, 20, 40} with and without V_hat; terminal-only vs running plus terminal value;
+    dense vs sparse binary cost; the Sobolev term on and off. Each variant runs Algorithm 1 for
+    `rounds` rounds (collect plans, fit, evaluate, then record online episodes) on the nominal
+    model along the scenario's reference, from perturbed start states; the evaluation starts are
+    held out. The measure is the mean joint error over the evaluation episodes (rad)."""
+    import time
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .mpc import CostConfig, GradientMPC, SolverConfig
+    from .value import ValueConfig, ValueLearner
+
+    out = _out_dir(out)
+    robot = RobotModel.from_mjcf(robot_name)
+    dyn = ArmDynamics(robot)
+    s = load_scenarios(scenario, robot)[0]
+    ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+    hold = int(round(SolverConfig().dt_mpc / robot.timestep))
+    stages = np.concatenate([ref.q[::hold], ref.qd[::hold]], axis=1)
+    rng = np.random.default_rng(seed)
+    n, replans = robot.n, 40
+
+    def draw(m):
+        k = rng.integers(0, len(stages) - replans - 41, m)
+        return stages[k] + np.concatenate([rng.normal(0, 0.1, (m, n)), rng.normal(0, 0.3, (m, n))], 1), k
+
+    train_x, train_k = draw(16)
+    eval_x, eval_k = draw(6)
+    if variants is None:
+        variants = {f"N={N}": (N, ValueConfig(seed=seed)) for N in (5, 10, 20, 40)}
+        variants.update({"N=10, running + terminal": (10, ValueConfig(mode="running", seed=seed)),
+                         "N=10, sparse cost": (10, ValueConfig(cost="sparse", seed=seed)),
+                         "N=10, no Sobolev term": (10, ValueConfig(sobolev_weight=0.0, seed=seed))})
+    rows, curves = [], {}
+    for label, (N, vcfg) in variants.items():
+        start = time.perf_counter()
+        learner = ValueLearner(dyn, vcfg, CostConfig(), SolverConfig(horizon=N))
+        plain_cost = learner.cost  # the same cost without V_hat (sparse: no tracking term at all)
+        baseline = learner.closed_loop(stages, eval_x, eval_k, replans, mpc=GradientMPC(dyn, plain_cost, SolverConfig(horizon=N)))
+        learner.collect(train_x, np.stack([stages[k : k + N + 1] for k in train_k]))
+        evals, losses = [], []
+        for _ in range(rounds):
+            history = learner.fit(fit_steps)
+            losses += [h["loss"] for h in history]
+            evals.append(learner.closed_loop(stages, eval_x, eval_k, replans, record=False)["mean_error_rad"])
+            learner.closed_loop(stages, train_x[:6], train_k[:6], replans, record=True)  # online episodes
+        rows.append({"variant": label, "horizon": N, "mode": vcfg.mode, "cost": vcfg.cost,
+                     "sobolev_weight": vcfg.sobolev_weight, "error_without_value_rad": baseline["mean_error_rad"],
+                     "error_with_value_rad": evals[-1], "best_round_error_rad": min(evals),
+                     "final_loss": float(np.mean(losses[-20:])), "seconds": time.perf_counter() - start})
+        curves[label] = (evals, losses, baseline["mean_error_rad"])
+        if on_done:
+            on_done(label)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for label, (evals, losses, base) in curves.items():
+        line, = ax1.semilogy(range(1, len(evals) + 1), evals, "o-", label=label)
+        ax1.axhline(base, color=line.get_color(), ls=":", lw=0.8)
+        ax2.semilogy(losses, lw=0.7, color=line.get_color(), label=label)
+    ax1.set_xlabel("Algorithm 1 round")
+    ax1.set_ylabel("mean joint error, held-out episodes [rad]")
+    ax1.set_title("with V_hat (dotted: the same MPC without)", fontsize=9)
+    ax2.set_xlabel("fit step")
+    ax2.set_ylabel("relative value + Sobolev loss")
+    ax1.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "value_ablations.png", dpi=120)
+    plt.close(fig)
+    result = {"robot": robot.name, "scenario": s.name, "rounds": rounds, "fit_steps": fit_steps, "rows": rows}
+    (out / "value_ablations.json").write_text(json.dumps(result, indent=2))
+    lines = ["| variant | N | error without V_hat (rad) | with V_hat, last round | best round | final loss |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {r['horizon']} | {r['error_without_value_rad']:.4f} | "
+                     f"{r['error_with_value_rad']:.4f} | {r['best_round_error_rad']:.4f} | {r['final_loss']:.3f} |")
+    (out / "value_ablations.md").write_text("\n".join(lines) + "\n")
+    return result

@@ -44,7 +44,9 @@ class ValueConfig:
     cost: str = "dense"  # dense: the MPC's tracking cost; sparse: 1 outside the epsilon-ball
     epsilon: float = 0.01  # rad: the sparse cost's ball, on the joint-position error's norm
     n_step: int = 10  # stages of measured cost before the target network's bootstrap
-    sobolev_weight: float = 0.1  # of the gradient term; both terms are relative errors (below)
+    sobolev_weight: float = 1.0  # of the gradient term; both terms are relative errors (below).
+    # The MPC uses only dV_hat/dx: fitted to values alone, the gradient is unconstrained and the
+    # plans measured worse (0.61 rad mean error on planar2 at N = 5, against 0.034 without V_hat)
     value_scale: float = 0.0  # V_hat = value_scale * softplus(network); 0: set at the first fit
     # to the mean horizon cost of the plans collected so far (costs span decades across robots)
     lr: float = 1e-3
@@ -233,7 +235,7 @@ class ValueLearner:
             x, r, y, lam = self._targets(idx, stage)
             x.requires_grad_(True)
             v = self.value(x, r)
-            (grad,) = torch.autograd.grad(v.sum(), x, create_graph=c.sobolev_weight > 0)
+            (grad,) = torch.autograd.grad(v.sum(), x, create_graph=c.sobolev_weight > 0, retain_graph=True)
             value_loss = ((v - y) ** 2).mean() / (y**2).mean().clamp_min(1e-30)
             sobolev = ((grad - lam) ** 2).sum(-1).mean() / lam_norm
             loss = value_loss + c.sobolev_weight * sobolev
@@ -247,3 +249,30 @@ class ValueLearner:
             history.append({"step": self.fit_steps, "loss": loss.item(), "value_loss": value_loss.item(),
                             "sobolev_loss": sobolev.item(), "mae": (v - y).abs().mean().item()})
         return history
+
+    def closed_loop(self, stages: np.ndarray, starts: np.ndarray, offsets: np.ndarray, replans: int,
+                    record: bool = True, mpc: GradientMPC | None = None) -> dict:
+        """Online episodes on the nominal model: from x0 = starts[j] at stage index offsets[j] of the
+        stage reference `stages` [T, 2n], replan `replans` times, holding each first control over
+        dt_mpc at the model's own step. Every solve is stored (record) for the next fit. Returns
+        the mean joint-position error over every stage and at the last (rad): one measure for
+        every variant, dense or sparse.
+        `mpc`: another planner to run instead (a baseline without V_hat), never recorded."""
+        planner = self.mpc if mpc is None else mpc
+        dyn = planner.dyn
+        hold = int(round(self.solver.dt_mpc / dyn.robot.timestep))
+        plant = dyn.rollout_problem(1, hold)
+        N, n, tracking, final = self.solver.horizon, self.n, [], []
+        for x0, k0 in zip(starts, offsets):
+            planner.reset(x0[:n])
+            x = x0.copy()
+            for j in range(replans):
+                ref = stages[np.minimum(np.arange(k0 + j, k0 + j + N + 1), len(stages) - 1)]
+                result = planner.solve(x, ref, adjoint=record and mpc is None)
+                if record and mpc is None:
+                    self.record(result, ref)
+                x = plant.forward(x[None], np.repeat(result.control[None, None], hold, axis=1))[0, -1]
+                error = float(np.linalg.norm(x[:n] - stages[min(k0 + j + 1, len(stages) - 1), :n]))
+                tracking.append(error)
+            final.append(error)
+        return {"mean_error_rad": float(np.mean(tracking)), "final_error_rad": float(np.mean(final))}

@@ -255,6 +255,94 @@ def experiment_mpc(
 
 @app.command()
 @handle_errors
+def train(
+    dataset: str = typer.Argument(..., help="A dataset (directory, .zarr.zip or URL)."),
+    out: Path = typer.Option(Path("runs/train"), "--out", "-o", help="Folder for the checkpoint, metrics CSV and figures."),
+    epochs: int = typer.Option(30, min=1, help="Epochs of the f_hat fit."),
+    batch_size: int = typer.Option(256, min=1, help="Transitions per batch."),
+    law: str = typer.Option("adam", help="Update law: adam, sign (the paper's) or gradient."),
+    rate: float = typer.Option(None, help="Learning rate / sign step [default: 1e-3]."),
+    seed: int = typer.Option(0, help="Seed of the batch order and the network's initial weights."),
+    dt_mpc: float = typer.Option(0.01, help="The MPC's stage for the constants, s."),
+    horizon: int = typer.Option(30, min=1, help="The MPC's stages N for the constants."),
+    constants: bool = typer.Option(True, help="Estimate the robust MPC's constants with the trained f_hat."),
+    tighten_torque: bool = typer.Option(False, help="Tighten the torque limits too (the inner loop's stiff feedback "
+                                        "makes c_tau large; by default the actuators saturate instead)."),
+    resume: bool = typer.Option(False, help="Continue an interrupted run of the same config and dataset."),
+    overwrite: bool = typer.Option(False, help="Start over, replacing the checkpoint in --out."),
+) -> None:
+    """Fit f_hat offline to a dataset's transitions (then the MPC's constants with it): Fig. 3 and 4."""
+    _quiet_warp()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ..adaptive import DynamicInversionConfig
+    from ..config import ConfigError
+    from ..constants import constants_from_dataset
+    from ..datasets import open_dataset
+    from ..dynamics import ArmDynamics
+    from ..robots import RobotModel
+    from ..train import FHatTrainConfig, train_fhat
+
+    if resume and overwrite:
+        raise DmpcError("--resume and --overwrite exclude each other")
+    cfg = FHatTrainConfig(epochs=epochs, batch_size=batch_size, law=law, seed=seed,
+                          **({} if rate is None else {"rate": rate}))
+    cfg.validate()
+    with open_dataset(dataset) as ds:
+        robot = RobotModel.from_mjcf(ds.attrs.get("robot", ""))
+        dyn = ArmDynamics(robot)
+        inner = DynamicInversionConfig()
+        notes: list[str] = []
+
+        def estimate(net):
+            try:
+                return constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
+                                              tighten_torque=tighten_torque)
+            except ConfigError as exc:  # reported, not fatal: f_hat is trained and kept
+                notes.append(f"constants not estimated: {exc}")
+                return None
+
+        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
+        with Progress(*columns, console=console) as progress:
+            task = progress.add_task("f_hat epoch", total=epochs, info="")
+
+            def on_progress(p) -> None:
+                if p.val_mae is not None:
+                    progress.update(task, completed=p.epoch, info=f"loss {p.loss:.3g}, val MAE {p.val_mae:.4g} rad/s^2")
+
+            result = train_fhat(ds, dyn, cfg, out, resume=resume, overwrite=overwrite, on_progress=on_progress,
+                                constants_fn=estimate if constants else None)
+    console.print(f"f_hat: validation MAE {result.val_mae[0]:.4g} -> {result.val_mae[-1]:.4g} rad/s^2 "
+                  f"(the nominal model's: {result.zero_mae:.4g}), {result.transitions_per_s:,.0f} transitions/s")
+    c = result.constants
+    if c is not None:
+        console.print(f"constants: rho {c['rho']:.4f}, w_bar {c['w_bar']:.4g}, alpha {c['alpha']:.4g} (in the checkpoint)")
+    for note in notes:
+        console.print(note)
+    console.print(f"checkpoint {result.checkpoint}; metrics {result.metrics_csv}; figures " +
+                  ", ".join(str(f) for f in result.figures))
+
+
+@experiment_app.command("value")
+@handle_errors
+def experiment_value(
+    robot: str = typer.Option("planar2", help="Robot."),
+    scenario: str = typer.Option("a", help="Built-in scenario whose reference the episodes follow."),
+    rounds: int = typer.Option(4, min=1, help="Algorithm 1 rounds (collect, fit, evaluate, online episodes)."),
+    fit_steps: int = typer.Option(200, min=1, help="Adam steps per round."),
+    out: Path = typer.Option(Path("runs/value"), help="Folder for value_ablations.json/.md/.png."),
+) -> None:
+    """Value-function ablations: horizon with and without V_hat, terminal vs running, dense vs sparse, Sobolev."""
+    _quiet_warp()
+    from ..experiments import value_ablations
+
+    value_ablations(robot, scenario, out, rounds, fit_steps, on_done=lambda v: console.print(f"{v} done"))
+    console.print((out / "value_ablations.md").read_text())
+
+
+@app.command()
+@handle_errors
 def constants(
     dataset: str = typer.Argument(..., help="A dataset (directory, .zarr.zip or URL) of the robot."),
     out: Path = typer.Option(Path("runs/constants.json"), "--out", "-o", help="JSON file to write."),

@@ -1,0 +1,369 @@
+"""Offline f_hat training and checkpoints: targets, learning, bitwise resume, atomic and data-only
+checkpoints, one-line errors."""
+
+import json
+import pickle
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from warp_dmpc import checkpoint as ck
+from warp_dmpc.adaptive import NetworkConfig
+from warp_dmpc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from warp_dmpc.config import ConfigError, dumps_toml, from_dict
+from warp_dmpc.constants import constants_from_dataset
+from warp_dmpc.datasets import open_dataset
+from warp_dmpc.generate import GenerateConfig, generate
+from warp_dmpc.scenarios import NO_RANDOMIZATION, builtin_scenarios, scenarios_to_toml_data
+from warp_dmpc.train import (FHatTrainConfig, TrainProgress, bench_train, fhat_targets, load_fhat,
+                             train_fhat)
+
+SMALL = NetworkConfig(hidden_layers=2, width=16)
+
+
+@pytest.fixture(scope="module")
+def dataset_a(tmp_path_factory):
+    """Scenario a, 3 episodes of 1 s (episode 0 nominal, 1 and 2 randomised)."""
+    path = tmp_path_factory.mktemp("data") / "a.zarr"
+    generate(GenerateConfig(robot="planar2", scenarios="a", episodes=3, max_duration=1.0), path)
+    with open_dataset(path) as ds:
+        yield ds
+
+
+@pytest.fixture(scope="module")
+def dataset_w(tmp_path_factory, robots):
+    """A pure known wrench: scenario a's forearm force from t = 0, nothing else unmodelled, every
+    episode alike (no randomisation): f = M^-1 J^T F is a function of q alone."""
+    folder = tmp_path_factory.mktemp("data")
+    a = builtin_scenarios(robots["planar2"])["a"]
+    w = replace(a, name="w", disturbances=tuple(replace(d, start=0.0) for d in a.disturbances))
+    (folder / "w.toml").write_text(dumps_toml(scenarios_to_toml_data([w])))
+    generate(GenerateConfig(robot="planar2", scenarios=str(folder / "w.toml"), episodes=3, max_duration=1.0,
+                            randomization=NO_RANDOMIZATION), folder / "w.zarr")
+    with open_dataset(folder / "w.zarr") as ds:
+        yield ds
+
+
+@pytest.fixture(scope="module")
+def dyn(cpu_dynamics):
+    return cpu_dynamics["planar2"]
+
+
+def _one_line(exc_info, *parts):
+    text = str(exc_info.value)
+    assert "\n" not in text and text
+    for p in parts:
+        assert p in text, text
+    return text
+
+
+# ---- targets --------------------------------------------------------------------------------
+
+
+def test_target_is_the_mass_inverse_mismatch_and_closes_the_plant_dynamics(dataset_a, dyn):
+    n = dyn.n
+    e = dataset_a.episode(1, ["q", "qd", "tau", "qdd", "tau_mismatch"])
+    x = np.concatenate([e["q"], e["qd"]], 1).astype(np.float64)
+    f = fhat_targets(dyn, x, e["tau_mismatch"])
+    mass = dyn.mass_matrix(x[:, :n])
+    np.testing.assert_allclose(f, np.linalg.solve(mass, e["tau_mismatch"].astype(np.float64)[..., None])[..., 0])
+    assert np.abs(f).max() > 0.1  # randomised damping, masses and gain error: not round-off
+    # nominal acceleration under the commanded torque + target = the plant's true acceleration
+    qdd = dyn.forward_dynamics(x[:, :n], x[:, n:], e["tau"])
+    np.testing.assert_allclose(qdd + f, e["qdd"], rtol=1e-4, atol=2e-3)
+    # full mode: M^-1 u + f_full = qdd
+    f_full = fhat_targets(dyn, x, e["tau_mismatch"], "full")
+    np.testing.assert_allclose(np.linalg.solve(mass, e["tau"].astype(np.float64)[..., None])[..., 0] + f_full,
+                               e["qdd"], rtol=1e-4, atol=2e-3)
+
+
+def test_target_of_a_pure_wrench_is_mass_inverse_jacobian_transpose_force(dataset_w, dyn):
+    e = dataset_w.episode(2, ["q", "qd", "tau_mismatch", "tau_ext"])
+    x = np.concatenate([e["q"], e["qd"]], 1)
+    f = fhat_targets(dyn, x, e["tau_mismatch"])
+    jtf = np.linalg.solve(dyn.mass_matrix(x[:, :2]), e["tau_ext"].astype(np.float64)[..., None])[..., 0]
+    assert np.abs(jtf).min() > 0.1
+    np.testing.assert_allclose(f, jtf, rtol=1e-4, atol=1e-4)
+
+
+# ---- learning ---------------------------------------------------------------------------------
+
+
+def test_training_learns_the_wrench_writes_metrics_figures_and_constants(dataset_w, dyn, tmp_path):
+    events = []
+    constants = lambda net: constants_from_dataset(dataset_w, dyn, 20.0, 20.0, 0.01, 10, net=net)  # noqa: E731
+    r = train_fhat(dataset_w, dyn, FHatTrainConfig(epochs=8, law="adam", rate=3e-3), tmp_path,
+                   on_progress=events.append, constants_fn=constants)
+    assert r.val_mae[0] == r.zero_mae  # the head starts at zero: f_hat = 0 is the nominal model
+    assert r.val_mae[-1] < 0.1 * r.zero_mae, (r.val_mae, r.zero_mae)
+    sign = train_fhat(dataset_w, dyn, FHatTrainConfig(epochs=3, law="sign", rate=1e-3), tmp_path / "sign")
+    assert sign.val_mae[-1] < 0.3 * sign.zero_mae, (sign.val_mae, sign.zero_mae)
+    # progress: every batch, plus one summary per epoch with the validation MAE
+    assert len(events) == 8 * (r.batches_per_epoch + 1) and all(isinstance(p, TrainProgress) for p in events)
+    assert [p.val_mae for p in events if p.val_mae is not None] == r.val_mae[1:]
+    # metrics CSV: epoch 0, then per epoch its batches and a summary row
+    rows = (tmp_path / "metrics_fhat.csv").read_text().splitlines()
+    assert rows[0] == "epoch,batch,train_loss,val_mae,val_mae_zero"
+    summary = [row.split(",") for row in rows[1:] if row.split(",")[1] == ""]
+    assert [float(s[3]) for s in summary] == r.val_mae
+    assert len(rows) == 1 + 1 + 8 * (r.batches_per_epoch + 1)
+    for name in ("fig3_validation_mae.png", "fig4_training_loss.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+    # the checkpoint: the same network back, the constants of the learned model, the provenance
+    net, c = load_fhat(r.checkpoint, expect_robot="planar2")
+    x = torch.from_numpy(dataset_w.transitions([2]).x.numpy().astype(np.float64))
+    assert torch.equal(net(x), r.net(x))
+    m = c.meta
+    assert m["kind"] == "fhat" and m["robot"] == "planar2" and m["n"] == 2 and m["progress"]["complete"]
+    assert m["dataset"]["sha256"] == ck.dataset_sha256(dataset_w) and m["dataset"]["val_episodes"] == [2]
+    assert m["package_versions"]["torch"] == torch.__version__
+    assert from_dict(FHatTrainConfig, m["config"]["fhat"]) == FHatTrainConfig(epochs=8, law="adam", rate=3e-3)
+    assert m["constants"]["robot"] == "planar2" and 0 < m["constants"]["rho"] < 1
+    # learned f_hat shrinks w_bar well below the nominal model's (which here leaves no terminal set)
+    with pytest.raises(ConfigError, match="w_bar = "):
+        constants_from_dataset(dataset_w, dyn, 20.0, 20.0, 0.01, 10, net=None)
+
+
+# ---- resume -----------------------------------------------------------------------------------
+
+
+def _snapshot(folder: Path):
+    c = load_checkpoint(folder / "fhat.ckpt")
+    meta = {k: v for k, v in c.meta.items() if k not in ("created", "weights_sha256")}
+    return c.tensors, meta, (folder / "metrics_fhat.csv").read_text()
+
+
+@pytest.mark.parametrize("law", ["adam", "sign"])
+def test_resume_after_an_interruption_is_bitwise_identical(dataset_a, dyn, tmp_path, law):
+    cfg = FHatTrainConfig(epochs=4, law=law, network=SMALL, batch_size=400)
+    train_fhat(dataset_a, dyn, cfg, tmp_path / "straight")
+    # stopped after epoch 2, then continued to 4
+    train_fhat(dataset_a, dyn, replace(cfg, epochs=2), tmp_path / "split")
+    resumed = train_fhat(dataset_a, dyn, cfg, tmp_path / "split", resume=True)
+    assert resumed.epochs_run == 2
+    # killed in the middle of epoch 3
+    def stop(p):
+        if p.epoch == 3 and p.batch == 2:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        train_fhat(dataset_a, dyn, cfg, tmp_path / "killed", on_progress=stop)
+    assert load_checkpoint(tmp_path / "killed" / "fhat.ckpt").meta["progress"]["epoch"] == 2
+    train_fhat(dataset_a, dyn, cfg, tmp_path / "killed", resume=True)
+    ref_t, ref_m, ref_csv = _snapshot(tmp_path / "straight")
+    for other in ("split", "killed"):
+        t, m, text = _snapshot(tmp_path / other)
+        assert sorted(t) == sorted(ref_t)
+        for k in ref_t:
+            assert torch.equal(t[k], ref_t[k]), (other, k)
+        assert m == ref_m and text == ref_csv
+    if law == "adam":
+        assert ref_t["optim/t"].item() == 4 * resumed.batches_per_epoch and "optim/m/0" in ref_t
+    # a resume of a complete run trains nothing and changes nothing
+    again = train_fhat(dataset_a, dyn, cfg, tmp_path / "straight", resume=True)
+    assert again.epochs_run == 0 and again.val_mae == resumed.val_mae
+
+
+def test_resume_refuses_another_config_dataset_or_robot(dataset_a, dataset_w, dyn, cpu_dynamics, tmp_path):
+    cfg = FHatTrainConfig(epochs=1, network=SMALL)
+    train_fhat(dataset_a, dyn, cfg, tmp_path)
+    with pytest.raises(CheckpointError) as e:
+        train_fhat(dataset_a, dyn, cfg, tmp_path)
+    _one_line(e, "already exists")
+    with pytest.raises(ConfigError) as e:
+        train_fhat(dataset_a, dyn, replace(cfg, rate=2e-3), tmp_path, resume=True)
+    _one_line(e, "cannot resume", "rate = 0.001", "0.002")
+    with pytest.raises(ConfigError) as e:
+        train_fhat(dataset_a, dyn, replace(cfg, network=replace(SMALL, width=8)), tmp_path, resume=True)
+    _one_line(e, "network.width")
+    with pytest.raises(CheckpointError) as e:
+        train_fhat(dataset_w, dyn, cfg, tmp_path, resume=True)
+    _one_line(e, "trained on dataset", str(dataset_w.url))
+    with pytest.raises(ConfigError) as e:  # the dataset of another robot than the model
+        train_fhat(dataset_a, cpu_dynamics["ur5e"], cfg, tmp_path, resume=True)
+    _one_line(e, "'planar2'", "'ur5e'")
+    with pytest.raises(CheckpointError) as e:
+        load_checkpoint(tmp_path / "fhat.ckpt", expect_robot="ur5e")
+    _one_line(e, "robot 'planar2'", "'ur5e'")
+    meta = dict(load_checkpoint(tmp_path / "fhat.ckpt").meta, robot="ur5e")
+    with pytest.raises(CheckpointError) as e:
+        ck.check_dataset(meta, dataset_a, "x.ckpt")
+    _one_line(e, "x.ckpt is for robot 'ur5e'")
+    train_fhat(dataset_a, dyn, cfg, tmp_path, overwrite=True)  # overwrite starts over
+
+
+# ---- checkpoint files -------------------------------------------------------------------------
+
+
+def _tensors(value=1.0):
+    return {"w": torch.full((3, 2), value, dtype=torch.float64), "i": torch.arange(4)}
+
+
+def test_a_failing_save_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "m.ckpt"
+    save_checkpoint(path, _tensors(1.0), {"kind": "test", "robot": "planar2"})
+    real = torch.save
+
+    def half_then_fail(obj, f, *a, **k):
+        real(obj, f, *a, **k)
+        Path(f).write_bytes(Path(f).read_bytes()[:50])  # torn mid-way
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", half_then_fail)
+    with pytest.raises(CheckpointError) as e:
+        save_checkpoint(path, _tensors(2.0), {"kind": "test", "robot": "planar2"})
+    _one_line(e, str(path), "No space left")
+    monkeypatch.undo()
+    assert torch.equal(load_checkpoint(path).tensors["w"], _tensors(1.0)["w"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ckpt"]  # no temporary left
+    # killed between its two renames: the old checkpoint was moved aside, and is put back
+    save_checkpoint(path, _tensors(3.0), {"kind": "test"})
+    aside = tmp_path / ".m.ckpt.0123456789ab.old"
+    path.rename(aside)
+    assert torch.equal(load_checkpoint(path).tensors["w"], _tensors(3.0)["w"]) and not aside.exists()
+
+
+class _Evil:
+    """Unpickling this runs code: it writes the marker file."""
+
+    marker = ""
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').write('pwned')",))
+
+
+def _swap_weights(path: Path, obj) -> None:
+    """Replace weights.pt with `obj` and fix up the hash in meta.json (as an attacker would)."""
+    real = torch.save
+    real(obj, path / "weights.pt")
+    meta = json.loads((path / "meta.json").read_text())
+    meta["weights_sha256"] = ck._sha256_file(path / "weights.pt")
+    (path / "meta.json").write_text(json.dumps(meta))
+
+
+def test_a_pickled_object_in_the_weights_is_refused_and_never_run(tmp_path):
+    marker = tmp_path / "marker"
+    _Evil.marker = str(marker)
+    pickle.loads(pickle.dumps(_Evil()))  # the payload is live: plain unpickling runs it
+    assert marker.exists()
+    marker.unlink()
+    path = save_checkpoint(tmp_path / "m.ckpt", _tensors(), {"kind": "test"})
+    _swap_weights(path, {"w": torch.zeros(1), "evil": _Evil()})
+    with pytest.raises(CheckpointError) as e:
+        load_checkpoint(path)
+    _one_line(e, str(path), "pickled object", "refused")
+    assert not marker.exists()
+    _swap_weights(path, {"w": torch.zeros(1), "n": 3})  # allowed by the unpickler, still not a tensor
+    with pytest.raises(CheckpointError) as e:
+        load_checkpoint(path)
+    _one_line(e, "'n' is a int, not a dense tensor")
+    with pytest.raises(CheckpointError) as e:
+        save_checkpoint(tmp_path / "x.ckpt", {"w": [1.0]}, {})
+    _one_line(e, "'w' is a list")
+
+
+def test_a_missing_or_corrupt_dataset_is_a_one_line_error(dyn, tmp_path):
+    from warp_dmpc.datasets import DatasetError
+    with pytest.raises(DatasetError) as e:
+        train_fhat(tmp_path / "none.zarr", dyn, FHatTrainConfig(epochs=1), tmp_path / "out")
+    _one_line(e, "none.zarr")
+    (tmp_path / "junk.zarr").mkdir()
+    (tmp_path / "junk.zarr" / "zarr.json").write_text("{broken")
+    with pytest.raises(DatasetError) as e:
+        train_fhat(tmp_path / "junk.zarr", dyn, FHatTrainConfig(epochs=1), tmp_path / "out")
+    _one_line(e, "junk.zarr")
+
+
+def test_bad_checkpoints_give_one_line_errors(tmp_path):
+    good = save_checkpoint(tmp_path / "good.ckpt", _tensors(), {"kind": "fhat", "robot": "planar2"})
+
+    def bad(name, change):
+        p = tmp_path / name
+        shutil.copytree(good, p)
+        change(p)
+        with pytest.raises(CheckpointError) as e:
+            load_checkpoint(p, expect_robot="planar2", expect_kind="fhat")
+        return _one_line(e, str(p))
+
+    def meta_edit(**kw):
+        def change(p):
+            meta = json.loads((p / "meta.json").read_text())
+            meta.update(kw)
+            (p / "meta.json").write_text(json.dumps(meta))
+        return change
+
+    with pytest.raises(CheckpointError) as e:
+        load_checkpoint(tmp_path / "none.ckpt")
+    _one_line(e, "no checkpoint at", "none.ckpt")
+    (tmp_path / "file.ckpt").write_text("x")
+    with pytest.raises(CheckpointError) as e:
+        load_checkpoint(tmp_path / "file.ckpt")
+    _one_line(e, "not a checkpoint")
+    assert "meta.json is missing" in bad("m1.ckpt", lambda p: (p / "meta.json").unlink())
+    assert "meta.json is corrupt" in bad("m2.ckpt", lambda p: (p / "meta.json").write_text("{not json"))
+    assert "meta.json is corrupt" in bad("m3.ckpt", lambda p: (p / "meta.json").write_text("[1, 2]"))
+    assert "schema version 2" in bad("m4.ckpt", meta_edit(schema_version=2))
+    assert "schema 'other'" in bad("m5.ckpt", meta_edit(schema="other"))
+    assert "robot 'ur5e'" in bad("m6.ckpt", meta_edit(robot="ur5e"))
+    assert "'vhat' checkpoint" in bad("m7.ckpt", meta_edit(kind="vhat"))
+    assert "weights.pt is missing" in bad("w1.ckpt", lambda p: (p / "weights.pt").unlink())
+    assert "does not match the hash" in bad("w2.ckpt", lambda p: (p / "weights.pt").write_bytes(b"garbage"))
+
+    def truncate(p):
+        (p / "weights.pt").write_bytes((p / "weights.pt").read_bytes()[:100])
+        meta_edit(weights_sha256=ck._sha256_file(p / "weights.pt"))(p)
+
+    assert "weights.pt is corrupt" in bad("w3.ckpt", truncate)
+    assert "does not hold the tensors" in bad("w4.ckpt", lambda p: _swap_weights(p, {"w": torch.zeros(2)}))
+    with pytest.raises(CheckpointError) as e:  # an f_hat checkpoint without its config
+        load_fhat(good)
+    _one_line(e, "f_hat config")
+
+
+def test_rng_states_are_plain_data(tmp_path):
+    gen = np.random.default_rng(7)
+    gen.normal(size=3)
+    state = json.loads(json.dumps(ck.numpy_rng_state(gen)))
+    assert np.array_equal(ck.numpy_rng(state).normal(size=5), gen.normal(size=5))
+    with pytest.raises(CheckpointError):
+        ck.numpy_rng({"bit_generator": "os.system"})
+    tg = torch.Generator().manual_seed(3)
+    path = save_checkpoint(tmp_path / "r.ckpt", {ck.RNG_PREFIX + "torch": ck.torch_rng_state(tg)},
+                           {"rng": {"numpy": state}})
+    expected = torch.rand(4, generator=tg)
+    restored = torch.Generator()
+    restored.set_state(load_checkpoint(path).tensors[ck.RNG_PREFIX + "torch"])
+    assert torch.equal(torch.rand(4, generator=restored), expected)
+
+
+# ---- config and benchmark ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("change, where", [
+    ({"epochs": 0}, "fhat.epochs"), ({"batch_size": 0}, "fhat.batch_size"), ({"law": "rmsprop"}, "fhat.law"),
+    ({"rate": -1.0}, "fhat.rate"), ({"bound": 0.0}, "fhat.bound"), ({"validation_fraction": 1.0}, "fhat.validation"),
+    ({"stride": 0}, "fhat.stride"), ({"network": NetworkConfig(width=0)}, "fhat.network"),
+    ({"network": NetworkConfig(mode="both")}, "fhat.network.mode"),
+])
+def test_config_errors_are_one_line(change, where):
+    with pytest.raises(ConfigError) as e:
+        replace(FHatTrainConfig(), **change).validate()
+    _one_line(e, where)
+
+
+def test_config_round_trips_and_refuses_unknown_keys():
+    cfg = FHatTrainConfig(law="sign", network=SMALL)
+    from warp_dmpc.config import to_dict
+    assert from_dict(FHatTrainConfig, to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match="lr: unknown key"):
+        from_dict(FHatTrainConfig, {"lr": 1.0})
+
+
+def test_bench_train_reports_throughput():
+    before = torch.get_num_threads()
+    r = bench_train(n=2, batch_size=128, transitions=1024, epochs=1, network=SMALL, threads=1)
+    assert r["transitions"] == 1024 and r["transitions_per_s"] > 0 and r["parameters"] > 0
+    assert r["torch_threads"] == 1 and torch.get_num_threads() == before

@@ -1,0 +1,485 @@
+"""`dmpc train`, the offline fit of f_hat (METHOD section 3) to a dataset's transitions.
+
+Target. A dataset's tau_mismatch is ID_nominal(q, qd, qdd) - tau, tau the *commanded* torque, so
+the plant obeys M qdd + h = tau + tau_mismatch (M, h of the nominal model) and
+    qdd = a_nominal(x, tau) + M(q)^-1 tau_mismatch.
+A residual-mode network learns f = M^-1 tau_mismatch; a full-mode one the whole drift
+M^-1 (tau_mismatch - h), as qdd = M^-1 u + f_hat. Relative to the commanded torque, not
+tau_applied: the MPC and the controller know and plan with what they command, so the actuator's
+gain error (and a clip at the plant, which the controllers' own saturation makes rare) is part of
+what f_hat must learn.
+
+Training: MSE on (x -> f) in minibatches, the weights moved by `adaptive.UpdateLaw` (Adam, the
+paper's sign law or the plain gradient) with the online law's norm projection, so the weights the
+controller starts from are inside the bound it keeps them in. Validation is on the last episodes
+(the same split as `constants.constants_from_dataset`'s hold-out), as MAE in rad/s^2, next to the
+MAE of the zero predictor, which is the nominal model's own error.
+
+Resume. Epoch e's batch order is np.random.default_rng([seed, e]).permutation, a function of
+(seed, e) alone, and the checkpoint written after every epoch holds the weights, the update law's
+state and the metrics exactly (float64 tensors). A run interrupted anywhere and resumed therefore
+ends with the same bits as an uninterrupted one (in one torch build and torch thread count,
+which `train_fhat` fixes at 1 unless told otherwise).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import checkpoint as ck
+from .adaptive import LAWS, NetworkConfig, UncertaintyNet, UpdateLaw, UpdateLawConfig
+from .config import ConfigError, check_positive, from_dict, to_dict
+from .dynamics import ArmDynamics
+
+FHAT_CHECKPOINT = "fhat.ckpt"
+METRICS_CSV = "metrics_fhat.csv"
+FIG3, FIG4 = "fig3_validation_mae.png", "fig4_training_loss.png"
+
+
+@dataclass(frozen=True)
+class FHatTrainConfig:
+    epochs: int = 30
+    batch_size: int = 256
+    law: str = "adam"  # adam, sign (the paper's) or gradient (its ablation): adaptive.UpdateLaw
+    rate: float = 1e-3  # Adam's step size, the sign step, or the gradient's factor
+    bound: float = 20.0  # Frobenius bound of every parameter tensor (the online law's projection)
+    validation_fraction: float = 0.25  # of the done episodes, the last ones
+    stride: int = 1  # every stride-th transition (neighbours at the control rate nearly repeat)
+    seed: int = 0  # network initialisation and batch order
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def validate(self, where: str = "fhat") -> None:
+        for name in ("epochs", "batch_size", "stride", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "seed" else 1):
+                raise ConfigError(f"{where}.{name}: expected an integer >= {0 if name == 'seed' else 1}, got {v!r}")
+        if self.law not in LAWS:
+            raise ConfigError(f"{where}.law: unknown {self.law!r}; expected one of {', '.join(LAWS)}")
+        check_positive(where, rate=self.rate, bound=self.bound)
+        if not 0.0 < self.validation_fraction < 1.0:
+            raise ConfigError(f"{where}.validation_fraction: must be in (0, 1), got {self.validation_fraction}")
+        self.network.validate(f"{where}.network")
+
+
+@dataclass(frozen=True)
+class TrainProgress:
+    """One callback of a training run: after every batch, and at every epoch's end (val_mae set)."""
+
+    stage: str  # "fhat"
+    epoch: int  # the epoch running, from 1
+    epochs: int
+    batch: int  # batches done in this epoch
+    batches: int
+    loss: float  # this batch's, or at an epoch's end the epoch's mean
+    val_mae: float | None = None
+
+
+@dataclass
+class FHatResult:
+    net: UncertaintyNet
+    checkpoint: Path
+    metrics_csv: Path
+    figures: list[Path]
+    batch_loss: list[float]  # every batch of every epoch
+    val_mae: list[float]  # before training, then after each epoch (rad/s^2)
+    zero_mae: float  # the zero predictor's (the nominal model's) validation MAE
+    batches_per_epoch: int
+    train_transitions: int
+    epochs_run: int  # by this call (0 when the checkpoint was already complete)
+    train_seconds: float  # in batches only
+    transitions_per_s: float
+    constants: dict | None
+
+
+# ---- data ---------------------------------------------------------------------------------------
+
+
+def fhat_targets(dyn: ArmDynamics, x, tau_mismatch, mode: str = "residual") -> np.ndarray:
+    """The acceleration f_hat must learn, float64 [N, n]: M(q)^-1 tau_mismatch (residual), or
+    M(q)^-1 (tau_mismatch - h(q, qd)) (full), M and h from the nominal model."""
+    n = dyn.n
+    x = np.asarray(x, dtype=np.float64)
+    rhs = np.asarray(tau_mismatch, dtype=np.float64)
+    if mode == "full":
+        rhs = rhs - dyn.bias_forces(x[:, :n], x[:, n:])
+    if len(x) == 0:
+        return np.zeros((0, n))
+    return np.linalg.solve(dyn.mass_matrix(x[:, :n]), rhs[..., None])[..., 0]
+
+
+def split_episodes(dataset, fraction: float) -> tuple[list[int], list[int]]:
+    """(training, validation) episode indices: the last `fraction` of the done episodes of every
+    scenario (at least one of each scenario that has two or more) are held out, so validation
+    sees every scenario's disturbance; a dataset whose scenarios have one episode each falls back
+    to the last `fraction` of all (at least one, and one left to train on)."""
+    eps = dataset.done_episodes()
+    if len(eps) < 2:
+        raise ConfigError(f"{dataset.url}: training needs at least 2 done episodes (one held out), has {len(eps)}")
+    by_scenario: dict[str, list[int]] = {}
+    for i in eps:
+        by_scenario.setdefault(dataset.scenarios[i], []).append(i)
+    held = []
+    for group in by_scenario.values():
+        if len(group) >= 2:
+            held += group[-min(max(1, int(round(fraction * len(group)))), len(group) - 1):]
+    if not held:
+        n_out = min(max(1, int(round(fraction * len(eps)))), len(eps) - 1)
+        held = eps[-n_out:]
+    held = sorted(held)
+    return [i for i in eps if i not in held], held
+
+
+def _xy(dataset, dyn, episodes, config: FHatTrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    t = dataset.transitions(episodes)
+    x = t.x.numpy().astype(np.float64)[:: config.stride]
+    return x, fhat_targets(dyn, x, t.disturbance.numpy()[:: config.stride], config.network.mode)
+
+
+def _check_dataset_robot(dataset, dyn: ArmDynamics) -> None:
+    a = dataset.attrs
+    if a.get("robot") != dyn.robot.name:
+        raise ConfigError(f"{dataset.url}: a dataset of robot {a.get('robot')!r}, not {dyn.robot.name!r}")
+    sha = (a.get("config") or {}).get("mjcf_sha256") if isinstance(a.get("config"), dict) else None
+    if sha is not None and sha != dyn.robot.mjcf_sha256:
+        raise ConfigError(f"{dataset.url}: made with another MJCF of {dyn.robot.name!r} ({sha[:12]}, this model "
+                          f"{dyn.robot.mjcf_sha256[:12]}): its tau_mismatch is relative to that model")
+
+
+# ---- the training loop --------------------------------------------------------------------------
+
+
+class _Trainer:
+    """A network, its update law and the data; one epoch at a time, state to and from tensors."""
+
+    def __init__(self, n: int, config: FHatTrainConfig, x, f, x_val=None, f_val=None):
+        self.config = config
+        self.net = UncertaintyNet(n, config.network, config.seed)
+        named = list(self.net.named_parameters())
+        self.names = [k for k, _ in named]
+        self.params = [p for _, p in named]
+        law = UpdateLawConfig(law=config.law, rate=config.rate, bound=config.bound, bound_mode="projection",
+                              dead_zone=0.0)
+        self.law = UpdateLaw([p.detach().numpy() for p in self.params], law)  # views: updates are the net's
+        self.x, self.f = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(np.ascontiguousarray(f))
+        self.x_val = None if x_val is None else torch.from_numpy(np.ascontiguousarray(x_val))
+        self.f_val = None if f_val is None else torch.from_numpy(np.ascontiguousarray(f_val))
+        self.batches = max(1, math.ceil(len(self.x) / config.batch_size))
+        self.seconds = 0.0
+
+    def epoch(self, e: int, on_batch: Callable[[int, float], None] | None = None) -> list[float]:
+        """Train epoch e (from 0) in the batch order fixed by (seed, e); the batch losses."""
+        bs = self.config.batch_size
+        order = torch.from_numpy(np.random.default_rng([self.config.seed, e]).permutation(len(self.x)))
+        losses = []
+        for b in range(self.batches):
+            start = time.perf_counter()
+            idx = order[b * bs:(b + 1) * bs]
+            for p in self.params:
+                p.grad = None
+            loss = torch.mean((self.net(self.x[idx]) - self.f[idx]) ** 2)
+            loss.backward()
+            self.law.step([p.grad.numpy() for p in self.params])
+            value = loss.detach().item()
+            self.seconds += time.perf_counter() - start
+            losses.append(value)
+            if on_batch:
+                on_batch(b + 1, value)
+        return losses
+
+    def val_mae(self) -> float:
+        with torch.no_grad():
+            return float(torch.mean(torch.abs(self.net(self.x_val) - self.f_val)))
+
+    def state(self) -> dict[str, torch.Tensor]:
+        out = {f"param/{k}": p.detach() for k, p in zip(self.names, self.params)}
+        law = self.law
+        for i, (m, v) in enumerate(zip(law._m, law._v)):  # Adam's moments (empty for the other laws)
+            out[f"optim/m/{i}"], out[f"optim/v/{i}"] = torch.from_numpy(m), torch.from_numpy(v)
+        out["optim/t"] = torch.tensor(law._t, dtype=torch.int64)
+        return out
+
+    def restore(self, tensors: dict[str, torch.Tensor], where: str) -> None:
+        for k, p in zip(self.names, self.params):
+            t = tensors.get(f"param/{k}")
+            if t is None or t.shape != p.shape or t.dtype != p.dtype:
+                raise ck.CheckpointError(f"{where}: parameter {k} is missing or of another shape or type")
+            with torch.no_grad():
+                p.copy_(t)
+        law = self.law
+        for i in range(len(law._m)):
+            for moments, name in ((law._m, "m"), (law._v, "v")):
+                t = tensors.get(f"optim/{name}/{i}")
+                if t is None or tuple(t.shape) != moments[i].shape:
+                    raise ck.CheckpointError(f"{where}: optimizer state optim/{name}/{i} is missing or of another shape")
+                moments[i] = t.numpy().astype(np.float64, copy=True)
+        law._t = int(tensors["optim/t"]) if "optim/t" in tensors else 0
+
+
+def _diff(a, b, prefix: str = "") -> str | None:
+    """The dotted path of the first difference between two plain-data configs."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+            if d:
+                return d
+        return None
+    return None if a == b else prefix.rstrip(".")
+
+
+def _get(d, dotted: str):
+    for k in dotted.split("."):
+        d = d.get(k) if isinstance(d, dict) else None
+    return d
+
+
+def _write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_metrics_csv(path: Path, batch_loss: list[float], val_mae: list[float], zero_mae: float,
+                      batches: int) -> Path:
+    """Rows epoch,batch,train_loss,val_mae,val_mae_zero: epoch 0 (before training), then per epoch
+    one row per batch and a summary row (empty batch, the epoch's mean loss, its val MAE)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["epoch", "batch", "train_loss", "val_mae", "val_mae_zero"])
+    w.writerow([0, "", "", repr(val_mae[0]), repr(zero_mae)])
+    for e in range(1, len(val_mae)):
+        losses = batch_loss[(e - 1) * batches:e * batches]
+        w.writerows([e, b + 1, repr(v), "", ""] for b, v in enumerate(losses))
+        w.writerow([e, "", repr(float(np.mean(losses))), repr(val_mae[e]), repr(zero_mae)])
+    _write_text(path, buf.getvalue())
+    return path
+
+
+def plot_fhat_figures(out_dir: Path, batch_loss: list[float], val_mae: list[float], zero_mae: float,
+                      batches: int, title: str = "") -> list[Path]:
+    """The paper's Fig. 3 (validation MAE per epoch) and Fig. 4 (training loss per batch, coloured
+    by epoch, log scale). Without pyplot: no global backend state."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    paths = []
+    fig = Figure(figsize=(6, 4), layout="constrained")
+    ax = fig.add_subplot()
+    ax.plot(range(len(val_mae)), val_mae, "o-", ms=3, label="f_hat")
+    ax.axhline(zero_mae, color="gray", ls="--", label="nominal model (f_hat = 0)")
+    ax.set(xlabel="epoch", ylabel="validation MAE (rad/s$^2$)", title=f"Fig. 3: validation MAE {title}".strip())
+    ax.set_ylim(bottom=0)
+    ax.legend()
+    paths.append(out_dir / FIG3)
+    fig.savefig(paths[-1], dpi=120)
+
+    fig = Figure(figsize=(6, 4), layout="constrained")
+    ax = fig.add_subplot()
+    epochs = max(1, len(val_mae) - 1)
+    cmap, norm = colormaps["viridis"], Normalize(1, max(2, epochs))
+    for e in range(epochs):
+        seg = batch_loss[e * batches:(e + 1) * batches]
+        ax.plot(e + (np.arange(len(seg)) + 1) / batches, seg, color=cmap(norm(e + 1)), lw=1)
+    ax.set_yscale("log")
+    ax.set(xlabel="epoch (batches within it)", ylabel="training loss (MSE, (rad/s$^2$)$^2$)",
+           title=f"Fig. 4: training loss per batch {title}".strip())
+    fig.colorbar(ScalarMappable(norm, cmap), ax=ax, label="epoch")
+    paths.append(out_dir / FIG4)
+    fig.savefig(paths[-1], dpi=120)
+    return paths
+
+
+def _plain_constants(c) -> dict | None:
+    if c is None:
+        return None
+    return c.to_dict() if hasattr(c, "to_dict") else dict(c)
+
+
+def train_fhat(dataset, dyn: ArmDynamics, config: FHatTrainConfig = FHatTrainConfig(), out_dir: str | os.PathLike = ".",
+               *, resume: bool = False, overwrite: bool = False,
+               on_progress: Callable[[TrainProgress], None] | None = None,
+               constants_fn: Callable[[UncertaintyNet], object] | None = None,
+               threads: int | None = 1) -> FHatResult:
+    """Fit f_hat to the dataset's transitions; writes out_dir/fhat.ckpt after every epoch
+    (atomically), out_dir/metrics_fhat.csv, and the figures at the end.
+
+    dataset: a TrajectoryDataset or anything `open_dataset` takes. resume: continue the checkpoint
+    in out_dir (same config but for `epochs`, same dataset), or start when there is none; without
+    resume (or overwrite) an existing checkpoint is refused. constants_fn(net): called once the
+    last epoch is done (e.g. constants.constants_from_dataset with net=net); its RobustConstants
+    (or dict) goes into the final checkpoint. threads: torch's intra-op threads while training
+    (restored after). 1 by default: the result's bits depend on the thread count (a resume matches
+    only at the same count), and on a 2-core machine with the other core busy a second thread made
+    these small batches 20-100x slower (measured: about 1e5 to 3e5 transitions/s at one thread)."""
+    from .datasets import open_dataset
+
+    config.validate()
+    opened = not hasattr(dataset, "transitions")
+    ds = open_dataset(dataset) if opened else dataset
+    before = torch.get_num_threads()
+    try:
+        if threads:
+            torch.set_num_threads(threads)
+        return _train_fhat(ds, dyn, config, Path(out_dir), resume, overwrite, on_progress, constants_fn)
+    finally:
+        torch.set_num_threads(before)
+        if opened:
+            ds.close()
+
+
+def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, constants_fn) -> FHatResult:
+    _check_dataset_robot(ds, dyn)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"cannot create {out_dir}: {e.strerror or e}") from None
+    path = out_dir / FHAT_CHECKPOINT
+    where = str(path)
+    ck._recover(path)
+    if path.exists() and not resume and not overwrite:
+        raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
+    train_eps, val_eps = split_episodes(ds, config.validation_fraction)
+    trainer = _Trainer(dyn.n, config, *_xy(ds, dyn, train_eps, config), *_xy(ds, dyn, val_eps, config))
+    zero_mae = float(torch.mean(torch.abs(trainer.f_val)))
+    batch_loss, val_mae, constants, start = [], [trainer.val_mae()], None, 0
+    data_sha = ck.dataset_sha256(ds)
+    if resume and path.exists():
+        c = ck.load_checkpoint(path, expect_robot=dyn.robot.name, expect_kind="fhat")
+        ck.check_dataset(c.meta, ds, where)
+        stored, mine = (c.meta.get("config") or {}).get("fhat"), to_dict(config)
+        d = _diff({k: v for k, v in (stored or {}).items() if k != "epochs"},
+                  {k: v for k, v in mine.items() if k != "epochs"})
+        if stored is None or d:
+            raise ConfigError(f"cannot resume {where}: it was trained with {d} = {_get(stored, d)!r}, this config "
+                              f"has {_get(mine, d)!r}" if stored else f"cannot resume {where}: it holds no f_hat config")
+        start = int(c.meta["progress"]["epoch"])
+        if start > config.epochs:
+            raise ConfigError(f"cannot resume {where}: it has {start} epochs done, the config asks for {config.epochs}")
+        trainer.restore(c.tensors, where)
+        batch_loss = c.tensors["metrics/batch_loss"].tolist()
+        val_mae = c.tensors["metrics/val_mae"].tolist()
+        if len(val_mae) != start + 1 or len(batch_loss) != start * trainer.batches:
+            raise ck.CheckpointError(f"{where}: its metrics do not cover its {start} epochs")
+        constants = c.meta.get("constants") if start == config.epochs else None
+
+    def save(epoch: int) -> None:
+        tensors = trainer.state()
+        tensors["metrics/batch_loss"] = torch.tensor(batch_loss, dtype=torch.float64)
+        tensors["metrics/val_mae"] = torch.tensor(val_mae, dtype=torch.float64)
+        meta = {
+            "kind": "fhat", "robot": dyn.robot.name, "n": dyn.n, "mjcf_sha256": dyn.robot.mjcf_sha256,
+            "dataset": {"url": str(ds.url), "sha256": data_sha, "train_episodes": train_eps, "val_episodes": val_eps},
+            "config": {"fhat": to_dict(config)},
+            "target": f"M(q)^-1 {'tau_mismatch' if config.network.mode == 'residual' else '(tau_mismatch - h)'}"
+                      ", tau_mismatch relative to the commanded torque",
+            "param_order": trainer.names,
+            "constants": constants,
+            "progress": {"epoch": epoch, "epochs": config.epochs, "batch": 0, "batches_per_epoch": trainer.batches,
+                         "complete": epoch == config.epochs, "torch_threads": torch.get_num_threads(),
+                         "batch_order": "np.random.default_rng([seed, epoch]).permutation (no RNG state to keep)"},
+            "metrics": {"val_mae": val_mae[-1], "zero_mae": zero_mae, "train_transitions": len(trainer.x)},
+        }
+        ck.save_checkpoint(path, tensors, meta)
+
+    csv_path = out_dir / METRICS_CSV
+    if start == 0:
+        save(0)
+        write_metrics_csv(csv_path, batch_loss, val_mae, zero_mae, trainer.batches)
+    for e in range(start, config.epochs):
+        cb = None
+        if on_progress:
+            def cb(b, loss, e=e):
+                on_progress(TrainProgress("fhat", e + 1, config.epochs, b, trainer.batches, loss))
+        losses = trainer.epoch(e, cb)
+        batch_loss += losses
+        val_mae.append(trainer.val_mae())
+        save(e + 1)
+        write_metrics_csv(csv_path, batch_loss, val_mae, zero_mae, trainer.batches)
+        if on_progress:
+            on_progress(TrainProgress("fhat", e + 1, config.epochs, trainer.batches, trainer.batches,
+                                      float(np.mean(losses)), val_mae[-1]))
+    if constants_fn is not None and constants is None:
+        constants = _plain_constants(constants_fn(trainer.net))
+        save(config.epochs)
+    write_metrics_csv(csv_path, batch_loss, val_mae, zero_mae, trainer.batches)
+    figures = plot_fhat_figures(out_dir, batch_loss, val_mae, zero_mae, trainer.batches, f"({dyn.robot.name})")
+    epochs_run = config.epochs - start
+    seen = epochs_run * len(trainer.x)
+    return FHatResult(trainer.net, path, csv_path, figures, batch_loss, val_mae, zero_mae, trainer.batches,
+                      len(trainer.x), epochs_run, trainer.seconds,
+                      seen / trainer.seconds if trainer.seconds > 0 else float("nan"), constants)
+
+
+def load_fhat(path: str | os.PathLike, expect_robot: str | None = None) -> tuple[UncertaintyNet, ck.Checkpoint]:
+    """The trained network of an f_hat checkpoint (and the checkpoint), checked as `load_checkpoint`."""
+    c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="fhat")
+    try:
+        config = from_dict(FHatTrainConfig, (c.meta.get("config") or {}).get("fhat"), "fhat")
+        net = UncertaintyNet(int(c.meta["n"]), config.network, config.seed)
+    except (ConfigError, KeyError, TypeError, ValueError) as e:
+        raise ck.CheckpointError(f"{path}: its f_hat config is unusable: {ck._one_line(e)}") from None
+    trainer = _Trainer.__new__(_Trainer)  # only the parameter plumbing
+    trainer.names = [k for k, _ in net.named_parameters()]
+    trainer.params = list(net.parameters())
+    if c.meta.get("param_order") != trainer.names:
+        raise ck.CheckpointError(f"{path}: its parameters {c.meta.get('param_order')} are not this network's")
+    for k, p in zip(trainer.names, trainer.params):
+        t = c.tensors.get(f"param/{k}")
+        if t is None or t.shape != p.shape or t.dtype != p.dtype:
+            raise ck.CheckpointError(f"{path}: parameter {k} is missing or of another shape or type")
+        with torch.no_grad():
+            p.copy_(t)
+    return net, c
+
+
+# ---- benchmark ----------------------------------------------------------------------------------
+
+
+def bench_train(n: int = 6, batch_size: int = 256, transitions: int = 16384, epochs: int = 3, law: str = "adam",
+                network: NetworkConfig = NetworkConfig(), seed: int = 0, threads: int | None = None) -> dict:
+    """f_hat training throughput on this machine: transitions per second through the real
+    training step (forward, backward, update law) on synthetic data of an n-joint arm; the first
+    epoch is a warm-up and not timed. threads: torch's intra-op threads for the run (default: as is)."""
+    config = FHatTrainConfig(epochs=epochs, batch_size=batch_size, law=law, seed=seed, network=network)
+    config.validate()
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([rng.uniform(-np.pi, np.pi, (transitions, n)), rng.normal(0, 1, (transitions, n))], 1)
+    f = np.sin(x[:, :n]) + 0.1 * x[:, n:]
+    trainer = _Trainer(n, config, x, f)
+    before = torch.get_num_threads()
+    try:
+        if threads:
+            torch.set_num_threads(threads)
+        trainer.epoch(0)
+        trainer.seconds = 0.0
+        for e in range(1, epochs + 1):
+            trainer.epoch(e)
+        used = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
+    seen = epochs * transitions
+    return {"stage": "fhat", "n": n, "batch_size": batch_size, "law": law, "transitions": seen,
+            "seconds": trainer.seconds, "transitions_per_s": seen / trainer.seconds,
+            "parameters": sum(p.numel() for p in trainer.params), "torch_threads": used,
+            "network": to_dict(network)}
+
+
+__all__ = ["FHatResult", "FHatTrainConfig", "TrainProgress", "bench_train", "fhat_targets", "load_fhat",
+           "plot_fhat_figures", "split_episodes", "train_fhat", "write_metrics_csv"]
