@@ -367,3 +367,34 @@ def test_bench_train_reports_throughput():
     r = bench_train(n=2, batch_size=128, transitions=1024, epochs=1, network=SMALL, threads=1)
     assert r["transitions"] == 1024 and r["transitions_per_s"] > 0 and r["parameters"] > 0
     assert r["torch_threads"] == 1 and torch.get_num_threads() == before
+
+
+# ---- the command line ------------------------------------------------------------------------
+
+def _train_cli(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "train", *args], capture_output=True, text=True)
+
+
+def test_dmpc_train_end_to_end_and_its_bad_input(dataset_w, tmp_path):
+    """The CLI trains, writes the checkpoint, CSV and figures; then bad input gives one line,
+    exit 2, and the checkpoint already written survives."""
+    url = str(dataset_w.url)
+    out = tmp_path / "run"
+    proc = _train_cli(url, "--out", str(out), "--epochs", "2", "--no-constants")
+    assert proc.returncode == 0, proc.stderr
+    assert "validation MAE" in proc.stdout
+    for name in ("fhat.ckpt/meta.json", "fhat.ckpt/weights.pt", "metrics_fhat.csv", "fig3_validation_mae.png",
+                 "fig4_training_loss.png"):
+        assert (out / name).exists(), name
+    before = (out / "fhat.ckpt" / "weights.pt").read_bytes()
+    for args, message in ((("/nonexistent/data.zarr", "--out", str(tmp_path / "x")), "no dataset at"),
+                          ((url, "--out", str(out), "--epochs", "2"), "exists"),
+                          ((url, "--out", str(out), "--law", "bogus", "--overwrite"), "law"),
+                          ((url, "--out", str(out), "--resume", "--overwrite"), "exclude each other")):
+        proc = _train_cli(*args)
+        lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+        assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], (args, proc.stderr)
+    assert (out / "fhat.ckpt" / "weights.pt").read_bytes() == before

@@ -422,6 +422,33 @@ def bench_control_cmd(
         write_json(json_path, {"benchmark": "control", "robot": robot, "rows": rows})
 
 
+@bench_app.command("train")
+@handle_errors
+def bench_train_cmd(
+    n: int = typer.Option(6, min=1, help="Joints of the synthetic arm."),
+    batch_size: int = typer.Option(256, min=1, help="Samples per batch."),
+    json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
+) -> None:
+    """Training throughput on this machine: f_hat (Adam, sign law) and V_hat (with and without the Sobolev term)."""
+    from ..train import bench_train
+    from ..value import bench_value_fit
+
+    rows = [bench_train(n=n, batch_size=batch_size, law=law, threads=1) for law in ("adam", "sign")]
+    rows += [bench_value_fit(n=n, batch_size=batch_size, sobolev_weight=w) for w in (1.0, 0.0)]
+    table = Table(title=f"Training throughput, {n} joints, batch {batch_size}, one torch thread")
+    for h in ("network", "update", "samples / s"):
+        table.add_column(h, justify="right")
+    for r in rows:
+        if r["stage"] == "fhat":
+            table.add_row("f_hat (4 x 64)", r["law"], f"{r['transitions_per_s']:,.0f}")
+        else:
+            table.add_row("V_hat (3 x 64)", "Adam + Sobolev" if r["sobolev_weight"] else "Adam, values only",
+                          f"{r['samples_per_s']:,.0f}")
+    console.print(table)
+    if json_path is not None:
+        write_json(json_path, {"benchmark": "train", "rows": rows})
+
+
 @bench_app.command("mpc")
 @handle_errors
 def bench_mpc_cmd(
