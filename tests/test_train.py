@@ -383,7 +383,7 @@ def test_dmpc_train_end_to_end_and_its_bad_input(dataset_w, tmp_path):
     exit 2, and the checkpoint already written survives."""
     url = str(dataset_w.url)
     out = tmp_path / "run"
-    proc = _train_cli(url, "--out", str(out), "--epochs", "2", "--no-constants")
+    proc = _train_cli(url, "--out", str(out), "--epochs", "2", "--no-constants", "--value-rounds", "0")
     assert proc.returncode == 0, proc.stderr
     assert "validation MAE" in proc.stdout
     for name in ("fhat.ckpt/meta.json", "fhat.ckpt/weights.pt", "metrics_fhat.csv", "fig3_validation_mae.png",
@@ -398,3 +398,23 @@ def test_dmpc_train_end_to_end_and_its_bad_input(dataset_w, tmp_path):
         lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
         assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], (args, proc.stderr)
     assert (out / "fhat.ckpt" / "weights.pt").read_bytes() == before
+
+
+def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
+    """Algorithm 1 in `dmpc train`: 1 round then resumed to 2 equals 2 rounds straight, every
+    tensor (networks, Adam, replay buffer, metrics) bitwise."""
+    from dataclasses import replace as change
+
+    from warp_dmpc.train import ValueTrainConfig, train_value
+
+    cfg = ValueTrainConfig(rounds=2, fit_steps=10, starts=2, eval_starts=1, replans=5, horizon=5)
+    straight = train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "a")
+    train_value(dataset_a, dyn, change(cfg, rounds=1), out_dir=tmp_path / "b")
+    resumed = train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "b", resume=True)
+    assert straight["eval_error_rad"] == resumed["eval_error_rad"] and len(straight["eval_error_rad"]) == 3
+    a, b = (ck.load_checkpoint(p / "vhat.ckpt", expect_kind="vhat") for p in (tmp_path / "a", tmp_path / "b"))
+    assert set(a.tensors) == set(b.tensors) and any(k.startswith("buffer/") for k in a.tensors)
+    assert all(torch.equal(a.tensors[k], b.tensors[k]) for k in a.tensors)
+    assert (tmp_path / "a" / "fig_value.png").exists() and (tmp_path / "a" / "metrics_vhat.csv").exists()
+    with pytest.raises(ck.CheckpointError, match="already exists"):
+        train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "a")

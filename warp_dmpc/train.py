@@ -481,5 +481,193 @@ def bench_train(n: int = 6, batch_size: int = 256, transitions: int = 16384, epo
             "network": to_dict(network)}
 
 
-__all__ = ["FHatResult", "FHatTrainConfig", "TrainProgress", "bench_train", "fhat_targets", "load_fhat",
+VALUE_CHECKPOINT = "vhat.ckpt"
+
+
+@dataclass(frozen=True)
+class ValueTrainConfig:
+    """Algorithm 1 in `dmpc train`: `rounds` of (fit, evaluate on held-out episodes, online
+    episodes), after a first collection from the dataset's own states."""
+
+    rounds: int = 3
+    fit_steps: int = 200
+    starts: int = 16  # dataset states to plan from (training episodes), and online episodes per round
+    eval_starts: int = 6  # from the held-out episodes
+    replans: int = 40  # per online or evaluation episode
+    horizon: int = 10
+    seed: int = 0
+
+    def validate(self, where: str = "vhat") -> None:
+        for name in ("rounds", "fit_steps", "starts", "eval_starts", "replans", "horizon"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{where}.{name}: must be >= 1, got {getattr(self, name)}")
+
+
+def _stage_starts(ds, episodes: list[int], hold: int, count: int, need: int, rng) -> tuple[list, np.ndarray, np.ndarray]:
+    """(stage references per start [T, 2n], start states [S, 2n], offsets [S]) drawn from the
+    episodes' own states (q, qd) at stage times, their reference q_ref, qd_ref every `hold` steps."""
+    refs, states, offsets = [], [], []
+    for i in rng.choice(episodes, size=count, replace=True):
+        e = ds.episode(int(i), ["q", "qd", "q_ref", "qd_ref"])
+        stages = np.concatenate([e["q_ref"][::hold], e["qd_ref"][::hold]], axis=1).astype(np.float64)
+        x = np.concatenate([e["q"][::hold], e["qd"][::hold]], axis=1).astype(np.float64)
+        k = int(rng.integers(0, max(1, len(stages) - need)))
+        refs.append(stages)
+        states.append(x[k])
+        offsets.append(k)
+    return refs, np.array(states), np.array(offsets)
+
+
+def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrainConfig(), value=None,
+                out_dir: str | os.PathLike = ".", *, resume: bool = False, overwrite: bool = False,
+                on_round: Callable[[int, dict], None] | None = None) -> dict:
+    """V_hat by Algorithm 1 (value.ValueLearner) from the dataset's states, then online episodes
+    on the nominal model; `out_dir/vhat.ckpt` after every round (atomic: the value and target
+    networks, Adam's state, the replay buffer, the fit's RNG), `metrics_vhat.csv` and
+    `fig_value.png`. Resumed, a run ends with the same bits as an uninterrupted one: every random
+    choice is a function of the seed and the round, or lives in the checkpoint."""
+    from .datasets import open_dataset
+    from .mpc import SolverConfig
+    from .value import ValueConfig, ValueLearner
+
+    config.validate()
+    value = ValueConfig(seed=config.seed) if value is None else value
+    value.validate()
+    opened = not hasattr(dataset, "transitions")
+    ds = open_dataset(dataset) if opened else dataset
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _check_dataset_robot(ds, dyn)
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path, where = out_dir / VALUE_CHECKPOINT, str(out_dir / VALUE_CHECKPOINT)
+        ck._recover(path)
+        if path.exists() and not resume and not overwrite:
+            raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
+        solver = SolverConfig(horizon=config.horizon)
+        hold = int(round(solver.dt_mpc / float(ds.attrs["dt_ctrl"])))
+        learner = ValueLearner(dyn, value, solver=solver)
+        train_eps, val_eps = split_episodes(ds, 0.25)
+        need = config.horizon + config.replans + 2
+        tr_refs, tr_x, tr_k = _stage_starts(ds, train_eps, hold, config.starts, need, np.random.default_rng([config.seed, 0]))
+        ev_refs, ev_x, ev_k = _stage_starts(ds, val_eps, hold, config.eval_starts, need, np.random.default_rng([config.seed, 1]))
+        losses, errors, start = [], [], 0
+        data_sha = ck.dataset_sha256(ds)
+        configs = {"vhat": to_dict(config), "value": to_dict(value)}
+        if resume and path.exists():
+            c = ck.load_checkpoint(path, expect_robot=dyn.robot.name, expect_kind="vhat")
+            ck.check_dataset(c.meta, ds, where)
+            if {k: v for k, v in c.meta["config"]["vhat"].items() if k != "rounds"} != \
+                    {k: v for k, v in configs["vhat"].items() if k != "rounds"} or c.meta["config"]["value"] != configs["value"]:
+                raise ConfigError(f"cannot resume {where}: it was trained with another value config")
+            start = int(c.meta["progress"]["round"])
+            _restore_learner(learner, c, where)
+            losses, errors = c.tensors["metrics/loss"].tolist(), c.tensors["metrics/eval_error"].tolist()
+
+        def episodes(learner, refs, xs, ks, record):
+            results = [learner.closed_loop(r, x[None], np.array([k]), config.replans, record=record)
+                       for r, x, k in zip(refs, xs, ks)]
+            return float(np.mean([r["mean_error_rad"] for r in results]))
+
+        def save(done: int) -> None:
+            tensors = _learner_tensors(learner)
+            tensors["metrics/loss"] = torch.tensor(losses, dtype=torch.float64)
+            tensors["metrics/eval_error"] = torch.tensor(errors, dtype=torch.float64)
+            ck.save_checkpoint(path, tensors, {
+                "kind": "vhat", "robot": dyn.robot.name, "n": dyn.n, "mjcf_sha256": dyn.robot.mjcf_sha256,
+                "dataset": {"url": str(ds.url), "sha256": data_sha, "train_episodes": train_eps, "val_episodes": val_eps},
+                "config": configs, "constants": None,
+                "progress": {"round": done, "rounds": config.rounds, "complete": done == config.rounds,
+                             "fit_steps": learner.fit_steps, "buffer_size": learner.buffer.size,
+                             "buffer_next": learner.buffer.next, "rng": ck.numpy_rng_state(learner.rng)},
+                "metrics": {"eval_error_rad": errors[-1] if errors else None},
+            })
+
+        if start == 0:
+            for r, x, k in zip(tr_refs, tr_x, tr_k):
+                learner.collect(x[None], r[np.minimum(np.arange(k, k + config.horizon + 1), len(r) - 1)][None])
+            errors.append(_plain_mpc_error(learner, dyn, solver, ev_refs, ev_x, ev_k, config.replans))
+            save(0)
+        for rnd in range(start, config.rounds):
+            losses += [h["loss"] for h in learner.fit(config.fit_steps)]
+            errors.append(episodes(learner, ev_refs, ev_x, ev_k, False))
+            episodes(learner, tr_refs, tr_x, tr_k, True)  # online episodes: the next round's data
+            save(rnd + 1)
+            if on_round:
+                on_round(rnd + 1, {"loss": float(np.mean(losses[-20:])), "eval_error_rad": errors[-1]})
+        _write_text(out_dir / "metrics_vhat.csv", "round,eval_error_rad\n" +
+                    "".join(f"{i},{e!r}\n" for i, e in enumerate(errors)))
+        figure = _plot_value(out_dir, losses, errors, config.fit_steps, dyn.robot.name)
+        return {"checkpoint": path, "losses": losses, "eval_error_rad": errors, "figure": figure, "learner": learner}
+    finally:
+        torch.set_num_threads(threads)
+        if opened:
+            ds.close()
+
+
+def _plain_mpc_error(learner, dyn, solver, refs, xs, ks, replans) -> float:
+    """Round 0's evaluation: the same MPC without V_hat."""
+    from .mpc import GradientMPC
+
+    plain = GradientMPC(dyn, learner.cost, solver)
+    return float(np.mean([learner.closed_loop(r, x[None], np.array([k]), replans, mpc=plain)["mean_error_rad"]
+                          for r, x, k in zip(refs, xs, ks)]))
+
+
+def _learner_tensors(learner) -> dict[str, torch.Tensor]:
+    t = {f"value/{k}": v for k, v in learner.value.state_dict().items()}
+    t.update({f"target/{k}": v for k, v in learner.target.state_dict().items()})
+    for i, st in learner.optimizer.state_dict()["state"].items():
+        t.update({f"optim/{i}/{k}": torch.as_tensor(v) for k, v in st.items()})
+    b, size = learner.buffer, learner.buffer.size
+    for name in ("states", "reference", "costs", "adjoint"):
+        t[f"buffer/{name}"] = torch.from_numpy(getattr(b, name)[:size].copy())
+    return t
+
+
+def _restore_learner(learner, c, where: str) -> None:
+    try:
+        learner.value.load_state_dict({k[6:]: v for k, v in c.tensors.items() if k.startswith("value/")})
+        learner.target.load_state_dict({k[7:]: v for k, v in c.tensors.items() if k.startswith("target/")})
+        state = learner.optimizer.state_dict()
+        groups: dict[int, dict] = {}
+        for k, v in c.tensors.items():
+            if k.startswith("optim/"):
+                _, i, name = k.split("/")
+                groups.setdefault(int(i), {})[name] = v
+        state["state"] = groups
+        learner.optimizer.load_state_dict(state)
+        p, b = c.meta["progress"], learner.buffer
+        size = int(p["buffer_size"])
+        for name in ("states", "reference", "costs", "adjoint"):
+            getattr(b, name)[:size] = c.tensors[f"buffer/{name}"].numpy()
+        b.size, b.next = size, int(p["buffer_next"])
+        learner.fit_steps = int(p["fit_steps"])
+        learner.rng = ck.numpy_rng(p["rng"])
+    except (KeyError, RuntimeError, ValueError) as exc:
+        raise ck.CheckpointError(f"{where}: not a V_hat checkpoint of this shape ({ck._one_line(exc)})") from None
+
+
+def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_steps: int, robot: str) -> Path:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 3.8))
+    a1, a2 = fig.subplots(1, 2)
+    a1.plot(range(len(errors)), errors, "o-")
+    a1.set_xlabel("Algorithm 1 round (0: the MPC without V_hat)")
+    a1.set_ylabel("held-out mean joint error [rad]")
+    a2.semilogy(losses, lw=0.7)
+    for r in range(1, len(errors)):
+        a2.axvline(r * fit_steps, color="k", lw=0.4, alpha=0.4)
+    a2.set_xlabel("fit step")
+    a2.set_ylabel("relative value + Sobolev loss")
+    fig.suptitle(f"V_hat training ({robot})", fontsize=10)
+    fig.tight_layout()
+    path = out_dir / "fig_value.png"
+    fig.savefig(path, dpi=110)
+    return path
+
+
+__all__ = ["FHatResult", "ValueTrainConfig", "train_value", "FHatTrainConfig", "TrainProgress", "bench_train", "fhat_targets", "load_fhat",
            "plot_fhat_figures", "split_episodes", "train_fhat", "write_metrics_csv"]

@@ -268,10 +268,12 @@ def train(
     constants: bool = typer.Option(True, help="Estimate the robust MPC's constants with the trained f_hat."),
     tighten_torque: bool = typer.Option(False, help="Tighten the torque limits too (the inner loop's stiff feedback "
                                         "makes c_tau large; by default the actuators saturate instead)."),
+    value_rounds: int = typer.Option(3, min=0, help="Algorithm 1 rounds for V_hat after f_hat (0: none)."),
+    value_horizon: int = typer.Option(10, min=1, help="The MPC's stages N while V_hat learns."),
     resume: bool = typer.Option(False, help="Continue an interrupted run of the same config and dataset."),
-    overwrite: bool = typer.Option(False, help="Start over, replacing the checkpoint in --out."),
+    overwrite: bool = typer.Option(False, help="Start over, replacing the checkpoints in --out."),
 ) -> None:
-    """Fit f_hat offline to a dataset's transitions (then the MPC's constants with it): Fig. 3 and 4."""
+    """f_hat offline on a dataset's transitions (Fig. 3 and 4), the MPC's constants with it, then V_hat (Algorithm 1)."""
     _quiet_warp()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -281,7 +283,7 @@ def train(
     from ..datasets import open_dataset
     from ..dynamics import ArmDynamics
     from ..robots import RobotModel
-    from ..train import FHatTrainConfig, train_fhat
+    from ..train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
 
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
@@ -313,6 +315,13 @@ def train(
 
             result = train_fhat(ds, dyn, cfg, out, resume=resume, overwrite=overwrite, on_progress=on_progress,
                                 constants_fn=estimate if constants else None)
+            value = None
+            if value_rounds:
+                vtask = progress.add_task("V_hat round", total=value_rounds, info="")
+                vcfg = ValueTrainConfig(rounds=value_rounds, horizon=value_horizon, seed=seed)
+                value = train_value(ds, dyn, vcfg, out_dir=out, resume=resume, overwrite=overwrite,
+                                    on_round=lambda r, m: progress.update(
+                                        vtask, completed=r, info=f"loss {m['loss']:.3g}, held-out error {m['eval_error_rad']:.4g} rad"))
     console.print(f"f_hat: validation MAE {result.val_mae[0]:.4g} -> {result.val_mae[-1]:.4g} rad/s^2 "
                   f"(the nominal model's: {result.zero_mae:.4g}), {result.transitions_per_s:,.0f} transitions/s")
     c = result.constants
@@ -322,6 +331,10 @@ def train(
         console.print(note)
     console.print(f"checkpoint {result.checkpoint}; metrics {result.metrics_csv}; figures " +
                   ", ".join(str(f) for f in result.figures))
+    if value is not None:
+        e = value["eval_error_rad"]
+        console.print(f"V_hat: held-out mean joint error {e[0]:.4g} rad without it, {e[-1]:.4g} rad after "
+                      f"{value_rounds} rounds; checkpoint {value['checkpoint']}, figure {value['figure']}")
 
 
 @experiment_app.command("value")
