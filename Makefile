@@ -17,7 +17,8 @@ setup: $(STAMP)
 # The main job on its built-in default. It grows with the project: today the robot models, the
 # dynamics check against MuJoCo, a small disturbed-trajectory dataset of the six scenarios, the
 # adaptive controller against the non-adaptive one, the full cascade (robust MPC + adaptive
-# inversion) against its baselines on scenario a, and the dynamics benchmark.
+# inversion) against its baselines on scenario a, f_hat and V_hat trained offline on the dataset,
+# and the dynamics benchmark.
 demo: setup
 	$(BIN)/dmpc robots
 	$(BIN)/dmpc check ur5e --json runs/demo/check_ur5e.json
@@ -26,6 +27,7 @@ demo: setup
 	$(BIN)/dmpc dataset info runs/demo/dataset.zarr --json runs/demo/dataset_info.json
 	$(BIN)/dmpc experiment adaptive --scenarios a,d --out runs/demo/adaptive
 	$(BIN)/dmpc experiment mpc --scenarios a --max-duration 3 --out runs/demo/mpc
+	$(BIN)/dmpc train runs/demo/dataset.zarr --out runs/demo/train --epochs 20 --overwrite
 	$(BIN)/dmpc bench dynamics --json runs/demo/bench_dynamics.json
 
 test: setup
@@ -36,6 +38,7 @@ bench: setup
 	$(BIN)/dmpc bench generate --json runs/bench/generate.json
 	$(BIN)/dmpc bench control --json runs/bench/control.json
 	$(BIN)/dmpc bench mpc --json runs/bench/mpc.json
+	$(BIN)/dmpc bench train --json runs/bench/train.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
