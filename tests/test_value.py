@@ -102,3 +102,25 @@ def test_value_bad_input(cpu_dynamics):
         ValueLearner(cpu_dynamics["planar2"], ValueConfig(), CostConfig(), SolverConfig(horizon=N)).fit(1)
     term = ValueTerm(ValueNet(2, ValueConfig(mode="running")), ValueConfig(mode="running", running_weight=0.5))
     np.testing.assert_array_equal(term.weights(4), [0.0, 0.5, 0.5, 1.0])
+
+
+def test_cost_to_go_sobolev_target_is_the_gradient_of_the_summed_costs(cpu_dynamics, starts):
+    """sobolev_target="cost-to-go": the stored adjoint at stage 0 is the finite difference in x0
+    of sum_i c_i + V_hat(x_N) along the plan with its controls held."""
+    x0, refs = starts
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(value_scale=50.0, sobolev_target="cost-to-go"),
+                           CostConfig(), SolverConfig(horizon=N))
+    mpc = learner.mpc
+    result = mpc.solve(x0[0], refs[0])
+    learner.record(result, refs[0])
+    adjoint = learner.buffer.adjoint[0, 0]
+
+    def total(x):
+        plan = mpc.model.forward(x[None], result.controls[None])[0].copy()
+        return stage_costs(plan, refs[0], learner.cost, learner.config).sum() + learner.term(plan, refs[0])[0]
+
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = 1e-6
+        fd = (total(x0[0] + e) - total(x0[0] - e)) / 2e-6
+        assert adjoint[j] == pytest.approx(fd, rel=1e-5, abs=1e-4 * np.abs(adjoint).max())

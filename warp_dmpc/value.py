@@ -44,6 +44,10 @@ class ValueConfig:
     cost: str = "dense"  # dense: the MPC's tracking cost; sparse: 1 outside the epsilon-ball
     epsilon: float = 0.01  # rad: the sparse cost's ball, on the joint-position error's norm
     n_step: int = 10  # stages of measured cost before the target network's bootstrap
+    sobolev_target: str = "objective"  # objective: the plan's adjoint of the MPC's whole objective
+    # (its setpoint and terminal-set terms too); cost-to-go: the gradient of the same sum of stage
+    # costs plus V_hat(x_N) that the value targets add up (one more adjoint pass). Neither made
+    # V_hat help yet (planar2, N = 5: 0.11-0.42 rad against 0.034 without V_hat, both targets)
     sobolev_weight: float = 1.0  # of the gradient term; both terms are relative errors (below).
     # The MPC uses only dV_hat/dx: fitted to values alone, the gradient is unconstrained and the
     # plans measured worse (0.61 rad mean error on planar2 at N = 5, against 0.034 without V_hat)
@@ -62,6 +66,8 @@ class ValueConfig:
             raise ConfigError(f"{where}.activation: unknown {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}")
         if self.mode not in MODES:
             raise ConfigError(f"{where}.mode: unknown {self.mode!r}; expected one of {', '.join(MODES)}")
+        if self.sobolev_target not in ("cost-to-go", "objective"):
+            raise ConfigError(f"{where}.sobolev_target: expected 'cost-to-go' or 'objective', got {self.sobolev_target!r}")
         if self.cost not in COSTS:
             raise ConfigError(f"{where}.cost: unknown {self.cost!r}; expected one of {', '.join(COSTS)}")
         check_positive(where, epsilon=self.epsilon, lr=self.lr)
@@ -183,13 +189,29 @@ class ValueLearner:
         self.rng = np.random.default_rng(config.seed)
         self.warm_solves = warm_solves  # solves per start (warm-started) before its plan is stored
         self.fit_steps = 0
+        self._objective_adjoint = config.sobolev_target == "objective"
 
     def record(self, result, reference: np.ndarray) -> None:
-        """Store one solve's plan (it must carry its adjoint: solve(..., adjoint=True))."""
-        if result.adjoint is None or result.fault:
+        """Store one solve's plan, right after the solve (the model still holds its forward pass).
+        Its Sobolev target: the plan's objective adjoint (solve(..., adjoint=True)), or the
+        gradient of the stage costs plus the value term along the plan (cost-to-go)."""
+        if result.fault:
             return
         costs = stage_costs(result.plan, reference, self.cost, self.config)
-        self.buffer.add(result.plan, reference, costs, result.adjoint)
+        if self.config.sobolev_target == "cost-to-go":
+            n = self.n
+            seed = np.zeros_like(result.plan)
+            if self.config.cost == "dense":
+                d = result.plan[:-1] - reference[:-1]
+                seed[:-1, :n], seed[:-1, n:] = 2 * self.cost.q_weight * d[:, :n], 2 * self.cost.qd_weight * d[:, n:]
+            seed += self.term(result.plan, reference)[1]
+            self.mpc.model.backward(seed[None])
+            adjoint = self.mpc.model.adj_x_view[0].copy()
+        elif result.adjoint is None:
+            return
+        else:
+            adjoint = result.adjoint
+        self.buffer.add(result.plan, reference, costs, adjoint)
 
     def collect(self, starts: np.ndarray, references: np.ndarray) -> list[float]:
         """Plan from each start [S, 2n] along its stage reference [S, N+1, 2n]; returns the costs."""
@@ -197,7 +219,7 @@ class ValueLearner:
         for x0, ref in zip(starts, references):
             self.mpc.reset(x0[: self.n])
             for k in range(self.warm_solves):
-                result = self.mpc.solve(x0, ref, adjoint=k == self.warm_solves - 1)
+                result = self.mpc.solve(x0, ref, adjoint=k == self.warm_solves - 1 and self._objective_adjoint)
             self.record(result, ref)
             costs.append(result.cost)
         return costs
@@ -268,7 +290,7 @@ class ValueLearner:
             x = x0.copy()
             for j in range(replans):
                 ref = stages[np.minimum(np.arange(k0 + j, k0 + j + N + 1), len(stages) - 1)]
-                result = planner.solve(x, ref, adjoint=record and mpc is None)
+                result = planner.solve(x, ref, adjoint=record and mpc is None and self._objective_adjoint)
                 if record and mpc is None:
                     self.record(result, ref)
                 x = plant.forward(x[None], np.repeat(result.control[None, None], hold, axis=1))[0, -1]
