@@ -109,7 +109,7 @@ def test_observer_kernel_and_loss_gradient_match_torch_autograd(robots, cpu_dyna
     x, x_hat_next = np.concatenate([q, qd]), ctrl.x_hat.copy()
     # the same prediction in torch
     o, dt = ctrl.config.observer, ctrl.dt
-    gain = torch.tensor(np.concatenate([np.full(n, o.gain_q), np.full(n, o.gain_qd)]))
+    # (the observer gain K_o multiplies x - x_hat, zero at the first step)
     xt = torch.from_numpy(x)
     qdd_model = torch.from_numpy(cpu_dynamics["ur5e"].forward_dynamics(q[None], qd[None], tau[None])[0])
     f = ctrl.net(xt)

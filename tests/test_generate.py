@@ -1,6 +1,5 @@
 """Scenarios, episodes and `dmpc generate`: physics sanity, determinism, resume, workers, bad input."""
 
-import os
 import signal
 import subprocess
 import sys

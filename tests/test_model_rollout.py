@@ -92,7 +92,7 @@ def test_nominal_model_matches_rollout_problem(robots, cpu_dynamics, name, rng):
     no adjoint scratch leaks from one call into the next."""
     r = robots[name]
     dyn = cpu_dynamics[name]
-    K, N, n = 3, 10, r.n
+    K, N = 3, 10
     x0, tau = _inputs(r, K, N, 22, rng)
     model = ModelRollout(dyn, K, N, DT)
     problem = dyn.rollout_problem(K, N, dt=DT)

@@ -1,6 +1,5 @@
 """The MPPI baseline on the gradient MPC's rollout and cost kernels (planar2, nominal model)."""
 
-import dataclasses
 
 import numpy as np
 import pytest

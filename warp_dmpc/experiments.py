@@ -29,16 +29,40 @@ def _out_dir(out) -> Path:
     return out
 
 
-def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
-                        config: DynamicInversionConfig = DynamicInversionConfig(), seed: int = 0,
-                        on_done=None) -> dict:
-    """Each scenario under the adaptive dynamic inversion and under the same controller without
-    adaptation (nominal computed torque): tracking metrics, a table and Fig. 2-style plots."""
+def plot_tracking_errors(path: Path, scenarios, curves: dict, lines) -> None:
+    """The paper's Fig. 2 layout: one panel per scenario, the flange error (log scale) of each
+    (label, line style) in `lines` from curves[(scenario name, label)] = (t, error in m), the
+    disturbance onsets marked."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    cols = min(3, len(scenarios))
+    rows = (len(scenarios) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.7 * cols, 3.3 * rows), squeeze=False)
+    for ax, s in zip(axes.flat, scenarios):
+        for label, style in lines:
+            t, e = curves[(s.name, label)]
+            ax.semilogy(t, np.maximum(e * 1e3, 1e-4), style, lw=0.9, label=label)
+        for onset in s.onsets:
+            ax.axvline(onset, color="k", lw=0.6, alpha=0.5)
+        ax.set_title(f"({s.name}) {s.description.split(';')[0]}", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("flange error [mm]")
+    for ax in list(axes.flat)[len(scenarios):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
+                        config: DynamicInversionConfig = DynamicInversionConfig(), seed: int = 0,
+                        on_done=None) -> dict:
+    """Each scenario under the adaptive dynamic inversion and under the same controller without
+    adaptation (nominal computed torque): tracking metrics, a table and Fig. 2-style plots."""
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
@@ -59,24 +83,7 @@ def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f"
                              for c in ("nominal", "adaptive"))
         adaptive["final_rms_ratio_vs_nominal"] = nominal["final_rms_mm"] / max(adaptive["final_rms_mm"], 1e-12)
 
-    cols = min(3, len(chosen))
-    fig, axes = plt.subplots((len(chosen) + cols - 1) // cols, cols, figsize=(4.5 * cols, 3.2 * ((len(chosen) + cols - 1) // cols)),
-                             squeeze=False)
-    for ax, s in zip(axes.flat, chosen):
-        for label, style in (("nominal", "--"), ("adaptive", "-")):
-            t, e = curves[(s.name, label)]
-            ax.semilogy(t, np.maximum(e * 1e3, 1e-4), style, label=label)
-        for onset in s.onsets:
-            ax.axvline(onset, color="k", lw=0.6, alpha=0.5)
-        ax.set_title(f"({s.name}) {s.description.split(';')[0]}", fontsize=9)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("flange error [mm]")
-    for ax in list(axes.flat)[len(chosen):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "tracking_error.png", dpi=120)
-    plt.close(fig)
+    plot_tracking_errors(out / "tracking_error.png", chosen, curves, (("nominal", "--"), ("adaptive", "-")))
 
     result = {"robot": robot.name, "config": to_dict(config), "rows": rows}
     (out / "results.json").write_text(json.dumps(result, indent=2, default=float))
@@ -221,11 +228,6 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
     """The cascade (robust MPC + self-adaptive dynamic inversion) against the robust MPC without
     adaptation, MPPI on the same kernels and inner loop, the cascade planning with f_hat, and the
     adaptive inversion alone on the reference: tracking, recovery, saturation, limits, solve times."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from .cascade import CascadeConfig, CascadeController
     from .episode import make_controller
     from .mpc import SolverConfig
@@ -260,24 +262,7 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
             curves[(s.name, label)] = (record["t"], flange_error(record))
             if on_done:
                 on_done(s.name, label)
-    cols = min(3, len(chosen))
-    nrows = (len(chosen) + cols - 1) // cols
-    fig, axes = plt.subplots(nrows, cols, figsize=(4.8 * cols, 3.3 * nrows), squeeze=False)
-    for ax, s in zip(axes.flat, chosen):
-        for label in controllers:
-            t, e = curves[(s.name, label)]
-            ax.semilogy(t, np.maximum(e * 1e3, 1e-4), lw=0.9, label=label)
-        for onset in s.onsets:
-            ax.axvline(onset, color="k", lw=0.6, alpha=0.5)
-        ax.set_title(f"({s.name}) {s.description.split(';')[0]}", fontsize=9)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("flange error [mm]")
-    for ax in list(axes.flat)[len(chosen):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "tracking_error.png", dpi=120)
-    plt.close(fig)
+    plot_tracking_errors(out / "tracking_error.png", chosen, curves, [(label, "-") for label in controllers])
     result = {"robot": robot.name, "seed": seed, "max_duration": max_duration,
               "controllers": {k: to_dict(v) for k, v in controllers.items()}, "rows": rows}
     (out / "mpc.json").write_text(json.dumps(result, indent=2, default=str))

@@ -432,7 +432,7 @@ class GradientMPC:
             timing[name] = timing.get(name, 0.0) + now - start
             return now
 
-        n, N = self.n, self.N
+        n = self.n
         t = clock()
         x = self.model.forward(np.asarray(x0)[None], np.asarray(v)[None])
         t = tick("rollout", t)

@@ -518,7 +518,6 @@ def joint_reference(robot: RobotModel, spec: PathSpec, duration: float, dt: floa
     t0_clock = _time.perf_counter()
     t = _time_grid(duration, dt)
     task = _Task(robot)
-    n = robot.n
     pos, vel, acc = cartesian_path(spec, t, task.home_pos)
 
     if task.kind == "plane":
