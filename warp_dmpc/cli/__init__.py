@@ -337,6 +337,30 @@ def train(
                       f"{value_rounds} rounds; checkpoint {value['checkpoint']}, figure {value['figure']}")
 
 
+@app.command()
+@handle_errors
+def evaluate(
+    checkpoint: Path = typer.Option(None, help="An f_hat checkpoint (dmpc train's fhat.ckpt) to start from [default: learn from zero]."),
+    scenarios: str = typer.Option("a,b,c,d,e,f", help="Built-in scenarios or a scenario TOML file."),
+    robot: str = typer.Option("ur5e", help="Shipped robot name or MJCF path."),
+    controllers: str = typer.Option("computed-torque,mpc,gradient-law,mppi,deep-mpc", help="Controllers to compare."),
+    trials: int = typer.Option(0, min=0, help="Randomised trials per scenario besides the nominal one."),
+    max_duration: float = typer.Option(float("inf"), help="Cut every scenario to at most this many seconds."),
+    seed: int = typer.Option(0, help="Seed of the trials' randomisation and the controllers."),
+    out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
+) -> None:
+    """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
+    _quiet_warp()
+    from ..evaluate import EvaluateConfig, evaluate as run
+
+    cfg = EvaluateConfig(robot=robot, scenarios=scenarios, controllers=controllers, trials=trials,
+                         max_duration=max_duration, seed=seed)
+    result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"))
+    console.print((out / "report.md").read_text())
+    slowest = min(r["real_time_factor"] for r in result["rows"])
+    console.print(f"run directory {out}; slowest episode ran {slowest:.2f}x real time")
+
+
 @experiment_app.command("value")
 @handle_errors
 def experiment_value(

@@ -1,0 +1,172 @@
+"""`dmpc evaluate`: the self-adaptive deep MPC online on the CPU over the scenarios, against its
+baselines on the same seeds, with a run directory of metrics, the paper's Fig. 2 and a report.
+
+Controllers (the names of `--controllers`):
+- computed-torque: on the nominal model, no adaptation;
+- mpc: the robust MPC without adaptation (its inner loop nominal dynamic inversion);
+- gradient-law: the adaptive dynamic inversion with the plain-gradient update law;
+- mppi: MPPI on the same kernels, with the adaptive inner loop;
+- deep-mpc: the full self-adaptive deep MPC (robust MPC + adaptive dynamic inversion).
+With a checkpoint (`dmpc train`), every adaptive network starts from the trained f_hat instead of
+zero; without one, everything learns online from scratch.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, UpdateLawConfig
+from .cascade import CascadeConfig, CascadeController
+from .config import ConfigError, to_dict
+from .controllers import ComputedTorqueConfig
+from .dynamics import ArmDynamics
+from .episode import EpisodeSpec, make_controller, run_episode
+from .experiments import _constraint_violations, _out_dir, plot_tracking_errors
+from .metrics import flange_error, tracking_metrics
+from .paths import joint_reference
+from .robots.model import RobotModel
+from .scenarios import Randomization, load_scenarios
+
+SUCCESS_MM = 10.0  # an episode succeeds when its final-window RMS stays below this (bounded error)
+
+
+def controller_configs(network=None) -> dict:
+    """The evaluated controllers, by name; `network`: the f_hat architecture of a checkpoint."""
+    inner = DynamicInversionConfig() if network is None else DynamicInversionConfig(network=network)
+    return {
+        "computed-torque": ComputedTorqueConfig(),
+        "mpc": CascadeConfig(inner=replace(inner, adapt=False)),
+        "gradient-law": replace(inner, update=UpdateLawConfig(law="gradient", rate=100.0)),
+        "mppi": CascadeConfig(planner="mppi", inner=inner),
+        "deep-mpc": CascadeConfig(inner=inner),
+    }
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    robot: str = "ur5e"  # a shipped robot or an MJCF path
+    scenarios: str = "a,b,c,d,e,f"  # built-in names or a scenario TOML file
+    controllers: str = "computed-torque,mpc,gradient-law,mppi,deep-mpc"
+    trials: int = 0  # randomised trials per scenario besides its nominal episode
+    max_duration: float = float("inf")  # s, cuts every scenario short
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.trials < 0:
+            raise ConfigError(f"trials: must be >= 0, got {self.trials}")
+        if not self.max_duration > 0:
+            raise ConfigError(f"max_duration: must be positive, got {self.max_duration}")
+        unknown = [c for c in self.names() if c not in controller_configs()]
+        if unknown or not self.names():
+            raise ConfigError(f"controllers: unknown {unknown or '(none)'}; expected some of "
+                              f"{', '.join(controller_configs())}")
+
+    def names(self) -> list[str]:
+        return [c.strip() for c in self.controllers.split(",") if c.strip()]
+
+
+def _start_from(controller, net) -> None:
+    """Copy the trained f_hat's weights into a controller's adaptive network."""
+    target = controller.inner.net if isinstance(controller, CascadeController) else getattr(controller, "net", None)
+    if target is None or net is None:
+        return
+    target.load_state_dict(net.state_dict())
+    if isinstance(controller, CascadeController):
+        controller.inner._initial_params = [p.copy() for p in controller.inner.mlp.params]
+    elif isinstance(controller, AdaptiveDynamicInversion):
+        controller._initial_params = [p.copy() for p in controller.mlp.params]
+
+
+def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None) -> dict:
+    """Run every (scenario, trial, controller) episode; write metrics.json, metrics.csv,
+    tracking_error.png (the nominal episodes: the paper's Fig. 2) and report.md into `out`."""
+    config.validate()
+    out = _out_dir(out)
+    robot = RobotModel.from_mjcf(config.robot)
+    dyn = ArmDynamics(robot)
+    net, network = None, None
+    if checkpoint is not None:
+        from .train import load_fhat
+
+        from .config import from_dict
+        from .train import FHatTrainConfig
+
+        net, ck = load_fhat(checkpoint, expect_robot=robot.name)
+        network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
+    configs = {name: controller_configs(network)[name] for name in config.names()}
+    scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    randomization = Randomization()
+    rows, curves = [], {}
+    for s in scenarios:
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        for trial in range(config.trials + 1):
+            seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
+            scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
+            for name, cfg in configs.items():
+                ctrl = make_controller(dyn, cfg, robot.timestep, seed)
+                _start_from(ctrl, net)
+                start = time.perf_counter()
+                record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
+                wall = time.perf_counter() - start
+                m = tracking_metrics(record, scenario.onsets, robot.torque_limit)
+                row = {"scenario": s.name, "trial": trial, "controller": name, **m,
+                       **_constraint_violations(robot, record), "real_time_factor": s.duration / wall,
+                       "success": bool(np.isfinite(m["final_rms_mm"]) and m["final_rms_mm"] < SUCCESS_MM)}
+                if isinstance(ctrl, CascadeController):
+                    stats = ctrl.stats.summary()
+                    row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
+                rows.append(row)
+                if trial == 0:
+                    curves[(s.name, name)] = (record["t"], flange_error(record))
+                if on_done:
+                    on_done(s.name, trial, name)
+    plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
+    result = {"config": to_dict(config), "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
+              "success_mm": SUCCESS_MM, "rows": rows}
+    (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
+    keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
+            "position_violation_steps", "speed_violation_steps", "solve_p50_ms", "solve_p99_ms", "real_time_factor",
+            "success"]
+    with open(out / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "report.md").write_text(_report(result, scenarios, configs, config, out))
+    return result
+
+
+def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out: Path) -> str:
+    rows = result["rows"]
+
+    def fmt(v):
+        return "" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
+
+    lines = [f"# Evaluation: {result['robot']}", "",
+             f"Scenarios {config.scenarios}, {config.trials} randomised trials each besides the nominal episode, "
+             f"seed {config.seed}; f_hat {'from ' + result['checkpoint'] if result['checkpoint'] else 'learned online from zero'}.",
+             "", "## Nominal episodes", "",
+             "| scenario | controller | RMS mm | max mm | final RMS mm | worst recovery s | saturation | limit violations "
+             "| solve p50 ms | solve p99 ms | real-time factor |", "|" + "---|" * 11]
+    for r in (r for r in rows if r["trial"] == 0):
+        lines.append(f"| {r['scenario']} | {r['controller']} | {fmt(r['rms_mm'])} | {fmt(r['max_mm'])} | "
+                     f"{fmt(r['final_rms_mm'])} | {fmt(r['worst_recovery_s'])} | {fmt(r['saturation'])} | "
+                     f"{r['position_violation_steps'] + r['speed_violation_steps']} | {fmt(r.get('solve_p50_ms'))} | "
+                     f"{fmt(r.get('solve_p99_ms'))} | {fmt(r['real_time_factor'])} |")
+    lines += ["", "![flange tracking error](tracking_error.png)", ""]
+    if config.trials:
+        lines += ["## Robustness over the randomised trials", "",
+                  f"Success: final-window RMS below {SUCCESS_MM:g} mm.", "",
+                  "| scenario | controller | success | final RMS mm, median | min | max |", "|---|---|---|---|---|---|"]
+        for s in scenarios:
+            for name in configs:
+                rs = [r for r in rows if r["scenario"] == s.name and r["controller"] == name]
+                f = np.array([r["final_rms_mm"] for r in rs])
+                lines.append(f"| {s.name} | {name} | {sum(r['success'] for r in rs)}/{len(rs)} | {np.median(f):.3g} | "
+                             f"{f.min():.3g} | {f.max():.3g} |")
+    return "\n".join(lines) + "\n"
