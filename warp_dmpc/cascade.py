@@ -1,7 +1,8 @@
 """The paper's full cascade (METHOD sections 5 and 6): a robust tracking MPC replanned every
 dt_mpc gives the desired motion x_d and its control u_L; the self-adaptive dynamic inversion runs
 every control step, tracks x_d on the real plant, and keeps learning f_hat through its observer.
-The MPC plans on the nominal model plus that same f_hat (the network is shared, not copied).
+The MPC plans on the nominal model (default), or with `learned_plan` on the nominal model plus
+that same f_hat (the network is shared, not copied).
 
 The MPC plans from the desired state z (tube MPC, Mayne et al. 2005; Koehler et al.): the inner
 loop keeps the real state x in a tube around z, which is what the tightening's rho and w_bar
@@ -45,8 +46,8 @@ class CascadeConfig:
     inner: DynamicInversionConfig = field(default_factory=DynamicInversionConfig)
     learned_plan: bool = False  # plan on nominal + f_hat (the inner loop's, shared); False: on the
     # nominal model, which the inner loop makes the plant follow (measured: the online-learned
-    # f_hat is right only near the states it just saw, and planning with it over 0.3 s tracks
-    # 4-35x worse; see docs/results/mpc)
+    # f_hat is right only near the states it just saw; planning with it over 0.3 s tracked 2-8x
+    # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
 
