@@ -59,3 +59,28 @@ def test_evaluate_bad_input(tmp_path, fhat_checkpoint):
     blocker.write_text("not a folder")
     with pytest.raises(DmpcError, match="cannot create"):
         evaluate(SMALL, blocker / "run")
+
+
+def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
+    """Scaling scenario a's forearm force on planar2 (3 s, the force on for its last second):
+    computed torque on the nominal model fails first (measured: survives 1x, fails at 4x), the
+    adaptive plain-gradient law later (survives 4x)."""
+    from dataclasses import replace as change
+
+    from warp_dmpc.evaluate import disturbance_sweep, scale_disturbances
+    from warp_dmpc.scenarios import load_scenarios
+
+    s = load_scenarios("a", _planar2())[0]
+    doubled = scale_disturbances(s, 2.0)
+    assert all(np.allclose(np.array(d2.force), 2 * np.array(d.force)) for d, d2 in zip(s.disturbances, doubled.disturbances))
+    cfg = change(SMALL, controllers="computed-torque,gradient-law", trials=0, max_duration=3.0)
+    result = disturbance_sweep(cfg, tmp_path, factors=(1.0, 4.0, 16.0, 64.0))
+    survived = {r["controller"]: r["largest_factor_survived"] for r in result["rows"]}
+    assert survived["gradient-law"] >= survived["computed-torque"]
+    assert (tmp_path / "sweep.md").exists() and "| a |" in (tmp_path / "sweep.md").read_text()
+
+
+def _planar2():
+    from warp_dmpc.robots import RobotModel
+
+    return RobotModel.from_mjcf("planar2")

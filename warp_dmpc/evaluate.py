@@ -170,3 +170,64 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                 lines.append(f"| {s.name} | {name} | {sum(r['success'] for r in rs)}/{len(rs)} | {np.median(f):.3g} | "
                              f"{f.min():.3g} | {f.max():.3g} |")
     return "\n".join(lines) + "\n"
+
+
+def scale_disturbances(scenario, factor: float):
+    """The scenario with every wrench's force and torque times `factor` (payloads and the model
+    errors unchanged)."""
+    return replace(scenario, disturbances=tuple(
+        replace(d, force=tuple(factor * f for f in d.force), torque=tuple(factor * t for t in d.torque))
+        for d in scenario.disturbances))
+
+
+def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate",
+                      factors=(1.0, 2.0, 4.0, 8.0, 16.0), checkpoint=None, on_done=None) -> dict:
+    """The largest force each controller survives: every scenario's wrenches scaled by each
+    factor in turn (nominal episodes), until the episode fails (final-window RMS above
+    SUCCESS_MM, or the plant diverges); writes sweep.json and sweep.md into `out`."""
+    config.validate()
+    out = _out_dir(out)
+    robot = RobotModel.from_mjcf(config.robot)
+    dyn = ArmDynamics(robot)
+    from .plant import PlantDivergedError
+
+    net = None
+    if checkpoint is not None:
+        from .train import load_fhat
+
+        net, _ = load_fhat(checkpoint, expect_robot=robot.name)
+    configs = {name: controller_configs()[name] for name in config.names()}
+    scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    rows = []
+    for s in scenarios:
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        for name, cfg in configs.items():
+            survived, finals = 0.0, {}
+            for factor in sorted(factors):
+                ctrl = make_controller(dyn, cfg, robot.timestep, config.seed)
+                _start_from(ctrl, net)
+                scaled = scale_disturbances(s, factor)
+                try:
+                    record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)
+                    final = tracking_metrics(record, scaled.onsets, robot.torque_limit)["final_rms_mm"]
+                except PlantDivergedError:
+                    final = float("inf")
+                finals[factor] = final
+                if on_done:
+                    on_done(s.name, name, factor)
+                if not final < SUCCESS_MM:
+                    break
+                survived = factor
+            rows.append({"scenario": s.name, "controller": name, "largest_factor_survived": survived,
+                         "final_rms_mm": {str(k): v for k, v in finals.items()}})
+    result = {"config": to_dict(config), "robot": robot.name, "factors": list(factors), "success_mm": SUCCESS_MM,
+              "rows": rows}
+    (out / "sweep.json").write_text(json.dumps(result, indent=2, default=str))
+    lines = [f"Largest disturbance factor survived (final-window RMS below {SUCCESS_MM:g} mm), {robot.name}:", "",
+             "| scenario | " + " | ".join(configs) + " |", "|---|" + "---|" * len(configs)]
+    for s in scenarios:
+        cells = [f"{next(r for r in rows if r['scenario'] == s.name and r['controller'] == c)['largest_factor_survived']:g}x"
+                 for c in configs]
+        lines.append(f"| {s.name} | " + " | ".join(cells) + " |")
+    (out / "sweep.md").write_text("\n".join(lines) + "\n")
+    return result

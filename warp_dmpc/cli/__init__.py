@@ -347,16 +347,29 @@ def evaluate(
     trials: int = typer.Option(0, min=0, help="Randomised trials per scenario besides the nominal one."),
     max_duration: float = typer.Option(float("inf"), help="Cut every scenario to at most this many seconds."),
     seed: int = typer.Option(0, help="Seed of the trials' randomisation and the controllers."),
+    sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
     out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
 ) -> None:
     """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
     _quiet_warp()
-    from ..evaluate import EvaluateConfig, evaluate as run
+    from ..evaluate import EvaluateConfig, disturbance_sweep, evaluate as run
 
     cfg = EvaluateConfig(robot=robot, scenarios=scenarios, controllers=controllers, trials=trials,
                          max_duration=max_duration, seed=seed)
+    factors = None
+    if sweep is not None:
+        try:
+            factors = tuple(float(f) for f in sweep.split(",") if f.strip())
+        except ValueError:
+            raise DmpcError(f"--sweep: expected comma-separated numbers, got {sweep!r}") from None
+        if not factors or min(factors) <= 0:
+            raise DmpcError(f"--sweep: expected positive factors, got {sweep!r}")
     result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"))
     console.print((out / "report.md").read_text())
+    if factors:
+        disturbance_sweep(cfg, out, factors, checkpoint,
+                          on_done=lambda s, c, f: console.print(f"sweep: scenario {s}, {c} at {f:g}x done"))
+        console.print((out / "sweep.md").read_text())
     slowest = min(r["real_time_factor"] for r in result["rows"])
     console.print(f"run directory {out}; slowest episode ran {slowest:.2f}x real time")
 
