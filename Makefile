@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench video-deps clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,10 @@ bench: setup
 	$(BIN)/dmpc bench control --json runs/bench/control.json
 	$(BIN)/dmpc bench mpc --json runs/bench/mpc.json
 	$(BIN)/dmpc bench train --json runs/bench/train.json
+
+# Headless OpenGL for `dmpc evaluate --video` (Debian/Ubuntu; MuJoCo renders through EGL).
+video-deps: setup
+	apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1 || sudo apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

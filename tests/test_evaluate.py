@@ -84,3 +84,28 @@ def _planar2():
     from warp_dmpc.robots import RobotModel
 
     return RobotModel.from_mjcf("planar2")
+
+
+def test_video_renders_the_episode_with_its_forces(tmp_path):
+    """`dmpc evaluate --video a` writes an MP4 of the nominal episode (EGL offscreen rendering,
+    imageio-ffmpeg); skipped where neither is available."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("imageio_ffmpeg")
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "evaluate", "--robot", "planar2", "--scenarios", "a",
+                           "--max-duration", "0.3", "--controllers", "computed-torque", "--video", "a", "--out", str(out)],
+                          capture_output=True, text=True)
+    if proc.returncode != 0 and "cannot render offscreen" in proc.stderr:
+        pytest.skip("no offscreen OpenGL here: " + proc.stderr.strip().splitlines()[-1])
+    assert proc.returncode == 0, proc.stderr
+    import imageio_ffmpeg
+
+    frames = imageio_ffmpeg.read_frames(str(out / "video_a_computed-torque.mp4"))
+    meta = next(frames)
+    count = sum(1 for _ in frames)
+    assert meta["size"] == (640, 480) and count == 10  # 300 steps of 1 ms, every 33rd: 30 frames/s
+    bad = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "evaluate", "--robot", "planar2", "--scenarios", "a",
+                          "--max-duration", "0.1", "--video", "z", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--video: scenario 'z' is not evaluated" in bad.stderr

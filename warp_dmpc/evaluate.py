@@ -83,9 +83,12 @@ def _start_from(controller, net) -> None:
         controller._initial_params = [p.copy() for p in controller.mlp.params]
 
 
-def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None) -> dict:
+def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
+             video: str | None = None) -> dict:
     """Run every (scenario, trial, controller) episode; write metrics.json, metrics.csv,
-    tracking_error.png (the nominal episodes: the paper's Fig. 2) and report.md into `out`."""
+    tracking_error.png (the nominal episodes: the paper's Fig. 2) and report.md into `out`.
+    video: a scenario name: its nominal episode under the last controller (the deep MPC by
+    default) is rendered to `out/video_<scenario>_<controller>.mp4` (warp_dmpc.video)."""
     config.validate()
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(config.robot)
@@ -101,7 +104,11 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
     configs = {name: controller_configs(network)[name] for name in config.names()}
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    if video is not None and video not in [s.name for s in scenarios]:
+        raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
+                          f"{', '.join(s.name for s in scenarios)}")
     randomization = Randomization()
+    videos = []
     rows, curves = [], {}
     for s in scenarios:
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
@@ -124,11 +131,15 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 rows.append(row)
                 if trial == 0:
                     curves[(s.name, name)] = (record["t"], flange_error(record))
+                    if s.name == video and name == list(configs)[-1]:
+                        from .video import render_episode
+
+                        videos.append(str(render_episode(robot, record, out / f"video_{s.name}_{name}.mp4")))
                 if on_done:
                     on_done(s.name, trial, name)
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
     result = {"config": to_dict(config), "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
-              "success_mm": SUCCESS_MM, "rows": rows}
+              "success_mm": SUCCESS_MM, "videos": videos, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
     keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
             "position_violation_steps", "speed_violation_steps", "solve_p50_ms", "solve_p99_ms", "real_time_factor",

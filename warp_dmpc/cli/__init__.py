@@ -348,9 +348,14 @@ def evaluate(
     max_duration: float = typer.Option(float("inf"), help="Cut every scenario to at most this many seconds."),
     seed: int = typer.Option(0, help="Seed of the trials' randomisation and the controllers."),
     sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
+    video: str = typer.Option(None, help="Render this scenario's nominal episode (the last controller) to an MP4."),
     out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
 ) -> None:
     """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
+    if video is not None:
+        from ..video import ensure_gl
+
+        ensure_gl()  # before mujoco's first import
     _quiet_warp()
     from ..evaluate import EvaluateConfig, disturbance_sweep, evaluate as run
 
@@ -364,8 +369,11 @@ def evaluate(
             raise DmpcError(f"--sweep: expected comma-separated numbers, got {sweep!r}") from None
         if not factors or min(factors) <= 0:
             raise DmpcError(f"--sweep: expected positive factors, got {sweep!r}")
-    result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"))
+    result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"),
+                 video=video)
     console.print((out / "report.md").read_text())
+    for path in result["videos"]:
+        console.print(f"video {path}")
     if factors:
         disturbance_sweep(cfg, out, factors, checkpoint,
                           on_done=lambda s, c, f: console.print(f"sweep: scenario {s}, {c} at {f:g}x done"))
