@@ -47,6 +47,9 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05), tmp_path, path)
     inner = seen[0].inner
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), inner._initial_params))
+    # the training figures next to the checkpoint come into the run directory and its report
+    for name in ("fig3_validation_mae.png", "fig4_training_loss.png"):
+        assert (tmp_path / name).exists() and f"]({name})" in (tmp_path / "report.md").read_text()
 
 
 def test_evaluate_bad_input(tmp_path, fhat_checkpoint):

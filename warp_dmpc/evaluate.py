@@ -138,8 +138,9 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 if on_done:
                     on_done(s.name, trial, name)
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
+    figures = _copy_training_figures(checkpoint, out)
     result = {"config": to_dict(config), "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
-              "success_mm": SUCCESS_MM, "videos": videos, "rows": rows}
+              "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
     keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
             "position_violation_steps", "speed_violation_steps", "solve_p50_ms", "solve_p99_ms", "real_time_factor",
@@ -150,6 +151,24 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
         writer.writerows(rows)
     (out / "report.md").write_text(_report(result, scenarios, configs, config, out))
     return result
+
+
+TRAINING_FIGURES = ("fig3_validation_mae.png", "fig4_training_loss.png", "fig_value.png")
+
+
+def _copy_training_figures(checkpoint, out: Path) -> list[str]:
+    """The figures `dmpc train` left next to the checkpoint, copied into the run directory."""
+    import shutil
+
+    if checkpoint is None:
+        return []
+    copied = []
+    for name in TRAINING_FIGURES:
+        source = Path(checkpoint).parent / name
+        if source.is_file():
+            shutil.copyfile(source, out / name)
+            copied.append(name)
+    return copied
 
 
 def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out: Path) -> str:
@@ -170,6 +189,9 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                      f"{r['position_violation_steps'] + r['speed_violation_steps']} | {fmt(r.get('solve_p50_ms'))} | "
                      f"{fmt(r.get('solve_p99_ms'))} | {fmt(r['real_time_factor'])} |")
     lines += ["", "![flange tracking error](tracking_error.png)", ""]
+    if result["training_figures"]:
+        lines += ["## Training (from the checkpoint's folder)", ""]
+        lines += [f"![{name}]({name})" for name in result["training_figures"]] + [""]
     if config.trials:
         lines += ["## Robustness over the randomised trials", "",
                   f"Success: final-window RMS below {SUCCESS_MM:g} mm.", "",
