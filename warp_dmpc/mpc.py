@@ -31,8 +31,10 @@ class CostConfig:
     terminal_weight_cross: float = 20.0  # P's cross term per joint (p_x = lam): 2 p_x e_j e_dot_j
     rho: float = 0.9  # contraction rate of the inner closed loop per MPC step
     w_bar: float = 0.0  # bound on the one-step prediction error (0: no tightening)
-    alpha: float = 2.0  # terminal set size (P-norm, rad/s): room for a moving reference's speed at
-    # stage N around the steady setpoint; the setpoint keeps c_q alpha from the position limits
+    alpha: float = 10.0  # terminal set size (P-norm, rad/s): room for a moving reference's speed at
+    # stage N around the steady setpoint; the setpoint keeps c_q alpha from the position limits.
+    # Measured with the cascade: alpha = 2 held the Panda's plans back (scenario d, 6 s: 63.6 mm
+    # final-window RMS, against 1.47 mm at 10); on the UR5e the two are alike
     # tightening constants c_j of the position, speed and torque limits: one value or one per joint
     c_q: float | tuple[float, ...] = 0.05  # 1/lam: the metric's position Lipschitz constant
     c_qd: float | tuple[float, ...] = 1.4142135623730951  # sqrt(2)

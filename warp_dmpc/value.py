@@ -47,10 +47,10 @@ class ValueConfig:
     sobolev_target: str = "objective"  # objective: the plan's adjoint of the MPC's whole objective
     # (its setpoint and terminal-set terms too); cost-to-go: the gradient of the same sum of stage
     # costs plus V_hat(x_N) that the value targets add up (one more adjoint pass). Neither made
-    # V_hat help yet (planar2, N = 5: 0.11-0.42 rad against 0.034 without V_hat, both targets)
+    # V_hat help yet in exploratory runs on planar2
     sobolev_weight: float = 1.0  # of the gradient term; both terms are relative errors (below).
-    # The MPC uses only dV_hat/dx: fitted to values alone, the gradient is unconstrained and the
-    # plans measured worse (0.61 rad mean error on planar2 at N = 5, against 0.034 without V_hat)
+    # The MPC uses only dV_hat/dx: fitted to values alone, the gradient is unconstrained (see the
+    # "no Sobolev term" row of docs/results/value)
     value_scale: float = 0.0  # V_hat = value_scale * softplus(network); 0: set at the first fit
     # to the mean horizon cost of the plans collected so far (costs span decades across robots)
     lr: float = 1e-3
