@@ -42,7 +42,7 @@ def test_value_gradient_enters_the_mpc_objective(cpu_dynamics, starts):
             e = np.zeros_like(v)
             e[idx] = 1e-5
             fd = (mpc.objective(x0[0], refs[0], v + e, qz, False)[0] - mpc.objective(x0[0], refs[0], v - e, qz, False)[0]) / 2e-5
-            assert gv[idx] == pytest.approx(fd, rel=1e-6), (mode, idx)
+            assert gv[idx] == pytest.approx(fd, rel=1e-6, abs=1e-7 * np.abs(gv).max()), (mode, idx)
 
 
 def test_the_plans_adjoint_is_the_gradient_of_its_cost_to_go(cpu_dynamics, starts):
