@@ -138,6 +138,31 @@ class UncertaintyNet(nn.Module):
         return [m for m in self.body if isinstance(m, nn.Linear)] + [self.head]
 
 
+def activate(name: str, z: np.ndarray) -> np.ndarray:
+    """The named activation, elementwise in numpy (torch's, as in ACTIVATIONS)."""
+    if name == "tanh":
+        return np.tanh(z)
+    if name == "relu":
+        return np.maximum(z, 0.0)
+    if name == "elu":
+        return np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))
+    if name == "silu":
+        return z / (1.0 + np.exp(-z))
+    return np.logaddexp(0.0, z)  # softplus
+
+
+def activation_slope(name: str, z: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """d activate(z)/dz from the pre-activation z and its output y."""
+    if name == "tanh":
+        return 1.0 - y * y
+    if name == "relu":
+        return (z > 0).astype(z.dtype)
+    if name == "elu":
+        return np.where(z > 0, 1.0, y + 1.0)
+    sig = 1.0 / (1.0 + np.exp(-z))
+    return sig * (1.0 + z * (1.0 - sig)) if name == "silu" else sig
+
+
 class FastMLP:
     """The online forward and backward pass of an `UncertaintyNet`, in numpy on views of its
     torch parameters (so every update is the torch module's too).
@@ -157,29 +182,6 @@ class FastMLP:
         self._pre: list[np.ndarray] = []  # every hidden layer's pre-activation
         self._outputs: list[np.ndarray] = []  # every hidden layer's activation output
 
-    def _act(self, z: np.ndarray) -> np.ndarray:
-        a = self.activation
-        if a == "tanh":
-            return np.tanh(z)
-        if a == "relu":
-            return np.maximum(z, 0.0)
-        if a == "elu":
-            return np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))
-        if a == "silu":
-            return z / (1.0 + np.exp(-z))
-        return np.logaddexp(0.0, z)  # softplus
-
-    def _act_grad(self, z: np.ndarray, y: np.ndarray) -> np.ndarray:
-        a = self.activation
-        if a == "tanh":
-            return 1.0 - y * y
-        if a == "relu":
-            return (z > 0).astype(z.dtype)
-        if a == "elu":
-            return np.where(z > 0, 1.0, y + 1.0)
-        sig = 1.0 / (1.0 + np.exp(-z))
-        return sig * (1.0 + z * (1.0 - sig)) if a == "silu" else sig
-
     def forward(self, x: np.ndarray) -> np.ndarray:
         """f_hat(x) [n] for x [2n]; keeps what `backward` needs."""
         n = self.n
@@ -188,7 +190,7 @@ class FastMLP:
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             self._inputs.append(h)
             z = w @ h + b
-            h = self._act(z)
+            h = activate(self.activation, z)
             self._pre.append(z)
             self._outputs.append(h)
         self._inputs.append(h)
@@ -201,7 +203,8 @@ class FastMLP:
         for layer in range(len(self.weights) - 1, -1, -1):
             grads += [np.outer(g, self._inputs[layer]), g]
             if layer > 0:
-                g = (self.weights[layer].T @ g) * self._act_grad(self._pre[layer - 1], self._outputs[layer - 1])
+                g = (self.weights[layer].T @ g) * activation_slope(self.activation, self._pre[layer - 1],
+                                                                   self._outputs[layer - 1])
         # grads were collected from the last layer back: reorder to (W0, b0, W1, b1, ...)
         pairs = [grads[i : i + 2] for i in range(0, len(grads), 2)][::-1]
         return [t for pair in pairs for t in pair]

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .adaptive import ACTIVATIONS, UncertaintyNet
+from .adaptive import ACTIVATIONS, UncertaintyNet, activate, activation_slope
 from .dynamics import ArmDynamics, _as_float64, _workspace, rollout_torch
 from .errors import ShapeError
 from .kernels import learned as kern
@@ -59,54 +59,40 @@ def net_params(net: UncertaintyNet | None, device: str = "cpu") -> tuple[kern.Ne
 RESIDUALS = ("exact", "linear", "frozen")
 
 
-def network_forward(net: UncertaintyNet, x: np.ndarray) -> np.ndarray:
-    """f_hat [B, n] at the states x [B, 2n], batched in numpy (no Jacobian)."""
+def _network_pass(net: UncertaintyNet, x: np.ndarray, slopes: list | None = None) -> np.ndarray:
+    """f_hat [B, n] at the states x [B, 2n], batched in numpy; each hidden layer's activation
+    slope is appended to `slopes` when given (for the Jacobian)."""
     layers = net.linear_layers()
     n = net.n
     h = np.concatenate([np.sin(x[:, :n]), np.cos(x[:, :n]), x[:, n:]], axis=1)
     for layer in layers[:-1]:
-        h = _activation(net.activation, h @ layer.weight.detach().numpy().T + layer.bias.detach().numpy())[0]
+        z = h @ layer.weight.detach().numpy().T + layer.bias.detach().numpy()
+        h = activate(net.activation, z)
+        if slopes is not None:
+            slopes.append(activation_slope(net.activation, z, h))
     return net.scale * (h @ layers[-1].weight.detach().numpy().T + layers[-1].bias.detach().numpy())
+
+
+def network_forward(net: UncertaintyNet, x: np.ndarray) -> np.ndarray:
+    """f_hat [B, n] at the states x [B, 2n], batched in numpy (no Jacobian)."""
+    return _network_pass(net, x)
 
 
 def network_jacobian(net: UncertaintyNet, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(f_hat [B, n], df_hat/dx [B, n, 2n]) at the states x [B, 2n], batched in numpy (reverse
     mode: n vector-Jacobian products per state, one matrix product per layer)."""
-    layers = net.linear_layers()
+    weights = [layer.weight.detach().numpy() for layer in net.linear_layers()]
     n, B = net.n, len(x)
-    weights = [layer.weight.detach().numpy() for layer in layers]
-    biases = [layer.bias.detach().numpy() for layer in layers]
-    q, qd = x[:, :n], x[:, n:]
-    h = np.concatenate([np.sin(q), np.cos(q), qd], axis=1)
-    slopes = []
-    for w, b in zip(weights[:-1], biases[:-1]):
-        z = h @ w.T + b
-        h, slope = _activation(net.activation, z)
-        slopes.append(slope)
-    f = net.scale * (h @ weights[-1].T + biases[-1])
+    slopes: list[np.ndarray] = []
+    f = _network_pass(net, x, slopes)
     g = np.broadcast_to(net.scale * weights[-1], (B, n, weights[-1].shape[1]))  # d f / d(last hidden output)
     for w, slope in zip(weights[-2::-1], slopes[::-1]):  # back through every hidden layer to the features
         g = ((g * slope[:, None, :]).reshape(B * n, -1) @ w).reshape(B, n, -1)  # one matrix product
+    q = x[:, :n]
     jac = np.empty((B, n, 2 * n))
     jac[:, :, :n] = g[:, :, :n] * np.cos(q)[:, None, :] - g[:, :, n : 2 * n] * np.sin(q)[:, None, :]
     jac[:, :, n:] = g[:, :, 2 * n :]
     return f, jac
-
-
-def _activation(name: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(activation, its slope) elementwise."""
-    if name == "tanh":
-        y = np.tanh(z)
-        return y, 1.0 - y * y
-    if name == "relu":
-        return np.maximum(z, 0.0), (z > 0).astype(z.dtype)
-    if name == "elu":
-        y = np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))
-        return y, np.where(z > 0, 1.0, y + 1.0)
-    sig = 1.0 / (1.0 + np.exp(-z))
-    if name == "silu":
-        return z * sig, sig * (1.0 + z * (1.0 - sig))
-    return np.logaddexp(0.0, z), sig
 
 
 class ModelRollout:
