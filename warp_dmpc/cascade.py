@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, StepInfo
-from .config import ConfigError
+from .config import ConfigError, multiple_of
+from .constants import p_norm
 from .dynamics import ArmDynamics
 from .model_rollout import ModelRollout
 from .mpc import CostConfig, GradientMPC, SolverConfig
@@ -110,10 +111,7 @@ class CascadeController:
         config.validate()
         robot = dyn.robot
         self.dt = robot.timestep if dt is None else float(dt)
-        hold = config.dt_mpc / self.dt
-        if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
-            raise ConfigError(f"controller.dt_mpc: {config.dt_mpc} s is not a multiple of the control step {self.dt} s")
-        self.hold = int(round(hold))
+        self.hold = multiple_of("controller.dt_mpc", config.dt_mpc, self.dt, "control step")
         self.dyn, self.config, self.n = dyn, config, robot.n
         self.inner = AdaptiveDynamicInversion(dyn, config.inner, dt=self.dt, seed=seed)
         net = self.inner.net if (config.learned_plan and config.inner.adapt) else None
@@ -165,10 +163,8 @@ class CascadeController:
         return q, qd, qdd
 
     def _tube_distance(self, d: np.ndarray) -> float:
-        c, n = self.config.cost, self.n
-        e, ed = d[:n], d[n:]
-        return float(np.sqrt(np.sum(c.terminal_weight * e * e + 2 * c.terminal_weight_cross * e * ed
-                                    + c.terminal_weight_qd * ed * ed)))
+        c = self.config.cost
+        return float(p_norm(d, (c.terminal_weight, c.terminal_weight_qd, c.terminal_weight_cross)))
 
     def _replan(self, k: int, x: np.ndarray) -> None:
         clock = time.perf_counter()

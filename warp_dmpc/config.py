@@ -130,6 +130,15 @@ def check_non_negative(where: str, **values) -> None:
 # ---- plain data <-> dataclasses ---------------------------------------------------------------
 
 
+def multiple_of(where: str, value: float, step: float, step_name: str) -> int:
+    """value / step when it is a whole number >= 1 (a stage of control steps, a control step of
+    plant steps), else a ConfigError naming both."""
+    ratio = value / step
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ConfigError(f"{where}: {value} s is not a multiple of the {step_name} {step} s")
+    return int(round(ratio))
+
+
 def to_dict(cfg: Any) -> Any:
     """Plain data (dicts, lists, numbers, strings) of a config, infinities as the string "inf"."""
     if dataclasses.is_dataclass(cfg):

@@ -172,7 +172,7 @@ def _metric(p_q: float, p_qd: float, p_x: float = 0.0) -> tuple[float, float, fl
     return float(p_q), float(p_qd), float(p_x)
 
 
-def _p_norm(d: np.ndarray, metric: tuple[float, float, float]) -> np.ndarray:
+def p_norm(d: np.ndarray, metric: tuple[float, float, float]) -> np.ndarray:
     """||d||_P over the last axis (positions then velocities), per-joint 2 x 2 blocks of P."""
     p_q, p_qd, p_x = metric
     n = d.shape[-1] // 2
@@ -234,14 +234,14 @@ def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_
     phi = linear_transition(lam, gamma, dt_mpc)
     scaled = chol.T @ phi @ np.linalg.inv(chol.T)  # the transition in coordinates where P is I
     worst = np.linalg.solve(chol.T, np.linalg.svd(scaled)[2][0])  # (dq, dqd) of the top singular vector
-    worst /= _p_norm(worst, w)
-    size = _p_norm(np.array([std_q, std_qd]), w) * rng.normal(size=(B - B // 2, n, 1))
+    worst /= p_norm(worst, w)
+    size = p_norm(np.array([std_q, std_qd]), w) * rng.normal(size=(B - B // 2, n, 1))
     d_worst = (size * worst).transpose(0, 2, 1).reshape(-1, 2 * n)
     x = ref + np.concatenate([d_random, d_worst])
     q, qd = x[:, :n].copy(), x[:, n:].copy()
     q_r, qd_r = ref[:, :n], ref[:, n:]
     limit = robot.torque_limit
-    e0 = _p_norm(x - ref, w)
+    e0 = p_norm(x - ref, w)
     h, t, saturated = robot.timestep, 0.0, np.zeros(B, dtype=bool)
     for _ in range(steps):
         e, ed = q - (q_r + qd_r * t), qd - qd_r
@@ -252,7 +252,7 @@ def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_
             qd += h * dyn.forward_dynamics(q, qd, u)
             q += h * qd
             t += h
-    ratio = _p_norm(np.concatenate([q - (q_r + qd_r * t), qd - qd_r], 1), w) / e0
+    ratio = p_norm(np.concatenate([q - (q_r + qd_r * t), qd - qd_r], 1), w) / e0
     rho = float(ratio.max())
     info = {"samples": B, "states": int(len(rows)), "perturbation": list(perturbation), "seed": seed,
             "reference": "constant velocity from each sample state, qdd_d = 0", "controls_per_stage": steps,
@@ -298,7 +298,7 @@ def estimate_w_bar(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], x, v
     if not 0.0 < quantile <= 1.0:
         raise ConfigError(f"w_bar.quantile: must be in (0, 1], got {quantile}")
     pred = _as_float64("predict(x, v)", predict(x, v), (B, 2 * n))
-    err = _p_norm(x_next - pred, _metric(p_q, p_qd, p_x))
+    err = p_norm(x_next - pred, _metric(p_q, p_qd, p_x))
     w_bar = float(np.quantile(err, quantile))
     return w_bar, {"transitions": B, "quantile": quantile, "max": float(err.max()), "mean": float(err.mean()),
                    "median": float(np.median(err))}
@@ -398,7 +398,7 @@ def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: floa
         c_tau = np.zeros_like(c_tau)
     alpha, a_info = estimate_alpha(dyn.robot, dyn, setpoints_q, c_q, c_qd, c_tau, rho, w_bar, horizon, tighten_torque)
     rho_info.update(tube_radius=w_bar / (1.0 - rho), perturbation_radius=float(
-        _p_norm(np.repeat(np.asarray(perturbation, dtype=np.float64), dyn.n), (p_q, p_qd, p_x))))
+        p_norm(np.repeat(np.asarray(perturbation, dtype=np.float64), dyn.n), (p_q, p_qd, p_x))))
     procedure = {"metric": "V = sum_j (lam e_j)^2 + (e_dot_j + lam e_j)^2", "lam": lam, "gamma": gamma, "dt_ctrl": dt_ctrl, "rho": rho_info,
                  "w_bar": w_info, "alpha": a_info,
                  "c": {"states": len(states), "torque": "inner-loop Jacobian at the states, qdd_d = 0"}}

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .config import ConfigError, check_non_negative, check_positive
+from .config import ConfigError, check_non_negative, check_positive, multiple_of
 from .dynamics import _as_float64
 from .kernels import costs as kern
 from .robots.model import RobotModel
@@ -249,11 +249,8 @@ class SolverConfig:
         if self.residual not in RESIDUALS:
             raise ConfigError(f"{where}.residual: unknown {self.residual!r}; expected one of {', '.join(RESIDUALS)}")
         for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
-            if step is None:
-                continue
-            hold = self.dt_mpc / step
-            if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
-                raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the {name} {step} s")
+            if step is not None:
+                multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
 
 
 def check_constants(constants, robot: RobotModel, dt_mpc: float, horizon: int | None = None) -> None:
@@ -312,6 +309,19 @@ def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, limit: np.
 
         qdd = qdd - network_forward(net, reference[:-1])
     return np.clip(dyn.inverse_dynamics(q, qd, qdd), -limit, limit)
+
+
+def steady_torque(dyn, net, q: np.ndarray) -> np.ndarray:
+    """[P, n]: the torque that holds the joint angles q [P, n] still in the model, nominal plus
+    f_hat when `net` is given: g(q) - M(q) f_hat(q, 0)."""
+    zeros = np.zeros_like(q)
+    torque = dyn.bias_forces(q, zeros)
+    if net is not None:
+        from .model_rollout import network_forward
+
+        f_hat = network_forward(net, np.concatenate([q, zeros], axis=1))
+        torque = torque - np.einsum("pij,pj->pi", dyn.mass_matrix(q), f_hat)
+    return torque
 
 
 def joint_inertia(dyn, q: np.ndarray) -> np.ndarray:
@@ -390,8 +400,8 @@ class GradientMPC:
         multipliers."""
         from .adaptive import UpdateLaw, UpdateLawConfig
 
-        self.q_zeta = np.clip(np.array(q, dtype=np.float64), *setpoint_bounds(self.robot, self.cost_config))
-        self.v = np.tile(self._steady_torque(self.q_zeta[None])[0], (self.N, 1))
+        self.q_zeta = np.clip(np.array(q, dtype=np.float64), self._setpoint_lo, self._setpoint_hi)
+        self.v = np.tile(steady_torque(self.dyn, self.net, self.q_zeta[None])[0], (self.N, 1))
         self.plan = None  # the last solve's states: the next linearisation point
         self._fresh = True  # no plan yet: the first solve starts from the reference's feedforward
         self._multiplier[...] = 0.0
@@ -403,22 +413,11 @@ class GradientMPC:
                                 scales=[self._inertia]),
                       UpdateLaw([self.q_zeta], UpdateLawConfig(rate=self.solver.rate_setpoint, **unbounded)))
 
-    def _steady_torque(self, q: np.ndarray) -> np.ndarray:
-        """v_zeta(q) [P, n] for joint angles q [P, n]: the torque that holds q still in the model."""
-        zeros = np.zeros_like(q)
-        torque = self.dyn.bias_forces(q, zeros)
-        if self.net is not None:
-            from .model_rollout import network_forward
-
-            f_hat = network_forward(self.net, np.concatenate([q, zeros], axis=1))
-            torque = torque - np.einsum("pij,pj->pi", self.dyn.mass_matrix(q), f_hat)
-        return torque
-
     def _steady_torque_and_jacobian(self, q):
         """(q, v_zeta(q) [n], dv_zeta/dq [n, n]) by central differences, in one batch."""
         n, eps = self.n, self._eps
         q = np.array(q, dtype=np.float64)
-        g = self._steady_torque(np.vstack([q, q + eps * np.eye(n), q - eps * np.eye(n)]))
+        g = steady_torque(self.dyn, self.net, np.vstack([q, q + eps * np.eye(n), q - eps * np.eye(n)]))
         return q, g[0], ((g[1 : n + 1] - g[n + 1 :]) / (2 * eps)).T
 
     def objective(self, x0, reference, v, q_zeta, gradients: bool = True, timing: dict | None = None,

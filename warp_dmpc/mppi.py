@@ -21,9 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ConfigError, check_non_negative, check_positive
+from .config import ConfigError, check_non_negative, check_positive, multiple_of
 from .errors import NonFiniteError
-from .mpc import CostConfig, RolloutCost, SolveResult, joint_inertia, reference_feedforward, setpoint_bounds
+from .mpc import (CostConfig, RolloutCost, SolveResult, joint_inertia, reference_feedforward, setpoint_bounds,
+                  steady_torque)
 from .robots.model import RobotModel
 
 
@@ -44,9 +45,7 @@ class MPPIConfig:
             raise ConfigError(f"{where}: horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
         check_positive(where, dt_mpc=self.dt_mpc, temperature=self.temperature)
         check_non_negative(where, noise=self.noise)
-        hold = self.dt_mpc / robot.timestep
-        if abs(hold - round(hold)) > 1e-9 or round(hold) < 1:
-            raise ConfigError(f"{where}.dt_mpc: {self.dt_mpc} s is not a multiple of the plant step {robot.timestep} s")
+        multiple_of(f"{where}.dt_mpc", self.dt_mpc, robot.timestep, "plant step")
 
 
 class MPPI:
@@ -102,13 +101,7 @@ class MPPI:
         if self.net is not None or self._end_q is None or not np.array_equal(q_end, self._end_q):
             self._end_q = q_end.copy()
             self._zeta[:, : self.n], self._zeta[:, self.n :] = q_end, 0.0
-            x_end = np.concatenate([q_end, np.zeros(self.n)])[None]
-            torque = self.dyn.bias_forces(q_end[None], np.zeros((1, self.n)))[0]
-            if self.net is not None:  # the model's steady torque, as the gradient MPC's
-                from .model_rollout import network_forward
-
-                torque = torque - self.dyn.mass_matrix(q_end[None])[0] @ network_forward(self.net, x_end)[0]
-            self._v_zeta[:] = torque
+            self._v_zeta[:] = steady_torque(self.dyn, self.net, q_end[None])[0]  # as the gradient MPC's
 
     def _weights(self, S: np.ndarray) -> np.ndarray:
         finite = np.isfinite(S)  # a diverged sample gets no weight
