@@ -71,16 +71,29 @@ class EvaluateConfig:
         return [c.strip() for c in self.controllers.split(",") if c.strip()]
 
 
+def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple:
+    """(the trained f_hat or None, {name: controller config}): with a checkpoint, every adaptive
+    network has the checkpoint's architecture, so its weights fit."""
+    if checkpoint is None:
+        net, network = None, None
+    else:
+        from .config import from_dict
+        from .train import FHatTrainConfig, load_fhat
+
+        net, ck = load_fhat(checkpoint, expect_robot=robot.name)
+        network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
+    every = controller_configs(network)
+    return net, {name: every[name] for name in config.names()}
+
+
 def _start_from(controller, net) -> None:
-    """Copy the trained f_hat's weights into a controller's adaptive network."""
-    target = controller.inner.net if isinstance(controller, CascadeController) else getattr(controller, "net", None)
-    if target is None or net is None:
+    """Copy the trained f_hat's weights into a controller's adaptive network, which also becomes
+    the fallback it resets to."""
+    adaptive = controller.inner if isinstance(controller, CascadeController) else controller
+    if net is None or not isinstance(adaptive, AdaptiveDynamicInversion):
         return
-    target.load_state_dict(net.state_dict())
-    if isinstance(controller, CascadeController):
-        controller.inner._initial_params = [p.copy() for p in controller.inner.mlp.params]
-    elif isinstance(controller, AdaptiveDynamicInversion):
-        controller._initial_params = [p.copy() for p in controller.mlp.params]
+    adaptive.net.load_state_dict(net.state_dict())
+    adaptive._initial_params = [p.copy() for p in adaptive.mlp.params]
 
 
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
@@ -93,16 +106,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
-    net, network = None, None
-    if checkpoint is not None:
-        from .train import load_fhat
-
-        from .config import from_dict
-        from .train import FHatTrainConfig
-
-        net, ck = load_fhat(checkpoint, expect_robot=robot.name)
-        network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
-    configs = {name: controller_configs(network)[name] for name in config.names()}
+    net, configs = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
@@ -224,12 +228,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     dyn = ArmDynamics(robot)
     from .plant import PlantDivergedError
 
-    net = None
-    if checkpoint is not None:
-        from .train import load_fhat
-
-        net, _ = load_fhat(checkpoint, expect_robot=robot.name)
-    configs = {name: controller_configs()[name] for name in config.names()}
+    net, configs = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     rows = []
     for s in scenarios:

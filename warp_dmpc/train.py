@@ -527,7 +527,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
     `fig_value.png`. Resumed, a run ends with the same bits as an uninterrupted one: every random
     choice is a function of the seed and the round, or lives in the checkpoint."""
     from .datasets import open_dataset
-    from .mpc import SolverConfig
+    from .mpc import GradientMPC, SolverConfig
     from .value import ValueConfig, ValueLearner
 
     config.validate()
@@ -565,8 +565,9 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
             _restore_learner(learner, c, where)
             losses, errors = c.tensors["metrics/loss"].tolist(), c.tensors["metrics/eval_error"].tolist()
 
-        def episodes(learner, refs, xs, ks, record):
-            results = [learner.closed_loop(r, x[None], np.array([k]), config.replans, record=record)
+        def episodes(refs, xs, ks, record, mpc=None):
+            """Mean joint error of one closed-loop episode per start (its own stage reference)."""
+            results = [learner.closed_loop(r, x[None], np.array([k]), config.replans, record=record, mpc=mpc)
                        for r, x, k in zip(refs, xs, ks)]
             return float(np.mean([r["mean_error_rad"] for r in results]))
 
@@ -587,12 +588,12 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         if start == 0:
             for r, x, k in zip(tr_refs, tr_x, tr_k):
                 learner.collect(x[None], r[np.minimum(np.arange(k, k + config.horizon + 1), len(r) - 1)][None])
-            errors.append(_plain_mpc_error(learner, dyn, solver, ev_refs, ev_x, ev_k, config.replans))
+            errors.append(episodes(ev_refs, ev_x, ev_k, False, GradientMPC(dyn, learner.cost, solver)))  # no V_hat
             save(0)
         for rnd in range(start, config.rounds):
             losses += [h["loss"] for h in learner.fit(config.fit_steps)]
-            errors.append(episodes(learner, ev_refs, ev_x, ev_k, False))
-            episodes(learner, tr_refs, tr_x, tr_k, True)  # online episodes: the next round's data
+            errors.append(episodes(ev_refs, ev_x, ev_k, False))
+            episodes(tr_refs, tr_x, tr_k, True)  # online episodes: the next round's data
             save(rnd + 1)
             if on_round:
                 on_round(rnd + 1, {"loss": float(np.mean(losses[-20:])), "eval_error_rad": errors[-1]})
@@ -604,15 +605,6 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         torch.set_num_threads(threads)
         if opened:
             ds.close()
-
-
-def _plain_mpc_error(learner, dyn, solver, refs, xs, ks, replans) -> float:
-    """Round 0's evaluation: the same MPC without V_hat."""
-    from .mpc import GradientMPC
-
-    plain = GradientMPC(dyn, learner.cost, solver)
-    return float(np.mean([learner.closed_loop(r, x[None], np.array([k]), replans, mpc=plain)["mean_error_rad"]
-                          for r, x, k in zip(refs, xs, ks)]))
 
 
 def _learner_tensors(learner) -> dict[str, torch.Tensor]:
