@@ -4,6 +4,7 @@ solver, the constants' estimation and the cascade build on it.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -368,11 +369,8 @@ class GradientMPC:
                  net=None, dt_ctrl: float | None = None, value_term=None, constants=None):
         """constants: a `constants.RobustConstants` estimated for this robot and dt_mpc; it
         replaces the cost's rho, w_bar, alpha, c_j and P."""
-        import time
-
         from .model_rollout import ModelRollout
 
-        self._time = time
         robot = dyn.robot
         solver.validate(robot, dt_ctrl)
         if constants is not None:
@@ -425,7 +423,7 @@ class GradientMPC:
         """(cost, d/dv [N, n], d/dq_zeta [n]) of a plan; reference [N+1, 2n]. With the linear
         residual, f_hat is expanded about the model's current linearisation point. `steady`:
         (q0, v_zeta(q0), dv_zeta/dq(q0)) to expand the steady torque about (default: at q_zeta)."""
-        clock = self._time.perf_counter
+        clock = time.perf_counter
         timing = {} if timing is None else timing
 
         def tick(name, start):
@@ -466,7 +464,7 @@ class GradientMPC:
     def solve(self, x0, reference, adjoint: bool = False) -> SolveResult:
         """Plan from the measured state x0 [2n] along reference [N+1, 2n] (stage times).
         adjoint: also return dJ/dx_i at the plan (one more backward pass)."""
-        clock = self._time.perf_counter
+        clock = time.perf_counter
         start = clock()
         x0 = _as_float64("x0", x0, (2 * self.n,))
         reference = _as_float64("reference", reference, (self.N + 1, 2 * self.n))
