@@ -56,6 +56,7 @@ def test_evaluate_bad_input(tmp_path, fhat_checkpoint):
     path, _ = fhat_checkpoint
     with pytest.raises(CheckpointError, match="planar2"):
         evaluate(EvaluateConfig(robot="ur5e", scenarios="a", controllers="deep-mpc"), tmp_path / "x", path)
+    assert not (tmp_path / "x").exists()  # nothing written for a refused run
     with pytest.raises(ConfigError, match="controllers: unknown"):
         evaluate(EvaluateConfig(controllers="pid"), tmp_path / "y")
     blocker = tmp_path / "file"
@@ -112,3 +113,4 @@ def test_video_renders_the_episode_with_its_forces(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "evaluate", "--robot", "planar2", "--scenarios", "a",
                           "--max-duration", "0.1", "--video", "z", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2 and "--video: scenario 'z' is not evaluated" in bad.stderr
+    assert not (tmp_path / "bad").exists()

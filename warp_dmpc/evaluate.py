@@ -103,7 +103,6 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     video: a scenario name: its nominal episode under the last controller (the deep MPC by
     default) is rendered to `out/video_<scenario>_<controller>.mp4` (warp_dmpc.video)."""
     config.validate()
-    out = _out_dir(out)
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
     net, configs = _controllers(config, robot, checkpoint)
@@ -111,6 +110,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
                           f"{', '.join(s.name for s in scenarios)}")
+    out = _out_dir(out)  # only once the robot, checkpoint, scenarios and video are known good
     randomization = Randomization()
     videos = []
     rows, curves = [], {}
@@ -223,13 +223,13 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     factor in turn (nominal episodes), until the episode fails (final-window RMS above
     SUCCESS_MM, or the plant diverges); writes sweep.json and sweep.md into `out`."""
     config.validate()
-    out = _out_dir(out)
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
     from .plant import PlantDivergedError
 
     net, configs = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    out = _out_dir(out)
     rows = []
     for s in scenarios:
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
