@@ -39,13 +39,14 @@ import dataclasses
 import math
 import time as _time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from . import pk_compat
 from .errors import DmpcError
-from .robots.model import RobotModel
+from .robots.model import MODELS_DIR, SHIPPED_ROBOTS, RobotModel, _quat_to_mat
 
 KINDS = ("circle", "figure_eight", "square", "helix", "via_points", "line")
 PLANES = ("xz", "yz", "xy")
@@ -659,6 +660,7 @@ def _first_hit(mask: np.ndarray) -> tuple[int, int]:
 # The six default paths (METHOD section 9)
 # ---------------------------------------------------------------------------------------------
 
+DEFAULT_PATHS = ("a", "b", "c", "d", "e", "f")
 DEFAULT_DURATIONS = {"a": 8.0, "b": 12.0, "c": 8.0, "d": 8.0, "f": 8.0}  # s; "e": via_duration(path)
 
 # Reference points moved off home (m) where a shape would leave a shipped arm's workspace. The Panda's
@@ -683,8 +685,8 @@ def motion_plane_normal(robot: RobotModel) -> np.ndarray | None:
     return task.normal if task.kind == "plane" else None
 
 
-def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
-    """The six paths of METHOD section 9 for `robot`, keyed "a" to "f".
+def default_paths(robot: RobotModel, names=None) -> dict[str, PathSpec]:
+    """The six paths of METHOD section 9 for `robot`, keyed "a" to "f" (or only those in `names`).
 
     UR5e (and any arm that is not planar): (a) circle r 0.15 in the vertical x-z plane, period 4 s;
     (b) figure-eight (Gerono) amplitude 0.15 in the horizontal x-y plane, period 6 s; (c) square side
@@ -697,8 +699,27 @@ def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
     workspace (`_CENTERS`). Planar arms get every path in their plane of motion (x-z for planar2):
     the figure-eight too, and the helix seen from the side (rise_along = "in_plane": a circle whose
     centre rises 0.2 along z).
+    Any other arm (a user's MJCF) gets these shapes with every length times reach(arm) / reach(UR5e)
+    (`reach`), the periods and durations unchanged, each checked by `joint_reference` over its
+    scenario's duration and, where it fails, fitted by `_fit` (moved towards the base, then shrunk).
+    Raises PathError naming the scenario that cannot be fitted into the arm's workspace.
     """
+    names = sorted(set(DEFAULT_PATHS if names is None else names))
+    for key in names:
+        if key not in DEFAULT_PATHS:
+            raise PathError(f"unknown default path {key!r}: expected some of {', '.join(DEFAULT_PATHS)}")
     task = _Task(robot)
+    if is_shipped(robot):
+        paths = _ur5e_sized_paths(task, _CENTERS.get(robot.name, {}))
+        return {key: paths[key] for key in names}
+    paths = _ur5e_sized_paths(task, {})
+    scale = reach(robot) / reach(RobotModel.from_mjcf("ur5e"))
+    return {key: _fit(robot, task, key, _resized(paths[key], scale), scale) for key in names}
+
+
+def _ur5e_sized_paths(task: _Task, centers: dict) -> dict[str, PathSpec]:
+    """The six shapes at the UR5e's sizes around `task`'s home flange (see `default_paths`)."""
+    robot = task.robot
     plane = task.plane_name if task.kind == "plane" else None
     if task.kind == "plane" and plane is None:
         raise PathError(f"robot {robot.name}: default paths need a planar arm moving in the x-z, y-z or x-y plane")
@@ -710,7 +731,6 @@ def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
     pick, place = 0.12 * u1 + 0.05 * lateral, -0.12 * u1 - 0.05 * lateral
     points = tuple(tuple(float(c) for c in p)
                    for p in (pick - 0.05 * up, pick - 0.15 * up, place - 0.05 * up, place - 0.15 * up))
-    centers = _CENTERS.get(robot.name, {})
     c = lambda key: centers.get(key, (0.0, 0.0, 0.0))  # noqa: E731
     return {
         "a": PathSpec(kind="circle", plane=vertical, center=c("a"), radius=0.15, period=4.0),
@@ -723,7 +743,118 @@ def default_paths(robot: RobotModel) -> dict[str, PathSpec]:
     }
 
 
+# ---------------------------------------------------------------------------------------------
+# Other arms: the paths scaled to the arm's reach, and fitted into its workspace
+# ---------------------------------------------------------------------------------------------
+
+REACH_SAMPLES = 8192
+# Fallback of `_fit`, tried in order: the shape at full size moved towards the base, then shrunk.
+FIT_SHRINK = (1.0, 0.75, 0.5)
+FIT_SHIFT = 0.1  # m at UR5e scale (times the reach ratio): the Panda's hand-placed moves are 0.1-0.2 m
+
+_reach_cache: dict = {}
+_fit_cache: dict = {}
+
+
+def is_shipped(robot: RobotModel) -> bool:
+    """A shipped model, by name and file: it keeps its own (published) paths."""
+    if robot.name not in SHIPPED_ROBOTS:
+        return False
+    return Path(robot.mjcf_path).resolve() == (MODELS_DIR / f"{robot.name}.xml").resolve()
+
+
+def _robot_key(robot: RobotModel) -> tuple:
+    return (str(Path(robot.mjcf_path).resolve()), robot.mjcf_sha256, robot.flange_site)
+
+
+def first_joint_anchor(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """World position of the first joint's anchor and its unit axis. The anchor lies on the axis,
+    so it does not move with that joint; the placement is the model's, at q = qpos_ref."""
+    R = _quat_to_mat(robot.tree_quat[0])
+    axis = R @ robot.joint_axis[0]
+    return robot.tree_pos[0] + R @ robot.joint_anchor[0], axis / np.linalg.norm(axis)
+
+
+def reach(robot: RobotModel, samples: int = REACH_SAMPLES) -> float:
+    """Reach estimate (m): the largest distance from the first joint's anchor to the flange site
+    over `samples` configurations drawn uniformly (seed 0) within the joint ranges (one full turn
+    where a joint is unlimited or turns further), by the pytorch-kinematics FK of the IK.
+
+    Sampled FK rather than the sum of the link lengths: it honours joint ranges (an elbow that
+    cannot straighten), lets offsets that fold back cancel (the Panda's +-0.0825 m) and needs no
+    rule for which offsets are links. As a maximum over samples it is a lower bound; on the shipped
+    arms 8192 samples are within 0.1% of 100000. It is measured to the flange site, so wrist and
+    tool offsets count; the UR5e's estimate (0.969 m) is higher than its published 0.85 m, which is
+    why the scale of other arms is this estimate over the UR5e's own, like for like.
+    """
+    key = _robot_key(robot) + (samples,)
+    if key not in _reach_cache:
+        lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
+        turn = hi - lo >= 2 * np.pi  # FK is 2 pi periodic: one turn covers such a joint
+        lo, hi = np.where(turn, -np.pi, lo), np.where(turn, np.pi, hi)
+        q = np.random.default_rng(0).uniform(lo, hi, (samples, robot.n))
+        anchor, _ = first_joint_anchor(robot)
+        pos = _Task(robot).fk(q)[0]
+        _reach_cache[key] = float(np.linalg.norm(pos - anchor, axis=1).max())
+    return _reach_cache[key]
+
+
+def _resized(spec: PathSpec, factor: float, center=None) -> PathSpec:
+    """`spec` with every length times `factor` (periods and times kept), and its centre replaced."""
+    return dataclasses.replace(
+        spec, radius=spec.radius * factor, amplitude=spec.amplitude * factor, side=spec.side * factor,
+        rise=spec.rise * factor, length=spec.length * factor,
+        points=tuple(tuple(c * factor for c in p) for p in spec.points),
+        center=spec.center if center is None else tuple(float(c) for c in center))
+
+
+def _shifts(robot: RobotModel, task: _Task, scale: float) -> list[np.ndarray]:
+    """Centre offsets `_fit` tries: none, back (horizontally towards the first joint's axis), down,
+    and both; each FIT_SHIFT * scale long, kept in the plane of a planar arm (a direction with
+    nothing left in it is dropped)."""
+    anchor, _ = first_joint_anchor(robot)
+    keep = np.eye(3) if task.kind != "plane" else np.eye(3) - np.outer(task.normal, task.normal)
+    back = (anchor - task.home_pos) * [1.0, 1.0, 0.0]
+    units = []
+    for d in (keep @ back, keep @ np.array([0.0, 0.0, -1.0])):
+        if np.linalg.norm(d) > 1e-6:
+            units.append(d / np.linalg.norm(d))
+    if len(units) == 2:
+        units.append(units[0] + units[1])
+    return [np.zeros(3)] + [u * FIT_SHIFT * scale for u in units]
+
+
+def _fit(robot: RobotModel, task: _Task, key: str, spec: PathSpec, scale: float) -> PathSpec:
+    """The first of `spec` moved (`_shifts`) and shrunk (FIT_SHRINK) that `joint_reference` accepts
+    from the home pose over the scenario's duration (reachable, in range, below the speed limits,
+    continuous). Deterministic, so the outcome (a path or the error) is cached per model file,
+    flange site and path."""
+    cache = _robot_key(robot) + (key, spec, FIT_SHRINK)
+    if isinstance(_fit_cache.get(cache), str):
+        raise PathError(_fit_cache[cache])
+    if cache in _fit_cache:
+        return _fit_cache[cache]
+    duration = DEFAULT_DURATIONS.get(key) or via_duration(spec)
+    last = None
+    for shrink in FIT_SHRINK:
+        for shift in _shifts(robot, task, scale):
+            candidate = _resized(spec, shrink, np.array(spec.center) + shift)
+            try:
+                joint_reference(robot, candidate, duration, robot.timestep)
+            except PathError as exc:
+                last = exc
+                continue
+            _fit_cache[cache] = candidate
+            return candidate
+    _fit_cache[cache] = (
+        f"scenario {key}: the {spec.kind} path cannot be fitted into the workspace of {robot.name} "
+        f"(sizes x{scale:.3f} of the UR5e's by reach {reach(robot):.3f} m, moved up to "
+        f"{FIT_SHIFT * scale:.3f} m towards the base and shrunk to x{FIT_SHRINK[-1]}): {last}")
+    raise PathError(_fit_cache[cache])
+
+
 __all__ = [
-    "DEFAULT_DURATIONS", "JointReference", "KINDS", "PLANES", "PathError", "PathSpec", "cartesian_path",
-    "default_paths", "joint_reference", "motion_plane_normal", "via_duration",
+    "DEFAULT_DURATIONS", "DEFAULT_PATHS", "JointReference", "KINDS", "PLANES", "PathError", "PathSpec", "cartesian_path",
+    "default_paths", "first_joint_anchor", "is_shipped", "joint_reference", "motion_plane_normal", "reach",
+    "via_duration",
 ]

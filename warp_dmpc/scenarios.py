@@ -31,7 +31,7 @@ from .config import (
     load_toml,
     to_dict,
 )
-from .paths import PathSpec, default_paths, motion_plane_normal, via_duration
+from .paths import DEFAULT_PATHS, PathSpec, default_paths, motion_plane_normal, via_duration
 from .robots.model import RobotModel
 
 # Which link plays which role in the scenario table, per shipped robot; other arms by position.
@@ -146,41 +146,43 @@ NO_RANDOMIZATION = Randomization((1.0, 1.0), 0.0, (1.0, 1.0), (1.0, 1.0), (1.0, 
 UR5E_MOVING_MASS = 16.9949  # kg: the forces and payloads of the table are the UR5e's
 
 
-def builtin_scenarios(robot: RobotModel) -> dict[str, Scenario]:
-    """The six scenarios of METHOD section 9 for `robot`, keyed "a" to "f".
+def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
+    """The six scenarios of METHOD section 9 for `robot`, keyed "a" to "f" (or those in `names`).
 
     The table's forces and payloads are the UR5e's; another arm gets them scaled by its moving
     mass (the Panda: x0.99, the 2 kg planar arm: x0.12), so that each task stays within the
-    arm's torque limits as it does for the UR5e."""
-    paths = default_paths(robot)
+    arm's torque limits as it does for the UR5e. A user's arm gets the paths scaled to its reach
+    and fitted into its workspace (`paths.default_paths`): only the named ones, as each is checked."""
+    paths = default_paths(robot, names)
     k = 1.0 if robot.name == "ur5e" else robot.total_mass / UR5E_MOVING_MASS
     link = lambda role: role_link(robot, role)  # noqa: E731
     normal = motion_plane_normal(robot)
     force = lambda f: tuple(k * c for c in in_motion_plane(normal, f))  # noqa: E731
-    return {
-        "a": Scenario("a", 8.0, paths["a"],
-                      (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),),
-                      description="circle, vertical plane; 40 N down on the forearm from t = 2 s"),
-        "b": Scenario("b", 12.0, paths["b"],
-                      (WrenchDisturbance(link("wrist_3"), "sinusoid", force=force((0, 30, 0)), frequency=1.0, start=1.5),),
-                      description="figure-eight, horizontal plane; 30 N lateral at 1 Hz on wrist 3"),
-        "c": Scenario("c", 8.0, paths["c"],
-                      (WrenchDisturbance(link("upper_arm"), "impulse_train", force=force((0, 0, -60)), period=1.5,
-                                         width=0.05, start=1.5),),
-                      description="square, vertical plane; 60 N impulses of 50 ms every 1.5 s on the upper arm"),
-        "d": Scenario("d", 8.0, paths["d"],
-                      (WrenchDisturbance(link("shoulder"), "ramp", force=force((50, 0, 0)), ramp_time=2.0, start=1.5),),
-                      Uncertainty(payload_changes=(PayloadChange(3.0, 2.0 * k),)),
-                      description="helix; force ramping to 50 N on the shoulder, 2 kg payload from t = 3 s"),
-        "e": Scenario("e", via_duration(paths["e"]), paths["e"],
-                      (WrenchDisturbance(link("wrist_1"), "step", force=force((0, 20, 0)), start=1.0),),
-                      Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0 * k),)),
-                      description="pick and place through four via points; 3 kg picked at the second, 20 N on wrist 1"),
-        "f": Scenario("f", 8.0, paths["f"],
-                      (WrenchDisturbance("*", "noise", force=(25.0 * k, 25.0 * k, 25.0 * k), bandwidth=2.0, start=1.0),),
-                      Uncertainty(damping_scale=2.0, friction_loss=0.5 * k),
-                      description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
+    table = {
+        "a": lambda: Scenario("a", 8.0, paths["a"],
+                              (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),),
+                              description="circle, vertical plane; 40 N down on the forearm from t = 2 s"),
+        "b": lambda: Scenario("b", 12.0, paths["b"],
+                              (WrenchDisturbance(link("wrist_3"), "sinusoid", force=force((0, 30, 0)), frequency=1.0, start=1.5),),
+                              description="figure-eight, horizontal plane; 30 N lateral at 1 Hz on wrist 3"),
+        "c": lambda: Scenario("c", 8.0, paths["c"],
+                              (WrenchDisturbance(link("upper_arm"), "impulse_train", force=force((0, 0, -60)), period=1.5,
+                                                 width=0.05, start=1.5),),
+                              description="square, vertical plane; 60 N impulses of 50 ms every 1.5 s on the upper arm"),
+        "d": lambda: Scenario("d", 8.0, paths["d"],
+                              (WrenchDisturbance(link("shoulder"), "ramp", force=force((50, 0, 0)), ramp_time=2.0, start=1.5),),
+                              Uncertainty(payload_changes=(PayloadChange(3.0, 2.0 * k),)),
+                              description="helix; force ramping to 50 N on the shoulder, 2 kg payload from t = 3 s"),
+        "e": lambda: Scenario("e", via_duration(paths["e"]), paths["e"],
+                              (WrenchDisturbance(link("wrist_1"), "step", force=force((0, 20, 0)), start=1.0),),
+                              Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0 * k),)),
+                              description="pick and place through four via points; 3 kg picked at the second, 20 N on wrist 1"),
+        "f": lambda: Scenario("f", 8.0, paths["f"],
+                              (WrenchDisturbance("*", "noise", force=(25.0 * k, 25.0 * k, 25.0 * k), bandwidth=2.0, start=1.0),),
+                              Uncertainty(damping_scale=2.0, friction_loss=0.5 * k),
+                              description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
     }
+    return {key: table[key]() for key in paths}
 
 
 def _second_via_time(path: PathSpec) -> float:
@@ -204,11 +206,11 @@ def load_scenarios(spec: str, robot: RobotModel) -> list[Scenario]:
             raise ConfigError(f"{spec}: no [[scenario]] table")
         scenarios = [scenario_from_dict(t, f"{spec}: scenario[{i}]") for i, t in enumerate(tables)]
     else:
-        builtin = builtin_scenarios(robot)
         names = [s.strip() for s in spec.split(",") if s.strip()]
         for name in names:
-            if name not in builtin:
-                raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(builtin)} or a .toml file")
+            if name not in DEFAULT_PATHS:
+                raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(DEFAULT_PATHS)} or a .toml file")
+        builtin = builtin_scenarios(robot, names) if names else {}
         scenarios = [builtin[name] for name in names]
     if not scenarios:
         raise ConfigError("no scenario given")
