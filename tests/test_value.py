@@ -1,13 +1,14 @@
 """The value function's pieces: the torch -> Warp bridge (V_hat's gradient in the MPC's objective,
 against finite differences), the Warp -> torch bridge (the plan's adjoint is the gradient of its
-cost-to-go), the n-step targets, and that Algorithm 1's fit lowers its loss (planar2)."""
+cost-to-go), the n-step targets, the quadratic form's shape, that Algorithm 1's fit lowers its
+loss, and that the learned V_hat lets a short horizon track as a twice longer one does (planar2)."""
 
 import numpy as np
 import pytest
 import torch
 
 from warp_dmpc.config import ConfigError
-from warp_dmpc.mpc import CostConfig, SolverConfig
+from warp_dmpc.mpc import CostConfig, GradientMPC, SolverConfig
 from warp_dmpc.paths import joint_reference
 from warp_dmpc.scenarios import load_scenarios
 from warp_dmpc.value import ValueConfig, ValueLearner, ValueNet, ValueTerm, stage_costs
@@ -63,7 +64,7 @@ def test_the_plans_adjoint_is_the_gradient_of_its_cost_to_go(cpu_dynamics, start
 
 def test_n_step_targets_and_stage_costs(cpu_dynamics, starts):
     x0, refs = starts
-    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(n_step=3, value_scale=1.0), CostConfig(),
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(n_step=3, value_scale=1.0, form="mlp"), CostConfig(),
                            SolverConfig(horizon=N))
     plan = refs[0] + 0.01
     costs = stage_costs(plan, refs[0], learner.cost, learner.config)
@@ -82,8 +83,10 @@ def test_n_step_targets_and_stage_costs(cpu_dynamics, starts):
 
 def test_algorithm_1_fit_lowers_its_loss(cpu_dynamics, starts):
     x0, refs = starts
-    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(batch_size=64, seed=3, sobolev_weight=0.1), CostConfig(),
-                           SolverConfig(horizon=N))
+    # The unstructured form: the quadratic one starts near its fit (L = I), so its loss has less to lose
+    # while its bootstrapped targets move; the test below measures what it does.
+    learner = ValueLearner(cpu_dynamics["planar2"], ValueConfig(batch_size=64, seed=3, sobolev_weight=0.1, form="mlp"),
+                           CostConfig(), SolverConfig(horizon=N))
     learner.collect(x0, refs)
     assert learner.buffer.size == len(x0) and float(learner.value.scale) > 0
     history = learner.fit(300)
@@ -124,3 +127,82 @@ def test_cost_to_go_sobolev_target_is_the_gradient_of_the_summed_costs(cpu_dynam
         e[j] = 1e-6
         fd = (total(x0[0] + e) - total(x0[0] - e)) / 2e-6
         assert adjoint[j] == pytest.approx(fd, rel=1e-5, abs=1e-4 * np.abs(adjoint).max())
+
+
+def test_quadratic_value_vanishes_with_its_gradient_on_the_reference_only():
+    """V = s ||L(r)^T z||^2 + EPS: zero with a zero gradient at x = r (no pull off the reference),
+    positive elsewhere, an exact quadratic in x - r for a fixed r (its Hessian is constant and
+    positive definite), whatever the network's weights."""
+    config = ValueConfig(seed=5)
+    net = ValueNet(2, config)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+    r = torch.tensor([0.3, -1.1, 0.8, -0.2], dtype=torch.float64)
+    x = r.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(net(x, r), x)
+    assert net(r, r).item() == 0.0 and torch.all(grad == 0)
+    hess = [torch.autograd.functional.hessian(lambda x: net(x, r), r + d) for d in (0.0, 0.5, -2.0)]
+    torch.testing.assert_close(hess[1], hess[0], rtol=1e-10, atol=0)
+    torch.testing.assert_close(hess[2], hess[0], rtol=1e-10, atol=0)
+    assert torch.linalg.eigvalsh(hess[0]).min() > 2 * ValueNet.EPS * float(net.scale) * 0.99
+    e = torch.randn(100, 4, generator=g, dtype=torch.float64)
+    assert torch.all(net(r + e, r.expand(100, 4)) > 0)
+    with pytest.raises(ConfigError, match="form: unknown 'cubic'"):
+        ValueConfig(form="cubic").validate()
+
+
+def test_learned_value_lets_a_short_horizon_track_like_a_longer_one(cpu_dynamics):
+    """Deep Value MPC's claim: with V_hat as terminal cost, N = 5 tracks as well as N = 10 without
+    one. planar2, scenario a, nominal model, perturbed starts (0.1 rad, 0.3 rad/s): one round of
+    Algorithm 1 (16 plans, 200 fit steps). Measured: mean joint error 0.061 rad without V_hat at
+    N = 5, 0.038 at N = 10, 0.037 with V_hat at N = 5; final errors 0.016 and 0.0003 rad."""
+    dyn = cpu_dynamics["planar2"]
+    s = load_scenarios("a", dyn.robot)[0]
+    ref = joint_reference(dyn.robot, s.path, s.duration, dyn.robot.timestep)
+    stages = np.concatenate([ref.q[::10], ref.qd[::10]], 1)
+    rng, replans = np.random.default_rng(0), 40
+
+    def draw(m):
+        k = rng.integers(0, len(stages) - replans - 41, m)
+        return stages[k] + np.concatenate([rng.normal(0, 0.1, (m, 2)), rng.normal(0, 0.3, (m, 2))], 1), k
+
+    train_x, train_k = draw(16)
+    eval_x, eval_k = draw(6)
+    short = SolverConfig(horizon=5)
+    learner = ValueLearner(dyn, ValueConfig(), CostConfig(), short)
+    without = learner.closed_loop(stages, eval_x, eval_k, replans, mpc=GradientMPC(dyn, CostConfig(), short))
+    longer = ValueLearner(dyn, ValueConfig(), CostConfig(), SolverConfig(horizon=10))
+    twice = longer.closed_loop(stages, eval_x, eval_k, replans, mpc=GradientMPC(dyn, CostConfig(), SolverConfig(horizon=10)))
+    learner.collect(train_x, np.stack([stages[k : k + 6] for k in train_k]))
+    learner.fit(200)
+    with_value = learner.closed_loop(stages, eval_x, eval_k, replans, record=False)
+    assert with_value["mean_error_rad"] < 0.75 * without["mean_error_rad"], (with_value, without)
+    assert with_value["mean_error_rad"] < 1.1 * twice["mean_error_rad"], (with_value, twice)
+    assert with_value["final_error_rad"] < 0.1 * without["final_error_rad"], (with_value, without)
+
+
+def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamics, monkeypatch):
+    """`dmpc evaluate --value`: the V_hat `dmpc train` left beside the f_hat checkpoint is the deep
+    MPC planner's value term, at the horizon it was trained at; without one, a one-line error."""
+    import warp_dmpc.evaluate as ev
+    from warp_dmpc.generate import GenerateConfig, generate
+    from warp_dmpc.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
+
+    dyn = cpu_dynamics["planar2"]
+    generate(GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.3), tmp_path / "d.zarr")
+    fhat = train_fhat(tmp_path / "d.zarr", dyn, FHatTrainConfig(epochs=1), tmp_path / "ck").checkpoint
+    config = ev.EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05, value=True)
+    with pytest.raises(ConfigError, match="no V_hat beside the checkpoint"):
+        ev.evaluate(config, tmp_path / "refused", fhat)
+    assert not (tmp_path / "refused").exists()
+    train_value(tmp_path / "d.zarr", dyn, ValueTrainConfig(rounds=1, fit_steps=5, starts=2, eval_starts=1, replans=3,
+                                                           horizon=5), out_dir=tmp_path / "ck")
+    seen = []
+    original = ev._start_from
+    monkeypatch.setattr(ev, "_start_from", lambda ctrl, net: (original(ctrl, net), seen.append(ctrl))[0])
+    result = ev.evaluate(config, tmp_path / "run", fhat)
+    planner = seen[0].planner
+    assert isinstance(planner.value_term, ValueTerm) and planner.N == 5 and result["value_horizon"] == 5
+    assert "V_hat as terminal value, horizon 5" in (tmp_path / "run" / "report.md").read_text()

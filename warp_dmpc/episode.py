@@ -36,10 +36,10 @@ class EpisodeSpec:
     controller: ComputedTorqueConfig | DynamicInversionConfig | CascadeConfig
 
 
-def make_controller(dyn: ArmDynamics, config, dt: float, seed: int):
-    """The controller a config describes."""
+def make_controller(dyn: ArmDynamics, config, dt: float, seed: int, value_term=None):
+    """The controller a config describes; `value_term` (a trained V_hat) goes to a cascade's planner."""
     if isinstance(config, CascadeConfig):
-        return CascadeController(dyn, config, dt=dt, seed=seed)
+        return CascadeController(dyn, config, dt=dt, seed=seed, value_term=value_term)
     if isinstance(config, DynamicInversionConfig):
         return AdaptiveDynamicInversion(dyn, config, dt=dt, seed=seed)
     return ComputedTorque(dyn, config, seed=seed)

@@ -56,6 +56,9 @@ class EvaluateConfig:
     trials: int = 0  # randomised trials per scenario besides its nominal episode
     max_duration: float = float("inf")  # s, cuts every scenario short
     seed: int = 0
+    value: bool = False  # the deep MPC with the checkpoint's V_hat (vhat.ckpt beside it) as terminal
+    # value, at the horizon V_hat was trained at. Off by default: measured on the UR5e (README), the
+    # short horizon with V_hat tracked 2x worse and solved slower than N = 30 without it
 
     def validate(self) -> None:
         if self.trials < 0:
@@ -72,18 +75,29 @@ class EvaluateConfig:
 
 
 def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple:
-    """(the trained f_hat or None, {name: controller config}): with a checkpoint, every adaptive
-    network has the checkpoint's architecture, so its weights fit."""
+    """(the trained f_hat or None, {name: controller config}, the trained V_hat or None): with a
+    checkpoint, every adaptive network has the checkpoint's architecture, so its weights fit; with
+    `config.value`, the V_hat that `dmpc train` left next to it (vhat.ckpt) becomes the deep MPC's
+    terminal value, whose planner then runs at the horizon V_hat was trained at."""
+    if config.value and checkpoint is None:
+        raise ConfigError("--value: the deep MPC's V_hat comes from a checkpoint: give --checkpoint")
     if checkpoint is None:
-        net, network = None, None
+        net, network, value = None, None, None
     else:
         from .config import from_dict
-        from .train import FHatTrainConfig, load_fhat
+        from .train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 
         net, ck = load_fhat(checkpoint, expect_robot=robot.name)
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
+        vhat = Path(checkpoint).parent / VALUE_CHECKPOINT
+        if config.value and not vhat.exists():
+            raise ConfigError(f"--value: no V_hat beside the checkpoint: {vhat} not found (dmpc train --value-rounds)")
+        value = load_vhat(vhat, expect_robot=robot.name)[:2] if config.value else None
     every = controller_configs(network)
-    return net, {name: every[name] for name in config.names()}
+    if value is not None:
+        deep = every["deep-mpc"]
+        every["deep-mpc"] = replace(deep, solver=replace(deep.solver, horizon=value[1]))
+    return net, {name: every[name] for name in config.names()}, None if value is None else value[0]
 
 
 def _start_from(controller, net) -> None:
@@ -105,7 +119,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     config.validate()
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
-    net, configs = _controllers(config, robot, checkpoint)
+    net, configs, value = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
@@ -120,7 +134,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
             scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
             for name, cfg in configs.items():
-                ctrl = make_controller(dyn, cfg, robot.timestep, seed)
+                ctrl = make_controller(dyn, cfg, robot.timestep, seed, value if name == "deep-mpc" else None)
                 _start_from(ctrl, net)
                 start = time.perf_counter()
                 record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
@@ -144,6 +158,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
     figures = _copy_training_figures(checkpoint, out)
     result = {"config": to_dict(config), "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
+              "value_horizon": configs["deep-mpc"].horizon if value is not None and "deep-mpc" in configs else None,
               "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
     keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
@@ -183,7 +198,9 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
 
     lines = [f"# Evaluation: {result['robot']}", "",
              f"Scenarios {config.scenarios}, {config.trials} randomised trials each besides the nominal episode, "
-             f"seed {config.seed}; f_hat {'from ' + result['checkpoint'] if result['checkpoint'] else 'learned online from zero'}.",
+             f"seed {config.seed}; f_hat {'from ' + result['checkpoint'] if result['checkpoint'] else 'learned online from zero'}"
+             + (f"; the deep MPC with the checkpoint's V_hat as terminal value, horizon {result['value_horizon']}."
+                if result.get("value_horizon") else "; no V_hat."),
              "", "## Nominal episodes", "",
              "| scenario | controller | RMS mm | max mm | final RMS mm | worst recovery s | saturation | limit violations "
              "| solve p50 ms | solve p99 ms | real-time factor |", "|" + "---|" * 11]
@@ -227,7 +244,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     dyn = ArmDynamics(robot)
     from .plant import PlantDivergedError
 
-    net, configs = _controllers(config, robot, checkpoint)
+    net, configs, value = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     out = _out_dir(out)
     rows = []
@@ -236,7 +253,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = make_controller(dyn, cfg, robot.timestep, config.seed)
+                ctrl = make_controller(dyn, cfg, robot.timestep, config.seed, value if name == "deep-mpc" else None)
                 _start_from(ctrl, net)
                 scaled = scale_disturbances(s, factor)
                 try:

@@ -317,7 +317,8 @@ def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/
         variants = {f"N={N}": (N, ValueConfig(seed=seed)) for N in (5, 10, 20, 40)}
         variants.update({"N=10, running + terminal": (10, ValueConfig(mode="running", seed=seed)),
                          "N=10, sparse cost": (10, ValueConfig(cost="sparse", seed=seed)),
-                         "N=10, no Sobolev term": (10, ValueConfig(sobolev_weight=0.0, seed=seed))})
+                         "N=10, no Sobolev term": (10, ValueConfig(sobolev_weight=0.0, seed=seed)),
+                         "N=10, unstructured MLP value": (10, ValueConfig(form="mlp", seed=seed))})
     rows, curves = [], {}
     for label, (N, vcfg) in variants.items():
         start = time.perf_counter()

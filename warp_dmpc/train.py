@@ -641,6 +641,23 @@ def _restore_learner(learner, c, where: str) -> None:
         raise ck.CheckpointError(f"{where}: not a V_hat checkpoint of this shape ({ck._one_line(exc)})") from None
 
 
+def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
+    """(the trained V_hat as the MPC's value term, the horizon it was trained at, the checkpoint)
+    of a vhat checkpoint, checked as `load_checkpoint`."""
+    from .value import ValueConfig, ValueNet, ValueTerm
+
+    c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="vhat")
+    try:
+        configs = c.meta.get("config") or {}
+        value = from_dict(ValueConfig, configs.get("value"), "value")
+        horizon = from_dict(ValueTrainConfig, configs.get("vhat"), "vhat").horizon
+        net = ValueNet(int(c.meta["n"]), value)
+        net.load_state_dict({k[6:]: v for k, v in c.tensors.items() if k.startswith("value/")})
+    except (ConfigError, KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise ck.CheckpointError(f"{path}: its V_hat is unusable: {ck._one_line(e)}") from None
+    return ValueTerm(net, value), horizon, c
+
+
 def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_steps: int, robot: str) -> Path:
     from matplotlib.figure import Figure
 

@@ -32,6 +32,7 @@ from .mpc import CostConfig, GradientMPC, SolverConfig
 
 MODES = ("terminal", "running")
 COSTS = ("dense", "sparse")
+FORMS = ("quadratic", "mlp")
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,9 @@ class ValueConfig:
     hidden_layers: int = 3
     width: int = 64
     activation: str = "tanh"
+    form: str = "quadratic"  # quadratic: V = s ||L(r)^T e||^2 in the tracking error e, zero with a
+    # zero gradient on the reference; mlp: V = s softplus(MLP), whose gradient on the reference is
+    # whatever the fit left there, a bias that pulls every plan off the reference
     mode: str = "terminal"  # terminal: V_hat at stage N; running: at every stage too
     running_weight: float = 0.1  # running mode: V_hat's weight at stages 1 .. N-1
     cost: str = "dense"  # dense: the MPC's tracking cost; sparse: 1 outside the epsilon-ball
@@ -64,6 +68,8 @@ class ValueConfig:
             raise ConfigError(f"{where}: hidden_layers, width, n_step, batch_size and buffer_size must be >= 1")
         if self.activation not in ACTIVATIONS:
             raise ConfigError(f"{where}.activation: unknown {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}")
+        if self.form not in FORMS:
+            raise ConfigError(f"{where}.form: unknown {self.form!r}; expected one of {', '.join(FORMS)}")
         if self.mode not in MODES:
             raise ConfigError(f"{where}.mode: unknown {self.mode!r}; expected one of {', '.join(MODES)}")
         if self.sobolev_target not in ("cost-to-go", "objective"):
@@ -78,13 +84,25 @@ class ValueConfig:
 
 
 class ValueNet(nn.Module):
-    """V_hat(x, r) >= 0 from (sin q, cos q, qd, q - q_r, qd - qd_r), float64."""
+    """V_hat(x, r) >= 0, float64, in one of two forms.
+
+    quadratic: V = s (||L(r)^T z||^2 + EPS ||z||^2), z = (x - r) / error_scale: a quadratic in
+    the tracking error whose metric L L^T the MLP gives from the reference state
+    (sin q_r, cos q_r, qd_r). L is lower triangular with a softplus diagonal, so V is zero only
+    on the reference and convex in x for the MPC's solver; the MLP starts at L = I.
+    mlp: V = s softplus(MLP(sin q, cos q, qd, q - q_r, qd - qd_r)).
+    s (`scale`) and `error_scale` are set from the first plans collected (`ValueLearner.fit`)."""
+
+    EPS = 1e-3  # a floor under the metric's eigenvalues
 
     def __init__(self, n: int, config: ValueConfig = ValueConfig()):
         super().__init__()
         config.validate()
         generator = torch.Generator().manual_seed(config.seed)
-        sizes = [5 * n] + [config.width] * config.hidden_layers + [1]
+        m = 2 * n
+        quadratic = config.form == "quadratic"
+        sizes = [3 * n if quadratic else 5 * n] + [config.width] * config.hidden_layers
+        sizes.append(m * (m + 1) // 2 if quadratic else 1)
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
             linear = nn.Linear(a, b, dtype=torch.float64)
@@ -95,16 +113,32 @@ class ValueNet(nn.Module):
             layers.append(linear)
             if i < len(sizes) - 2:
                 layers.append(ACTIVATIONS[config.activation]())
+        rows, cols = torch.tril_indices(m, m)
+        self._rows, self._cols, self._diagonal = rows, cols, rows == cols
+        if quadratic:
+            with torch.no_grad():  # start at L = I (softplus(log(e - 1)) = 1): the fit bends a quadratic
+                layers[-1].weight.mul_(0.1)
+                layers[-1].bias.copy_(torch.where(self._diagonal, float(np.log(np.e - 1.0)), 0.0))
         self.mlp = nn.Sequential(*layers)
-        self.n = n
+        self.n, self.form = n, config.form
         self.register_buffer("scale", torch.tensor(config.value_scale or 1.0, dtype=torch.float64))
+        self.register_buffer("error_scale", torch.ones(m, dtype=torch.float64))
 
     def forward(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         """x, r [..., 2n] -> V_hat [...]."""
-        n = self.n
-        q, qd = x[..., :n], x[..., n:]
-        h = torch.cat([torch.sin(q), torch.cos(q), qd, q - r[..., :n], qd - r[..., n:]], dim=-1)
-        return self.scale * nn.functional.softplus(self.mlp(h)).squeeze(-1)
+        n, e = self.n, x - r
+        if self.form == "mlp":
+            q, qd = x[..., :n], x[..., n:]
+            out = self.mlp(torch.cat([torch.sin(q), torch.cos(q), qd, e], dim=-1))
+            return self.scale * nn.functional.softplus(out).squeeze(-1)
+        q_r, qd_r = r[..., :n], r[..., n:]
+        out = self.mlp(torch.cat([torch.sin(q_r), torch.cos(q_r), qd_r], dim=-1))
+        out = torch.where(self._diagonal, nn.functional.softplus(out), out)
+        L = out.new_zeros(*out.shape[:-1], 2 * n, 2 * n)
+        L[..., self._rows, self._cols] = out
+        z = e / self.error_scale
+        Lz = (L.transpose(-1, -2) @ z.unsqueeze(-1)).squeeze(-1)
+        return self.scale * ((Lz**2).sum(-1) + self.EPS * (z**2).sum(-1))
 
 
 class ValueTerm:
@@ -245,12 +279,13 @@ class ValueLearner:
         c, b = self.config, self.buffer
         if b.size == 0:
             raise ConfigError("value: the replay buffer is empty: collect plans before fitting")
-        if self.fit_steps == 0 and c.value_scale == 0.0:
-            scale = max(float(b.costs[: b.size].sum(1).mean()), 1e-9)
-            for net in (self.value, self.target):
-                net.scale.fill_(scale)
+        if self.fit_steps == 0:
+            self._set_scales()
         N, history = b.costs.shape[1], []
-        lam_norm = max(float((b.adjoint[: b.size, :-1] ** 2).sum(-1).mean()), 1e-30)
+        # Gradients compared per typical state deviation (times error_scale): in rad and rad/s
+        # alike, position adjoints are 100x the speed ones and would leave dV/dqd unfitted.
+        sigma = self.value.error_scale
+        lam_norm = max(float(((b.adjoint[: b.size, :-1] * sigma.numpy()) ** 2).sum(-1).mean()), 1e-30)
         for _ in range(steps):
             idx = self.rng.integers(0, b.size, c.batch_size)
             stage = self.rng.integers(0, N, c.batch_size)
@@ -259,7 +294,7 @@ class ValueLearner:
             v = self.value(x, r)
             (grad,) = torch.autograd.grad(v.sum(), x, create_graph=c.sobolev_weight > 0, retain_graph=True)
             value_loss = ((v - y) ** 2).mean() / (y**2).mean().clamp_min(1e-30)
-            sobolev = ((grad - lam) ** 2).sum(-1).mean() / lam_norm
+            sobolev = (((grad - lam) * sigma) ** 2).sum(-1).mean() / lam_norm
             loss = value_loss + c.sobolev_weight * sobolev
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -271,6 +306,19 @@ class ValueLearner:
             history.append({"step": self.fit_steps, "loss": loss.item(), "value_loss": value_loss.item(),
                             "sobolev_loss": sobolev.item(), "mae": (v - y).abs().mean().item()})
         return history
+
+    def _set_scales(self) -> None:
+        """V_hat's units from the first plans: s so that V_hat starts at the mean horizon cost
+        (costs span decades across robots and cost kinds), the quadratic form's error_scale the
+        RMS tracking error per state component."""
+        b, c = self.buffer, self.config
+        horizon_cost = max(float(b.costs[: b.size].sum(1).mean()), 1e-9)
+        rms = np.sqrt(((b.states[: b.size] - b.reference[: b.size]) ** 2).mean((0, 1)))
+        error_scale = torch.from_numpy(np.maximum(rms, 1e-6))
+        scale = c.value_scale or (horizon_cost if c.form == "mlp" else horizon_cost / (2 * self.n))
+        for net in (self.value, self.target):
+            net.scale.fill_(scale)
+            net.error_scale.copy_(error_scale)
 
     def closed_loop(self, stages: np.ndarray, starts: np.ndarray, offsets: np.ndarray, replans: int,
                     record: bool = True, mpc: GradientMPC | None = None) -> dict:

@@ -347,6 +347,7 @@ def evaluate(
     trials: int = typer.Option(0, min=0, help="Randomised trials per scenario besides the nominal one."),
     max_duration: float = typer.Option(float("inf"), help="Cut every scenario to at most this many seconds."),
     seed: int = typer.Option(0, help="Seed of the trials' randomisation and the controllers."),
+    value: bool = typer.Option(False, "--value", help="The deep MPC with the checkpoint's V_hat (vhat.ckpt beside it), at its training horizon."),
     sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
     video: str = typer.Option(None, help="Render this scenario's nominal episode (the last controller) to an MP4."),
     out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
@@ -360,7 +361,7 @@ def evaluate(
     from ..evaluate import EvaluateConfig, disturbance_sweep, evaluate as run
 
     cfg = EvaluateConfig(robot=robot, scenarios=scenarios, controllers=controllers, trials=trials,
-                         max_duration=max_duration, seed=seed)
+                         max_duration=max_duration, seed=seed, value=value)
     factors = None
     if sweep is not None:
         try:
