@@ -206,3 +206,29 @@ def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamic
     planner = seen[0].planner
     assert isinstance(planner.value_term, ValueTerm) and planner.N == 5 and result["value_horizon"] == 5
     assert "V_hat as terminal value, horizon 5" in (tmp_path / "run" / "report.md").read_text()
+
+
+def test_value_term_of_the_quadratic_form_equals_autograd_and_follows_new_weights():
+    """The value term's numpy path (the metric once per reference) gives V_hat and its autograd
+    gradient to rounding, terminal and running, and a fit step or a load of new weights is seen."""
+    rng = np.random.default_rng(0)
+    states, reference = rng.normal(size=(11, 12)), rng.normal(size=(11, 12))
+    for mode in ("terminal", "running"):
+        config = ValueConfig(mode=mode, seed=2, value_scale=7.0)
+        net = ValueNet(6, config)
+        with torch.no_grad():
+            net.error_scale.copy_(torch.from_numpy(rng.uniform(0.1, 1.0, 12)))
+        term = ValueTerm(net, config)
+        optimizer = torch.optim.Adam(net.parameters(), lr=0.1)
+        for _ in range(2):
+            value, grad = term(states, reference)
+            x = torch.tensor(states, requires_grad=True)
+            total = (net(x, torch.from_numpy(reference)) * torch.from_numpy(term.weights(11))).sum()
+            (expected,) = torch.autograd.grad(total, x)
+            assert value == pytest.approx(total.item(), rel=1e-12)
+            np.testing.assert_allclose(grad, expected.numpy(), rtol=1e-10, atol=1e-12 * np.abs(grad).max())
+            net(x, torch.from_numpy(reference)).sum().backward()
+            optimizer.step()  # new weights: the next call must not reuse the metric
+        fresh = ValueNet(6, ValueConfig(mode=mode, seed=9, value_scale=7.0))
+        net.load_state_dict(fresh.state_dict())
+        assert term(states, reference)[0] == pytest.approx(ValueTerm(fresh, config)(states, reference)[0], rel=1e-12)

@@ -131,24 +131,34 @@ class ValueNet(nn.Module):
             q, qd = x[..., :n], x[..., n:]
             out = self.mlp(torch.cat([torch.sin(q), torch.cos(q), qd, e], dim=-1))
             return self.scale * nn.functional.softplus(out).squeeze(-1)
+        return torch.einsum("...i,...ij,...j->...", e, self.metric(r), e)
+
+    def metric(self, r: torch.Tensor) -> torch.Tensor:
+        """The quadratic form's M(r) [..., 2n, 2n]: V_hat(x, r) = (x - r)^T M(r) (x - r), with
+        M = s D^-1 (L L^T + EPS I) D^-1 and D = diag(error_scale)."""
+        n = self.n
         q_r, qd_r = r[..., :n], r[..., n:]
         out = self.mlp(torch.cat([torch.sin(q_r), torch.cos(q_r), qd_r], dim=-1))
         out = torch.where(self._diagonal, nn.functional.softplus(out), out)
         L = out.new_zeros(*out.shape[:-1], 2 * n, 2 * n)
         L[..., self._rows, self._cols] = out
-        z = e / self.error_scale
-        Lz = (L.transpose(-1, -2) @ z.unsqueeze(-1)).squeeze(-1)
-        return self.scale * ((Lz**2).sum(-1) + self.EPS * (z**2).sum(-1))
+        inv = 1.0 / self.error_scale
+        gram = L @ L.transpose(-1, -2) + self.EPS * torch.eye(2 * n, dtype=out.dtype)
+        return self.scale * inv[:, None] * gram * inv[None, :]
 
 
 class ValueTerm:
     """The MPC's value term: (states [N+1, 2n], reference [N+1, 2n]) -> (V, dV/dstates).
 
     terminal: V_hat(x_N, r_N); running: that plus running_weight * V_hat(x_i, r_i), i = 1 .. N-1
-    (stage 0 is the fixed start). One batched torch pass with autograd per call."""
+    (stage 0 is the fixed start). The quadratic form's metric depends on the reference only, so it
+    is one torch pass per new reference (or new weights) and each solver iteration's V and
+    gradient are numpy products; the mlp form is a batched torch pass with autograd per call."""
 
     def __init__(self, net: ValueNet, config: ValueConfig):
         self.net, self.config = net, config
+        self._key, self._metric = None, None
+        self._tensors = [*net.parameters(), *net.buffers()]  # load_state_dict copies into these
 
     def weights(self, stages: int) -> np.ndarray:
         w = np.zeros(stages)
@@ -160,6 +170,8 @@ class ValueTerm:
     def __call__(self, states: np.ndarray, reference: np.ndarray) -> tuple[float, np.ndarray]:
         w = self.weights(len(states))
         rows = np.flatnonzero(w)
+        if self.net.form == "quadratic":
+            return self._quadratic(states, reference, w, rows)
         x = torch.tensor(states[rows], dtype=torch.float64, requires_grad=True)
         v = self.net(x, torch.as_tensor(reference[rows], dtype=torch.float64))
         total = (v * torch.as_tensor(w[rows])).sum()
@@ -167,6 +179,19 @@ class ValueTerm:
         out = np.zeros_like(states)
         out[rows] = grad.numpy()
         return float(total.detach()), out
+
+    def _quadratic(self, states, reference, w, rows) -> tuple[float, np.ndarray]:
+        # Parameter versions count in-place updates (Adam steps, load_state_dict): new weights, new M.
+        key = (reference[rows].tobytes(), *(t._version for t in self._tensors))
+        if key != self._key:
+            with torch.no_grad():
+                self._metric = self.net.metric(torch.as_tensor(reference[rows], dtype=torch.float64)).numpy()
+            self._key = key
+        e = states[rows] - reference[rows]
+        Me = np.einsum("rij,rj->ri", self._metric, e)
+        out = np.zeros_like(states)
+        out[rows] = 2.0 * w[rows, None] * Me
+        return float((w[rows] * (e * Me).sum(-1)).sum()), out
 
 
 def stage_costs(plan: np.ndarray, reference: np.ndarray, cost: CostConfig, config: ValueConfig) -> np.ndarray:
