@@ -84,6 +84,9 @@ def test_bench_dynamics_writes_json(tmp_path):
     [
         (["check", "ur10"], "error: unknown robot 'ur10'"),
         (["check", "/nonexistent/arm.xml"], "error: MJCF file not found"),
+        (["evaluate", "--scenarios", "q", "--out", "/nonexistent/run"], "error: unknown scenario 'q'"),
+        (["evaluate", "--robot", "ur10", "--out", "/nonexistent/run"], "error: unknown robot 'ur10'"),
+        (["evaluate", "--value", "--out", "/nonexistent/run"], "error: --value: the deep MPC's V_hat comes from a checkpoint"),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, message):
