@@ -3,6 +3,7 @@ on planar2: it learns what the model misses, beats the same MPC without adaptati
 controller of `dmpc generate`; bad configurations are refused."""
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -61,13 +62,36 @@ def test_the_plan_starts_from_the_desired_state(robots, cpu_dynamics, scenario_a
     ctrl.step(0, x[:2], x[2:])
     for k in range(1, 10):
         ctrl.step(k, x[:2] + 1e-4, x[2:])  # a measurement slightly off the plan
-    z = np.concatenate(ctrl._desired(10))[:4]
+    q_d, qd_d, qdd_d = ctrl._desired(10)
     ctrl.step(10, x[:2] + 1e-4, x[2:])
-    np.testing.assert_allclose(starts[1], z, atol=1e-12)
+    # z, with its speed in the Euler model's sense: the mean over the step before (euler_velocities)
+    h = ctrl.config.dt_mpc
+    np.testing.assert_allclose(starts[1], np.concatenate([q_d, qd_d - 0.5 * h * qdd_d]), atol=1e-12)
     assert ctrl.stats.resets == 0
     ctrl.step(20, x[:2] + 0.5, x[2:])  # far outside the tube: restart from the measurement
     np.testing.assert_allclose(starts[2][:2], x[:2] + 0.5)
     assert ctrl.stats.resets == 1
+
+
+def test_plan_speeds_are_read_in_the_euler_models_sense(robots, cpu_dynamics):
+    """Under q = a t^2 / 2 the semi-implicit Euler model's speeds are position differences, a (t - h/2):
+    the stage reference gets those, and x_d's knot speeds, the means of the steps on either side,
+    are the exact a t again (the instantaneous reading was off by a h / 2)."""
+    r, dyn = robots["planar2"], cpu_dynamics["planar2"]
+    ctrl = CascadeController(dyn, CascadeConfig(), dt=r.timestep)
+    a, h, N = np.array([2.0, -3.0]), ctrl.config.dt_mpc, ctrl.config.horizon
+    t = np.arange(0, 1.0, r.timestep)
+    ctrl.reference = SimpleNamespace(t=t, q=0.5 * a * t[:, None] ** 2, qd=a * t[:, None], qdd=np.tile(a, (len(t), 1)))
+    k = 100  # t_k = 0.1 s
+    stages = ctrl._stage_reference(k)
+    ts = t[k] + h * np.arange(N + 1)
+    np.testing.assert_allclose(stages[:, 2:], a * (ts[:, None] - h / 2), rtol=1e-9)
+    knots = ctrl._knot_velocities(stages, a * ts[0])
+    np.testing.assert_allclose(knots, a * ts[:, None], rtol=1e-9)
+    off = replace(CascadeConfig(), euler_velocities=False)
+    plain = CascadeController(dyn, off, dt=r.timestep)
+    plain.reference = ctrl.reference
+    np.testing.assert_allclose(plain._stage_reference(k)[:, 2:], a * ts[:, None], rtol=1e-9)
 
 
 def test_generate_runs_the_cascade(tmp_path):

@@ -42,7 +42,10 @@ class CascadeConfig:
 
     planner: str = "gradient"  # the gradient MPC, or MPPI on the same rollout and cost kernels
     cost: CostConfig = field(default_factory=CostConfig)
-    solver: SolverConfig = field(default_factory=SolverConfig)
+    # The plan is the inner loop's x_d: Adam's steps dither its accelerations by about the step
+    # size, a ripple the inner loop cannot follow; 10x finer steps than the MPC alone takes tracked
+    # 2-6x more precisely on the UR5e's six scenarios (README, the cascade's precision)
+    solver: SolverConfig = field(default_factory=lambda: SolverConfig(rate_acceleration=0.1))
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     inner: DynamicInversionConfig = field(default_factory=DynamicInversionConfig)
     learned_plan: bool = False  # plan on nominal + f_hat (the inner loop's, shared); False: on the
@@ -51,6 +54,10 @@ class CascadeConfig:
     # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
+    euler_velocities: bool = True  # the plan's speeds in the semi-implicit Euler model's own sense:
+    # qd_{i+1} is the mean speed over step i (q_{i+1} = q_i + h qd_{i+1}), so the stage reference
+    # gets the same (position differences), the start is shifted half a step, and x_d's knots are
+    # the means of the steps on either side. False: speeds taken as instantaneous
 
     @property
     def dt_mpc(self) -> float:
@@ -144,23 +151,39 @@ class CascadeController:
     def _stage_reference(self, k: int) -> np.ndarray:
         r = self.reference
         idx = np.minimum(k + self.hold * np.arange(self.config.horizon + 1), len(r.t) - 1)
-        return np.concatenate([r.q[idx], r.qd[idx]], axis=1)
+        qd = r.qd[idx]
+        if self.config.euler_velocities:
+            back = idx - self.hold
+            ok = back >= 0
+            qd = qd.copy()
+            qd[ok] = (r.q[idx[ok]] - r.q[back[ok]]) / self.config.dt_mpc
+        return np.concatenate([r.q[idx], qd], axis=1)
 
     def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) at step k on the plan: the cubic Hermite segment of stage i, which
         meets the plan's states (q, qd) at both of its knots, so x_d is continuous across stages
         and replans and an on-time replan's start z is the plan's own next state. Past the plan's
         end it holds the last state."""
-        k0, plan = self._plan
+        k0, plan, knot_velocity = self._plan
         n, h = self.n, self.config.dt_mpc
         s = (k - k0) * self.dt
         i = min(int(np.floor(s / h + 1e-9)), len(plan) - 2)
         u = min((s - i * h) / h, 1.0)
-        q0, v0, q1, v1 = plan[i, :n], plan[i, n:] * h, plan[i + 1, :n], plan[i + 1, n:] * h
+        q0, v0, q1, v1 = plan[i, :n], knot_velocity[i] * h, plan[i + 1, :n], knot_velocity[i + 1] * h
         q = (2 * u**3 - 3 * u**2 + 1) * q0 + (u**3 - 2 * u**2 + u) * v0 + (3 * u**2 - 2 * u**3) * q1 + (u**3 - u**2) * v1
         qd = ((6 * u**2 - 6 * u) * q0 + (3 * u**2 - 4 * u + 1) * v0 + (6 * u - 6 * u**2) * q1 + (3 * u**2 - 2 * u) * v1) / h
         qdd = ((12 * u - 6) * q0 + (6 * u - 4) * v0 + (6 - 12 * u) * q1 + (6 * u - 2) * v1) / (h * h)
         return q, qd, qdd
+
+    def _knot_velocities(self, plan: np.ndarray, start_speed: np.ndarray) -> np.ndarray:
+        """[N+1, n] x_d's speed at each stage time of a plan [N+1, 2n]; see `euler_velocities`."""
+        n = self.n
+        v = plan[:, n:].copy()
+        if self.config.euler_velocities:
+            v[0] = start_speed
+            v[1:-1] = 0.5 * (plan[1:-1, n:] + plan[2:, n:])
+            v[-1] = plan[-1, n:] + 0.5 * (plan[-1, n:] - plan[-2, n:])
+        return v
 
     def _tube_distance(self, d: np.ndarray) -> float:
         c = self.config.cost
@@ -171,13 +194,18 @@ class CascadeController:
         st = self.stats
         self._next_replan = k + self.hold  # whatever happens, the next try is a stage later
         start = x
+        r = self.reference
+        accel = r.qdd[min(k, len(r.t) - 1)]
         if self._plan is not None and self.config.replan_from == "desired":
-            k0, plan = self._plan
-            z = np.concatenate(self._desired(k)[:2])  # on time: the plan's own next state
+            q_d, qd_d, qdd_d = self._desired(k)
+            z = np.concatenate([q_d, qd_d])  # on time: the plan's own next state
             if self._tube_distance(x - z) <= self.config.reset_radius:
-                start = z
+                start, accel = z, qdd_d
             else:
                 st.resets += 1
+        speed = start[self.n:].copy()  # x_d's knot 0: the start's own (instantaneous) speed
+        if self.config.euler_velocities:  # the model's speed at the start: the mean over the step before
+            start = np.concatenate([start[: self.n], speed - 0.5 * self.config.dt_mpc * accel])
         for rollout in self._linearised:  # MPPI: f_hat expanded about the previous mean plan
             rollout.linearise(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
                               else np.vstack([self._plan[1][1:], self._plan[1][-1:]]))
@@ -191,7 +219,7 @@ class CascadeController:
         st.violation.append(result.violation)
         st.terminal_violation.append(result.terminal_violation)
         st.cost.append(result.cost)
-        self._plan = (k, result.plan.copy())
+        self._plan = (k, result.plan.copy(), self._knot_velocities(result.plan, speed))
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""
