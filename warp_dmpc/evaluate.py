@@ -29,6 +29,7 @@ from .dynamics import ArmDynamics
 from .episode import EpisodeSpec, make_controller, run_episode
 from .experiments import _constraint_violations, _out_dir, plot_tracking_errors
 from .metrics import flange_error, tracking_metrics
+from .mpc import SolverConfig
 from .paths import joint_reference
 from .robots.model import RobotModel
 from .scenarios import Randomization, load_scenarios
@@ -41,9 +42,13 @@ def controller_configs(network=None) -> dict:
     inner = DynamicInversionConfig() if network is None else DynamicInversionConfig(network=network)
     return {
         "computed-torque": ComputedTorqueConfig(),
-        "mpc": CascadeConfig(inner=replace(inner, adapt=False)),
+        # Each baseline at its best measured setting (docs/results/mpc): without adaptation the MPC
+        # must steer back from every tube reset itself, which the cascade's finer steps slow
+        # (scenario f: 42 mm at the MPC's own step, 90 at the cascade's); MPPI's sampled plan
+        # tracked 2.5 mm with speeds read as instantaneous and 4.9 in the Euler sense.
+        "mpc": CascadeConfig(inner=replace(inner, adapt=False), solver=SolverConfig()),
         "gradient-law": replace(inner, update=UpdateLawConfig(law="gradient", rate=100.0)),
-        "mppi": CascadeConfig(planner="mppi", inner=inner),
+        "mppi": CascadeConfig(planner="mppi", inner=inner, euler_velocities=False),
         "deep-mpc": CascadeConfig(inner=inner),
     }
 

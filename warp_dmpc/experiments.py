@@ -228,21 +228,24 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
     """The cascade (robust MPC + self-adaptive dynamic inversion) against the robust MPC without
     adaptation, MPPI on the same kernels and inner loop, the cascade planning with f_hat, and the
     adaptive inversion alone on the reference: tracking, recovery, saturation, limits, solve times."""
-    from .cascade import CascadeConfig, CascadeController
+    from .cascade import CascadeController
     from .episode import make_controller
-    from .mpc import SolverConfig
 
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
     chosen = [replace(s, duration=min(s.duration, max_duration)) for s in load_scenarios(scenarios, robot)]
     if controllers is None:
+        from .evaluate import controller_configs
+
+        every = controller_configs()  # the baselines at the settings `dmpc evaluate` uses
         controllers = {
-            "cascade": CascadeConfig(),
-            "mpc, no adaptation": CascadeConfig(inner=DynamicInversionConfig(adapt=False)),
-            "mppi + adaptive inner": CascadeConfig(planner="mppi"),
-            "cascade, f_hat in plan": CascadeConfig(learned_plan=True, solver=SolverConfig(residual="exact")),
-            "adaptive inversion alone": DynamicInversionConfig(),
+            "cascade": every["deep-mpc"],
+            "mpc, no adaptation": every["mpc"],
+            "mppi + adaptive inner": every["mppi"],
+            "cascade, f_hat in plan": replace(every["deep-mpc"], learned_plan=True,
+                                              solver=replace(every["deep-mpc"].solver, residual="exact")),
+            "adaptive inversion alone": every["deep-mpc"].inner,
         }
     rows, curves = [], {}
     for s in chosen:
