@@ -42,11 +42,12 @@ def controller_configs(network=None) -> dict:
     inner = DynamicInversionConfig() if network is None else DynamicInversionConfig(network=network)
     return {
         "computed-torque": ComputedTorqueConfig(),
-        # Each baseline at its best measured setting (docs/results/mpc): without adaptation the MPC
-        # must steer back from every tube reset itself, which the cascade's finer steps slow
-        # (scenario f: 42 mm at the MPC's own step, 90 at the cascade's); MPPI's sampled plan
-        # tracked 2.5 mm with speeds read as instantaneous and 4.9 in the Euler sense.
-        "mpc": CascadeConfig(inner=replace(inner, adapt=False), solver=SolverConfig()),
+        # Each baseline at its best measured setting (README, the cascade's precision): without
+        # adaptation the MPC must steer back from every tube reset itself, which the cascade's finer
+        # steps slow (UR5e f: 42 mm at the MPC's own step, 90 at the cascade's), and the Euler
+        # reading of the speeds did not help it (Panda a: 4.3 mm without, 24 with); MPPI's sampled
+        # plan tracked 2.5 mm with speeds read as instantaneous and 4.9 in the Euler sense.
+        "mpc": CascadeConfig(inner=replace(inner, adapt=False), solver=SolverConfig(), euler_velocities=False),
         "gradient-law": replace(inner, update=UpdateLawConfig(law="gradient", rate=100.0)),
         "mppi": CascadeConfig(planner="mppi", inner=inner, euler_velocities=False),
         "deep-mpc": CascadeConfig(inner=inner),
