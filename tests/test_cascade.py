@@ -36,13 +36,13 @@ def _run(robots, cpu_dynamics, scenario_a, config):
 
 
 def test_cascade_learns_what_the_mpc_alone_cannot(robots, cpu_dynamics, scenario_a):
-    """After the force steps on at 2 s the MPC without adaptation sits 8.6 mm off; the cascade
-    learns it away to about 1.4 mm over the last 0.75 s (it is still converging at 3 s), with
-    every replan's solve on time (p99 about 3 ms here) and no fault."""
+    """After the force steps on at 2 s the MPC without adaptation sits 8.5 mm off; the cascade
+    learns it away to about 0.44 mm over the last 0.75 s (1.4 mm before the Euler reading of the
+    plan's speeds and the finer steps), with every replan on time and no fault."""
     adaptive, ctrl = _run(robots, cpu_dynamics, scenario_a, CascadeConfig())
     nominal, _ = _run(robots, cpu_dynamics, scenario_a, CascadeConfig(inner=DynamicInversionConfig(adapt=False)))
     assert nominal["final_rms_mm"] > 5.0
-    assert adaptive["final_rms_mm"] < 2.0 and adaptive["final_rms_mm"] < nominal["final_rms_mm"] / 4
+    assert adaptive["final_rms_mm"] < 1.0 and adaptive["final_rms_mm"] < nominal["final_rms_mm"] / 8
     stats = ctrl.stats.summary()
     assert stats["replans"] == 300 and stats["solver_faults"] == 0 and stats["plans_violating"] == 0
     assert ctrl.inner.updates > 100
