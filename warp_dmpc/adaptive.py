@@ -98,6 +98,22 @@ class DynamicInversionConfig:
         self.update.validate(f"{where}.update")
 
 
+def seeded_linear(a: int, b: int, generator: torch.Generator) -> nn.Linear:
+    """A float64 a -> b layer with PyTorch's default bounds, U(+-1/sqrt(a)), drawn from `generator`
+    (weights, then bias) so a network's initial weights are a function of its seed."""
+    linear = nn.Linear(a, b, dtype=torch.float64)
+    with torch.no_grad():
+        bound = 1.0 / math.sqrt(a)
+        linear.weight.uniform_(-bound, bound, generator=generator)
+        linear.bias.uniform_(-bound, bound, generator=generator)
+    return linear
+
+
+def joint_features(q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    """(sin q, cos q, qd): joint angles without their 2 pi wrap."""
+    return torch.cat([torch.sin(q), torch.cos(q), qd], dim=-1)
+
+
 class UncertaintyNet(nn.Module):
     """f_hat(x): an MLP from (sin q, cos q, qd) to n joint accelerations.
 
@@ -110,12 +126,7 @@ class UncertaintyNet(nn.Module):
         sizes = [3 * n] + [config.width] * config.hidden_layers
         layers: list[nn.Module] = []
         for a, b in zip(sizes[:-1], sizes[1:]):
-            linear = nn.Linear(a, b, dtype=torch.float64)
-            with torch.no_grad():
-                bound = 1.0 / math.sqrt(a)
-                linear.weight.uniform_(-bound, bound, generator=generator)
-                linear.bias.uniform_(-bound, bound, generator=generator)
-            layers += [linear, ACTIVATIONS[config.activation]()]
+            layers += [seeded_linear(a, b, generator), ACTIVATIONS[config.activation]()]
         head = nn.Linear(sizes[-1], n, dtype=torch.float64)
         nn.init.zeros_(head.weight)
         nn.init.zeros_(head.bias)
@@ -127,8 +138,7 @@ class UncertaintyNet(nn.Module):
         self.n = n
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        q, qd = x[..., : self.n], x[..., self.n :]
-        return torch.cat([torch.sin(q), torch.cos(q), qd], dim=-1)
+        return joint_features(x[..., : self.n], x[..., self.n :])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [..., 2n] -> acceleration estimate [..., n] (rad/s^2)."""

@@ -618,10 +618,15 @@ def _learner_tensors(learner) -> dict[str, torch.Tensor]:
     return t
 
 
+def _prefixed(tensors: dict, prefix: str) -> dict:
+    """The tensors saved under `prefix` (as `_learner_tensors` writes them), the prefix taken off."""
+    return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+
 def _restore_learner(learner, c, where: str) -> None:
     try:
-        learner.value.load_state_dict({k[6:]: v for k, v in c.tensors.items() if k.startswith("value/")})
-        learner.target.load_state_dict({k[7:]: v for k, v in c.tensors.items() if k.startswith("target/")})
+        learner.value.load_state_dict(_prefixed(c.tensors, "value/"))
+        learner.target.load_state_dict(_prefixed(c.tensors, "target/"))
         state = learner.optimizer.state_dict()
         groups: dict[int, dict] = {}
         for k, v in c.tensors.items():
@@ -652,7 +657,7 @@ def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
         value = from_dict(ValueConfig, configs.get("value"), "value")
         horizon = from_dict(ValueTrainConfig, configs.get("vhat"), "vhat").horizon
         net = ValueNet(int(c.meta["n"]), value)
-        net.load_state_dict({k[6:]: v for k, v in c.tensors.items() if k.startswith("value/")})
+        net.load_state_dict(_prefixed(c.tensors, "value/"))
     except (ConfigError, KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ck.CheckpointError(f"{path}: its V_hat is unusable: {ck._one_line(e)}") from None
     return ValueTerm(net, value), horizon, c

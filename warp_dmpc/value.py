@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .adaptive import ACTIVATIONS
+from .adaptive import ACTIVATIONS, joint_features, seeded_linear
 from .config import ConfigError, check_non_negative, check_positive
 from .mpc import CostConfig, GradientMPC, SolverConfig
 
@@ -105,12 +105,7 @@ class ValueNet(nn.Module):
         sizes.append(m * (m + 1) // 2 if quadratic else 1)
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            linear = nn.Linear(a, b, dtype=torch.float64)
-            with torch.no_grad():
-                bound = 1.0 / np.sqrt(a)
-                linear.weight.uniform_(-bound, bound, generator=generator)
-                linear.bias.uniform_(-bound, bound, generator=generator)
-            layers.append(linear)
+            layers.append(seeded_linear(a, b, generator))
             if i < len(sizes) - 2:
                 layers.append(ACTIVATIONS[config.activation]())
         rows, cols = torch.tril_indices(m, m)
@@ -128,8 +123,7 @@ class ValueNet(nn.Module):
         """x, r [..., 2n] -> V_hat [...]."""
         n, e = self.n, x - r
         if self.form == "mlp":
-            q, qd = x[..., :n], x[..., n:]
-            out = self.mlp(torch.cat([torch.sin(q), torch.cos(q), qd, e], dim=-1))
+            out = self.mlp(torch.cat([joint_features(x[..., :n], x[..., n:]), e], dim=-1))
             return self.scale * nn.functional.softplus(out).squeeze(-1)
         return torch.einsum("...i,...ij,...j->...", e, self.metric(r), e)
 
@@ -137,8 +131,7 @@ class ValueNet(nn.Module):
         """The quadratic form's M(r) [..., 2n, 2n]: V_hat(x, r) = (x - r)^T M(r) (x - r), with
         M = s D^-1 (L L^T + EPS I) D^-1 and D = diag(error_scale)."""
         n = self.n
-        q_r, qd_r = r[..., :n], r[..., n:]
-        out = self.mlp(torch.cat([torch.sin(q_r), torch.cos(q_r), qd_r], dim=-1))
+        out = self.mlp(joint_features(r[..., :n], r[..., n:]))
         out = torch.where(self._diagonal, nn.functional.softplus(out), out)
         L = out.new_zeros(*out.shape[:-1], 2 * n, 2 * n)
         L[..., self._rows, self._cols] = out
