@@ -81,14 +81,14 @@ class EvaluateConfig:
 
 
 def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple:
-    """(the trained f_hat or None, {name: controller config}, the trained V_hat or None): with a
+    """(the trained f_hat or None, {name: controller config}, {name: its V_hat value term}): with a
     checkpoint, every adaptive network has the checkpoint's architecture, so its weights fit; with
     `config.value`, the V_hat that `dmpc train` left next to it (vhat.ckpt) becomes the deep MPC's
     terminal value, whose planner then runs at the horizon V_hat was trained at."""
     if config.value and checkpoint is None:
         raise ConfigError("--value: the deep MPC's V_hat comes from a checkpoint: give --checkpoint")
     if checkpoint is None:
-        net, network, value = None, None, None
+        net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
     else:
         from .config import from_dict
         from .train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
@@ -103,7 +103,8 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     if value is not None:
         deep = every["deep-mpc"]
         every["deep-mpc"] = replace(deep, solver=replace(deep.solver, horizon=value[1]))
-    return net, {name: every[name] for name in config.names()}, None if value is None else value[0]
+    configs = {name: every[name] for name in config.names()}
+    return net, configs, {"deep-mpc": value[0]} if value is not None and "deep-mpc" in configs else {}
 
 
 def _start_from(controller, net) -> None:
@@ -125,7 +126,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     config.validate()
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
-    net, configs, value = _controllers(config, robot, checkpoint)
+    net, configs, values = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
@@ -140,7 +141,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
             scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
             for name, cfg in configs.items():
-                ctrl = make_controller(dyn, cfg, robot.timestep, seed, value if name == "deep-mpc" else None)
+                ctrl = make_controller(dyn, cfg, robot.timestep, seed, values.get(name))
                 _start_from(ctrl, net)
                 start = time.perf_counter()
                 record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
@@ -164,7 +165,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
     figures = _copy_training_figures(checkpoint, out)
     result = {"config": to_dict(config), "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
-              "value_horizon": configs["deep-mpc"].horizon if value is not None and "deep-mpc" in configs else None,
+              "value_horizon": configs["deep-mpc"].horizon if "deep-mpc" in values else None,
               "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
     keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
@@ -250,7 +251,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     dyn = ArmDynamics(robot)
     from .plant import PlantDivergedError
 
-    net, configs, value = _controllers(config, robot, checkpoint)
+    net, configs, values = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
     out = _out_dir(out)
     rows = []
@@ -259,7 +260,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = make_controller(dyn, cfg, robot.timestep, config.seed, value if name == "deep-mpc" else None)
+                ctrl = make_controller(dyn, cfg, robot.timestep, config.seed, values.get(name))
                 _start_from(ctrl, net)
                 scaled = scale_disturbances(s, factor)
                 try:
