@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_dmpc.dynamics import ArmDynamics
+from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots import SHIPPED_ROBOTS, RobotModel
 
 wp.config.log_level = wp.LOG_WARNING

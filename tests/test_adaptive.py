@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.adaptive import (
-    AdaptiveDynamicInversion,
-    DynamicInversionConfig,
-    FastMLP,
-    NetworkConfig,
-    UncertaintyNet,
-    UpdateLaw,
-    UpdateLawConfig,
-)
-from warp_dmpc.config import ConfigError, Uncertainty, WrenchDisturbance
-from warp_dmpc.episode import EpisodeSpec, run_episode
-from warp_dmpc.paths import PathSpec, joint_reference
-from warp_dmpc.plant import Plant
-from warp_dmpc.scenarios import Scenario
+from warp_dmpc.control.adaptive import (
+    AdaptiveDynamicInversion, DynamicInversionConfig, FastMLP, NetworkConfig, UncertaintyNet, UpdateLaw,
+    UpdateLawConfig)
+from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.sim.paths import PathSpec, joint_reference
+from warp_dmpc.sim.plant import Plant
+from warp_dmpc.sim.scenarios import Scenario
 
 CIRCLE = PathSpec(kind="circle", plane="xz", radius=0.1, period=4.0, start_time=0.2, ramp_time=0.5)
 
@@ -241,7 +235,7 @@ def test_observer_kernel_is_batched(rng):
     """K observers in one launch: each row follows the documented update."""
     import warp as wp
 
-    from warp_dmpc.kernels.observer import observer_step_kernel
+    from warp_dmpc.control.observer_kernels import observer_step_kernel
 
     K, n, dt = 5, 3, 1e-3
     x, x_hat = rng.normal(0, 1, (K, 2 * n)), rng.normal(0, 1, (K, 2 * n))
@@ -255,7 +249,7 @@ def test_observer_kernel_is_batched(rng):
 
 def test_controllers_own_their_arrays(robots, cpu_dynamics):
     """Other single-sample calls on the same ArmDynamics (with a wrench) leave a controller alone."""
-    from warp_dmpc.controllers import ComputedTorque
+    from warp_dmpc.control.computed_torque import ComputedTorque
 
     r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
     ref = (r.home_q, np.zeros(r.n), np.zeros(r.n))

@@ -8,16 +8,16 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from warp_dmpc.adaptive import DynamicInversionConfig, NetworkConfig
-from warp_dmpc.cascade import CascadeConfig, CascadeController
-from warp_dmpc.config import ConfigError
+from warp_dmpc.control.adaptive import DynamicInversionConfig, NetworkConfig
+from warp_dmpc.control.cascade import CascadeConfig, CascadeController
+from warp_dmpc.core.config import ConfigError
 from warp_dmpc.datasets import open_dataset
-from warp_dmpc.episode import EpisodeSpec, run_episode
-from warp_dmpc.generate import GenerateConfig, generate
-from warp_dmpc.metrics import tracking_metrics
-from warp_dmpc.mpc import SolverConfig
-from warp_dmpc.paths import joint_reference
-from warp_dmpc.scenarios import load_scenarios
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.sim.metrics import tracking_metrics
+from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.scenarios import load_scenarios
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc import pk_compat
-from warp_dmpc.check import random_states
-from warp_dmpc.newton_reference import newton_accelerations, newton_step_grad
+from warp_dmpc.robots import pk_compat
+from warp_dmpc.jobs.check import random_states
+from warp_dmpc.dynamics.newton_reference import newton_accelerations, newton_step_grad
 from warp_dmpc.robots import SHIPPED_ROBOTS
 
 
@@ -63,7 +63,7 @@ def test_pytorch_kinematics_on_a_foreign_mjcf_with_joint_anchors(tmp_path):
     """Off-origin joint anchors, welded bodies and a rotated pedestal: the anchor fix matters."""
     from test_robots import FOREIGN, _box_obj
 
-    from warp_dmpc.dynamics import ArmDynamics
+    from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.robots import RobotModel
 
     _box_obj(tmp_path / "box.obj", (0.05, 0.04, 0.1))

@@ -16,20 +16,9 @@ import pytest
 import zarr
 
 from warp_dmpc.datasets import (
-    DONE,
-    FAILED,
-    PENDING,
-    DatasetError,
-    DatasetExistsError,
-    DatasetWriter,
-    choose_chunk_len,
-    config_sha256,
-    open_dataset,
-    pack,
-    unpack,
-    validate_dataset,
-)
-from warp_dmpc.errors import DmpcError
+    DONE, FAILED, PENDING, DatasetError, DatasetExistsError, DatasetWriter, choose_chunk_len, config_sha256,
+    open_dataset, pack, unpack, validate_dataset)
+from warp_dmpc.core.errors import DmpcError
 
 N_JOINTS, N_LINKS = 3, 2
 FIELDS = {

@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 
-from warp_dmpc.checkpoint import CheckpointError
-from warp_dmpc.config import ConfigError
-from warp_dmpc.errors import DmpcError
-from warp_dmpc.evaluate import EvaluateConfig, evaluate
-from warp_dmpc.generate import GenerateConfig, generate
-from warp_dmpc.train import FHatTrainConfig, train_fhat
+from warp_dmpc.learn.checkpoint import CheckpointError
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.jobs.evaluate import EvaluateConfig, evaluate
+from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.learn.train import FHatTrainConfig, train_fhat
 
 SMALL = EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque,deep-mpc", trials=1, max_duration=0.3)
 
@@ -39,7 +39,7 @@ def test_evaluate_writes_the_run_directory(tmp_path):
 
 def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypatch):
     path, trained = fhat_checkpoint
-    import warp_dmpc.evaluate as ev
+    import warp_dmpc.jobs.evaluate as ev
 
     seen = []
     original = ev._start_from
@@ -71,8 +71,8 @@ def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
     adaptive plain-gradient law later (survives 4x)."""
     from dataclasses import replace as change
 
-    from warp_dmpc.evaluate import disturbance_sweep, scale_disturbances
-    from warp_dmpc.scenarios import load_scenarios
+    from warp_dmpc.jobs.evaluate import disturbance_sweep, scale_disturbances
+    from warp_dmpc.sim.scenarios import load_scenarios
 
     s = load_scenarios("a", _planar2())[0]
     doubled = scale_disturbances(s, 2.0)

@@ -7,7 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from warp_dmpc.cli import app
-from warp_dmpc.metrics import recovery_times, tracking_metrics
+from warp_dmpc.sim.metrics import recovery_times, tracking_metrics
 
 runner = CliRunner()
 

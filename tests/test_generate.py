@@ -11,14 +11,15 @@ import pytest
 from typer.testing import CliRunner
 
 from warp_dmpc.cli import app
-from warp_dmpc.config import ConfigError, Uncertainty, WrenchDisturbance, dumps_toml
-from warp_dmpc.controllers import ComputedTorqueConfig
+from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance, dumps_toml
+from warp_dmpc.control.computed_torque import ComputedTorqueConfig
 from warp_dmpc.datasets import DONE, PENDING, open_dataset
-from warp_dmpc.episode import EpisodeSpec, run_episode
-from warp_dmpc.errors import UnknownLinkError
-from warp_dmpc.generate import GenerateConfig, generate
-from warp_dmpc.paths import joint_reference
-from warp_dmpc.scenarios import NO_RANDOMIZATION, Randomization, builtin_scenarios, load_scenarios, scenarios_to_toml_data
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.core.errors import UnknownLinkError
+from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.scenarios import (
+    NO_RANDOMIZATION, Randomization, builtin_scenarios, load_scenarios, scenarios_to_toml_data)
 
 runner = CliRunner()
 

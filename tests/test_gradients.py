@@ -5,8 +5,8 @@ import pytest
 import torch
 import warp as wp
 
-from warp_dmpc.check import random_states
-from warp_dmpc.dynamics import ArmDynamics, rollout_torch
+from warp_dmpc.jobs.check import random_states
+from warp_dmpc.dynamics.arm import ArmDynamics, rollout_torch
 
 
 def _central_difference(fn, x, eps):
@@ -127,8 +127,8 @@ def test_tape_forward_dynamics_gradient(robots, rng):
 def test_hand_written_rollout_adjoint_matches_warp_tape(robots, rng):
     """The rollout kernel is differentiable by wp.Tape too (given a workspace with gradients):
     Warp's automatic adjoint and the hand-written backward pass agree to round-off."""
-    from warp_dmpc.dynamics import _workspace
-    from warp_dmpc.kernels import dynamics as kern
+    from warp_dmpc.dynamics.arm import _workspace
+    from warp_dmpc.dynamics import kernels as kern
 
     r = robots["panda"]
     dyn = ArmDynamics(r)

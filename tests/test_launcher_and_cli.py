@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from warp_dmpc.cli import app
-from warp_dmpc.errors import NonFiniteError, ShapeError, UnknownLinkError
+from warp_dmpc.core.errors import NonFiniteError, ShapeError, UnknownLinkError
 
 runner = CliRunner()
 
@@ -62,7 +62,7 @@ def test_check_command_passes_and_writes_json(tmp_path):
 
 
 def test_check_command_fails_beyond_tolerance(tmp_path, monkeypatch):
-    import warp_dmpc.check as check
+    import warp_dmpc.jobs.check as check
 
     monkeypatch.setitem(check.TOLERANCES, "qacc_rel", 0.0)
     result = runner.invoke(app, ["check", "planar2", "--samples", "5"])

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.adaptive import ACTIVATIONS, NetworkConfig, UncertaintyNet
-from warp_dmpc.check import random_states
-from warp_dmpc.errors import ShapeError
-from warp_dmpc.model_rollout import ModelRollout, network_jacobian, torch_bridge_rollout
+from warp_dmpc.control.adaptive import ACTIVATIONS, NetworkConfig, UncertaintyNet
+from warp_dmpc.jobs.check import random_states
+from warp_dmpc.core.errors import ShapeError
+from warp_dmpc.planning.prediction import ModelRollout, network_jacobian, torch_bridge_rollout
 
 DT = 0.01  # s per stage: the MPC's default dt_mpc, ten plant steps of the shipped robots
 

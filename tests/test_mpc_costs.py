@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_dmpc.config import ConfigError
-from warp_dmpc.mpc import CostConfig, RolloutCost, tightening
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.planning.gradient import CostConfig, RolloutCost, tightening
 
 
 def _plan(robot, K, N, rng, speed=0.5):
@@ -91,8 +91,8 @@ def test_bad_cost_config():
 def test_gradient_mpc_objective_gradients_and_a_solve(robots):
     """The solver's gradients (rollout adjoint + cost Tape + setpoint Jacobian) against central
     differences, and a solve that lowers the objective, respects the torque bounds and shifts."""
-    from warp_dmpc.dynamics import ArmDynamics
-    from warp_dmpc.mpc import GradientMPC, SolverConfig
+    from warp_dmpc.dynamics.arm import ArmDynamics
+    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 
     r = robots["planar2"]
     mpc = GradientMPC(ArmDynamics(r), CostConfig(), SolverConfig(horizon=10, dt_mpc=0.01, iterations=25))
@@ -119,7 +119,7 @@ def test_gradient_mpc_objective_gradients_and_a_solve(robots):
 
 
 def test_solver_refuses_a_step_that_does_not_fit_the_plant(robots):
-    from warp_dmpc.mpc import SolverConfig
+    from warp_dmpc.planning.gradient import SolverConfig
 
     with pytest.raises(ConfigError, match="dt_mpc: 0.0025 s is not a multiple of the plant step"):
         SolverConfig(dt_mpc=0.0025).validate(robots["ur5e"])

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc import constants as rc
-from warp_dmpc.adaptive import NetworkConfig, UncertaintyNet
-from warp_dmpc.config import ConfigError
-from warp_dmpc.mpc import CostConfig, GradientMPC, RolloutCost, SolverConfig
+from warp_dmpc.planning import constants as rc
+from warp_dmpc.control.adaptive import NetworkConfig, UncertaintyNet
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.planning.gradient import CostConfig, GradientMPC, RolloutCost, SolverConfig
 
 
 def test_feasible_set_shrinks_as_w_bar_grows(robots, rng):
@@ -36,7 +36,7 @@ def test_feasible_set_shrinks_as_w_bar_grows(robots, rng):
 
 
 def _dyn(robot, cache={}):
-    from warp_dmpc.dynamics import ArmDynamics
+    from warp_dmpc.dynamics.arm import ArmDynamics
 
     if robot.name not in cache:
         cache[robot.name] = ArmDynamics(robot)
@@ -105,7 +105,7 @@ def test_solver_bad_input(robots):
         GradientMPC(dyn, CostConfig(alpha=100.0), SolverConfig(horizon=5))
     x0, ref = np.zeros(4), np.zeros((6, 4))
     mpc = GradientMPC(dyn, CostConfig(), SolverConfig(horizon=5))
-    from warp_dmpc.errors import NonFiniteError, ShapeError
+    from warp_dmpc.core.errors import NonFiniteError, ShapeError
 
     with pytest.raises(ShapeError):
         mpc.solve(x0, ref[:3])

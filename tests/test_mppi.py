@@ -4,10 +4,10 @@
 import numpy as np
 import pytest
 
-from warp_dmpc.config import ConfigError
-from warp_dmpc.dynamics import ArmDynamics
-from warp_dmpc.mpc import CostConfig, RolloutCost
-from warp_dmpc.mppi import MPPI, MPPIConfig
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.planning.gradient import CostConfig, RolloutCost
+from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.robots import RobotModel
 
 

@@ -10,18 +10,10 @@ import re
 import numpy as np
 import pytest
 
-from warp_dmpc.dynamics import ArmDynamics
-from warp_dmpc.errors import DmpcError
-from warp_dmpc.paths import (
-    DEFAULT_DURATIONS,
-    KINDS,
-    PathError,
-    PathSpec,
-    cartesian_path,
-    default_paths,
-    joint_reference,
-    via_duration,
-)
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.sim.paths import (
+    DEFAULT_DURATIONS, KINDS, PathError, PathSpec, cartesian_path, default_paths, joint_reference, via_duration)
 from warp_dmpc.robots import RobotModel
 
 ORIGIN = np.array([0.3, -0.2, 0.5])
@@ -199,7 +191,7 @@ def test_reference_of_a_foreign_mjcf_with_a_relative_mesh_folder(tmp_path):
     compiles from a string, still finds them."""
     from test_robots import FOREIGN, _box_obj
 
-    from warp_dmpc.dynamics import ArmDynamics
+    from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.robots import RobotModel
 
     (tmp_path / "meshes").mkdir()
@@ -273,7 +265,7 @@ def test_bad_grid_is_refused(robots):
 
 
 def test_jump_in_a_reference_is_a_discontinuity(robots):
-    from warp_dmpc.paths import _check_limits
+    from warp_dmpc.sim.paths import _check_limits
 
     robot = robots["planar2"]
     t = np.arange(100) * 1e-3

@@ -6,17 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from warp_dmpc.config import (
-    ConfigError,
-    PayloadChange,
-    Uncertainty,
-    WrenchDisturbance,
-    dumps_toml,
-    from_dict,
-    to_dict,
-)
-from warp_dmpc.errors import UnknownLinkError
-from warp_dmpc.plant import Plant, WrenchProfile
+from warp_dmpc.core.config import (
+    ConfigError, PayloadChange, Uncertainty, WrenchDisturbance, dumps_toml, from_dict, to_dict)
+from warp_dmpc.core.errors import UnknownLinkError
+from warp_dmpc.sim.plant import Plant, WrenchProfile
 
 
 def _profile(**kw):
@@ -171,7 +164,7 @@ def test_substeps_record_the_mean_wrench_of_the_control_step(robots):
 
 
 def test_a_diverging_simulation_is_an_error(robots):
-    from warp_dmpc.plant import PlantDivergedError
+    from warp_dmpc.sim.plant import PlantDivergedError
 
     d = (WrenchDisturbance("wrist_3_link", "step", force=(1e12, 0, 0)),)
     plant = Plant(robots["ur5e"], disturbances=d)

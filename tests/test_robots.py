@@ -4,8 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from warp_dmpc.check import compare_with_mujoco
-from warp_dmpc.errors import ModelFormatError, UnknownRobotError
+from warp_dmpc.jobs.check import compare_with_mujoco
+from warp_dmpc.core.errors import ModelFormatError, UnknownRobotError
 from warp_dmpc.robots import MODELS_DIR, RobotModel
 
 # Published figures (shared/robots/FACTS.md): joints, torque limits, speed limits, moving mass.

@@ -11,16 +11,15 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc import checkpoint as ck
-from warp_dmpc.adaptive import NetworkConfig
-from warp_dmpc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from warp_dmpc.config import ConfigError, dumps_toml, from_dict
-from warp_dmpc.constants import constants_from_dataset
+from warp_dmpc.learn import checkpoint as ck
+from warp_dmpc.control.adaptive import NetworkConfig
+from warp_dmpc.learn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from warp_dmpc.core.config import ConfigError, dumps_toml, from_dict
+from warp_dmpc.planning.constants import constants_from_dataset
 from warp_dmpc.datasets import open_dataset
-from warp_dmpc.generate import GenerateConfig, generate
-from warp_dmpc.scenarios import NO_RANDOMIZATION, builtin_scenarios, scenarios_to_toml_data
-from warp_dmpc.train import (FHatTrainConfig, TrainProgress, bench_train, fhat_targets, load_fhat,
-                             train_fhat)
+from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.sim.scenarios import NO_RANDOMIZATION, builtin_scenarios, scenarios_to_toml_data
+from warp_dmpc.learn.train import FHatTrainConfig, TrainProgress, bench_train, fhat_targets, load_fhat, train_fhat
 
 SMALL = NetworkConfig(hidden_layers=2, width=16)
 
@@ -356,7 +355,7 @@ def test_config_errors_are_one_line(change, where):
 
 def test_config_round_trips_and_refuses_unknown_keys():
     cfg = FHatTrainConfig(law="sign", network=SMALL)
-    from warp_dmpc.config import to_dict
+    from warp_dmpc.core.config import to_dict
     assert from_dict(FHatTrainConfig, to_dict(cfg)) == cfg
     with pytest.raises(ConfigError, match="lr: unknown key"):
         from_dict(FHatTrainConfig, {"lr": 1.0})
@@ -405,7 +404,7 @@ def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
     tensor (networks, Adam, replay buffer, metrics) bitwise."""
     from dataclasses import replace as change
 
-    from warp_dmpc.train import ValueTrainConfig, train_value
+    from warp_dmpc.learn.train import ValueTrainConfig, train_value
 
     cfg = ValueTrainConfig(rounds=2, fit_steps=10, starts=2, eval_starts=1, replans=5, horizon=5)
     straight = train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "a")

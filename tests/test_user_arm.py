@@ -8,20 +8,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import warp_dmpc.paths as paths_module
+import warp_dmpc.sim.paths as paths_module
 from warp_dmpc.cli import app
-from warp_dmpc.dynamics import ArmDynamics
-from warp_dmpc.paths import (
-    DEFAULT_DURATIONS,
-    FIT_SHIFT,
-    PathError,
-    default_paths,
-    first_joint_anchor,
-    is_shipped,
-    joint_reference,
-    reach,
-    via_duration,
-)
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.sim.paths import (
+    DEFAULT_DURATIONS, FIT_SHIFT, PathError, default_paths, first_joint_anchor, is_shipped, joint_reference,
+    reach, via_duration)
 from warp_dmpc.robots import MODELS_DIR, RobotModel
 
 DATA = Path(__file__).parent / "data"

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.config import ConfigError
-from warp_dmpc.mpc import CostConfig, GradientMPC, SolverConfig
-from warp_dmpc.paths import joint_reference
-from warp_dmpc.scenarios import load_scenarios
-from warp_dmpc.value import ValueConfig, ValueLearner, ValueNet, ValueTerm, stage_costs
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.scenarios import load_scenarios
+from warp_dmpc.learn.value import ValueConfig, ValueLearner, ValueNet, ValueTerm, stage_costs
 
 N = 10
 
@@ -186,9 +186,9 @@ def test_learned_value_lets_a_short_horizon_track_like_a_longer_one(cpu_dynamics
 def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamics, monkeypatch):
     """`dmpc evaluate --value`: the V_hat `dmpc train` left beside the f_hat checkpoint is the deep
     MPC planner's value term, at the horizon it was trained at; without one, a one-line error."""
-    import warp_dmpc.evaluate as ev
-    from warp_dmpc.generate import GenerateConfig, generate
-    from warp_dmpc.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
+    import warp_dmpc.jobs.evaluate as ev
+    from warp_dmpc.jobs.generate import GenerateConfig, generate
+    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
 
     dyn = cpu_dynamics["planar2"]
     generate(GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.3), tmp_path / "d.zarr")

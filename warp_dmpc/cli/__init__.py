@@ -16,7 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ..errors import DmpcError
+from warp_dmpc.core.errors import DmpcError
 
 app = typer.Typer(
     help="Self-adaptive robust deep MPC for robot arms, on differentiable Warp dynamics.",
@@ -75,7 +75,7 @@ def _fmt_limit(values) -> str:
 @handle_errors
 def robots() -> None:
     """List the shipped robot models: joints, limits and file paths."""
-    from ..robots import SHIPPED_ROBOTS, RobotModel
+    from warp_dmpc.robots import SHIPPED_ROBOTS, RobotModel
 
     table = Table(title="Shipped robots")
     for column in ("name", "joints", "moving mass kg", "torque limits N m", "speed limits rad/s", "flange", "file"):
@@ -105,8 +105,8 @@ def check(
 ) -> None:
     """Compare the Warp dynamics with MuJoCo; exit 1 when an error exceeds its tolerance."""
     _quiet_warp()
-    from ..check import compare_with_mujoco
-    from ..robots import RobotModel
+    from warp_dmpc.jobs.check import compare_with_mujoco
+    from warp_dmpc.robots import RobotModel
 
     report = compare_with_mujoco(RobotModel.from_mjcf(robot, flange_site=site), samples=samples, seed=seed)
     table = Table(title=f"Warp vs MuJoCo: {report.robot}, {samples} random states")
@@ -135,7 +135,7 @@ def bench_dynamics_cmd(
 ) -> None:
     """Warp rollout forward and forward+backward vs mujoco.rollout, K in {1, 16, 256}."""
     _quiet_warp()
-    from ..bench import bench_dynamics
+    from warp_dmpc.jobs.bench import bench_dynamics
 
     rows = bench_dynamics(robot, horizon=horizon, repeats=repeats)
     cores = os.cpu_count() or 1
@@ -170,7 +170,7 @@ def bench_generate_cmd(
 ) -> None:
     """Episodes and steps per second with 1 and 2 workers; the plant's step against a bare mj_step."""
     _quiet_warp()
-    from ..bench import bench_generate, bench_plant_step
+    from warp_dmpc.jobs.bench import bench_generate, bench_plant_step
 
     step = bench_plant_step(robot)
     rows = bench_generate(robot, episodes=episodes, max_duration=max_duration)
@@ -202,8 +202,8 @@ def experiment_adaptive(
     _quiet_warp()
     from dataclasses import replace
 
-    from ..adaptive import DynamicInversionConfig, UpdateLawConfig
-    from ..experiments import adaptive_vs_nominal
+    from warp_dmpc.control.adaptive import DynamicInversionConfig, UpdateLawConfig
+    from warp_dmpc.jobs.experiments import adaptive_vs_nominal
 
     update = UpdateLawConfig(law=law) if rate is None else UpdateLawConfig(law=law, rate=rate)
     config = replace(DynamicInversionConfig(), update=update)
@@ -225,7 +225,7 @@ def experiment_gradients(
 ) -> None:
     """Per-layer gradient norms of a deep f_hat: the plain gradient law at several rates vs the sign law."""
     _quiet_warp()
-    from ..experiments import gradient_flow
+    from warp_dmpc.jobs.experiments import gradient_flow
 
     if not duration > 0:
         raise DmpcError(f"duration: must be positive, got {duration}")
@@ -243,7 +243,7 @@ def experiment_mpc(
 ) -> None:
     """The cascade (robust MPC + adaptive inversion) vs the MPC without adaptation, MPPI, and more."""
     _quiet_warp()
-    from ..experiments import mpc_comparison
+    from warp_dmpc.jobs.experiments import mpc_comparison
 
     if not max_duration > 0:
         raise DmpcError(f"max-duration: must be positive, got {max_duration}")
@@ -277,13 +277,13 @@ def train(
     _quiet_warp()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from ..adaptive import DynamicInversionConfig
-    from ..config import ConfigError
-    from ..constants import constants_from_dataset
-    from ..datasets import open_dataset
-    from ..dynamics import ArmDynamics
-    from ..robots import RobotModel
-    from ..train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
+    from warp_dmpc.control.adaptive import DynamicInversionConfig
+    from warp_dmpc.core.config import ConfigError
+    from warp_dmpc.planning.constants import constants_from_dataset
+    from warp_dmpc.datasets import open_dataset
+    from warp_dmpc.dynamics.arm import ArmDynamics
+    from warp_dmpc.robots import RobotModel
+    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
 
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
@@ -354,11 +354,11 @@ def evaluate(
 ) -> None:
     """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
     if video is not None:
-        from ..video import ensure_gl
+        from warp_dmpc.jobs.video import ensure_gl
 
         ensure_gl()  # before mujoco's first import
     _quiet_warp()
-    from ..evaluate import EvaluateConfig, disturbance_sweep, evaluate as run
+    from warp_dmpc.jobs.evaluate import EvaluateConfig, disturbance_sweep, evaluate as run
 
     cfg = EvaluateConfig(robot=robot, scenarios=scenarios, controllers=controllers, trials=trials,
                          max_duration=max_duration, seed=seed, value=value)
@@ -394,7 +394,7 @@ def experiment_value(
 ) -> None:
     """Value-function ablations: horizon with and without V_hat, terminal vs running, dense vs sparse, Sobolev."""
     _quiet_warp()
-    from ..experiments import value_ablations
+    from warp_dmpc.jobs.experiments import value_ablations
 
     value_ablations(robot, scenario, out, rounds, fit_steps, on_done=lambda v: console.print(f"{v} done"))
     console.print((out / "value_ablations.md").read_text())
@@ -414,11 +414,11 @@ def constants(
 ) -> None:
     """Estimate the robust MPC's rho, w_bar, c_j and alpha from a dataset (nominal model)."""
     _quiet_warp()
-    from ..adaptive import DynamicInversionConfig
-    from ..constants import constants_from_dataset
-    from ..datasets import open_dataset
-    from ..dynamics import ArmDynamics
-    from ..robots import RobotModel
+    from warp_dmpc.control.adaptive import DynamicInversionConfig
+    from warp_dmpc.planning.constants import constants_from_dataset
+    from warp_dmpc.datasets import open_dataset
+    from warp_dmpc.dynamics.arm import ArmDynamics
+    from warp_dmpc.robots import RobotModel
 
     with open_dataset(dataset) as ds:
         model = RobotModel.from_mjcf(robot or ds.attrs.get("robot", ""))
@@ -449,7 +449,7 @@ def experiment_full_mode(
 ) -> None:
     """The model-free ("full") mode of f_hat against the residual mode and no adaptation."""
     _quiet_warp()
-    from ..experiments import full_mode
+    from warp_dmpc.jobs.experiments import full_mode
 
     full_mode(tuple(r.strip() for r in robots.split(",") if r.strip()), scenario, out)
     console.print((out / "full_mode.md").read_text())
@@ -464,7 +464,7 @@ def bench_control_cmd(
 ) -> None:
     """p50 and p99 latency of the adaptive control step on one core, vs the same step in plain torch."""
     _quiet_warp()
-    from ..bench import bench_control
+    from warp_dmpc.jobs.bench import bench_control
 
     rows = bench_control(robot, steps)
     table = Table(title=f"Adaptive dynamic inversion step, {robot}, scenario a, one core")
@@ -489,8 +489,8 @@ def bench_train_cmd(
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
     """Training throughput on this machine: f_hat (Adam, sign law) and V_hat (with and without the Sobolev term)."""
-    from ..train import bench_train
-    from ..value import bench_value_fit
+    from warp_dmpc.learn.train import bench_train
+    from warp_dmpc.learn.value import bench_value_fit
 
     rows = [bench_train(n=n, batch_size=batch_size, law=law, threads=1) for law in ("adam", "sign")]
     rows += [bench_value_fit(n=n, batch_size=batch_size, sobolev_weight=w) for w in (1.0, 0.0)]
@@ -519,7 +519,7 @@ def bench_mpc_cmd(
 ) -> None:
     """Replan latency of the gradient MPC with a learned f_hat, by phase, next to MPPI at the same budget."""
     _quiet_warp()
-    from ..bench import bench_mpc
+    from warp_dmpc.jobs.bench import bench_mpc
 
     result = bench_mpc(robot, horizon, iterations, replans)
     table = Table(title=f"MPC replan, {robot}, N = {horizon}, dt_mpc = {result['dt_mpc']} s, one core")
@@ -564,15 +564,15 @@ def generate(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from ..config import from_dict, load_toml
-    from ..generate import GenerateConfig, generate as run
+    from warp_dmpc.core.config import from_dict, load_toml
+    from warp_dmpc.jobs.generate import GenerateConfig, generate as run
 
     cfg = from_dict(GenerateConfig, load_toml(config), str(config)) if config else GenerateConfig()
     overrides = {"robot": robot, "scenarios": scenarios, "episodes": episodes, "seed": seed, "max_duration": max_duration}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
-    from ..adaptive import DynamicInversionConfig
-    from ..cascade import CascadeConfig
-    from ..controllers import ComputedTorqueConfig
+    from warp_dmpc.control.adaptive import DynamicInversionConfig
+    from warp_dmpc.control.cascade import CascadeConfig
+    from warp_dmpc.control.computed_torque import ComputedTorqueConfig
 
     if controller is not None:
         choices = {"computed-torque": ComputedTorqueConfig(exploration=0.02), "adaptive": DynamicInversionConfig(),
@@ -645,7 +645,7 @@ def dataset_info(
     json_path: Path = typer.Option(None, "--json", help="Also write the info as JSON to this file."),
 ) -> None:
     """Schema, robot, episodes per scenario and sizes."""
-    from ..datasets import open_dataset
+    from warp_dmpc.datasets import open_dataset
 
     with open_dataset(url) as ds:
         info = ds.info()
@@ -663,7 +663,7 @@ def dataset_info(
 @handle_errors
 def dataset_validate(url: str = typer.Argument(..., help="Dataset directory, .zarr.zip file or URL.")) -> None:
     """Check schema version, shapes, episode ends, finiteness and the MJCF hash; exit 1 on a problem."""
-    from ..datasets import open_dataset
+    from warp_dmpc.datasets import open_dataset
 
     with open_dataset(url) as ds:
         problems = ds.validate()
@@ -682,7 +682,7 @@ def dataset_pack(
     overwrite: bool = typer.Option(False, help="Replace an existing file."),
 ) -> None:
     """Pack a dataset directory into one .zarr.zip file to share."""
-    from ..datasets import pack
+    from warp_dmpc.datasets import pack
 
     pack(directory, out, overwrite=overwrite)
     console.print(f"{out}: {out.stat().st_size:,} bytes")

@@ -1,3 +1,3 @@
-from . import main
+from warp_dmpc.cli import main
 
 main()

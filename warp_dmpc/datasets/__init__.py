@@ -6,23 +6,10 @@ The format is documented in docs/dataset-format.md; `schema` names its fields an
 writes and reads it.
 """
 
-from .schema import (
-    DONE,
-    FAILED,
-    FIELDS,
-    PENDING,
-    REQUIRED_FIELDS,
-    SCHEMA_NAME,
-    SCHEMA_VERSION,
-    DatasetError,
-    DatasetExistsError,
-    FieldSpec,
-    choose_chunk_len,
-    config_sha256,
-    mjcf_sha256,
-    transition_fields,
-)
-from .store import DatasetWriter, TrajectoryDataset, open_dataset, pack, unpack, validate_dataset
+from warp_dmpc.datasets.schema import (
+    DONE, FAILED, FIELDS, PENDING, REQUIRED_FIELDS, SCHEMA_NAME, SCHEMA_VERSION, DatasetError,
+    DatasetExistsError, FieldSpec, choose_chunk_len, config_sha256, mjcf_sha256, transition_fields)
+from warp_dmpc.datasets.store import DatasetWriter, TrajectoryDataset, open_dataset, pack, unpack, validate_dataset
 
 __all__ = [
     "DONE",

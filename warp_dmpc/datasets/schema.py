@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from warp_dmpc.errors import DmpcError
+from warp_dmpc.core.errors import DmpcError
 
 SCHEMA_NAME = "warp-dmpc/trajectories"
 SCHEMA_VERSION = 1

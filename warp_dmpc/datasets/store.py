@@ -40,25 +40,10 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore, ZipStore
 
-from .schema import (
-    DONE,
-    FAILED,
-    KNOWN_SCHEMA_VERSIONS,
-    PENDING,
-    RECORDED_PACKAGES,
-    REQUIRED_ATTRS,
-    REQUIRED_USER_ATTRS,
-    SCHEMA_NAME,
-    SCHEMA_VERSION,
-    STATUS_NAMES,
-    DatasetError,
-    DatasetExistsError,
-    check_field_shapes,
-    choose_chunk_len,
-    config_sha256,
-    field_attrs,
-    mjcf_sha256,
-)
+from warp_dmpc.datasets.schema import (
+    DONE, FAILED, KNOWN_SCHEMA_VERSIONS, PENDING, RECORDED_PACKAGES, REQUIRED_ATTRS, REQUIRED_USER_ATTRS,
+    SCHEMA_NAME, SCHEMA_VERSION, STATUS_NAMES, DatasetError, DatasetExistsError, check_field_shapes,
+    choose_chunk_len, config_sha256, field_attrs, mjcf_sha256)
 
 # Codecs a dataset may use. Anything else (a plugin codec, numcodecs.* wrappers) is refused before
 # a chunk is decoded: a dataset from someone else's URL is data, never code.
@@ -683,7 +668,7 @@ class TrajectoryDataset:
         never crosses an episode boundary. episodes: indices (default every done episode); each
         must be done.
         """
-        from .transitions import TransitionDataset
+        from warp_dmpc.datasets.transitions import TransitionDataset
 
         idx = self.done_episodes() if episodes is None else [self._check_index(i) for i in episodes]
         not_done = [i for i in idx if self.status[i] != DONE]

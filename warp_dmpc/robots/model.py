@@ -25,7 +25,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ..errors import ModelFormatError, UnknownLinkError, UnknownRobotError
+from warp_dmpc.core.errors import ModelFormatError, UnknownLinkError, UnknownRobotError
 
 MODELS_DIR = Path(__file__).parent / "models"
 SHIPPED_ROBOTS = ("ur5e", "panda", "planar2")

@@ -21,18 +21,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, UpdateLawConfig
-from .cascade import CascadeConfig, CascadeController
-from .config import ConfigError, to_dict
-from .controllers import ComputedTorqueConfig
-from .dynamics import ArmDynamics
-from .episode import EpisodeSpec, make_controller, run_episode
-from .experiments import _constraint_violations, _out_dir, plot_tracking_errors
-from .metrics import flange_error, tracking_metrics
-from .mpc import SolverConfig
-from .paths import joint_reference
-from .robots.model import RobotModel
-from .scenarios import Randomization, load_scenarios
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, UpdateLawConfig
+from warp_dmpc.control.cascade import CascadeConfig, CascadeController
+from warp_dmpc.core.config import ConfigError, to_dict
+from warp_dmpc.control.computed_torque import ComputedTorqueConfig
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.sim.episode import EpisodeSpec, make_controller, run_episode
+from warp_dmpc.jobs.experiments import _constraint_violations, _out_dir, plot_tracking_errors
+from warp_dmpc.sim.metrics import flange_error, tracking_metrics
+from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.scenarios import Randomization, load_scenarios
 
 SUCCESS_MM = 10.0  # an episode succeeds when its final-window RMS stays below this (bounded error)
 
@@ -90,8 +90,8 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     if checkpoint is None:
         net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
     else:
-        from .config import from_dict
-        from .train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
+        from warp_dmpc.core.config import from_dict
+        from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 
         net, ck = load_fhat(checkpoint, expect_robot=robot.name)
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
@@ -157,7 +157,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 if trial == 0:
                     curves[(s.name, name)] = (record["t"], flange_error(record))
                     if s.name == video and name == list(configs)[-1]:
-                        from .video import render_episode
+                        from warp_dmpc.jobs.video import render_episode
 
                         videos.append(str(render_episode(robot, record, out / f"video_{s.name}_{name}.mp4")))
                 if on_done:
@@ -249,7 +249,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     config.validate()
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
-    from .plant import PlantDivergedError
+    from warp_dmpc.sim.plant import PlantDivergedError
 
     net, configs, values = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]

@@ -9,15 +9,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .adaptive import DynamicInversionConfig, NetworkConfig, UpdateLawConfig
-from .config import to_dict
-from .dynamics import ArmDynamics
-from .episode import EpisodeSpec, run_episode
-from .errors import DmpcError
-from .metrics import flange_error, tracking_metrics
-from .paths import joint_reference
-from .robots.model import RobotModel
-from .scenarios import load_scenarios
+from warp_dmpc.control.adaptive import DynamicInversionConfig, NetworkConfig, UpdateLawConfig
+from warp_dmpc.core.config import to_dict
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.sim.metrics import flange_error, tracking_metrics
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.scenarios import load_scenarios
 
 
 def _out_dir(out) -> Path:
@@ -113,8 +113,8 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .adaptive import AdaptiveDynamicInversion
-    from .plant import PlantDivergedError
+    from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
+    from warp_dmpc.sim.plant import PlantDivergedError
 
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
@@ -228,15 +228,15 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
     """The cascade (robust MPC + self-adaptive dynamic inversion) against the robust MPC without
     adaptation, MPPI on the same kernels and inner loop, the cascade planning with f_hat, and the
     adaptive inversion alone on the reference: tracking, recovery, saturation, limits, solve times."""
-    from .cascade import CascadeController
-    from .episode import make_controller
+    from warp_dmpc.control.cascade import CascadeController
+    from warp_dmpc.sim.episode import make_controller
 
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
     chosen = [replace(s, duration=min(s.duration, max_duration)) for s in load_scenarios(scenarios, robot)]
     if controllers is None:
-        from .evaluate import controller_configs
+        from warp_dmpc.jobs.evaluate import controller_configs
 
         every = controller_configs()  # the baselines at the settings `dmpc evaluate` uses
         controllers = {
@@ -297,8 +297,8 @@ def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .mpc import CostConfig, GradientMPC, SolverConfig
-    from .value import ValueConfig, ValueLearner
+    from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+    from warp_dmpc.learn.value import ValueConfig, ValueLearner
 
     out = _out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)

@@ -13,9 +13,9 @@ import math
 import mujoco
 import numpy as np
 
-from .config import ConfigError, Uncertainty, WrenchDisturbance
-from .errors import DmpcError, UnknownLinkError
-from .robots.model import RobotModel
+from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance
+from warp_dmpc.core.errors import DmpcError, UnknownLinkError
+from warp_dmpc.robots.model import RobotModel
 
 PAYLOAD_BODY = "dmpc_payload"
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import DmpcError
+from warp_dmpc.core.errors import DmpcError
 
 SCHEMA_NAME = "warp-dmpc/checkpoint"
 SCHEMA_VERSION = 1
@@ -59,7 +59,7 @@ def _one_line(e: BaseException) -> str:
 
 def package_versions() -> dict[str, str | None]:
     try:
-        from .datasets.store import _package_versions
+        from warp_dmpc.datasets.store import _package_versions
     except ImportError:  # the datasets module changed: record torch at least
         return {"torch": torch.__version__}
     return _package_versions()
@@ -70,7 +70,7 @@ def dataset_sha256(dataset) -> str:
     config (attrs["config"], which holds the MJCF hash for generated sets), robot, MJCF hash,
     episode_ends and status. Cheap (no data is read) and stable across copies, zips and URLs;
     it changes when episodes are added, finished or fail."""
-    from .datasets.schema import canonical_json
+    from warp_dmpc.datasets.schema import canonical_json
 
     a = dataset.attrs
     doc = {"config": a.get("config"), "robot": a.get("robot"), "mjcf_sha256": a.get("mjcf_sha256"),

@@ -17,7 +17,7 @@ from typing import Any
 
 import tomli_w
 
-from .errors import DmpcError
+from warp_dmpc.core.errors import DmpcError
 
 
 class ConfigError(DmpcError):

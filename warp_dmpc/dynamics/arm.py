@@ -20,9 +20,9 @@ import numpy as np
 import torch
 import warp as wp
 
-from .errors import NonFiniteError, ShapeError
-from .kernels import dynamics as kern
-from .robots.model import RobotModel
+from warp_dmpc.core.errors import NonFiniteError, ShapeError
+from warp_dmpc.dynamics import kernels as kern
+from warp_dmpc.robots.model import RobotModel
 
 _WORKSPACE_FIELDS = [name for name in kern.Workspace.vars if not name.startswith("stride")]
 

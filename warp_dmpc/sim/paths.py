@@ -44,9 +44,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import pk_compat
-from .errors import DmpcError
-from .robots.model import MODELS_DIR, SHIPPED_ROBOTS, RobotModel, _quat_to_mat
+from warp_dmpc.robots import pk_compat
+from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.robots.model import MODELS_DIR, SHIPPED_ROBOTS, RobotModel, _quat_to_mat
 
 KINDS = ("circle", "figure_eight", "square", "helix", "via_points", "line")
 PLANES = ("xz", "yz", "xy")

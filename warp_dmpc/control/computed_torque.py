@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ConfigError, check_non_negative, check_positive
-from .dynamics import ArmDynamics, PointEvaluation
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
 
 
 @dataclass(frozen=True)

@@ -11,15 +11,9 @@ Only `@wp.func`, `@wp.struct` and `@wp.kernel` live here; `warp_dmpc.model_rollo
 
 import warp as wp
 
-from .dynamics import (
-    ChainModel,
-    Workspace,
-    articulated_body_accelerations,
-    inverse_mass_solve,
-    rnea_reverse,
-    rnea_torques,
-    ws_row,
-)
+from warp_dmpc.dynamics.kernels import (
+    ChainModel, Workspace, articulated_body_accelerations, inverse_mass_solve, rnea_reverse, rnea_torques,
+    ws_row)
 
 wp.set_module_options({"enable_backward": False})
 

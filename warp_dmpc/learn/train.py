@@ -37,10 +37,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint as ck
-from .adaptive import LAWS, NetworkConfig, UncertaintyNet, UpdateLaw, UpdateLawConfig
-from .config import ConfigError, check_positive, from_dict, to_dict
-from .dynamics import ArmDynamics
+from warp_dmpc.learn import checkpoint as ck
+from warp_dmpc.control.adaptive import LAWS, NetworkConfig, UncertaintyNet, UpdateLaw, UpdateLawConfig
+from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict
+from warp_dmpc.dynamics.arm import ArmDynamics
 
 FHAT_CHECKPOINT = "fhat.ckpt"
 METRICS_CSV = "metrics_fhat.csv"
@@ -328,7 +328,7 @@ def train_fhat(dataset, dyn: ArmDynamics, config: FHatTrainConfig = FHatTrainCon
     (restored after). 1 by default: the result's bits depend on the thread count (a resume matches
     only at the same count), and on a 2-core machine with the other core busy a second thread made
     these small batches 20-100x slower (measured: about 1e5 to 3e5 transitions/s at one thread)."""
-    from .datasets import open_dataset
+    from warp_dmpc.datasets import open_dataset
 
     config.validate()
     opened = not hasattr(dataset, "transitions")
@@ -526,9 +526,9 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
     networks, Adam's state, the replay buffer, the fit's RNG), `metrics_vhat.csv` and
     `fig_value.png`. Resumed, a run ends with the same bits as an uninterrupted one: every random
     choice is a function of the seed and the round, or lives in the checkpoint."""
-    from .datasets import open_dataset
-    from .mpc import GradientMPC, SolverConfig
-    from .value import ValueConfig, ValueLearner
+    from warp_dmpc.datasets import open_dataset
+    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+    from warp_dmpc.learn.value import ValueConfig, ValueLearner
 
     config.validate()
     value = ValueConfig(seed=config.seed) if value is None else value
@@ -649,7 +649,7 @@ def _restore_learner(learner, c, where: str) -> None:
 def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
     """(the trained V_hat as the MPC's value term, the horizon it was trained at, the checkpoint)
     of a vhat checkpoint, checked as `load_checkpoint`."""
-    from .value import ValueConfig, ValueNet, ValueTerm
+    from warp_dmpc.learn.value import ValueConfig, ValueNet, ValueTerm
 
     c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="vhat")
     try:

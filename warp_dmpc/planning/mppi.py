@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ConfigError, check_non_negative, check_positive, multiple_of
-from .errors import NonFiniteError
-from .mpc import (CostConfig, RolloutCost, SolveResult, joint_inertia, reference_feedforward, setpoint_bounds,
-                  steady_torque)
-from .robots.model import RobotModel
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
+from warp_dmpc.core.errors import NonFiniteError
+from warp_dmpc.planning.gradient import (
+    CostConfig, RolloutCost, SolveResult, joint_inertia, reference_feedforward, setpoint_bounds, steady_torque)
+from warp_dmpc.robots.model import RobotModel
 
 
 @dataclass(frozen=True)

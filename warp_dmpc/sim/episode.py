@@ -10,15 +10,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
-from .cascade import CascadeConfig, CascadeController
-from .controllers import ComputedTorque, ComputedTorqueConfig
-from .datasets.schema import resolve_shapes
-from .dynamics import ArmDynamics
-from .paths import JointReference
-from .plant import Plant
-from .robots.model import RobotModel
-from .scenarios import Scenario
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from warp_dmpc.control.cascade import CascadeConfig, CascadeController
+from warp_dmpc.control.computed_torque import ComputedTorque, ComputedTorqueConfig
+from warp_dmpc.datasets.schema import resolve_shapes
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.sim.paths import JointReference
+from warp_dmpc.sim.plant import Plant
+from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.scenarios import Scenario
 
 
 def episode_fields(n: int) -> dict[str, tuple[int, ...]]:

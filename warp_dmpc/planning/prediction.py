@@ -23,10 +23,10 @@ import numpy as np
 import torch
 import warp as wp
 
-from .adaptive import ACTIVATIONS, UncertaintyNet, activate, activation_slope
-from .dynamics import ArmDynamics, _as_float64, _workspace, rollout_torch
-from .errors import ShapeError
-from .kernels import learned as kern
+from warp_dmpc.control.adaptive import ACTIVATIONS, UncertaintyNet, activate, activation_slope
+from warp_dmpc.dynamics.arm import ArmDynamics, _as_float64, _workspace, rollout_torch
+from warp_dmpc.core.errors import ShapeError
+from warp_dmpc.planning import prediction_kernels as kern
 
 
 def net_params(net: UncertaintyNet | None, device: str = "cpu") -> tuple[kern.NetParams, int, int]:

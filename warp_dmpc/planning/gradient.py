@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .config import ConfigError, check_non_negative, check_positive, multiple_of
-from .dynamics import _as_float64
-from .kernels import costs as kern
-from .robots.model import RobotModel
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
+from warp_dmpc.dynamics.arm import _as_float64
+from warp_dmpc.planning import cost_kernels as kern
+from warp_dmpc.robots.model import RobotModel
 
 
 @dataclass(frozen=True)
@@ -306,7 +306,7 @@ def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, limit: np.
     q, qd = reference[:-1, :n], reference[:-1, n:]
     qdd = (reference[1:, n:] - qd) / dt
     if net is not None:
-        from .model_rollout import network_forward
+        from warp_dmpc.planning.prediction import network_forward
 
         qdd = qdd - network_forward(net, reference[:-1])
     return np.clip(dyn.inverse_dynamics(q, qd, qdd), -limit, limit)
@@ -318,7 +318,7 @@ def steady_torque(dyn, net, q: np.ndarray) -> np.ndarray:
     zeros = np.zeros_like(q)
     torque = dyn.bias_forces(q, zeros)
     if net is not None:
-        from .model_rollout import network_forward
+        from warp_dmpc.planning.prediction import network_forward
 
         f_hat = network_forward(net, np.concatenate([q, zeros], axis=1))
         torque = torque - np.einsum("pij,pj->pi", dyn.mass_matrix(q), f_hat)
@@ -369,7 +369,7 @@ class GradientMPC:
                  net=None, dt_ctrl: float | None = None, value_term=None, constants=None):
         """constants: a `constants.RobustConstants` estimated for this robot and dt_mpc; it
         replaces the cost's rho, w_bar, alpha, c_j and P."""
-        from .model_rollout import ModelRollout
+        from warp_dmpc.planning.prediction import ModelRollout
 
         robot = dyn.robot
         solver.validate(robot, dt_ctrl)
@@ -396,7 +396,7 @@ class GradientMPC:
     def reset(self, q) -> None:
         """Start over from holding q: the steady torque at every stage, the setpoint at q, no
         multipliers."""
-        from .adaptive import UpdateLaw, UpdateLawConfig
+        from warp_dmpc.control.adaptive import UpdateLaw, UpdateLawConfig
 
         self.q_zeta = np.clip(np.array(q, dtype=np.float64), self._setpoint_lo, self._setpoint_hi)
         self.v = np.tile(steady_torque(self.dyn, self.net, self.q_zeta[None])[0], (self.N, 1))

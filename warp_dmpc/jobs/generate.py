@@ -22,18 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, check_positive, to_dict
-from .adaptive import DynamicInversionConfig
-from .cascade import CascadeConfig
-from .controllers import ComputedTorqueConfig
-from .datasets import FAILED, DatasetWriter, config_sha256
-from .dynamics import ArmDynamics
-from .episode import EpisodeSpec, episode_fields, run_episode
-from .errors import DmpcError
-from .paths import JointReference, joint_reference
-from .plant import PlantDivergedError
-from .robots.model import RobotModel
-from .scenarios import Randomization, Scenario, load_scenarios
+from warp_dmpc.core.config import ConfigError, check_positive, to_dict
+from warp_dmpc.control.adaptive import DynamicInversionConfig
+from warp_dmpc.control.cascade import CascadeConfig
+from warp_dmpc.control.computed_torque import ComputedTorqueConfig
+from warp_dmpc.datasets import FAILED, DatasetWriter, config_sha256
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.sim.episode import EpisodeSpec, episode_fields, run_episode
+from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.sim.paths import JointReference, joint_reference
+from warp_dmpc.sim.plant import PlantDivergedError
+from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.scenarios import Randomization, Scenario, load_scenarios
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,8 @@ import numpy as np
 import warp as wp
 from mujoco import rollout as mj_rollout
 
-from .dynamics import ArmDynamics
-from .robots.model import RobotModel
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.robots.model import RobotModel
 
 
 def _median_time(fn, repeats: int, device: str = "cpu") -> float:
@@ -36,7 +36,7 @@ def bench_dynamics(
     takes them as qfrc_applied (its actuators disabled), so any serial arm works. Figures are
     sample-steps per second.
     """
-    from .check import chain_indices
+    from warp_dmpc.jobs.check import chain_indices
 
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot, device)
@@ -94,8 +94,8 @@ def bench_dynamics(
 def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
     """The plant's control step (scenario a's disturbance, payload, noise) against a bare Python
     loop of mj_step that sets the same torques and wrenches, in this process."""
-    from .config import Uncertainty, WrenchDisturbance
-    from .plant import Plant
+    from warp_dmpc.core.config import Uncertainty, WrenchDisturbance
+    from warp_dmpc.sim.plant import Plant
 
     robot = RobotModel.from_mjcf(robot_name)
     disturbance = (WrenchDisturbance(robot.link_names[min(2, robot.n - 1)], "step", force=(0.0, 0.0, -40.0)),)
@@ -140,7 +140,7 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     every worker is running), which is what a long generation job sees."""
     import tempfile
 
-    from .generate import GenerateConfig, generate
+    from warp_dmpc.jobs.generate import GenerateConfig, generate
 
     config = GenerateConfig(robot=robot_name, scenarios=scenarios, episodes=episodes, max_duration=max_duration)
     rows = []
@@ -170,10 +170,10 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     skip the backward pass and the update: the figures over the update steps alone are given too."""
     import torch
 
-    from .adaptive import AdaptiveDynamicInversion
-    from .paths import joint_reference
-    from .plant import Plant
-    from .scenarios import builtin_scenarios
+    from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
+    from warp_dmpc.sim.paths import joint_reference
+    from warp_dmpc.sim.plant import Plant
+    from warp_dmpc.sim.scenarios import builtin_scenarios
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -220,12 +220,12 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
     f_hat's MLP in the Warp kernel, and through the torch bridge (one Warp step per stage)."""
     import torch
 
-    from .adaptive import NetworkConfig, UncertaintyNet
-    from .model_rollout import ModelRollout, torch_bridge_rollout
-    from .mpc import CostConfig, GradientMPC, SolverConfig
-    from .mppi import MPPI, MPPIConfig
-    from .paths import joint_reference
-    from .scenarios import builtin_scenarios
+    from warp_dmpc.control.adaptive import NetworkConfig, UncertaintyNet
+    from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
+    from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+    from warp_dmpc.planning.mppi import MPPI, MPPIConfig
+    from warp_dmpc.sim.paths import joint_reference
+    from warp_dmpc.sim.scenarios import builtin_scenarios
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, check_positive
-from .dynamics import ArmDynamics, _as_float64
-from .errors import ShapeError
-from .robots.model import RobotModel
+from warp_dmpc.core.config import ConfigError, check_positive
+from warp_dmpc.dynamics.arm import ArmDynamics, _as_float64
+from warp_dmpc.core.errors import ShapeError
+from warp_dmpc.robots.model import RobotModel
 
 _FLOATS = ("rho", "w_bar", "alpha", "p_q", "p_qd", "dt_mpc")
 _ARRAYS = ("c_q", "c_qd", "c_tau")
@@ -409,7 +409,7 @@ def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: floa
 def model_predictor(dyn: ArmDynamics, dt_mpc: float, net=None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """The MPC's one-stage map F(x, v) as a batched callable: the nominal Warp model plus f_hat
     (exact, the MLP in the kernel), one Euler step of dt_mpc (model_rollout.ModelRollout)."""
-    from .model_rollout import ModelRollout
+    from warp_dmpc.planning.prediction import ModelRollout
 
     def predict(x, v):
         rollout = ModelRollout(dyn, len(x), 1, dt_mpc, net, residual="exact")
@@ -441,7 +441,7 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
         raise ConfigError(f"{dataset.url}: needs at least 2 done episodes (one held out), has {len(episodes)}")
     if not 0.0 < holdout < 1.0:
         raise ConfigError(f"holdout: must be in (0, 1), got {holdout}")
-    from .train import split_episodes  # the same hold-out as f_hat's validation
+    from warp_dmpc.learn.train import split_episodes  # the same hold-out as f_hat's validation
 
     fit, held = split_episodes(dataset, holdout)
     fields = ["q", "qd", "tau_applied", "q_ref"]

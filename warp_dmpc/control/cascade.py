@@ -23,14 +23,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, StepInfo
-from .config import ConfigError, multiple_of
-from .constants import p_norm
-from .dynamics import ArmDynamics
-from .model_rollout import ModelRollout
-from .mpc import CostConfig, GradientMPC, SolverConfig
-from .mppi import MPPI, MPPIConfig
-from .paths import JointReference
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, StepInfo
+from warp_dmpc.core.config import ConfigError, multiple_of
+from warp_dmpc.planning.constants import p_norm
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.planning.prediction import ModelRollout
+from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+from warp_dmpc.planning.mppi import MPPI, MPPIConfig
+from warp_dmpc.sim.paths import JointReference
 
 PLANNERS = ("gradient", "mppi")
 

@@ -22,9 +22,9 @@ import torch
 import warp as wp
 from torch import nn
 
-from .config import ConfigError, check_non_negative, check_positive
-from .dynamics import ArmDynamics, PointEvaluation
-from .kernels.observer import observer_step_kernel
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
+from warp_dmpc.control.observer_kernels import observer_step_kernel
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "softplus": nn.Softplus}
 MODES = ("residual", "full")

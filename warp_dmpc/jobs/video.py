@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DmpcError
+from warp_dmpc.core.errors import DmpcError
 
 FORCE_SCALE = 0.006  # m of line per N
 
