@@ -16,7 +16,7 @@ from warp_dmpc.sim.paths import (
     reach, via_duration)
 from warp_dmpc.robots import MODELS_DIR, RobotModel
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 ARM = DATA / "arm6.xml"
 
 
