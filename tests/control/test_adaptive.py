@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.control.adaptive import (
-    AdaptiveDynamicInversion, DynamicInversionConfig, FastMLP, NetworkConfig, UncertaintyNet, UpdateLaw,
-    UpdateLawConfig)
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
+from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
 from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import PathSpec, joint_reference

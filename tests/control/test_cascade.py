@@ -8,7 +8,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from warp_dmpc.control.adaptive import DynamicInversionConfig, NetworkConfig
+from warp_dmpc.control.adaptive import DynamicInversionConfig
+from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.datasets import open_dataset

@@ -127,7 +127,7 @@ def test_tape_forward_dynamics_gradient(robots, rng):
 def test_hand_written_rollout_adjoint_matches_warp_tape(robots, rng):
     """The rollout kernel is differentiable by wp.Tape too (given a workspace with gradients):
     Warp's automatic adjoint and the hand-written backward pass agree to round-off."""
-    from warp_dmpc.dynamics.arm import _workspace
+    from warp_dmpc.dynamics.arm import workspace
     from warp_dmpc.dynamics import kernels as kern
 
     r = robots["panda"]
@@ -147,7 +147,7 @@ def test_hand_written_rollout_adjoint_matches_warp_tape(robots, rng):
         "qdd": wp.zeros((K, T, n), dtype=wp.float64, requires_grad=True),
         "x": wp.zeros((K, T + 1, 2 * n), dtype=wp.float64, requires_grad=True),
     }
-    ws = _workspace(K, T, n, "cpu", requires_grad=True, used_by="rollout")
+    ws = workspace(K, T, n, "cpu", requires_grad=True, used_by="rollout")
     dt = wp.float64(r.timestep)
     tape = wp.Tape()
     with tape:

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from warp_dmpc.learn import checkpoint as ck
-from warp_dmpc.control.adaptive import NetworkConfig
+from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.learn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from warp_dmpc.core.config import ConfigError, dumps_toml, from_dict
 from warp_dmpc.planning.constants import constants_from_dataset

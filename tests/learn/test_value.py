@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+from warp_dmpc.planning.cost import CostConfig
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios
 from warp_dmpc.learn.value import ValueConfig, ValueLearner, ValueNet, ValueTerm, stage_costs

@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.planning.gradient import CostConfig, RolloutCost, tightening
+from warp_dmpc.planning.cost import CostConfig, RolloutCost, tightening
 
 
 def _plan(robot, K, N, rng, speed=0.5):

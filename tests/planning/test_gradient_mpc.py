@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from warp_dmpc.planning import constants as rc
-from warp_dmpc.control.adaptive import NetworkConfig, UncertaintyNet
+from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.planning.gradient import CostConfig, GradientMPC, RolloutCost, SolverConfig
+from warp_dmpc.planning.cost import CostConfig, RolloutCost
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 
 
 def test_feasible_set_shrinks_as_w_bar_grows(robots, rng):

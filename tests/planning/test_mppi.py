@@ -6,7 +6,7 @@ import pytest
 
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.planning.gradient import CostConfig, RolloutCost
+from warp_dmpc.planning.cost import CostConfig, RolloutCost
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.robots import RobotModel
 

@@ -202,7 +202,8 @@ def experiment_adaptive(
     _quiet_warp()
     from dataclasses import replace
 
-    from warp_dmpc.control.adaptive import DynamicInversionConfig, UpdateLawConfig
+    from warp_dmpc.control.adaptive import DynamicInversionConfig
+    from warp_dmpc.nets.update_laws import UpdateLawConfig
     from warp_dmpc.jobs.experiments import adaptive_vs_nominal
 
     update = UpdateLawConfig(law=law) if rate is None else UpdateLawConfig(law=law, rate=rate)

@@ -14,40 +14,17 @@ In `full` mode the network estimates the whole drift: u = M(q) (qdd_d - ... - f_
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 import warp as wp
-from torch import nn
 
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
 from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
 from warp_dmpc.control.observer_kernels import observer_step_kernel
-
-ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "softplus": nn.Softplus}
-MODES = ("residual", "full")
-LAWS = ("sign", "gradient", "adam")
-BOUNDS = ("projection", "sigma")
-
-
-@dataclass(frozen=True)
-class NetworkConfig:
-    hidden_layers: int = 4
-    width: int = 64
-    activation: str = "tanh"
-    mode: str = "residual"  # residual: qdd = a_nominal(x, u) + f_hat(x); full: qdd = M^-1 u + f_hat(x)
-    output_scale: float = 10.0  # rad/s^2 per unit of the network's output
-
-    def validate(self, where: str = "network") -> None:
-        if self.hidden_layers < 1 or self.width < 1:
-            raise ConfigError(f"{where}: hidden_layers and width must be >= 1, got {self.hidden_layers}, {self.width}")
-        if self.activation not in ACTIVATIONS:
-            raise ConfigError(f"{where}.activation: unknown {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}")
-        if self.mode not in MODES:
-            raise ConfigError(f"{where}.mode: unknown {self.mode!r}; expected one of {', '.join(MODES)}")
-        check_positive(where, output_scale=self.output_scale)
+from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
+from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
 
 
 @dataclass(frozen=True)
@@ -60,26 +37,6 @@ class ObserverConfig:
     def validate(self, where: str = "observer") -> None:
         check_positive(where, gain_q=self.gain_q, gain_qd=self.gain_qd)
         check_non_negative(where, weight_q=self.weight_q, weight_qd=self.weight_qd)
-
-
-@dataclass(frozen=True)
-class UpdateLawConfig:
-    law: str = "sign"
-    rate: float = 1e-3  # eta: per step (sign: the step itself; gradient: times the gradient; adam: lr)
-    bound: float = 20.0  # Frobenius norm bound of every parameter tensor
-    bound_mode: str = "projection"  # projection onto the bound, or sigma-modification (leakage)
-    sigma: float = 0.01  # sigma-modification: W <- W - eta (update + sigma W), on every update
-    dead_zone: float = 1e-4  # rad/s: no update while every observer velocity error is below this
-    # (the sign of a vanishing gradient is still +-1: without a dead zone the weights random-walk;
-    # 1e-4 rad/s sits above the residual of the plant's discrete step, about 2e-5 rad/s)
-
-    def validate(self, where: str = "update") -> None:
-        if self.law not in LAWS:
-            raise ConfigError(f"{where}.law: unknown {self.law!r}; expected one of {', '.join(LAWS)}")
-        if self.bound_mode not in BOUNDS:
-            raise ConfigError(f"{where}.bound_mode: unknown {self.bound_mode!r}; expected one of {', '.join(BOUNDS)}")
-        check_positive(where, rate=self.rate, bound=self.bound)
-        check_non_negative(where, sigma=self.sigma, dead_zone=self.dead_zone)
 
 
 @dataclass(frozen=True)
@@ -96,177 +53,6 @@ class DynamicInversionConfig:
         self.network.validate(f"{where}.network")
         self.observer.validate(f"{where}.observer")
         self.update.validate(f"{where}.update")
-
-
-def seeded_linear(a: int, b: int, generator: torch.Generator) -> nn.Linear:
-    """A float64 a -> b layer with PyTorch's default bounds, U(+-1/sqrt(a)), drawn from `generator`
-    (weights, then bias) so a network's initial weights are a function of its seed."""
-    linear = nn.Linear(a, b, dtype=torch.float64)
-    with torch.no_grad():
-        bound = 1.0 / math.sqrt(a)
-        linear.weight.uniform_(-bound, bound, generator=generator)
-        linear.bias.uniform_(-bound, bound, generator=generator)
-    return linear
-
-
-def joint_features(q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
-    """(sin q, cos q, qd): joint angles without their 2 pi wrap."""
-    return torch.cat([torch.sin(q), torch.cos(q), qd], dim=-1)
-
-
-class UncertaintyNet(nn.Module):
-    """f_hat(x): an MLP from (sin q, cos q, qd) to n joint accelerations.
-
-    The last layer starts at zero, so adaptation starts from the nominal model."""
-
-    def __init__(self, n: int, config: NetworkConfig = NetworkConfig(), seed: int = 0):
-        super().__init__()
-        config.validate()
-        generator = torch.Generator().manual_seed(seed)
-        sizes = [3 * n] + [config.width] * config.hidden_layers
-        layers: list[nn.Module] = []
-        for a, b in zip(sizes[:-1], sizes[1:]):
-            layers += [seeded_linear(a, b, generator), ACTIVATIONS[config.activation]()]
-        head = nn.Linear(sizes[-1], n, dtype=torch.float64)
-        nn.init.zeros_(head.weight)
-        nn.init.zeros_(head.bias)
-        self.body = nn.Sequential(*layers)
-        self.head = head
-        self.scale = config.output_scale
-        self.activation = config.activation
-        self.mode = config.mode
-        self.n = n
-
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        return joint_features(x[..., : self.n], x[..., self.n :])
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [..., 2n] -> acceleration estimate [..., n] (rad/s^2)."""
-        return self.scale * self.head(self.body(self.features(x)))
-
-    def linear_layers(self) -> list[nn.Linear]:
-        return [m for m in self.body if isinstance(m, nn.Linear)] + [self.head]
-
-
-def activate(name: str, z: np.ndarray) -> np.ndarray:
-    """The named activation, elementwise in numpy (torch's, as in ACTIVATIONS)."""
-    if name == "tanh":
-        return np.tanh(z)
-    if name == "relu":
-        return np.maximum(z, 0.0)
-    if name == "elu":
-        return np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))
-    if name == "silu":
-        return z / (1.0 + np.exp(-z))
-    return np.logaddexp(0.0, z)  # softplus
-
-
-def activation_slope(name: str, z: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """d activate(z)/dz from the pre-activation z and its output y."""
-    if name == "tanh":
-        return 1.0 - y * y
-    if name == "relu":
-        return (z > 0).astype(z.dtype)
-    if name == "elu":
-        return np.where(z > 0, 1.0, y + 1.0)
-    sig = 1.0 / (1.0 + np.exp(-z))
-    return sig * (1.0 + z * (1.0 - sig)) if name == "silu" else sig
-
-
-class FastMLP:
-    """The online forward and backward pass of an `UncertaintyNet`, in numpy on views of its
-    torch parameters (so every update is the torch module's too).
-
-    One sample per call: torch's per-operation overhead (about 0.7 ms for a forward, backward
-    and update of a 4 x 64 network) would leave no room in a 1 ms control step; these few
-    matrix-vector products take tens of microseconds. Checked against torch autograd in tests."""
-
-    def __init__(self, net: UncertaintyNet):
-        layers = net.linear_layers()
-        activation = net.activation
-        self.weights = [layer.weight.detach().numpy() for layer in layers]  # views, [out, in]
-        self.biases = [layer.bias.detach().numpy() for layer in layers]
-        self.params = [p for pair in zip(self.weights, self.biases) for p in pair]
-        self.activation, self.scale, self.n = activation, net.scale, net.n
-        self._inputs: list[np.ndarray] = []  # the input of every layer, from the last forward
-        self._pre: list[np.ndarray] = []  # every hidden layer's pre-activation
-        self._outputs: list[np.ndarray] = []  # every hidden layer's activation output
-
-    def forward(self, x: np.ndarray) -> np.ndarray:
-        """f_hat(x) [n] for x [2n]; keeps what `backward` needs."""
-        n = self.n
-        h = np.concatenate([np.sin(x[:n]), np.cos(x[:n]), x[n:]])
-        self._inputs, self._pre, self._outputs = [], [], []
-        for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            self._inputs.append(h)
-            z = w @ h + b
-            h = activate(self.activation, z)
-            self._pre.append(z)
-            self._outputs.append(h)
-        self._inputs.append(h)
-        return self.scale * (self.weights[-1] @ h + self.biases[-1])
-
-    def backward(self, grad_out: np.ndarray) -> list[np.ndarray]:
-        """Gradients [dW_0, db_0, dW_1, ...] of grad_out . f_hat at the last forward's input."""
-        g = self.scale * grad_out
-        grads: list[np.ndarray] = []
-        for layer in range(len(self.weights) - 1, -1, -1):
-            grads += [np.outer(g, self._inputs[layer]), g]
-            if layer > 0:
-                g = (self.weights[layer].T @ g) * activation_slope(self.activation, self._pre[layer - 1],
-                                                                   self._outputs[layer - 1])
-        # grads were collected from the last layer back: reorder to (W0, b0, W1, b1, ...)
-        pairs = [grads[i : i + 2] for i in range(0, len(grads), 2)][::-1]
-        return [t for pair in pairs for t in pair]
-
-
-class UpdateLaw:
-    """W <- Proj(W - eta sign(dL/dW)) (sign), W - eta dL/dW (gradient), or Adam; per tensor,
-    in place on numpy arrays (the torch parameters' views)."""
-
-    ADAM_BETAS = (0.9, 0.999)
-    ADAM_EPS = 1e-8
-
-    def __init__(self, params: list[np.ndarray], config: UpdateLawConfig, scales: list | None = None):
-        """scales: per parameter, an array (broadcast to it) multiplying its step: a diagonal
-        preconditioner (the MPC steps each joint's torque in proportion to its inertia)."""
-        config.validate()
-        self.params, self.config = params, config
-        self.scales = [1.0] * len(params) if scales is None else scales
-        self._m = [np.zeros_like(p) for p in params] if config.law == "adam" else []
-        self._v = [np.zeros_like(p) for p in params] if config.law == "adam" else []
-        self._t = 0
-
-    def step(self, grads: list[np.ndarray]) -> None:
-        c = self.config
-        self._t += 1
-        for i, (p, g) in enumerate(zip(self.params, grads)):
-            rate = c.rate * self.scales[i]
-            if c.law == "sign":
-                p -= rate * np.sign(g)
-            elif c.law == "gradient":
-                p -= rate * g
-            else:
-                b1, b2 = self.ADAM_BETAS
-                self._m[i] = b1 * self._m[i] + (1 - b1) * g
-                self._v[i] = b2 * self._v[i] + (1 - b2) * g * g
-                m_hat = self._m[i] / (1 - b1**self._t)
-                v_hat = self._v[i] / (1 - b2**self._t)
-                p -= rate * m_hat / (np.sqrt(v_hat) + self.ADAM_EPS)
-            if c.bound_mode == "sigma":  # (the leak is not preconditioned)
-                p *= 1.0 - c.rate * c.sigma
-            else:
-                norm = np.linalg.norm(p)
-                if norm > c.bound:
-                    p *= c.bound / norm
-
-
-    def shift(self, i: int) -> None:
-        """Advance parameter i's Adam moments by one row along axis 0, the last row repeated
-        (a receding horizon shifts its plan, and the moments must stay with their stages)."""
-        for moments in (self._m, self._v):
-            if moments:
-                moments[i][:-1] = moments[i][1:].copy()
 
 
 @dataclass

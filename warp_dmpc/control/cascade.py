@@ -25,10 +25,10 @@ import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, StepInfo
 from warp_dmpc.core.config import ConfigError, multiple_of
-from warp_dmpc.planning.constants import p_norm
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.planning.prediction import ModelRollout
-from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.sim.paths import JointReference
 
@@ -186,8 +186,7 @@ class CascadeController:
         return v
 
     def _tube_distance(self, d: np.ndarray) -> float:
-        c = self.config.cost
-        return float(p_norm(d, (c.terminal_weight, c.terminal_weight_qd, c.terminal_weight_cross)))
+        return float(p_norm(d, terminal_metric(self.config.cost)))
 
     def _replan(self, k: int, x: np.ndarray) -> None:
         clock = time.perf_counter()

@@ -27,7 +27,7 @@ from warp_dmpc.robots.model import RobotModel
 _WORKSPACE_FIELDS = [name for name in kern.Workspace.vars if not name.startswith("stride")]
 
 
-def _as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+def as_float64(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     """`value` as float64 numpy, checked against `shape` (-1: any size, shown as K) and for NaN or infinity.
 
     Raises ShapeError or NonFiniteError naming the argument."""
@@ -90,7 +90,7 @@ _USED_BY = {
 }
 
 
-def _workspace(K: int, T: int, n: int, device: str, requires_grad: bool, used_by: str = "all") -> kern.Workspace:
+def workspace(K: int, T: int, n: int, device: str, requires_grad: bool, used_by: str = "all") -> kern.Workspace:
     """Scratch for one kernel family (fields it never touches get a 1-element placeholder), rows
     sample-major (row k * T + t: one thread walks its own horizon through contiguous rows)."""
     ws = kern.Workspace()
@@ -138,20 +138,20 @@ class PointEvaluation:
         self.flange_pos = zeros((K,), wp.vec3d)
         self.flange_rot = zeros((K,), wp.mat33d)
         self.flange_jac = zeros((K, 6, n))
-        self.ws = _workspace(K, 1, n, device, requires_grad)
+        self.ws = workspace(K, 1, n, device, requires_grad)
         self._recorded: dict[str, wp.Launch] = {}
 
     def set_state(self, q, qd=None, tau=None, wrench=None, qdd=None) -> None:
         K, n = self.K, self.n
         x = self.x.numpy()
-        x[:, 0, :n] = _as_float64("q", q, (K, n))
-        x[:, 0, n:] = 0.0 if qd is None else _as_float64("qd", qd, (K, n))
+        x[:, 0, :n] = as_float64("q", q, (K, n))
+        x[:, 0, n:] = 0.0 if qd is None else as_float64("qd", qd, (K, n))
         self.x.assign(x)
         if tau is not None:
-            self.tau.assign(_as_float64("tau", tau, (K, n)).reshape(K, 1, n))
+            self.tau.assign(as_float64("tau", tau, (K, n)).reshape(K, 1, n))
         if qdd is not None:
-            self.qdd.assign(_as_float64("qdd", qdd, (K, n)).reshape(K, 1, n))
-        w = np.zeros((K, 1, n, 6)) if wrench is None else _as_float64("wrench", wrench, (K, n, 6)).reshape(K, 1, n, 6)
+            self.qdd.assign(as_float64("qdd", qdd, (K, n)).reshape(K, 1, n))
+        w = np.zeros((K, 1, n, 6)) if wrench is None else as_float64("wrench", wrench, (K, n, 6)).reshape(K, 1, n, 6)
         self.wrench.assign(w)
 
     def _launch(self, name: str, kernel, inputs, dim=None) -> None:
@@ -207,7 +207,7 @@ class RolloutProblem:
         self.wrench = zeros((K, T, n), wp.spatial_vectord)
         self.qdd = zeros((K, T, n))
         self.x = zeros((K, T + 1, 2 * n))
-        self.ws = _workspace(K, T, n, device, requires_grad=False, used_by="rollout")
+        self.ws = workspace(K, T, n, device, requires_grad=False, used_by="rollout")
         damping_dt = wp.float64(dt if implicit_damping else 0.0)
         inputs = [model, self.x0, self.tau, self.wrench, wp.float64(dt), damping_dt, T, self.ws]
         self._forward = wp.launch(kern.rollout_kernel, K, inputs, [self.qdd, self.x], device=device, record_cmd=True)
@@ -233,12 +233,12 @@ class RolloutProblem:
     def set_inputs(self, x0, tau, wrench=None) -> None:
         K, T, n = self.K, self.T, self.n
         self.generation += 1  # the backward pass reads the inputs too: a stale one must replay
-        self.x0.assign(_as_float64("x0", x0, (K, 2 * n)))
-        self.tau.assign(_as_float64("tau", tau, (K, T, n)))
+        self.x0.assign(as_float64("x0", x0, (K, 2 * n)))
+        self.tau.assign(as_float64("tau", tau, (K, T, n)))
         if wrench is None:
             self.wrench.zero_()
         else:
-            self.wrench.assign(_as_float64("wrench", wrench, (K, T, n, 6)))
+            self.wrench.assign(as_float64("wrench", wrench, (K, T, n, 6)))
 
     def launch(self) -> None:
         """Run the rollout on the arrays as they are (recorded launch)."""
@@ -262,11 +262,11 @@ class RolloutProblem:
         """Adjoints (d/dx0 [K, 2n], d/dtau [K, T, n], d/dwrench [K, T, n, 6]) of
         sum(grad_x * x) + sum(grad_qdd * qdd) at the inputs of the last forward run."""
         K, T, n = self.K, self.T, self.n
-        self.x.grad.assign(_as_float64("grad_x", grad_x, (K, T + 1, 2 * n)))
+        self.x.grad.assign(as_float64("grad_x", grad_x, (K, T + 1, 2 * n)))
         if grad_qdd is None:
             self.qdd.grad.zero_()
         else:
-            self.qdd.grad.assign(_as_float64("grad_qdd", grad_qdd, (K, T, n)))
+            self.qdd.grad.assign(as_float64("grad_qdd", grad_qdd, (K, T, n)))
         self.launch_backward()
         return self.x0.grad.numpy().copy(), self.tau.grad.numpy().copy(), self.wrench.grad.numpy().copy()
 
@@ -320,13 +320,13 @@ class ArmDynamics:
     def _evaluate(self, launch: str, outputs: tuple[str, ...], q, qd=None, tau=None, qdd=None, wrench=None):
         """Run one point kernel over K samples, in chunks of at most MAX_BATCH (one cached scratch
         serves every K); returns the named output arrays [K, ...] (float64 copies)."""
-        q = _as_float64("q", q, (-1, self.n))
+        q = as_float64("q", q, (-1, self.n))
         K, n = q.shape[0], self.n
         args = {
-            "qd": None if qd is None else _as_float64("qd", qd, (K, n)),
-            "tau": None if tau is None else _as_float64("tau", tau, (K, n)),
-            "qdd": None if qdd is None else _as_float64("qdd", qdd, (K, n)),
-            "wrench": None if wrench is None else _as_float64("wrench", wrench, (K, n, 6)),
+            "qd": None if qd is None else as_float64("qd", qd, (K, n)),
+            "tau": None if tau is None else as_float64("tau", tau, (K, n)),
+            "qdd": None if qdd is None else as_float64("qdd", qdd, (K, n)),
+            "wrench": None if wrench is None else as_float64("wrench", wrench, (K, n, 6)),
         }
         size = max(1, min(K, self.MAX_BATCH))
         p = self.point_evaluation(size)

@@ -220,9 +220,10 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
     f_hat's MLP in the Warp kernel, and through the torch bridge (one Warp step per stage)."""
     import torch
 
-    from warp_dmpc.control.adaptive import NetworkConfig, UncertaintyNet
+    from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
     from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
-    from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+    from warp_dmpc.planning.cost import CostConfig
+    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
     from warp_dmpc.planning.mppi import MPPI, MPPIConfig
     from warp_dmpc.sim.paths import joint_reference
     from warp_dmpc.sim.scenarios import builtin_scenarios

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, UpdateLawConfig
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from warp_dmpc.nets.update_laws import UpdateLawConfig
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
 from warp_dmpc.core.config import ConfigError, to_dict
 from warp_dmpc.control.computed_torque import ComputedTorqueConfig

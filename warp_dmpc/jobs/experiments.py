@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_dmpc.control.adaptive import DynamicInversionConfig, NetworkConfig, UpdateLawConfig
+from warp_dmpc.control.adaptive import DynamicInversionConfig
+from warp_dmpc.nets.fhat import NetworkConfig
+from warp_dmpc.nets.update_laws import UpdateLawConfig
 from warp_dmpc.core.config import to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
@@ -297,7 +299,8 @@ def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+    from warp_dmpc.planning.cost import CostConfig
+    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
     from warp_dmpc.learn.value import ValueConfig, ValueLearner
 
     out = _out_dir(out)

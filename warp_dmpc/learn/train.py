@@ -38,9 +38,11 @@ import numpy as np
 import torch
 
 from warp_dmpc.learn import checkpoint as ck
-from warp_dmpc.control.adaptive import LAWS, NetworkConfig, UncertaintyNet, UpdateLaw, UpdateLawConfig
+from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
+from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.datasets.splits import split_episodes
 
 FHAT_CHECKPOINT = "fhat.ckpt"
 METRICS_CSV = "metrics_fhat.csv"
@@ -116,28 +118,6 @@ def fhat_targets(dyn: ArmDynamics, x, tau_mismatch, mode: str = "residual") -> n
     if len(x) == 0:
         return np.zeros((0, n))
     return np.linalg.solve(dyn.mass_matrix(x[:, :n]), rhs[..., None])[..., 0]
-
-
-def split_episodes(dataset, fraction: float) -> tuple[list[int], list[int]]:
-    """(training, validation) episode indices: the last `fraction` of the done episodes of every
-    scenario (at least one of each scenario that has two or more) are held out, so validation
-    sees every scenario's disturbance; a dataset whose scenarios have one episode each falls back
-    to the last `fraction` of all (at least one, and one left to train on)."""
-    eps = dataset.done_episodes()
-    if len(eps) < 2:
-        raise ConfigError(f"{dataset.url}: training needs at least 2 done episodes (one held out), has {len(eps)}")
-    by_scenario: dict[str, list[int]] = {}
-    for i in eps:
-        by_scenario.setdefault(dataset.scenarios[i], []).append(i)
-    held = []
-    for group in by_scenario.values():
-        if len(group) >= 2:
-            held += group[-min(max(1, int(round(fraction * len(group)))), len(group) - 1):]
-    if not held:
-        n_out = min(max(1, int(round(fraction * len(eps)))), len(eps) - 1)
-        held = eps[-n_out:]
-    held = sorted(held)
-    return [i for i in eps if i not in held], held
 
 
 def _xy(dataset, dyn, episodes, config: FHatTrainConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -684,4 +664,4 @@ def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_ste
 
 
 __all__ = ["FHatResult", "ValueTrainConfig", "train_value", "FHatTrainConfig", "TrainProgress", "bench_train", "fhat_targets", "load_fhat",
-           "plot_fhat_figures", "split_episodes", "train_fhat", "write_metrics_csv"]
+           "plot_fhat_figures", "train_fhat", "write_metrics_csv"]

@@ -26,9 +26,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from warp_dmpc.control.adaptive import ACTIVATIONS, joint_features, seeded_linear
+from warp_dmpc.nets.fhat import ACTIVATIONS, joint_features, seeded_linear
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
-from warp_dmpc.planning.gradient import CostConfig, GradientMPC, SolverConfig
+from warp_dmpc.planning.cost import CostConfig
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 
 MODES = ("terminal", "running")
 COSTS = ("dense", "sparse")

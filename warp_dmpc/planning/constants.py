@@ -25,8 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from warp_dmpc.core.config import ConfigError, check_positive
-from warp_dmpc.dynamics.arm import ArmDynamics, _as_float64
+from warp_dmpc.dynamics.arm import ArmDynamics, as_float64
 from warp_dmpc.core.errors import ShapeError
+from warp_dmpc.datasets.splits import split_episodes
+from warp_dmpc.planning.cost import p_norm, tube_radius
+from warp_dmpc.planning.prediction import ModelRollout
 from warp_dmpc.robots.model import RobotModel
 
 _FLOATS = ("rho", "w_bar", "alpha", "p_q", "p_qd", "dt_mpc")
@@ -57,7 +60,7 @@ class RobustConstants:
 
     def tightening(self, i) -> np.ndarray:
         """(1 - rho^i) / (1 - rho) w_bar: the tube's radius at stage i."""
-        return (1.0 - self.rho ** np.asarray(i, dtype=np.float64)) / (1.0 - self.rho) * self.w_bar
+        return tube_radius(self.rho, self.w_bar, i)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -172,14 +175,6 @@ def _metric(p_q: float, p_qd: float, p_x: float = 0.0) -> tuple[float, float, fl
     return float(p_q), float(p_qd), float(p_x)
 
 
-def p_norm(d: np.ndarray, metric: tuple[float, float, float]) -> np.ndarray:
-    """||d||_P over the last axis (positions then velocities), per-joint 2 x 2 blocks of P."""
-    p_q, p_qd, p_x = metric
-    n = d.shape[-1] // 2
-    e, ed = d[..., :n], d[..., n:]
-    return np.sqrt((p_q * e * e + 2.0 * p_x * e * ed + p_qd * ed * ed).sum(-1))
-
-
 def _block_cholesky(metric) -> np.ndarray:
     """L with P_j = L L^T for one joint's block: ||d_j||_P = ||L^T d_j||."""
     p_q, p_qd, p_x = metric
@@ -222,7 +217,7 @@ def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_
     check_positive("rho", lam=lam, gamma=gamma, dt_ctrl=dt_ctrl, dt_mpc=dt_mpc)
     robot, n = dyn.robot, dyn.n
     steps, sub = _ratio("dt_mpc", dt_mpc, dt_ctrl), _ratio("dt_ctrl", dt_ctrl, robot.timestep)
-    states = _as_float64("states", states, (-1, 2 * n))
+    states = as_float64("states", states, (-1, 2 * n))
     w = _metric(p_q, p_qd, p_x)
     rng = np.random.default_rng(seed)
     rows = rng.choice(len(states), samples, replace=False) if len(states) > samples else np.arange(len(states))
@@ -273,9 +268,9 @@ def stage_transitions(x, u, hold: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
     mean is the constant torque of the same impulse. Rows with NaN raise NonFiniteError."""
     if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
         raise ShapeError(f"hold: expected an integer >= 1, got {hold!r}")
-    u = _as_float64("u", u, (-1, -1))
+    u = as_float64("u", u, (-1, -1))
     n = u.shape[1]
-    x = _as_float64("x", x, (-1, 2 * n))
+    x = as_float64("x", x, (-1, 2 * n))
     T = len(x)
     if len(u) not in (T, T - 1):
         raise ShapeError(f"u: expected {T} or {T - 1} rows (one per state of x), got {len(u)}")
@@ -290,14 +285,14 @@ def estimate_w_bar(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], x, v
                    p_qd: float, quantile: float = 1.0, p_x: float = 0.0) -> tuple[float, dict]:
     """w_bar = the `quantile` (default 1: the max) of ||x_next - predict(x, v)||_P over held-out
     transitions; `predict` is the MPC model's one-step map over dt_mpc, [B, 2n], [B, n] -> [B, 2n]."""
-    v = _as_float64("v", v, (-1, -1))
+    v = as_float64("v", v, (-1, -1))
     B, n = v.shape
-    x, x_next = _as_float64("x", x, (B, 2 * n)), _as_float64("x_next", x_next, (B, 2 * n))
+    x, x_next = as_float64("x", x, (B, 2 * n)), as_float64("x_next", x_next, (B, 2 * n))
     if B == 0:
         raise ShapeError("x: no held-out transitions")
     if not 0.0 < quantile <= 1.0:
         raise ConfigError(f"w_bar.quantile: must be in (0, 1], got {quantile}")
-    pred = _as_float64("predict(x, v)", predict(x, v), (B, 2 * n))
+    pred = as_float64("predict(x, v)", predict(x, v), (B, 2 * n))
     err = p_norm(x_next - pred, _metric(p_q, p_qd, p_x))
     w_bar = float(np.quantile(err, quantile))
     return w_bar, {"transitions": B, "quantile": quantile, "max": float(err.max()), "mean": float(err.mean()),
@@ -322,9 +317,9 @@ def lipschitz_constants(dyn: ArmDynamics, lam: float, gamma: float, states, p_q:
     counted (the network is bounded by its update law, not Lipschitz by construction)."""
     check_positive("lipschitz", lam=lam, gamma=gamma)
     n = dyn.n
-    states = _as_float64("states", states, (-1, 2 * n))
+    states = as_float64("states", states, (-1, 2 * n))
     B = len(states)
-    qdd = np.zeros((B, n)) if qdd is None else _as_float64("qdd", qdd, (B, n))
+    qdd = np.zeros((B, n)) if qdd is None else as_float64("qdd", qdd, (B, n))
     p_q, p_qd, p_x = _metric(p_q, p_qd, p_x)
     det = p_q * p_qd - p_x * p_x
     eye = np.eye(2 * n) * step
@@ -351,12 +346,12 @@ def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, 
     stiff inner loop c_tau is large (its feedback gain times the inertia), and a tube of any
     useful size then leaves no torque at all."""
     n = robot.n
-    qs = _as_float64("setpoints_q", setpoints_q, (-1, n))
+    qs = as_float64("setpoints_q", setpoints_q, (-1, n))
     if len(qs) == 0:
         raise ShapeError("setpoints_q: no setpoints")
     if not 0.0 < rho < 1.0 or not (math.isfinite(w_bar) and w_bar >= 0):
         raise ConfigError(f"alpha: needs rho in (0, 1) and w_bar >= 0, got rho = {rho}, w_bar = {w_bar}")
-    t_n = (1.0 - rho**horizon) / (1.0 - rho) * w_bar
+    t_n = float(tube_radius(rho, w_bar, horizon))
     g = dyn.bias_forces(qs, np.zeros_like(qs))
     zeros = np.zeros_like(qs)
     limits = {  # name: (margin [S, n], c [n])
@@ -409,8 +404,6 @@ def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: floa
 def model_predictor(dyn: ArmDynamics, dt_mpc: float, net=None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """The MPC's one-stage map F(x, v) as a batched callable: the nominal Warp model plus f_hat
     (exact, the MLP in the kernel), one Euler step of dt_mpc (model_rollout.ModelRollout)."""
-    from warp_dmpc.planning.prediction import ModelRollout
-
     def predict(x, v):
         rollout = ModelRollout(dyn, len(x), 1, dt_mpc, net, residual="exact")
         return rollout.forward(x, np.asarray(v)[:, None]).copy()[:, 1]
@@ -441,9 +434,7 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
         raise ConfigError(f"{dataset.url}: needs at least 2 done episodes (one held out), has {len(episodes)}")
     if not 0.0 < holdout < 1.0:
         raise ConfigError(f"holdout: must be in (0, 1), got {holdout}")
-    from warp_dmpc.learn.train import split_episodes  # the same hold-out as f_hat's validation
-
-    fit, held = split_episodes(dataset, holdout)
+    fit, held = split_episodes(dataset, holdout)  # the same hold-out as f_hat's validation
     fields = ["q", "qd", "tau_applied", "q_ref"]
     stages, states, setpoints = [], [], []
     for i in episodes:

@@ -23,76 +23,13 @@ import numpy as np
 import torch
 import warp as wp
 
-from warp_dmpc.control.adaptive import ACTIVATIONS, UncertaintyNet, activate, activation_slope
-from warp_dmpc.dynamics.arm import ArmDynamics, _as_float64, _workspace, rollout_torch
+from warp_dmpc.nets.fhat import UncertaintyNet, net_params, network_forward, network_jacobian
+from warp_dmpc.dynamics.arm import ArmDynamics, as_float64, workspace, rollout_torch
 from warp_dmpc.core.errors import ShapeError
 from warp_dmpc.planning import prediction_kernels as kern
 
 
-def net_params(net: UncertaintyNet | None, device: str = "cpu") -> tuple[kern.NetParams, int, int]:
-    """(params, scratch width H, widest layer) of a network; None gives the empty network."""
-    p = kern.NetParams()
-    if net is None:
-        p.layers, p.activation, p.scale = 0, 0, wp.float64(0.0)
-        sizes, offsets, act_offsets = [1], [0], [0]
-        total = 1
-    else:
-        layers = net.linear_layers()
-        if net.mode != "residual":
-            raise ShapeError("the MPC's model needs a residual-mode network (f_hat on top of the nominal model)")
-        sizes = [layers[0].in_features] + [layer.out_features for layer in layers]
-        offsets, act_offsets, total, act = [], [], 0, 0
-        for a, b in zip(sizes[:-1], sizes[1:]):
-            offsets.append(total)
-            act_offsets.append(act)
-            total += a * b + b
-            act += a
-        p.layers, p.activation, p.scale = len(layers), list(ACTIVATIONS).index(net.activation), wp.float64(net.scale)
-    p.weights = wp.zeros(total, dtype=wp.float64, device=device)
-    p.offsets = wp.array(np.asarray(offsets, dtype=np.int32), dtype=int, device=device)
-    p.sizes = wp.array(np.asarray(sizes, dtype=np.int32), dtype=int, device=device)
-    p.act_offsets = wp.array(np.asarray(act_offsets, dtype=np.int32), dtype=int, device=device)
-    scratch = max(1, sum(sizes[:-1]))
-    return p, scratch, max(sizes)
-
-
-RESIDUALS = ("exact", "linear", "frozen")
-
-
-def _network_pass(net: UncertaintyNet, x: np.ndarray, slopes: list | None = None) -> np.ndarray:
-    """f_hat [B, n] at the states x [B, 2n], batched in numpy; each hidden layer's activation
-    slope is appended to `slopes` when given (for the Jacobian)."""
-    layers = net.linear_layers()
-    n = net.n
-    h = np.concatenate([np.sin(x[:, :n]), np.cos(x[:, :n]), x[:, n:]], axis=1)
-    for layer in layers[:-1]:
-        z = h @ layer.weight.detach().numpy().T + layer.bias.detach().numpy()
-        h = activate(net.activation, z)
-        if slopes is not None:
-            slopes.append(activation_slope(net.activation, z, h))
-    return net.scale * (h @ layers[-1].weight.detach().numpy().T + layers[-1].bias.detach().numpy())
-
-
-def network_forward(net: UncertaintyNet, x: np.ndarray) -> np.ndarray:
-    """f_hat [B, n] at the states x [B, 2n], batched in numpy (no Jacobian)."""
-    return _network_pass(net, x)
-
-
-def network_jacobian(net: UncertaintyNet, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(f_hat [B, n], df_hat/dx [B, n, 2n]) at the states x [B, 2n], batched in numpy (reverse
-    mode: n vector-Jacobian products per state, one matrix product per layer)."""
-    weights = [layer.weight.detach().numpy() for layer in net.linear_layers()]
-    n, B = net.n, len(x)
-    slopes: list[np.ndarray] = []
-    f = _network_pass(net, x, slopes)
-    g = np.broadcast_to(net.scale * weights[-1], (B, n, weights[-1].shape[1]))  # d f / d(last hidden output)
-    for w, slope in zip(weights[-2::-1], slopes[::-1]):  # back through every hidden layer to the features
-        g = ((g * slope[:, None, :]).reshape(B * n, -1) @ w).reshape(B, n, -1)  # one matrix product
-    q = x[:, :n]
-    jac = np.empty((B, n, 2 * n))
-    jac[:, :, :n] = g[:, :, :n] * np.cos(q)[:, None, :] - g[:, :, n : 2 * n] * np.sin(q)[:, None, :]
-    jac[:, :, n:] = g[:, :, 2 * n :]
-    return f, jac
+RESIDUALS = ("linear", "frozen", "exact")  # how f_hat enters the rollout (module docstring)
 
 
 class ModelRollout:
@@ -136,7 +73,7 @@ class ModelRollout:
         self.adj_x0, self.adj_tau, self.adj_x = zeros((K, 2 * n)), zeros((K, N, n)), zeros((K, N + 1, 2 * n))
         self.adj_wrench = zeros((K, N, n), wp.spatial_vectord)
         scratch = [zeros((K, N, n)) for _ in range(3)] + [zeros((K, 2, widest))]
-        self.ws = _workspace(K, N, n, device, requires_grad=False, used_by="rollout")
+        self.ws = workspace(K, N, n, device, requires_grad=False, used_by="rollout")
         damping_dt = wp.float64(dt if implicit_damping else 0.0)
         p, d = self.params, wp.float64(dt)
         self._forward = wp.launch(
@@ -173,8 +110,8 @@ class ModelRollout:
         """States [K, N+1, 2n] from x0 [K, 2n] under the stage controls tau [K, N, n] (a view:
         copy it to keep it past the next call)."""
         K, N, n = self.K, self.N, self.n
-        self.x0_view[...] = _as_float64("x0", x0, (K, 2 * n))
-        self.tau_view[...] = _as_float64("tau", tau, (K, N, n))
+        self.x0_view[...] = as_float64("x0", x0, (K, 2 * n))
+        self.tau_view[...] = as_float64("tau", tau, (K, N, n))
         self._forward.launch()
         return self.x_view
 
@@ -199,3 +136,31 @@ def torch_bridge_rollout(dyn: ArmDynamics, net: UncertaintyNet | None, x0: torch
             nxt = nxt + torch.cat([dt * dt * f, dt * f], dim=-1)
         states.append(nxt)
     return torch.stack(states, dim=1)
+
+
+def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, limit: np.ndarray) -> np.ndarray:
+    """[N, n]: the stage controls under which the model would follow the reference's stages
+    reference [N+1, 2n] (its inverse dynamics, f_hat taken off the acceleration), clipped."""
+    n = dyn.n
+    q, qd = reference[:-1, :n], reference[:-1, n:]
+    qdd = (reference[1:, n:] - qd) / dt
+    if net is not None:
+        qdd = qdd - network_forward(net, reference[:-1])
+    return np.clip(dyn.inverse_dynamics(q, qd, qdd), -limit, limit)
+
+
+def steady_torque(dyn, net, q: np.ndarray) -> np.ndarray:
+    """[P, n]: the torque that holds the joint angles q [P, n] still in the model, nominal plus
+    f_hat when `net` is given: g(q) - M(q) f_hat(q, 0)."""
+    zeros = np.zeros_like(q)
+    torque = dyn.bias_forces(q, zeros)
+    if net is not None:
+        f_hat = network_forward(net, np.concatenate([q, zeros], axis=1))
+        torque = torque - np.einsum("pij,pj->pi", dyn.mass_matrix(q), f_hat)
+    return torque
+
+
+def joint_inertia(dyn, q: np.ndarray) -> np.ndarray:
+    """diag M(q) [n] (armature included): the torque per rad/s^2 of each joint alone, the scale
+    of the solvers' torque steps and noise."""
+    return np.diagonal(dyn.mass_matrix(np.asarray(q, dtype=np.float64)[None])[0]).copy()
