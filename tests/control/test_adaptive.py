@@ -9,7 +9,8 @@ import torch
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
-from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import PathSpec, joint_reference
 from warp_dmpc.sim.plant import Plant
@@ -19,8 +20,9 @@ CIRCLE = PathSpec(kind="circle", plane="xz", radius=0.1, period=4.0, start_time=
 
 
 def _run(robots, cpu_dynamics, uncertainty=Uncertainty(), disturbances=(), config=DynamicInversionConfig(),
-         duration=3.0, robot="ur5e"):
-    """Closed loop of the adaptive controller on the plant, with its per-step diagnostics."""
+         duration=3.0, robot="ur5e", trace=None):
+    """Closed loop of the adaptive controller on the plant, with its per-step diagnostics; `trace`,
+    a dict, gets the measured positions "q" [T, n] and the learned "f_hat" [T, n] of every step."""
     r, dyn = robots[robot], cpu_dynamics[robot]
     ref = joint_reference(r, CIRCLE, duration, 1e-3)
     plant = Plant(r, uncertainty, disturbances, seed=1)
@@ -30,11 +32,16 @@ def _run(robots, cpu_dynamics, uncertainty=Uncertainty(), disturbances=(), confi
     q_err, obs_err, loss = [], [], []
     for k in range(len(ref.t)):
         q, qd = plant.measure()
-        tau, info = ctrl.step(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
+        tau, info = ctrl.track(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
         q_err.append(np.abs(q - ref.q[k]).max())
         obs_err.append(np.abs(info.observer_error[r.n:]).max())
         loss.append(info.loss)
+        if trace is not None:
+            trace.setdefault("q", []).append(q)
+            trace.setdefault("f_hat", []).append(info.f_hat)
         plant.step(tau)
+    if trace is not None:
+        trace.update({k: np.array(v) for k, v in trace.items()})
     return np.array(q_err), np.array(obs_err), np.array(loss), ctrl
 
 
@@ -59,12 +66,29 @@ def test_observer_error_vanishes_for_a_payload(robots, cpu_dynamics):
 
 
 def test_observer_error_vanishes_for_a_constant_torque_offset(robots, cpu_dynamics):
-    """A constant 3 N m actuator bias on every joint: the analytic case, f_check = M^-1 d."""
+    """A constant 3 N m actuator bias on every joint: the analytic case, f_check = M(q)^-1 d (the
+    plant is the nominal model otherwise), which the learned f_hat is compared with along the
+    states it visits. Measured over the last second (ur5e, the circle): M^-1 d is 0.8-30 rad/s^2
+    by joint (the wrists' small inertia); f_hat's mean is within 0.011 rad/s^2 of its mean on every
+    joint, and its 50 ms moving average within 0.31 rad/s^2 of it at every step. Each step f_hat
+    chatters by up to 2.7 rad/s^2 (the sign law's fixed step), which the moving average removes."""
     u = Uncertainty(torque_offset=3.0)
-    q_err, obs_err, loss, _ = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0)
+    trace = {}
+    q_err, obs_err, loss, ctrl = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0, trace=trace)
     q0, obs0, _, _ = _run(robots, cpu_dynamics, uncertainty=u, duration=4.0, config=DynamicInversionConfig(adapt=False))
     late = slice(3000, 4000)
     assert obs_err[late].mean() < 0.1 * obs0[late].mean() and q_err[late].max() < 0.1 * q0[late].max()
+    n = ctrl.n
+    mass = cpu_dynamics["ur5e"].mass_matrix(trace["q"])
+    f_check = np.linalg.solve(mass, np.full((len(mass), n, 1), 3.0))[..., 0]  # M(q)^-1 d
+    f_hat = trace["f_hat"]
+    assert np.abs(f_check[late]).min() > 0.5 and np.abs(f_check[late]).max() > 20.0  # not a vanishing target
+    # the late means: 10x the measured 0.011 rad/s^2 (0.3% of the largest joint's f_check)
+    np.testing.assert_allclose(f_hat[late].mean(0), f_check[late].mean(0), rtol=0, atol=0.1)
+    # step by step, the 50 ms moving average (the window's middle): 2x the measured 0.31 rad/s^2
+    smooth = np.stack([np.convolve(f_hat[:, j], np.ones(50) / 50, mode="valid") for j in range(n)], 1)
+    steps = np.arange(3000, 3950)  # smooth[k - 25] averages steps k - 25 .. k + 24
+    np.testing.assert_allclose(smooth[steps - 25], f_check[steps], rtol=0, atol=0.6)
 
 
 def test_observer_error_vanishes_for_a_constant_wrench(robots, cpu_dynamics):
@@ -99,7 +123,7 @@ def test_observer_kernel_and_loss_gradient_match_torch_autograd(robots, cpu_dyna
             p.normal_(0, 0.3)
     q, qd = r.home_q + rng.normal(0, 0.1, n), rng.normal(0, 0.5, n)
     ref = (r.home_q, np.zeros(n), np.zeros(n))
-    tau, _ = ctrl.step(q, qd, *ref)
+    tau, _ = ctrl.track(q, qd, *ref)
     x, x_hat_next = np.concatenate([q, qd]), ctrl.x_hat.copy()
     # the same prediction in torch
     o, dt = ctrl.config.observer, ctrl.dt
@@ -174,22 +198,22 @@ def test_non_finite_input_and_weights_are_caught_and_the_run_goes_on(robots, cpu
     bad = r.home_q.copy()
     bad[2] = np.nan
     # a fault before any good step holds gravity compensation at the reference
-    held, info = ctrl.step(bad, np.zeros(r.n), *ref)
+    held, info = ctrl.track(bad, np.zeros(r.n), *ref)
     gravity = cpu_dynamics["ur5e"].bias_forces(r.home_q[None], np.zeros((1, r.n)))[0]
     assert info.fault == "non-finite measurement"
     np.testing.assert_allclose(held, gravity, atol=1e-9)
-    tau, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
+    tau, info = ctrl.track(r.home_q, np.zeros(r.n), *ref)
     assert not info.fault and np.all(np.isfinite(tau))
-    held, info = ctrl.step(bad, np.zeros(r.n), *ref)
+    held, info = ctrl.track(bad, np.zeros(r.n), *ref)
     assert info.fault == "non-finite measurement"
     np.testing.assert_array_equal(held, tau)  # then the last safe torque
     # NaN weights: the network falls back to its initial weights (f_hat = 0) and learning goes on
     with torch.no_grad():
         ctrl.net.body[0].weight.fill_(np.nan)
-    tau2, info = ctrl.step(r.home_q, np.zeros(r.n), *ref)
+    tau2, info = ctrl.track(r.home_q, np.zeros(r.n), *ref)
     assert info.fault == "non-finite network output: weights reset" and np.all(np.isfinite(tau2))
     assert np.all(info.f_hat == 0) and all(torch.isfinite(p).all() for p in ctrl.net.parameters())
-    tau3, info = ctrl.step(r.home_q + 1e-3, np.zeros(r.n), *ref)
+    tau3, info = ctrl.track(r.home_q + 1e-3, np.zeros(r.n), *ref)
     assert not info.fault and np.all(np.isfinite(tau3)) and ctrl.faults == 3
 
 
@@ -223,7 +247,7 @@ def test_numpy_and_torch_learning_give_the_same_controller(robots, cpu_dynamics)
         ctrl = AdaptiveDynamicInversion(dyn, learning=learning)
         taus = []
         for k in range(len(ref.t)):
-            tau = ctrl(*plant.measure(), ref.q[k], ref.qd[k], ref.qdd[k])
+            tau, _ = ctrl.track(*plant.measure(), ref.q[k], ref.qd[k], ref.qdd[k])
             taus.append(tau)
             plant.step(tau)
         runs.append(np.array(taus))
@@ -253,8 +277,9 @@ def test_controllers_own_their_arrays(robots, cpu_dynamics):
 
     r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
     ref = (r.home_q, np.zeros(r.n), np.zeros(r.n))
-    for make in (lambda: AdaptiveDynamicInversion(dyn), lambda: ComputedTorque(dyn)):
-        clean = make()(r.home_q, np.zeros(r.n), *ref)
+    for make, torque in ((lambda: AdaptiveDynamicInversion(dyn), lambda c, *a: c.track(*a)[0]),
+                         (lambda: ComputedTorque(dyn), lambda c, *a: c.torque(*a))):
+        clean = torque(make(), r.home_q, np.zeros(r.n), *ref)
         ctrl = make()
         dyn.inverse_dynamics(r.home_q[None], np.zeros((1, r.n)), np.zeros((1, r.n)), np.full((1, r.n, 6), 50.0))
-        np.testing.assert_array_equal(ctrl(r.home_q, np.zeros(r.n), *ref), clean)
+        np.testing.assert_array_equal(torque(ctrl, r.home_q, np.zeros(r.n), *ref), clean)

@@ -55,7 +55,7 @@ def test_the_plan_starts_from_the_desired_state(robots, cpu_dynamics, scenario_a
     r, dyn = robots["planar2"], cpu_dynamics["planar2"]
     _, ref = scenario_a
     ctrl = CascadeController(dyn, CascadeConfig(), dt=r.timestep)
-    ctrl.begin(ref)
+    ctrl.reset(ref)
     starts = []
     solve = ctrl.planner.solve
     ctrl.planner.solve = lambda x0, reference: (starts.append(np.array(x0)), solve(x0, reference))[1]
@@ -123,5 +123,5 @@ def test_bad_cascade_configs(robots, cpu_dynamics):
     with pytest.raises(ConfigError, match="horizon and iterations must be >= 1"):
         CascadeController(dyn, CascadeConfig(solver=SolverConfig(horizon=0)))
     ctrl = CascadeController(dyn, CascadeConfig())
-    with pytest.raises(ConfigError, match="call begin"):
+    with pytest.raises(ConfigError, match="call reset"):
         ctrl.step(0, np.zeros(2), np.zeros(2))

@@ -42,10 +42,11 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     import warp_dmpc.jobs.evaluate as ev
 
     seen = []
-    original = ev._start_from
-    monkeypatch.setattr(ev, "_start_from", lambda ctrl, net: (original(ctrl, net), seen.append(ctrl))[0])
+    original = ev.build_controller
+    monkeypatch.setattr(ev, "build_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
     evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05), tmp_path, path)
     inner = seen[0].inner
+    # it started from the trained weights (and adapted from there: the fallback is the trained f_hat)
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), inner._initial_params))
     # the training figures next to the checkpoint come into the run directory and its report
     for name in ("fig3_validation_mae.png", "fig4_training_loss.png"):
@@ -68,10 +69,14 @@ def test_evaluate_bad_input(tmp_path, fhat_checkpoint):
 def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
     """Scaling scenario a's forearm force on planar2 (3 s, the force on for its last second):
     computed torque on the nominal model fails first (measured: survives 1x, fails at 4x), the
-    adaptive plain-gradient law later (survives 4x)."""
+    adaptive plain-gradient law later (survives 4x, fails at 16x). Each controller's sweep stops
+    at its first failure, so 64x is never run. Measured final-window RMS (seeds 0, 1, 2):
+    computed torque 8.461 mm at 1x and 34.14 mm at 4x (the same on every seed: no randomness;
+    linear in the force, 4.04x); the gradient law 0.0205-0.0209 mm at 1x, 0.029-0.033 mm at 4x,
+    2528-2529 mm at 16x (the arm falls)."""
     from dataclasses import replace as change
 
-    from warp_dmpc.jobs.evaluate import disturbance_sweep, scale_disturbances
+    from warp_dmpc.jobs.evaluate import SUCCESS_MM, disturbance_sweep, scale_disturbances
     from warp_dmpc.sim.scenarios import load_scenarios
 
     s = load_scenarios("a", _planar2())[0]
@@ -79,9 +84,23 @@ def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
     assert all(np.allclose(np.array(d2.force), 2 * np.array(d.force)) for d, d2 in zip(s.disturbances, doubled.disturbances))
     cfg = change(SMALL, controllers="computed-torque,gradient-law", trials=0, max_duration=3.0)
     result = disturbance_sweep(cfg, tmp_path, factors=(1.0, 4.0, 16.0, 64.0))
-    survived = {r["controller"]: r["largest_factor_survived"] for r in result["rows"]}
-    assert survived["gradient-law"] >= survived["computed-torque"]
-    assert (tmp_path / "sweep.md").exists() and "| a |" in (tmp_path / "sweep.md").read_text()
+    rows = {r["controller"]: r for r in result["rows"]}
+    assert list(rows) == ["computed-torque", "gradient-law"] and all(r["scenario"] == "a" for r in rows.values())
+    survived = {name: r["largest_factor_survived"] for name, r in rows.items()}
+    assert survived == {"computed-torque": 1.0, "gradient-law": 4.0}
+    ct, gl = rows["computed-torque"]["final_rms_mm"], rows["gradient-law"]["final_rms_mm"]
+    assert list(ct) == ["1.0", "4.0"] and list(gl) == ["1.0", "4.0", "16.0"]  # each stops at its first failure
+    # computed torque: deterministic, so 2% for the platform; just inside SUCCESS_MM at 1x
+    assert ct["1.0"] == pytest.approx(8.46, rel=0.02) and ct["1.0"] < SUCCESS_MM
+    assert ct["4.0"] == pytest.approx(34.1, rel=0.02) and ct["4.0"] / ct["1.0"] == pytest.approx(4.0, rel=0.03)
+    # the gradient law: 2x the largest of seeds 0-2 at 1x and 4x; at 16x it falls (metres, not millimetres)
+    assert gl["1.0"] < 0.042 and gl["4.0"] < 0.066 and gl["16.0"] > 1000.0
+    # what it writes: sweep.json is the result, sweep.md the table of the factors survived
+    saved = json.loads((tmp_path / "sweep.json").read_text())
+    assert saved["rows"] == result["rows"] and saved["factors"] == [1.0, 4.0, 16.0, 64.0]
+    assert saved["robot"] == "planar2" and saved["success_mm"] == SUCCESS_MM
+    assert (tmp_path / "sweep.md").read_text().splitlines()[2:] == [
+        "| scenario | computed-torque | gradient-law |", "|---|---|---|", "| a | 1x | 4x |"]
 
 
 def _planar2():

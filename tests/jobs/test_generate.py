@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from warp_dmpc.cli import app
-from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance, dumps_toml
+from warp_dmpc.core.config import ConfigError, dumps_toml
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.control.computed_torque import ComputedTorqueConfig
 from warp_dmpc.datasets import DONE, PENDING, open_dataset
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
@@ -41,7 +42,8 @@ def test_six_scenarios_on_every_shipped_robot(robots):
         scenarios = builtin_scenarios(robot)
         assert sorted(scenarios) == list("abcdef"), name
         for s in scenarios.values():
-            s.validate(robot)
+            s.validate()
+            s.check_links(robot)
             for d in s.disturbances:
                 assert d.link == "*" or d.link in robot.link_names
 
@@ -75,16 +77,59 @@ def test_payload_and_gain_error_show_up_in_the_mismatch(robots, cpu_dynamics, ur
 
 
 def test_randomization_is_seeded_and_bounded(ur5e_scenarios):
-    s = ur5e_scenarios["d"]
+    """Every factor of `Randomization` over 200 seeds: the wrench magnitude (one draw per wrench,
+    on its force and its torque alike), the onset jitter (each start, a finite end moved with its
+    start, each payload change), the payload (the mass at t = 0 and every change alike), the link
+    masses, the damping (both on top of the scenario's own) and the actuator gain error (added to
+    the scenario's); each stays in its range and spreads over it (the extremes of 200 uniform draws
+    within 10% of the range's ends: each misses with probability 0.9^200 < 1e-9; measured within
+    1.6%); nothing else moves."""
+    base = ur5e_scenarios["d"]  # a ramp force from 1.5 s and a 2 kg payload from 3 s
+    # and a second wrench, with a torque and an end; a payload at t = 0; link, damping and gain errors
+    pulse = WrenchDisturbance("wrist_1_link", "step", force=(0, 4.0, 0), torque=(1.0, 0, -2.0), start=2.0, end=2.5)
+    s = replace(base, disturbances=base.disturbances + (pulse,), uncertainty=replace(
+        base.uncertainty, payload_mass=1.5, link_mass_scale=1.1, damping_scale=2.0, actuator_gain_error=0.05))
     assert NO_RANDOMIZATION.apply(s, np.random.default_rng(1)) == s
     rnd = Randomization()
     a, b = (rnd.apply(s, np.random.default_rng(k)) for k in (1, 1))
-    assert a == b
-    c = rnd.apply(s, np.random.default_rng(2))
-    assert c != a
-    k = c.disturbances[0].force[0] / s.disturbances[0].force[0]
-    assert rnd.magnitude[0] <= k <= rnd.magnitude[1]
-    assert abs(c.disturbances[0].start - s.disturbances[0].start) <= rnd.onset_jitter
+    assert a == b and rnd.apply(s, np.random.default_rng(2)) != a
+    drawn = {name: [] for name in ("magnitude 0", "magnitude 1", "jitter 0", "jitter 1", "jitter change", "payload",
+                                   "link_mass", "damping", "gain_error")}
+    for seed in range(200):
+        c = rnd.apply(s, np.random.default_rng(seed))
+        assert (c.name, c.duration, c.path, c.description) == (s.name, s.duration, s.path, s.description)
+        for i, (d, dc) in enumerate(zip(s.disturbances, c.disturbances)):
+            axis = np.flatnonzero(d.force)[0]
+            k = dc.force[axis] / d.force[axis]
+            np.testing.assert_allclose(dc.force, k * np.array(d.force), rtol=1e-12)
+            np.testing.assert_allclose(dc.torque, k * np.array(d.torque), rtol=1e-12)
+            assert replace(dc, force=d.force, torque=d.torque, start=d.start, end=d.end) == d
+            drawn[f"magnitude {i}"].append(k)
+            drawn[f"jitter {i}"].append(dc.start - d.start)
+        assert c.disturbances[0].end == np.inf  # an open-ended wrench stays so
+        assert c.disturbances[1].end - c.disturbances[1].start == pytest.approx(0.5, abs=1e-12)
+        u, uc = s.uncertainty, c.uncertainty
+        p = uc.payload_mass / u.payload_mass
+        (change,) = uc.payload_changes
+        assert change.mass == pytest.approx(p * u.payload_changes[0].mass, rel=1e-12)
+        drawn["jitter change"].append(change.time - u.payload_changes[0].time)
+        drawn["payload"].append(p)
+        drawn["link_mass"].append(uc.link_mass_scale / u.link_mass_scale)
+        drawn["damping"].append(uc.damping_scale / u.damping_scale)
+        drawn["gain_error"].append(uc.actuator_gain_error - u.actuator_gain_error)
+        assert replace(uc, payload_mass=u.payload_mass, payload_changes=u.payload_changes,
+                       link_mass_scale=u.link_mass_scale, damping_scale=u.damping_scale,
+                       actuator_gain_error=u.actuator_gain_error) == u
+    j, g = rnd.onset_jitter, rnd.gain_error
+    ranges = {"magnitude 0": rnd.magnitude, "magnitude 1": rnd.magnitude, "jitter 0": (-j, j), "jitter 1": (-j, j),
+              "jitter change": (-j, j), "payload": rnd.payload, "link_mass": rnd.link_mass, "damping": rnd.damping,
+              "gain_error": (-g, g)}
+    for name, (lo, hi) in ranges.items():
+        values, margin = np.array(drawn[name]), 0.1 * (hi - lo)
+        assert lo - 1e-12 <= values.min() <= lo + margin and hi - margin <= values.max() <= hi + 1e-12, \
+            (name, values.min(), values.max())
+    # independent draws: the two wrenches' magnitudes do not move together (measured r = -0.006)
+    assert abs(np.corrcoef(drawn["magnitude 0"], drawn["magnitude 1"])[0, 1]) < 0.3
 
 
 def test_scenarios_round_trip_through_a_toml_file(tmp_path, robots, ur5e_scenarios):

@@ -12,7 +12,8 @@ from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios
-from warp_dmpc.learn.value import ValueConfig, ValueLearner, ValueNet, ValueTerm, stage_costs
+from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
+from warp_dmpc.learn.value import ValueLearner, stage_costs
 
 N = 10
 
@@ -201,8 +202,8 @@ def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamic
     train_value(tmp_path / "d.zarr", dyn, ValueTrainConfig(rounds=1, fit_steps=5, starts=2, eval_starts=1, replans=3,
                                                            horizon=5), out_dir=tmp_path / "ck")
     seen = []
-    original = ev._start_from
-    monkeypatch.setattr(ev, "_start_from", lambda ctrl, net: (original(ctrl, net), seen.append(ctrl))[0])
+    original = ev.build_controller
+    monkeypatch.setattr(ev, "build_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
     result = ev.evaluate(config, tmp_path / "run", fhat)
     planner = seen[0].planner
     assert isinstance(planner.value_term, ValueTerm) and planner.N == 5 and result["value_horizon"] == 5

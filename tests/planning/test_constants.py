@@ -111,8 +111,10 @@ def test_c_tau_matches_the_finite_difference_of_the_inner_loop_torque(robots, cp
     expected = np.sqrt(np.einsum("ji,ik,jk->j", jac, np.linalg.inv(P), jac))
     c_q, c_qd, c_tau = rc.lipschitz_constants(dyn, lam, gamma, x_d[None], p_q, p_qd, p_x=p_x)
     np.testing.assert_allclose(c_tau, expected, rtol=1e-6)
-    # P^-1's diagonal blocks: [[1/lam^2, -1/lam], [-1/lam, 2]]
-    np.testing.assert_allclose(c_q, 1 / lam) and np.testing.assert_allclose(c_qd, np.sqrt(2.0))
+    # P^-1's diagonal blocks: [[1/lam^2, -1/lam], [-1/lam, 2]], so c_q = 1/lam and c_qd = sqrt(2)
+    # on every joint (closed form: measured equal to the last bit)
+    np.testing.assert_allclose(c_q, np.full(n, 1 / lam), rtol=1e-12)
+    np.testing.assert_allclose(c_qd, np.full(n, np.sqrt(2.0)), rtol=1e-12)
     # The feedback term alone (the docstring's closed form) is most of it; gravity's gradient the rest.
     mass = dyn.mass_matrix(x_d[None, :n])[0]
     r = np.array([lam * gamma, lam + gamma])

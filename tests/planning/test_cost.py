@@ -122,4 +122,25 @@ def test_solver_refuses_a_step_that_does_not_fit_the_plant(robots):
     from warp_dmpc.planning.gradient import SolverConfig
 
     with pytest.raises(ConfigError, match="dt_mpc: 0.0025 s is not a multiple of the plant step"):
-        SolverConfig(dt_mpc=0.0025).validate(robots["ur5e"])
+        SolverConfig(dt_mpc=0.0025).check_steps(robots["ur5e"])
+
+
+def test_numpy_twins_equal_the_kernels(robots, rng):
+    """The numpy definitions the constants, the cascade's tube and the value targets use are the
+    kernels' terms: the tracking stage costs (with R = 0 and no setpoint offset, the whole cost of
+    a plan inside the limits is their sum plus the terminal set's zero penalty), the terminal metric
+    (||x_N - x_zeta||_P^2 is the kernel's energy) and the tube radius (the terminal set's
+    margin)."""
+    from warp_dmpc.planning.cost import p_norm, terminal_metric, tracking_stage_costs
+
+    r, K, N = robots["ur5e"], 4, 6
+    cfg = CostConfig(r_weight=0.0, offset_weight=0.0, w_bar=0.01)
+    x, v, ref, xz, vz = _plan(r, K, N, rng)
+    xz = x[:, -1] + rng.normal(0, 1e-3, (K, 2 * r.n))  # the plan ends inside the terminal set
+    rc = RolloutCost(r, cfg, K, N)
+    cost = rc.evaluate(x, v, ref, xz, vz)
+    assert np.all(rc.violation.numpy() < 0) and np.all(rc.terminal_violation.numpy() < 0)  # inside: no penalty
+    np.testing.assert_allclose(cost, tracking_stage_costs(x, ref, cfg).sum(-1), rtol=1e-12)
+    np.testing.assert_allclose(rc.energy.numpy(), p_norm(x[:, -1] - xz, terminal_metric(cfg)) ** 2, rtol=1e-12)
+    margin = rc.terminal_violation.numpy() - np.sqrt(rc.energy.numpy() + 1e-12) + cfg.alpha
+    np.testing.assert_allclose(margin, tightening(cfg, N), rtol=1e-12)

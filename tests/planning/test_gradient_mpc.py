@@ -101,7 +101,7 @@ def test_solver_bad_input(robots):
     with pytest.raises(ConfigError, match="robust constants are for 'ur5e'"):
         GradientMPC(dyn, CostConfig(), SolverConfig(horizon=5), constants=other)
     with pytest.raises(ConfigError, match="residual: unknown"):
-        SolverConfig(residual="quadratic").validate(r)
+        SolverConfig(residual="quadratic").validate()
     with pytest.raises(ConfigError, match="infeasible limits: joint 0's range leaves no setpoint"):
         GradientMPC(dyn, CostConfig(alpha=100.0), SolverConfig(horizon=5))
     x0, ref = np.zeros(4), np.zeros((6, 4))

@@ -132,7 +132,8 @@ def test_returned_plan_is_the_rollout_of_its_controls_and_its_cost(dyn):
 )
 def test_config_validation(dyn, change, message):
     with pytest.raises(ConfigError, match=message):
-        MPPIConfig(**change).validate(dyn.robot)
+        MPPIConfig(**change).validate()
+        MPPIConfig(**change).check_steps(dyn.robot)
     with pytest.raises(ConfigError, match=message):
         MPPI(dyn, CostConfig(), MPPIConfig(**change))
 

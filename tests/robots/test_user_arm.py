@@ -12,8 +12,8 @@ import warp_dmpc.sim.paths as paths_module
 from warp_dmpc.cli import app
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.sim.paths import (
-    DEFAULT_DURATIONS, FIT_SHIFT, PathError, default_paths, first_joint_anchor, is_shipped, joint_reference,
-    reach, via_duration)
+    DEFAULT_DURATIONS, FIT_SHIFT, REACH_SAMPLES, PathError, default_paths, first_joint_anchor, is_shipped,
+    joint_reference, reach, via_duration)
 from warp_dmpc.robots import MODELS_DIR, RobotModel
 
 DATA = Path(__file__).parents[1] / "data"
@@ -36,8 +36,24 @@ def test_reach_of_the_shipped_arms_is_near_the_published_values():
     estimate to the wrist-2 and wrist-3 joints is 0.83 and 0.93 m; so a user's arm is scaled by
     its estimate over the UR5e's own. planar2: two 1 m links."""
     assert reach(RobotModel.from_mjcf("panda")) == pytest.approx(0.855, rel=0.01)
-    assert reach(RobotModel.from_mjcf("ur5e")) == pytest.approx(0.85, rel=0.15)
     assert reach(RobotModel.from_mjcf("planar2")) == pytest.approx(2.0, abs=1e-3)
+    # The UR5e: not a window around the published 0.85 m, but where the 14% comes from. The same
+    # estimate (reach's samples, the Warp kinematics) to the link frames: measured 0.8279 m to the
+    # wrist-2 joint, 0.9266 m to the wrist-3 joint, 0.9690 m to the flange site (= reach, to
+    # rounding). The published figure lies between the two wrist joints: the gap is the wrist-3
+    # and flange offsets, which the flange estimate counts and the data sheet does not.
+    ur5e = RobotModel.from_mjcf("ur5e")
+    lo, hi = ur5e.joint_range[:, 0], ur5e.joint_range[:, 1]
+    turn = hi - lo >= 2 * np.pi
+    q = np.random.default_rng(0).uniform(np.where(turn, -np.pi, lo), np.where(turn, np.pi, hi), (REACH_SAMPLES, ur5e.n))
+    anchor, _ = first_joint_anchor(ur5e)
+    kin = ArmDynamics(ur5e).kinematics(q)
+    to = {name: np.linalg.norm(kin.link_pos[:, i] - anchor, axis=1).max() for i, name in enumerate(ur5e.link_names)}
+    flange = np.linalg.norm(kin.flange_pos - anchor, axis=1).max()
+    assert reach(ur5e) == pytest.approx(flange, abs=1e-9) and flange == pytest.approx(0.969, abs=1e-3)
+    assert to["wrist_2_link"] == pytest.approx(0.828, abs=1e-3) and to["wrist_3_link"] == pytest.approx(0.927, abs=1e-3)
+    assert to["wrist_2_link"] < 0.85 < to["wrist_3_link"]
+    assert reach(ur5e) / 0.85 - 1 == pytest.approx(0.14, abs=0.005)  # measured 0.140: the known gap, pinned
 
 
 def test_user_arm_paths_are_scaled_by_its_reach_and_reachable(arm, ur5e, monkeypatch):

@@ -15,14 +15,17 @@ In `full` mode the network estimates the whole drift: u = M(q) (qdd_d - ... - f_
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 import torch
 import warp as wp
 
-from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
-from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
+from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.observer_kernels import observer_step_kernel
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.core.reference import JointReference
+from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
 from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
 
@@ -41,6 +44,8 @@ class ObserverConfig:
 
 @dataclass(frozen=True)
 class DynamicInversionConfig:
+    kind: ClassVar[str] = "adaptive"
+
     lam: float = 20.0  # 1/s, Lambda in s = e_dot + Lambda e
     gamma: float = 20.0  # 1/s, Gamma in s' = -Gamma s
     adapt: bool = True  # False: the same controller with f_hat frozen at zero (nominal computed torque)
@@ -55,27 +60,18 @@ class DynamicInversionConfig:
         self.update.validate(f"{where}.update")
 
 
-@dataclass
-class StepInfo:
-    """What one control step of the adaptive controller did."""
-
-    observer_error: np.ndarray  # [2n] x - x_hat at this step
-    loss: float  # 1/2 e^T P e
-    f_hat: np.ndarray  # [n] the estimate used for this step's torque
-    saturated: bool  # some joint torque was at its limit
-    fault: str = ""  # why this step held a safe torque, if it did
-
-
 class AdaptiveDynamicInversion:
     """The online loop's controller: observer update, f_hat update, torque, in one call per step.
 
-    Call with the measurement and the reference of step k; returns the torque for step k. The
-    torque is saturated at the actuator limits and the observer integrates the saturated torque
+    `step(k, q, qd)` follows the reference given to `reset`; `track(q, qd, q_ref, qd_ref, qdd_ref)`
+    follows an explicit reference point (the cascade's plan). The torque is saturated at the actuator limits and the observer integrates the saturated torque
     (the applied one), so saturation never feeds a wrong training signal (anti-windup)."""
 
     def __init__(self, dyn: ArmDynamics, config: DynamicInversionConfig = DynamicInversionConfig(),
-                 dt: float | None = None, seed: int = 0, learning: str = "numpy"):
-        """learning: "numpy" (the fast pass) or "torch" (autograd: the benchmark's baseline)."""
+                 dt: float | None = None, seed: int = 0, learning: str = "numpy", fhat: UncertaintyNet | None = None):
+        """learning: "numpy" (the fast pass) or "torch" (autograd: the benchmark's baseline).
+        fhat: a trained network of the same architecture to start from (and fall back to) instead
+        of f_hat = 0."""
         config.validate()
         if learning not in ("numpy", "torch"):
             raise ConfigError(f"learning: expected 'numpy' or 'torch', got {learning!r}")
@@ -86,9 +82,11 @@ class AdaptiveDynamicInversion:
         self.dt = dyn.robot.timestep if dt is None else dt
         n = self.n
         self.net = UncertaintyNet(n, config.network, seed)
+        if fhat is not None:
+            self.net.load_state_dict(fhat.state_dict())
         self.mlp = FastMLP(self.net)
         self.law = UpdateLaw(self.mlp.params, config.update)
-        self._initial_params = [p.copy() for p in self.mlp.params]  # the fallback: f_hat = 0
+        self._initial_params = [p.copy() for p in self.mlp.params]  # the fallback: f_hat = 0 or the trained one
         self.record_gradients = False  # when True, `gradient_norms` gets each update's per-layer norms
         self.gradient_norms: list[np.ndarray] = []
         self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
@@ -110,9 +108,10 @@ class AdaptiveDynamicInversion:
         )
         self.reset()
 
-    def reset(self) -> None:
-        """Restart the observer and the counters for a new run; the weights (what the network has
-        learned) are kept."""
+    def reset(self, reference: JointReference | None = None) -> None:
+        """Restart the observer and the counters for a new run along `reference` (None: only
+        explicit references, `track`); the weights (what the network has learned) are kept."""
+        self.reference = None if reference is None else check_reference_step(reference, self.dt)
         self.x_hat: np.ndarray | None = None  # observer prediction for the coming step
         self._have_forward = False  # the MLP holds the forward pass of x_prev, for the update
         self.last_safe_tau: np.ndarray | None = None  # None: hold gravity compensation
@@ -147,10 +146,18 @@ class AdaptiveDynamicInversion:
         self._point.launch_inverse_dynamics()
         return self._ptau.copy()
 
-    def __call__(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
-        return self.step(q, qd, q_ref, qd_ref, qdd_ref)[0]
+    def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
+        """The torque of control step k along the reference given to `reset`."""
+        if self.reference is None:
+            raise ConfigError("AdaptiveDynamicInversion.step: call reset(reference) first (or use track)")
+        r = self.reference
+        return self.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
 
-    def step(self, q, qd, q_ref, qd_ref, qdd_ref) -> tuple[np.ndarray, StepInfo]:
+    def summary(self) -> dict:
+        return {"updates": self.updates, "faults": self.faults}
+
+    def track(self, q, qd, q_ref, qd_ref, qdd_ref) -> tuple[np.ndarray, StepInfo]:
+        """The torque [n] and what the step did, towards the reference point (q_ref, qd_ref, qdd_ref)."""
         n, c = self.n, self.config
         x = np.concatenate([q, qd])
         self.steps += 1
@@ -198,7 +205,7 @@ class AdaptiveDynamicInversion:
         self._observer.launch()
         self.x_hat = obs["x_hat_next"].copy()
         self.last_safe_tau = tau_sat
-        return tau_sat, StepInfo(e, loss, f_hat, saturated, fault)
+        return tau_sat, StepInfo(saturated=saturated, fault=fault, observer_error=e, loss=loss, f_hat=f_hat)
 
     def _forward(self, x: np.ndarray) -> np.ndarray:
         if self.learning == "numpy":
@@ -225,4 +232,4 @@ class AdaptiveDynamicInversion:
             self._pqdd[:] = 0.0
             self._point.launch_inverse_dynamics()
             self.last_safe_tau = np.clip(self._ptau, -self.limit, self.limit)
-        return self.last_safe_tau.copy(), StepInfo(np.zeros(2 * n), 0.0, np.zeros(n), False, fault=reason)
+        return self.last_safe_tau.copy(), StepInfo(saturated=False, fault=reason, observer_error=np.zeros(2 * n), loss=0.0, f_hat=np.zeros(n))

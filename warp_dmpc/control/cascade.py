@@ -20,25 +20,27 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
-from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig, StepInfo
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.core.config import ConfigError, multiple_of
+from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.planning.prediction import ModelRollout
 from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
-from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
-from warp_dmpc.planning.mppi import MPPI, MPPIConfig
-from warp_dmpc.sim.paths import JointReference
-
-PLANNERS = ("gradient", "mppi")
+from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.planning.mppi import MPPIConfig
+from warp_dmpc.planning.registry import PLANNERS, build_planner
 
 
 @dataclass(frozen=True)
 class CascadeConfig:
     """MPC planner + adaptive dynamic inversion. `inner.adapt = False` gives the robust MPC
     without adaptation (the inner loop is then nominal computed torque on the plan)."""
+
+    kind: ClassVar[str] = "cascade"
 
     planner: str = "gradient"  # the gradient MPC, or MPPI on the same rollout and cost kernels
     cost: CostConfig = field(default_factory=CostConfig)
@@ -75,6 +77,8 @@ class CascadeConfig:
         if self.planner not in PLANNERS:
             raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
         self.cost.validate(f"{where}.cost")
+        self.solver.validate(f"{where}.solver")
+        self.mppi.validate(f"{where}.mppi")
         self.inner.validate(f"{where}.inner")
         if self.inner.network.mode != "residual":
             raise ConfigError(f"{where}.inner.network.mode: the MPC plans with a residual f_hat; got "
@@ -111,37 +115,29 @@ class CascadeStats:
 
 
 class CascadeController:
-    """Call `begin(reference)` once per episode, then `step(k, q, qd)` at every control step k."""
+    """Call `reset(reference)` once per episode, then `step(k, q, qd)` at every control step k."""
 
     def __init__(self, dyn: ArmDynamics, config: CascadeConfig = CascadeConfig(), dt: float | None = None,
-                 seed: int = 0, value_term=None):
+                 seed: int = 0, value_term=None, fhat=None):
+        """value_term: a trained V_hat term for the gradient planner; fhat: a trained f_hat for the
+        inner loop to start from."""
         config.validate()
         robot = dyn.robot
         self.dt = robot.timestep if dt is None else float(dt)
         self.hold = multiple_of("controller.dt_mpc", config.dt_mpc, self.dt, "control step")
         self.dyn, self.config, self.n = dyn, config, robot.n
-        self.inner = AdaptiveDynamicInversion(dyn, config.inner, dt=self.dt, seed=seed)
+        self.inner = AdaptiveDynamicInversion(dyn, config.inner, dt=self.dt, seed=seed, fhat=fhat)
         net = self.inner.net if (config.learned_plan and config.inner.adapt) else None
-        N = config.horizon
-        if config.planner == "gradient":
-            self.planner = GradientMPC(dyn, config.cost, config.solver, net=net, dt_ctrl=self.dt,
-                                       value_term=value_term)
-            self._linearised: list[ModelRollout] = []  # the gradient MPC expands f_hat itself
-        else:
-            m = config.mppi
-            m.validate(robot)
-            rollouts = [ModelRollout(dyn, K, N, m.dt_mpc, net, residual="linear") for K in (m.samples, 1)]
-            self.planner = MPPI(dyn, config.cost, m, rollout=rollouts[0], plan_rollout=rollouts[1], net=net)
-            self._linearised = rollouts if net is not None else []
+        settings = config.solver if config.planner == "gradient" else config.mppi
+        self.planner = build_planner(config.planner, dyn, config.cost, settings, net=net, dt_ctrl=self.dt,
+                                     value_term=value_term)
         self.reference: JointReference | None = None
         self.stats = CascadeStats()
 
-    def begin(self, reference: JointReference) -> None:
+    def reset(self, reference: JointReference) -> None:
         """A new episode along `reference` (at the control step): planner and observer restart,
         the network keeps what it learned."""
-        if len(reference.t) > 1 and abs((reference.t[1] - reference.t[0]) - self.dt) > 1e-9:
-            raise ConfigError(f"the reference's step {reference.t[1] - reference.t[0]} s is not the control step {self.dt} s")
-        self.reference = reference
+        self.reference = check_reference_step(reference, self.dt)
         self.planner.reset(reference.q[0])
         self.inner.reset()
         self.stats = CascadeStats()
@@ -205,9 +201,9 @@ class CascadeController:
         speed = start[self.n:].copy()  # x_d's knot 0: the start's own (instantaneous) speed
         if self.config.euler_velocities:  # the model's speed at the start: the mean over the step before
             start = np.concatenate([start[: self.n], speed - 0.5 * self.config.dt_mpc * accel])
-        for rollout in self._linearised:  # MPPI: f_hat expanded about the previous mean plan
-            rollout.linearise(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
-                              else np.vstack([self._plan[1][1:], self._plan[1][-1:]]))
+        # the states the planner's model may be expanded about: the last plan, shifted a stage
+        self.planner.expand_about(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
+                                  else np.vstack([self._plan[1][1:], self._plan[1][-1:]]))
         result = self.planner.solve(start, self._stage_reference(k))
         st.solve_seconds.append(time.perf_counter() - clock)
         if result.fault or not np.all(np.isfinite(result.plan)):
@@ -223,11 +219,14 @@ class CascadeController:
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""
         if self.reference is None:
-            raise ConfigError("CascadeController.step: call begin(reference) first")
+            raise ConfigError("CascadeController.step: call reset(reference) first")
         x = np.concatenate([q, qd])
         if k >= self._next_replan and np.all(np.isfinite(x)):
             self._replan(k, x)
         if self._plan is None:  # no plan yet (no finite measurement, or a failed first solve)
             r = self.reference
-            return self.inner.step(q, qd, r.q[k], r.qd[k], r.qdd[k])
-        return self.inner.step(q, qd, *self._desired(k))
+            return self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
+        return self.inner.track(q, qd, *self._desired(k))
+
+    def summary(self) -> dict:
+        return self.stats.summary()

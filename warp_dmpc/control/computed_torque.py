@@ -1,16 +1,17 @@
-"""Controllers that only need the nominal model. The adaptive and MPC controllers build on these.
-
-A controller maps a measurement (q, qd) and a reference (q_ref, qd_ref, qdd_ref) to a joint
-torque. It never imports the plant; only the episode loop meets both.
+"""Computed-torque control on the nominal model: the behaviour controller of the datasets and the
+non-adaptive baseline. It never imports the plant; only the episode loop meets both.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
 
 
@@ -19,6 +20,7 @@ class ComputedTorqueConfig:
     """tau = M(q) (qdd_ref + kp e + kd e_dot) + h(q, qd) on the nominal model, plus exploration
     noise of `exploration` times the torque limit (standard deviation, white per control step)."""
 
+    kind: ClassVar[str] = "computed-torque"
     kp: float = 400.0  # 1/s^2: natural frequency 20 rad/s
     kd: float = 40.0  # 1/s: critically damped with kp
     exploration: float = 0.0
@@ -33,12 +35,15 @@ class ComputedTorqueConfig:
 class ComputedTorque:
     """Computed-torque control on the nominal Warp model (one recorded RNEA launch per step)."""
 
-    def __init__(self, dyn: ArmDynamics, config: ComputedTorqueConfig = ComputedTorqueConfig(), seed: int = 0):
+    def __init__(self, dyn: ArmDynamics, config: ComputedTorqueConfig = ComputedTorqueConfig(), dt: float | None = None,
+                 seed: int = 0):
         config.validate()
         if dyn.device != "cpu":
             raise ConfigError(f"the controllers run on the CPU device, got dynamics on {dyn.device!r}")
         self.dyn, self.config = dyn, config
         self.n = dyn.n
+        self.dt = dyn.robot.timestep if dt is None else float(dt)
+        self.reference: JointReference | None = None
         self.limit = np.where(np.isfinite(dyn.robot.torque_limit), dyn.robot.torque_limit, np.inf)
         self.noise_scale = config.exploration * np.where(np.isfinite(self.limit), self.limit, 0.0)
         self.rng = np.random.default_rng(seed)
@@ -49,8 +54,22 @@ class ComputedTorque:
         self._qdd = self._point.qdd.numpy()[0, 0]
         self._tau = self._point.tau.numpy()[0, 0]
 
-    def __call__(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
-        """Joint torque [n], saturated at the torque limits."""
+    def reset(self, reference: JointReference) -> None:
+        self.reference = check_reference_step(reference, self.dt)
+
+    def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
+        """The torque of control step k along the reference."""
+        if self.reference is None:
+            raise ConfigError("ComputedTorque.step: call reset(reference) first")
+        r = self.reference
+        tau = self.torque(q, qd, r.q[k], r.qd[k], r.qdd[k])
+        return tau, StepInfo(saturated=bool(np.any(np.abs(tau) >= self.limit)))
+
+    def summary(self) -> dict:
+        return {}
+
+    def torque(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
+        """Joint torque [n] on an explicit reference point, saturated at the torque limits."""
         n, c = self.n, self.config
         self._x[:n] = q
         self._x[n:] = qd

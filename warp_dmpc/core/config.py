@@ -1,8 +1,14 @@
 """Configs are data: frozen dataclasses, one per concern, that round-trip through TOML.
 
 `from_dict(cls, data)` builds a config from plain data (as read from TOML) and checks every key and
-type, naming the path of a bad value (`disturbances[1].profile`); each config's `validate()` checks
-the values. `to_dict(cfg)` gives plain data back, `load_toml` / `dump_toml` read and write files.
+type, naming the path of a bad value (`disturbances[1].profile`); each config's `validate(where)`
+checks the values, `where` naming the config in its errors. `to_dict(cfg)` gives plain data back,
+`load_toml` / `dump_toml` read and write files.
+
+Tagged unions: a config class with a class attribute `kind` (e.g. `kind = "cascade"`) writes it as
+its first key, and a field typed as a union of such classes reads the member its table's `kind`
+names, so an error names that member's keys. A table without `kind` (data written before the tags)
+is read as the one member whose keys it fits.
 """
 
 from __future__ import annotations
@@ -22,90 +28,6 @@ from warp_dmpc.core.errors import DmpcError
 
 class ConfigError(DmpcError):
     """A config value, key or file that is wrong, with the path of the offending value."""
-
-
-PROFILES = ("step", "ramp", "sinusoid", "impulse_train", "noise")
-
-
-@dataclasses.dataclass(frozen=True)
-class WrenchDisturbance:
-    """An external wrench on one link (or `"*"`: every link) with a time profile.
-
-    The wrench is s(t) * (force, torque) in the world frame at the link's centre of mass (MuJoCo's
-    xfrc_applied). s(t) by profile, zero before `start` and from `end` on:
-      step: 1;  ramp: min(1, (t - start) / ramp_time);  sinusoid: sin(2 pi frequency (t - start) + phase);
-      impulse_train: 1 during `width` seconds every `period` seconds;
-      noise: band-limited noise of unit standard deviation per component (content up to
-      `bandwidth` Hz), so `force` and `torque` are per-axis standard deviations.
-    """
-
-    link: str
-    profile: str = "step"
-    force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N
-    torque: tuple[float, float, float] = (0.0, 0.0, 0.0)  # N m
-    start: float = 0.0  # s
-    end: float = math.inf  # s
-    ramp_time: float = 1.0  # s, ramp
-    frequency: float = 1.0  # Hz, sinusoid
-    phase: float = 0.0  # rad, sinusoid
-    period: float = 1.0  # s, impulse_train
-    width: float = 0.05  # s, impulse_train
-    bandwidth: float = 2.0  # Hz, noise
-
-    def validate(self, where: str = "disturbance") -> None:
-        if self.profile not in PROFILES:
-            raise ConfigError(f"{where}.profile: unknown profile {self.profile!r}; expected one of {', '.join(PROFILES)}")
-        check_finite(where, force=self.force, torque=self.torque, start=self.start, phase=self.phase)
-        if self.end <= self.start:
-            raise ConfigError(f"{where}.end: {self.end} must be after start {self.start}")
-        check_positive(where, ramp_time=self.ramp_time, frequency=self.frequency, period=self.period,
-                  width=self.width, bandwidth=self.bandwidth)
-        if self.profile == "impulse_train" and self.width > self.period:
-            raise ConfigError(f"{where}.width: {self.width} s is longer than the period {self.period} s")
-
-
-@dataclasses.dataclass(frozen=True)
-class PayloadChange:
-    """From `time` on, the payload on the flange weighs `mass` kg (0: dropped)."""
-
-    time: float
-    mass: float
-
-
-@dataclasses.dataclass(frozen=True)
-class Uncertainty:
-    """What the plant has and the nominal model does not (METHOD section 1)."""
-
-    payload_mass: float = 0.0  # kg on the flange at t = 0
-    payload_com: tuple[float, float, float] = (0.0, 0.0, 0.05)  # m, in the flange site's frame
-    payload_radius: float = 0.04  # m, the payload is a solid sphere
-    payload_changes: tuple[PayloadChange, ...] = ()
-    link_mass_scale: float = 1.0  # every link's mass and inertia times this
-    link_scales: dict[str, float] = dataclasses.field(default_factory=dict)  # per-link factor on top
-    damping_scale: float = 1.0  # joint damping times this
-    friction_loss: float = 0.0  # N m of dry friction added to every joint
-    friction_scale: float = 1.0  # the model's own friction loss times this
-    actuator_gain_error: float = 0.0  # applied torque = (1 + error) * command + offset
-    torque_offset: float = 0.0  # N m, a constant actuator bias on every joint
-    q_noise_std: float = 0.0  # rad, measurement noise
-    qd_noise_std: float = 0.0  # rad/s
-
-    def validate(self, where: str = "uncertainty") -> None:
-        check_finite(where, payload_com=self.payload_com, actuator_gain_error=self.actuator_gain_error,
-                     torque_offset=self.torque_offset)
-        check_non_negative(where, payload_mass=self.payload_mass, friction_loss=self.friction_loss,
-                      q_noise_std=self.q_noise_std, qd_noise_std=self.qd_noise_std,
-                      damping_scale=self.damping_scale, friction_scale=self.friction_scale)
-        check_positive(where, payload_radius=self.payload_radius, link_mass_scale=self.link_mass_scale)
-        for link, scale in self.link_scales.items():
-            check_positive(f"{where}.link_scales", **{link: scale})
-        for i, change in enumerate(self.payload_changes):
-            check_non_negative(f"{where}.payload_changes[{i}]", time=change.time, mass=change.mass)
-        times = [c.time for c in self.payload_changes]
-        if times != sorted(times):
-            raise ConfigError(f"{where}.payload_changes: times must increase, got {times}")
-        if self.actuator_gain_error <= -1.0:
-            raise ConfigError(f"{where}.actuator_gain_error: {self.actuator_gain_error} leaves no torque")
 
 
 def check_finite(where: str, **values) -> None:
@@ -139,10 +61,19 @@ def multiple_of(where: str, value: float, step: float, step_name: str) -> int:
     return int(round(ratio))
 
 
+def kind_of(cls: type) -> str | None:
+    """The tag of a config class in a union, or None."""
+    kind = getattr(cls, "kind", None)
+    return kind if isinstance(kind, str) and "kind" not in {f.name for f in dataclasses.fields(cls)} else None
+
+
 def to_dict(cfg: Any) -> Any:
     """Plain data (dicts, lists, numbers, strings) of a config, infinities as the string "inf"."""
     if dataclasses.is_dataclass(cfg):
-        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+        tag = kind_of(type(cfg))
+        data = {"kind": tag} if tag else {}
+        data.update({f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)})
+        return data
     if isinstance(cfg, (tuple, list)):
         return [to_dict(v) for v in cfg]
     if isinstance(cfg, dict):
@@ -158,27 +89,39 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
     names = {f.name for f in dataclasses.fields(cls)}
+    tag = kind_of(cls)
+    if tag is not None and "kind" in data:
+        if data["kind"] != tag:
+            raise ConfigError(f"{join_key(where, 'kind')}: expected {tag!r}, got {data['kind']!r}")
+        data = {k: v for k, v in data.items() if k != "kind"}
     for key in data:
         if key not in names:
-            raise ConfigError(f"{_join(where, key)}: unknown key; expected one of {', '.join(sorted(names))}")
+            raise ConfigError(f"{join_key(where, key)}: unknown key; expected one of {', '.join(sorted(names))}")
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], _join(where, f.name))
+            kwargs[f.name] = _convert(hints[f.name], data[f.name], join_key(where, f.name))
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise ConfigError(f"{_join(where, f.name)}: missing")
+            raise ConfigError(f"{join_key(where, f.name)}: missing")
     return cls(**kwargs)
 
 
-def _join(where: str, key: str) -> str:
+def join_key(where: str, key: str) -> str:
+    """The dotted path of `key` inside `where` (just `key` at the top)."""
     return f"{where}.{key}" if where else key
 
 
 def _convert(hint: Any, value: Any, where: str) -> Any:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:  # plain data checked by its owner (e.g. controller tables, by the registry)
+        return value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
+        members = [a for a in args if a is not type(None)]
+        tagged = {kind_of(a): a for a in members if dataclasses.is_dataclass(a) and kind_of(a)}
+        if tagged and len(tagged) == len(members):
+            return _convert_tagged(tagged, value, where)
         errors = []
         for arg in (a for a in args if a is not type(None)):
             try:
@@ -219,6 +162,22 @@ def _convert(hint: Any, value: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
     raise ConfigError(f"{where}: unsupported config type {hint}")
+
+
+def _convert_tagged(members: dict[str, type], value: Any, where: str) -> Any:
+    """A table of the union member its `kind` names (or, untagged, the one its keys fit)."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a table, got {value!r}")
+    kinds = ", ".join(repr(k) for k in members)
+    if "kind" in value:
+        if value["kind"] not in members:
+            raise ConfigError(f"{join_key(where, 'kind')}: unknown {value['kind']!r}; expected one of {kinds}")
+        return from_dict(members[value["kind"]], value, where)
+    fits = [cls for cls in members.values() if set(value) <= {f.name for f in dataclasses.fields(cls)}]
+    if len(fits) != 1:
+        raise ConfigError(f"{where}: give kind = one of {kinds}" +
+                          ("" if fits else f" (no kind has every key of {', '.join(sorted(value))})"))
+    return from_dict(fits[0], value, where)
 
 
 def load_toml(path: str | Path) -> dict:

@@ -40,6 +40,7 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore, ZipStore
 
+from warp_dmpc.core.atomic import atomic_folder, one_line
 from warp_dmpc.datasets.schema import (
     DONE, FAILED, KNOWN_SCHEMA_VERSIONS, PENDING, RECORDED_PACKAGES, REQUIRED_ATTRS, REQUIRED_USER_ATTRS,
     SCHEMA_NAME, SCHEMA_VERSION, STATUS_NAMES, DatasetError, DatasetExistsError, check_field_shapes,
@@ -61,16 +62,8 @@ def _compressor() -> zarr.codecs.BloscCodec:
     return zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
 
 
-def _one_line(e: BaseException) -> str:
-    """The first line of an exception's message, or its type name when it has none."""
-    if isinstance(e, OSError) and e.strerror:
-        where = f": {e.filename}" if e.filename else ""
-        return f"{e.strerror}{where}"
-    text = str(e).strip().splitlines()
-    return text[0] if text else type(e).__name__
-
-
-def _package_versions() -> dict[str, str | None]:
+def package_versions() -> dict[str, str | None]:
+    """The installed versions of the packages a dataset or checkpoint records (None: absent)."""
     out: dict[str, str | None] = {}
     for name in RECORDED_PACKAGES:
         try:
@@ -103,7 +96,7 @@ def _safe_array(group: zarr.Group, key: str, where: str) -> zarr.Array | None:
     except KeyError:
         return None
     except Exception as e:  # a malformed zarr.json and the like
-        raise DatasetError(f"{where}: {key} cannot be read: {_one_line(e)}") from None
+        raise DatasetError(f"{where}: {key} cannot be read: {one_line(e)}") from None
     if not isinstance(node, zarr.Array):
         raise DatasetError(f"{where}: {key} is a group, expected an array")
     bad = sorted(set(_codec_names(node.metadata.to_dict().get("codecs"))) - _ALLOWED_CODECS)
@@ -167,7 +160,7 @@ def _open_store(url: str | os.PathLike, storage_options: dict | None) -> tuple[A
             with zipfile.ZipFile(path) as zf:
                 _check_zip_entries(zf, where)
         except (zipfile.BadZipFile, OSError) as e:
-            raise DatasetError(f"{where}: cannot read the zip: {_one_line(e)}") from None
+            raise DatasetError(f"{where}: cannot read the zip: {one_line(e)}") from None
         return ZipStore(path, mode="r"), where
 
     from zarr.storage import FsspecStore
@@ -187,9 +180,9 @@ def _open_store(url: str | os.PathLike, storage_options: dict | None) -> tuple[A
     except DatasetError:
         raise
     except ImportError as e:
-        raise DatasetError(f"cannot read {where}: {_one_line(e)}") from None
+        raise DatasetError(f"cannot read {where}: {one_line(e)}") from None
     except Exception as e:
-        raise DatasetError(f"cannot open {where}: {_one_line(e)}") from None
+        raise DatasetError(f"cannot open {where}: {one_line(e)}") from None
 
 
 def _open_group(store: Any, where: str, mode: str) -> zarr.Group:
@@ -198,7 +191,7 @@ def _open_group(store: Any, where: str, mode: str) -> zarr.Group:
         # zarr_format=3 always: a zarr v2 store could name an object codec that unpickles.
         group = zarr.open_group(store, mode=mode, zarr_format=3)
     except Exception as e:
-        reason = _one_line(e)
+        reason = one_line(e)
         if isinstance(e, (FileNotFoundError, KeyError)) or "not found" in reason.lower():
             reason = "no zarr v3 group there"
         raise DatasetError(f"{where} is not a warp-dmpc dataset: {reason}") from None
@@ -230,22 +223,6 @@ def _is_dataset_dir(path: Path) -> bool:
         return meta.get("attributes", {}).get("schema") == SCHEMA_NAME
     except (OSError, ValueError, AttributeError):
         return False
-
-
-def _move_into_place(tmp: Path, dst: Path, replace: bool) -> None:
-    """Rename the finished folder `tmp` to `dst`; with `replace`, the old `dst` is moved aside
-    first and put back if the rename fails, so a failure never loses it."""
-    if not replace:
-        os.rename(tmp, dst)
-        return
-    old = dst.absolute().parent / f".{dst.name}.{uuid.uuid4().hex[:12]}.old"
-    os.rename(dst, old)
-    try:
-        os.rename(tmp, dst)
-    except OSError:
-        os.rename(old, dst)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 class DatasetWriter:
@@ -345,7 +322,7 @@ class DatasetWriter:
             config_sha256=config_sha256(attrs["config"]),
             chunk_len=chunk_len,
             fields=field_attrs(fields, attrs.get("fields")),
-            package_versions=attrs.get("package_versions") or _package_versions(),
+            package_versions=attrs.get("package_versions") or package_versions(),
             created=attrs.get("created")
             or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         )
@@ -369,18 +346,11 @@ class DatasetWriter:
         if not parent.is_dir():
             raise DatasetError(f"cannot create dataset {path}: folder {parent} does not exist")
 
-        for stale in parent.glob(f".{path.name}.*.creating"):  # left by a create that was killed
-            shutil.rmtree(stale, ignore_errors=True)
-        tmp = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.creating"
-        try:
-            _build_skeleton(tmp, root_attrs, fields, lengths, chunk_len, scenarios, seeds)
-            _move_into_place(tmp, path, replace_existing)
+        try:  # removes the .creating folders of killed creates; a failure leaves `path` as it was
+            with atomic_folder(path, "creating", replace=replace_existing) as tmp:
+                _build_skeleton(tmp, root_attrs, fields, lengths, chunk_len, scenarios, seeds)
         except OSError as e:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise DatasetError(f"cannot create dataset {path}: {_one_line(e)}") from None
-        except Exception:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            raise DatasetError(f"cannot create dataset {path}: {one_line(e)}") from None
         return cls(path, zarr.open_group(LocalStore(path), mode="r+", zarr_format=3))
 
     @classmethod
@@ -399,7 +369,7 @@ class DatasetWriter:
         try:
             store = LocalStore(path)
         except OSError as e:
-            raise DatasetError(f"cannot resume {where}: {_one_line(e)}") from None
+            raise DatasetError(f"cannot resume {where}: {one_line(e)}") from None
         group = _open_group(store, where, mode="r+")
         stored = group.attrs.get("config_sha256")
         if stored != config_sha256:
@@ -476,7 +446,7 @@ class DatasetWriter:
                 g["meta/failure"][i] = ""
             status[i] = DONE
         except OSError as e:
-            raise DatasetError(f"cannot write episode {i} to {self.path}: {_one_line(e)}") from None
+            raise DatasetError(f"cannot write episode {i} to {self.path}: {one_line(e)}") from None
 
     def failure(self, index: int) -> str:
         """The message a failed episode was marked with ("" for the others)."""
@@ -492,17 +462,16 @@ class DatasetWriter:
             g["meta/status"][i] = FAILED
         except OSError as e:
             raise DatasetError(f"cannot mark episode {i} failed in {self.path}: "
-                               f"{_one_line(e)}") from None  # fmt: skip
+                               f"{one_line(e)}") from None  # fmt: skip
 
 
 def _build_skeleton(root: Path, attrs: dict, fields: dict[str, tuple[int, ...]],
                     lengths: list[int], chunk_len: int, scenarios: list[str],
                     seeds: list[int]) -> None:  # fmt: skip
-    """Write the group, its empty data arrays and the episode metadata into a new folder."""
+    """Write the group, its empty data arrays and the episode metadata into a new empty folder."""
     n = len(lengths)
     ends = np.cumsum(np.asarray(lengths, dtype=np.int64))
     total = int(ends[-1])
-    root.mkdir()
     group = zarr.open_group(LocalStore(root), mode="w-", zarr_format=3, attributes=attrs)
     data = group.create_group("data")
     for name, shape in fields.items():
@@ -942,7 +911,7 @@ def pack(directory: str | os.PathLike, out_zip: str | os.PathLike, *, overwrite:
         raise DatasetExistsError(f"{out} already exists; use overwrite to replace it") from None
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        raise DatasetError(f"cannot pack to {out}: {_one_line(e)}") from None
+        raise DatasetError(f"cannot pack to {out}: {one_line(e)}") from None
     return out
 
 
@@ -961,7 +930,7 @@ def unpack(zip_path: str | os.PathLike, directory: str | os.PathLike, *,
     try:
         zf = zipfile.ZipFile(zp)
     except (zipfile.BadZipFile, OSError) as e:
-        raise DatasetError(f"cannot unpack {where}: {_one_line(e)}") from None
+        raise DatasetError(f"cannot unpack {where}: {one_line(e)}") from None
     with zf:
         _check_zip_entries(zf, where)
         if dst.exists() or dst.is_symlink():
@@ -974,28 +943,22 @@ def unpack(zip_path: str | os.PathLike, directory: str | os.PathLike, *,
         parent = dst.absolute().parent
         if not parent.is_dir():
             raise DatasetError(f"cannot unpack to {dst}: folder {parent} does not exist")
-        tmp = parent / f".{dst.name}.{uuid.uuid4().hex[:12]}.unpacking"
-        try:
-            tmp.mkdir()
-            root = tmp.resolve()
-            for info in zf.infolist():
-                if info.is_dir():
-                    continue
-                target = (root / info.filename).resolve()
-                if not target.is_relative_to(root):  # belt and braces after the name check
-                    raise DatasetError(f"{where}: zip entry {info.filename!r} leaves the target "
-                                       "folder; refused")  # fmt: skip
-                target.parent.mkdir(parents=True, exist_ok=True)
-                with zf.open(info) as fin, open(target, "wb") as fout:
-                    shutil.copyfileobj(fin, fout, 1 << 20)
-            open_dataset(tmp).close()  # it must be a dataset before it takes the name
-            _move_into_place(tmp, dst, dst.exists())
+        try:  # replace only a target that was there, and checked, above
+            with atomic_folder(dst, "unpacking", replace=dst.exists() or dst.is_symlink()) as tmp:
+                root = tmp.resolve()
+                for info in zf.infolist():
+                    if info.is_dir():
+                        continue
+                    target = (root / info.filename).resolve()
+                    if not target.is_relative_to(root):  # belt and braces after the name check
+                        raise DatasetError(f"{where}: zip entry {info.filename!r} leaves the target "
+                                           "folder; refused")  # fmt: skip
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    with zf.open(info) as fin, open(target, "wb") as fout:
+                        shutil.copyfileobj(fin, fout, 1 << 20)
+                open_dataset(tmp).close()  # it must be a dataset before it takes the name
         except OSError as e:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise DatasetError(f"cannot unpack to {dst}: {_one_line(e)}") from None
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            raise DatasetError(f"cannot unpack to {dst}: {one_line(e)}") from None
     return dst
 
 

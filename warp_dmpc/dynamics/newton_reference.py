@@ -64,6 +64,7 @@ import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import newton
 import numpy as np
 import warp as wp
 
@@ -107,7 +108,6 @@ def build_newton_arm(mjcf: str | Path, num_worlds: int, *, requires_grad: bool =
     ``ref`` (float64 [n], MuJoCo joint ``ref`` so that newton_q = qpos - ref) and
     ``joint_labels`` (list[str], joint names of world 0 in DOF order).
     """
-    import newton  # noqa: PLC0415
 
     source, xml_text = _mjcf_source(mjcf)
     gravity = _mjcf_gravity(xml_text)
@@ -165,7 +165,6 @@ def build_newton_arm(mjcf: str | Path, num_worlds: int, *, requires_grad: bool =
 
 
 def _make_solver(model):
-    import newton  # noqa: PLC0415
 
     # angular_damping only affects free rigid bodies/particles, set to 0 anyway
     return newton.solvers.SolverFeatherstone(model, angular_damping=0.0, update_mass_matrix_interval=1)

@@ -3,15 +3,29 @@
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 
 import mujoco
 import numpy as np
+import torch
 import warp as wp
 from mujoco import rollout as mj_rollout
 
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.jobs.check import chain_indices
+from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
+from warp_dmpc.planning.cost import CostConfig
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+from warp_dmpc.planning.mppi import MPPI, MPPIConfig
+from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.plant import Plant
+from warp_dmpc.sim.scenarios import builtin_scenarios
 
 
 def _median_time(fn, repeats: int, device: str = "cpu") -> float:
@@ -36,7 +50,6 @@ def bench_dynamics(
     takes them as qfrc_applied (its actuators disabled), so any serial arm works. Figures are
     sample-steps per second.
     """
-    from warp_dmpc.jobs.check import chain_indices
 
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot, device)
@@ -94,8 +107,6 @@ def bench_dynamics(
 def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
     """The plant's control step (scenario a's disturbance, payload, noise) against a bare Python
     loop of mj_step that sets the same torques and wrenches, in this process."""
-    from warp_dmpc.core.config import Uncertainty, WrenchDisturbance
-    from warp_dmpc.sim.plant import Plant
 
     robot = RobotModel.from_mjcf(robot_name)
     disturbance = (WrenchDisturbance(robot.link_names[min(2, robot.n - 1)], "step", force=(0.0, 0.0, -40.0)),)
@@ -138,9 +149,7 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     Reported per run: the wall time (worker start-up, imports and planning included) and the
     steady rate, counted from the moment the first `workers` episodes have finished (by then
     every worker is running), which is what a long generation job sees."""
-    import tempfile
 
-    from warp_dmpc.jobs.generate import GenerateConfig, generate
 
     config = GenerateConfig(robot=robot_name, scenarios=scenarios, episodes=episodes, max_duration=max_duration)
     rows = []
@@ -168,12 +177,7 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     closed loop of scenario a (the plant's step is not timed), against the same step with the
     network's forward, backward and update through torch autograd. Steps inside the dead zone
     skip the backward pass and the update: the figures over the update steps alone are given too."""
-    import torch
 
-    from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
-    from warp_dmpc.sim.paths import joint_reference
-    from warp_dmpc.sim.plant import Plant
-    from warp_dmpc.sim.scenarios import builtin_scenarios
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -194,7 +198,7 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
                 q, qd = plant.measure()
                 before = ctrl.updates
                 start = time.perf_counter()
-                tau = ctrl(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
+                tau, _ = ctrl.track(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
                 latency[k] = time.perf_counter() - start
                 updated[k] = ctrl.updates > before
                 plant.step(tau)
@@ -218,15 +222,7 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
     with the sample count that gives it the same median time per replan (the same budget). And
     the rollout's forward plus backward pass three ways: f_hat linearised in the Warp kernel,
     f_hat's MLP in the Warp kernel, and through the torch bridge (one Warp step per stage)."""
-    import torch
 
-    from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
-    from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
-    from warp_dmpc.planning.cost import CostConfig
-    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
-    from warp_dmpc.planning.mppi import MPPI, MPPIConfig
-    from warp_dmpc.sim.paths import joint_reference
-    from warp_dmpc.sim.scenarios import builtin_scenarios
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass
 import mujoco
 import numpy as np
 
-from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots.model import RobotModel
 
 # Errors are float64 round-off (1e-13 and below) on the shipped robots; the bounds leave room

@@ -15,67 +15,55 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Any
 from pathlib import Path
 
 import numpy as np
 
-from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
-from warp_dmpc.nets.update_laws import UpdateLawConfig
-from warp_dmpc.control.cascade import CascadeConfig, CascadeController
-from warp_dmpc.core.config import ConfigError, to_dict
-from warp_dmpc.control.computed_torque import ComputedTorqueConfig
+from warp_dmpc.control.registry import EVALUATED, build_controller, configure
+from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.sim.episode import EpisodeSpec, make_controller, run_episode
-from warp_dmpc.jobs.experiments import _constraint_violations, _out_dir, plot_tracking_errors
-from warp_dmpc.sim.metrics import flange_error, tracking_metrics
-from warp_dmpc.planning.gradient import SolverConfig
-from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
+from warp_dmpc.jobs.video import render_episode
+from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.sim.metrics import constraint_violations, flange_error, tracking_metrics
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import Randomization, load_scenarios
 
 SUCCESS_MM = 10.0  # an episode succeeds when its final-window RMS stays below this (bounded error)
-
-
-def controller_configs(network=None) -> dict:
-    """The evaluated controllers, by name; `network`: the f_hat architecture of a checkpoint."""
-    inner = DynamicInversionConfig() if network is None else DynamicInversionConfig(network=network)
-    return {
-        "computed-torque": ComputedTorqueConfig(),
-        # Each baseline at its best measured setting (README, the cascade's precision): without
-        # adaptation the MPC must steer back from every tube reset itself, which the cascade's finer
-        # steps slow (UR5e f: 42 mm at the MPC's own step, 90 at the cascade's), and the Euler
-        # reading of the speeds did not help it (Panda a: 4.3 mm without, 24 with); MPPI's sampled
-        # plan tracked 2.5 mm with speeds read as instantaneous and 4.9 in the Euler sense.
-        "mpc": CascadeConfig(inner=replace(inner, adapt=False), solver=SolverConfig(), euler_velocities=False),
-        "gradient-law": replace(inner, update=UpdateLawConfig(law="gradient", rate=100.0)),
-        "mppi": CascadeConfig(planner="mppi", inner=inner, euler_velocities=False),
-        "deep-mpc": CascadeConfig(inner=inner),
-    }
 
 
 @dataclass(frozen=True)
 class EvaluateConfig:
     robot: str = "ur5e"  # a shipped robot or an MJCF path
     scenarios: str = "a,b,c,d,e,f"  # built-in names or a scenario TOML file
-    controllers: str = "computed-torque,mpc,gradient-law,mppi,deep-mpc"
+    controllers: str = ",".join(EVALUATED)
     trials: int = 0  # randomised trials per scenario besides its nominal episode
     max_duration: float = float("inf")  # s, cuts every scenario short
     seed: int = 0
     value: bool = False  # the deep MPC with the checkpoint's V_hat (vhat.ckpt beside it) as terminal
     # value, at the horizon V_hat was trained at. Off by default: measured on the UR5e (README), the
     # short horizon with V_hat tracked 2x worse and solved slower than N = 30 without it
+    controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's
+    # parameters changed, or a new named controller of a kind (control.registry.configure)
 
-    def validate(self) -> None:
+    def validate(self, where: str = "") -> None:
+        """`where`: the config's name in errors (none: the command's own options)."""
         if self.trials < 0:
-            raise ConfigError(f"trials: must be >= 0, got {self.trials}")
+            raise ConfigError(f"{join_key(where, 'trials')}: must be >= 0, got {self.trials}")
         if not self.max_duration > 0:
-            raise ConfigError(f"max_duration: must be positive, got {self.max_duration}")
-        unknown = [c for c in self.names() if c not in controller_configs()]
+            raise ConfigError(f"{join_key(where, 'max_duration')}: must be positive, got {self.max_duration}")
+        known = configure(self.controller, where=join_key(where, "controller"))
+        unknown = [c for c in self.names() if c not in known]
         if unknown or not self.names():
-            raise ConfigError(f"controllers: unknown {unknown or '(none)'}; expected some of "
-                              f"{', '.join(controller_configs())}")
+            raise ConfigError(f"{join_key(where, 'controllers')}: unknown {unknown or '(none)'}; expected some of "
+                              f"{', '.join(known)}")
 
     def names(self) -> list[str]:
         return [c.strip() for c in self.controllers.split(",") if c.strip()]
@@ -91,8 +79,6 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     if checkpoint is None:
         net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
     else:
-        from warp_dmpc.core.config import from_dict
-        from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 
         net, ck = load_fhat(checkpoint, expect_robot=robot.name)
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
@@ -100,22 +86,12 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
         if config.value and not vhat.exists():
             raise ConfigError(f"--value: no V_hat beside the checkpoint: {vhat} not found (dmpc train --value-rounds)")
         value = load_vhat(vhat, expect_robot=robot.name)[:2] if config.value else None
-    every = controller_configs(network)
+    every = configure(config.controller, network)
     if value is not None:
         deep = every["deep-mpc"]
         every["deep-mpc"] = replace(deep, solver=replace(deep.solver, horizon=value[1]))
     configs = {name: every[name] for name in config.names()}
     return net, configs, {"deep-mpc": value[0]} if value is not None and "deep-mpc" in configs else {}
-
-
-def _start_from(controller, net) -> None:
-    """Copy the trained f_hat's weights into a controller's adaptive network, which also becomes
-    the fallback it resets to."""
-    adaptive = controller.inner if isinstance(controller, CascadeController) else controller
-    if net is None or not isinstance(adaptive, AdaptiveDynamicInversion):
-        return
-    adaptive.net.load_state_dict(net.state_dict())
-    adaptive._initial_params = [p.copy() for p in adaptive.mlp.params]
 
 
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
@@ -132,7 +108,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
                           f"{', '.join(s.name for s in scenarios)}")
-    out = _out_dir(out)  # only once the robot, checkpoint, scenarios and video are known good
+    out = out_dir(out)  # only once the robot, checkpoint, scenarios and video are known good
     randomization = Randomization()
     videos = []
     rows, curves = [], {}
@@ -142,30 +118,29 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
             scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
             for name, cfg in configs.items():
-                ctrl = make_controller(dyn, cfg, robot.timestep, seed, values.get(name))
-                _start_from(ctrl, net)
+                ctrl = build_controller(dyn, cfg, robot.timestep, seed, fhat=net, value_term=values.get(name))
                 start = time.perf_counter()
                 record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
                 wall = time.perf_counter() - start
                 m = tracking_metrics(record, scenario.onsets, robot.torque_limit)
                 row = {"scenario": s.name, "trial": trial, "controller": name, **m,
-                       **_constraint_violations(robot, record), "real_time_factor": s.duration / wall,
+                       **constraint_violations(robot, record), "real_time_factor": s.duration / wall,
                        "success": bool(np.isfinite(m["final_rms_mm"]) and m["final_rms_mm"] < SUCCESS_MM)}
-                if isinstance(ctrl, CascadeController):
-                    stats = ctrl.stats.summary()
+                stats = ctrl.summary()
+                if "replans" in stats:  # a planner's solve times
                     row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
                 rows.append(row)
                 if trial == 0:
                     curves[(s.name, name)] = (record["t"], flange_error(record))
                     if s.name == video and name == list(configs)[-1]:
-                        from warp_dmpc.jobs.video import render_episode
 
                         videos.append(str(render_episode(robot, record, out / f"video_{s.name}_{name}.mp4")))
                 if on_done:
                     on_done(s.name, trial, name)
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
     figures = _copy_training_figures(checkpoint, out)
-    result = {"config": to_dict(config), "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
+    result = {"config": to_dict(config), "controllers": {name: to_dict(c) for name, c in configs.items()},
+              "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
               "value_horizon": configs["deep-mpc"].horizon if "deep-mpc" in values else None,
               "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
@@ -185,7 +160,6 @@ TRAINING_FIGURES = ("fig3_validation_mae.png", "fig4_training_loss.png", "fig_va
 
 def _copy_training_figures(checkpoint, out: Path) -> list[str]:
     """The figures `dmpc train` left next to the checkpoint, copied into the run directory."""
-    import shutil
 
     if checkpoint is None:
         return []
@@ -250,19 +224,17 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     config.validate()
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)
-    from warp_dmpc.sim.plant import PlantDivergedError
 
     net, configs, values = _controllers(config, robot, checkpoint)
     scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
-    out = _out_dir(out)
+    out = out_dir(out)
     rows = []
     for s in scenarios:
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = make_controller(dyn, cfg, robot.timestep, config.seed, values.get(name))
-                _start_from(ctrl, net)
+                ctrl = build_controller(dyn, cfg, robot.timestep, config.seed, fhat=net, value_term=values.get(name))
                 scaled = scale_disturbances(s, factor)
                 try:
                     record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)

@@ -4,60 +4,28 @@ figures into a run directory, from one call (and one `dmpc experiment` command).
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
-from warp_dmpc.control.adaptive import DynamicInversionConfig
-from warp_dmpc.nets.fhat import NetworkConfig
-from warp_dmpc.nets.update_laws import UpdateLawConfig
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from warp_dmpc.control.registry import build_controller, presets
 from warp_dmpc.core.config import to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.sim.episode import EpisodeSpec, run_episode
-from warp_dmpc.core.errors import DmpcError
-from warp_dmpc.sim.metrics import flange_error, tracking_metrics
-from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors, plt
+from warp_dmpc.learn.value import ValueLearner
+from warp_dmpc.nets.fhat import NetworkConfig
+from warp_dmpc.nets.update_laws import UpdateLawConfig
+from warp_dmpc.nets.value import ValueConfig
+from warp_dmpc.planning.cost import CostConfig
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.sim.metrics import constraint_violations, flange_error, tracking_metrics
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import load_scenarios
-
-
-def _out_dir(out) -> Path:
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise DmpcError(f"cannot create {out}: {exc.strerror or exc}") from None
-    return out
-
-
-def plot_tracking_errors(path: Path, scenarios, curves: dict, lines) -> None:
-    """The paper's Fig. 2 layout: one panel per scenario, the flange error (log scale) of each
-    (label, line style) in `lines` from curves[(scenario name, label)] = (t, error in m), the
-    disturbance onsets marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = min(3, len(scenarios))
-    rows = (len(scenarios) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.7 * cols, 3.3 * rows), squeeze=False)
-    for ax, s in zip(axes.flat, scenarios):
-        for label, style in lines:
-            t, e = curves[(s.name, label)]
-            ax.semilogy(t, np.maximum(e * 1e3, 1e-4), style, lw=0.9, label=label)
-        for onset in s.onsets:
-            ax.axvline(onset, color="k", lw=0.6, alpha=0.5)
-        ax.set_title(f"({s.name}) {s.description.split(';')[0]}", fontsize=9)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("flange error [mm]")
-    for ax in list(axes.flat)[len(scenarios):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
@@ -65,7 +33,7 @@ def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f"
                         on_done=None) -> dict:
     """Each scenario under the adaptive dynamic inversion and under the same controller without
     adaptation (nominal computed torque): tracking metrics, a table and Fig. 2-style plots."""
-    out = _out_dir(out)
+    out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
     chosen = load_scenarios(scenarios, robot)
@@ -110,15 +78,8 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     """The vanishing/exploding-gradient claim: one deep f_hat (same initial weights, same plant)
     trained online with the plain gradient law at several rates and with the sign law; per-layer
     gradient norms over time and the tracking error, plotted and tabulated."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
-    from warp_dmpc.sim.plant import PlantDivergedError
-
-    out = _out_dir(out)
+    out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
     s = replace(load_scenarios(scenario, robot)[0], duration=duration)
@@ -190,7 +151,7 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
               seed: int = 0) -> dict:
     """The `full` ("model-free") mode: f_hat learns the whole drift, B from the nominal mass
     matrix; compared with the residual mode and with no adaptation on the same scenario."""
-    out = _out_dir(out)
+    out = out_dir(out)
     rows = []
     for name in robots:
         robot = RobotModel.from_mjcf(name)
@@ -212,35 +173,17 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
     return {"scenario": scenario, "rows": rows}
 
 
-def _constraint_violations(robot: RobotModel, record: dict) -> dict:
-    """What the plant did outside the original limits: steps past a joint range or speed limit,
-    and the largest excess of each."""
-    q, qd = record["q"], record["qd"]
-    lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
-    over_q = np.maximum(q - hi, lo - q)
-    over_qd = np.abs(qd) - robot.velocity_limit
-    return {"position_violation_steps": int(np.sum(np.any(over_q > 0, axis=1))),
-            "speed_violation_steps": int(np.sum(np.any(over_qd > 0, axis=1))),
-            "worst_position_excess_rad": float(max(over_q.max(), 0.0)),
-            "worst_speed_excess_rad_s": float(max(over_qd.max(), 0.0))}
-
-
 def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/mpc", seed: int = 0,
                    max_duration: float = float("inf"), controllers: dict | None = None, on_done=None) -> dict:
     """The cascade (robust MPC + self-adaptive dynamic inversion) against the robust MPC without
     adaptation, MPPI on the same kernels and inner loop, the cascade planning with f_hat, and the
     adaptive inversion alone on the reference: tracking, recovery, saturation, limits, solve times."""
-    from warp_dmpc.control.cascade import CascadeController
-    from warp_dmpc.sim.episode import make_controller
-
-    out = _out_dir(out)
+    out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
     chosen = [replace(s, duration=min(s.duration, max_duration)) for s in load_scenarios(scenarios, robot)]
     if controllers is None:
-        from warp_dmpc.jobs.evaluate import controller_configs
-
-        every = controller_configs()  # the baselines at the settings `dmpc evaluate` uses
+        every = presets()  # the baselines at the settings `dmpc evaluate` uses
         controllers = {
             "cascade": every["deep-mpc"],
             "mpc, no adaptation": every["mpc"],
@@ -253,16 +196,13 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
     for s in chosen:
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
         for label, cfg in controllers.items():
-            ctrl = make_controller(dyn, cfg, robot.timestep, seed)
-            import time
-
+            ctrl = build_controller(dyn, cfg, robot.timestep, seed)
             start = time.perf_counter()
             record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, cfg), controller=ctrl)
             wall = time.perf_counter() - start
             row = {"scenario": s.name, "controller": label, **tracking_metrics(record, s.onsets, robot.torque_limit),
-                   **_constraint_violations(robot, record), "real_time_factor": s.duration / wall}
-            if isinstance(ctrl, CascadeController):
-                row.update(ctrl.stats.summary())
+                   **constraint_violations(robot, record), "real_time_factor": s.duration / wall}
+            row.update(ctrl.summary())  # the planner's statistics, the inner loop's updates
             rows.append(row)
             curves[(s.name, label)] = (record["t"], flange_error(record))
             if on_done:
@@ -292,18 +232,9 @@ def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/
     `rounds` rounds (collect plans, fit, evaluate, then record online episodes) on the nominal
     model along the scenario's reference, from perturbed start states; the evaluation starts are
     held out. The measure is the mean joint error over the evaluation episodes (rad)."""
-    import time
 
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from warp_dmpc.planning.cost import CostConfig
-    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
-    from warp_dmpc.learn.value import ValueConfig, ValueLearner
-
-    out = _out_dir(out)
+    out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
     s = load_scenarios(scenario, robot)[0]

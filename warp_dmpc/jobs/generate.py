@@ -13,27 +13,31 @@ import multiprocessing as mp
 import os
 import time
 import zlib
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
-from warp_dmpc.core.config import ConfigError, check_positive, to_dict
-from warp_dmpc.control.adaptive import DynamicInversionConfig
-from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.computed_torque import ComputedTorqueConfig
+from warp_dmpc.control.registry import ControllerConfig
+from warp_dmpc.core.config import ConfigError, check_positive, join_key, to_dict
+from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.core.reference import JointReference
 from warp_dmpc.datasets import FAILED, DatasetWriter, config_sha256
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.sim.episode import EpisodeSpec, episode_fields, run_episode
-from warp_dmpc.core.errors import DmpcError
-from warp_dmpc.sim.paths import JointReference, joint_reference
-from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.episode import EpisodeSpec, episode_fields, run_episode
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import Randomization, Scenario, load_scenarios
+
+
+EXPLORATION = 0.02  # the behaviour controller's torque noise, a fraction of the torque limit
 
 
 @dataclass(frozen=True)
@@ -46,17 +50,18 @@ class GenerateConfig:
     max_duration: float = float("inf")  # s, cuts every scenario short (quick runs)
     # the behaviour controller: computed torque with exploration, the adaptive dynamic inversion,
     # or the full cascade (robust MPC + adaptive dynamic inversion)
-    controller: ComputedTorqueConfig | DynamicInversionConfig | CascadeConfig = ComputedTorqueConfig(exploration=0.02)
+    controller: ControllerConfig = ComputedTorqueConfig(exploration=EXPLORATION)
     randomization: Randomization = field(default_factory=Randomization)
 
-    def validate(self) -> None:
+    def validate(self, where: str = "") -> None:
+        """`where`: the config's name in errors (none: the command's own options)."""
         if self.episodes < 1:
-            raise ConfigError(f"episodes: must be at least 1, got {self.episodes}")
-        check_positive("generate", dt_ctrl=self.dt_ctrl)
+            raise ConfigError(f"{join_key(where, 'episodes')}: must be at least 1, got {self.episodes}")
+        check_positive(where or "generate", dt_ctrl=self.dt_ctrl)
         if not self.max_duration > 0:
-            raise ConfigError(f"max_duration: must be positive, got {self.max_duration}")
-        self.controller.validate()
-        self.randomization.validate()
+            raise ConfigError(f"{join_key(where, 'max_duration')}: must be positive, got {self.max_duration}")
+        self.controller.validate(join_key(where, "controller"))
+        self.randomization.validate(join_key(where, "randomization"))
 
 
 @dataclass
@@ -143,7 +148,6 @@ _CONTEXTS: dict = {}  # per process: (config, out) -> (plan, dynamics, writer), 
 def _context(config: GenerateConfig, out: str):
     key = (config, out)
     if key not in _CONTEXTS:
-        import warp as wp
 
         wp.config.log_level = wp.LOG_WARNING
         p = plan(config)

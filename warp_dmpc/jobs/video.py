@@ -28,10 +28,10 @@ def ensure_gl() -> None:
 def render_episode(robot, record: dict, path, fps: int = 30, size: tuple[int, int] = (640, 480),
                    distance: float | None = None) -> Path:
     """Write record's motion (q, wrench, flange_ref: an episode record) to an MP4 at `path`."""
-    import mujoco
+    import mujoco  # here, not at the top: MUJOCO_GL must be set first (`ensure_gl`)
 
     try:
-        import imageio_ffmpeg
+        import imageio_ffmpeg  # the optional `video` extra
     except ImportError:
         raise DmpcError("--video needs imageio-ffmpeg: pip install 'warp-dmpc[video]'") from None
     model = robot.mjmodel()

@@ -21,8 +21,6 @@ import json
 import os
 import pickle
 import re
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +28,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from warp_dmpc.core import atomic
+from warp_dmpc.core.atomic import atomic_folder, one_line
 from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.datasets.schema import canonical_json
+from warp_dmpc.datasets.store import package_versions
 
 SCHEMA_NAME = "warp-dmpc/checkpoint"
 SCHEMA_VERSION = 1
@@ -50,28 +52,11 @@ class Checkpoint:
     meta: dict[str, Any]
 
 
-def _one_line(e: BaseException) -> str:
-    if isinstance(e, OSError) and e.strerror:
-        return e.strerror
-    lines = str(e).strip().splitlines()
-    return lines[0] if lines else type(e).__name__
-
-
-def package_versions() -> dict[str, str | None]:
-    try:
-        from warp_dmpc.datasets.store import _package_versions
-    except ImportError:  # the datasets module changed: record torch at least
-        return {"torch": torch.__version__}
-    return _package_versions()
-
-
 def dataset_sha256(dataset) -> str:
     """The dataset's identity for a checkpoint: SHA-256 of the canonical JSON of its resolved
     config (attrs["config"], which holds the MJCF hash for generated sets), robot, MJCF hash,
     episode_ends and status. Cheap (no data is read) and stable across copies, zips and URLs;
     it changes when episodes are added, finished or fail."""
-    from warp_dmpc.datasets.schema import canonical_json
-
     a = dataset.attrs
     doc = {"config": a.get("config"), "robot": a.get("robot"), "mjcf_sha256": a.get("mjcf_sha256"),
            "episode_ends": [int(e) for e in dataset.episode_ends], "status": [int(s) for s in dataset.status]}
@@ -95,7 +80,7 @@ def numpy_rng(state: dict) -> np.random.Generator:
     try:
         bg.state = state
     except (TypeError, ValueError, KeyError) as e:
-        raise CheckpointError(f"rng state for {name} is malformed: {_one_line(e)}") from None
+        raise CheckpointError(f"rng state for {name} is malformed: {one_line(e)}") from None
     return np.random.Generator(bg)
 
 
@@ -133,29 +118,15 @@ def _sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _is_complete(folder: Path) -> bool:
+    return (folder / META).is_file() and (folder / WEIGHTS).is_file()
 
 
-def _siblings(path: Path, suffix: str) -> list[Path]:
-    return sorted(path.absolute().parent.glob(f".{path.name}.*.{suffix}"), key=lambda p: p.stat().st_mtime)
-
-
-def _recover(path: Path) -> None:
+def recover(path: str | os.PathLike) -> None:
     """A save killed between its two renames leaves no `path` but the complete old checkpoint
-    moved aside: put it back."""
-    if path.exists():
-        return
-    old = [p for p in _siblings(path, "old") if (p / META).is_file() and (p / WEIGHTS).is_file()]
-    if old:
-        try:
-            os.rename(old[-1], path)
-        except OSError:
-            pass
+    moved aside: put it back (a no-op while `path` exists). Readers and trainers call this first."""
+    atomic.recover(Path(path).expanduser(), _is_complete)
+
 
 
 def save_checkpoint(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict) -> Path:
@@ -178,44 +149,19 @@ def save_checkpoint(path: str | os.PathLike, tensors: dict[str, torch.Tensor], m
         raise CheckpointError(f"cannot save checkpoint {where}: folder {parent} does not exist")
     if path.exists() and not (path.is_dir() and ((path / META).is_file() or not any(path.iterdir()))):
         raise CheckpointError(f"cannot save checkpoint {where}: it exists and is not a checkpoint folder")
-    _recover(path)
-    for stale in _siblings(path, "saving"):  # left by a save that was killed
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.saving"
-    old = None
+    recover(path)
     try:
-        tmp.mkdir()
-        torch.save(tensors, tmp / WEIGHTS)
-        _fsync(tmp / WEIGHTS)
-        meta["weights_sha256"] = _sha256_file(tmp / WEIGHTS)
-        try:
-            text = json.dumps(meta, indent=1, allow_nan=False)
-        except (TypeError, ValueError) as e:
-            raise CheckpointError(f"cannot save checkpoint {where}: meta is not JSON-able: {_one_line(e)}") from None
-        with open(tmp / META, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        _fsync(tmp)
-        if path.exists():
-            old = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.old"
-            os.rename(path, old)
-        try:
-            os.rename(tmp, path)
-        except OSError:
-            if old is not None:
-                os.rename(old, path)
-                old = None
-            raise
-        _fsync(parent)
+        with atomic_folder(path, "saving", replace=True) as tmp:  # flushed to disk before the rename
+            torch.save(tensors, tmp / WEIGHTS)
+            meta["weights_sha256"] = _sha256_file(tmp / WEIGHTS)
+            try:
+                text = json.dumps(meta, indent=1, allow_nan=False)
+            except (TypeError, ValueError) as e:
+                raise CheckpointError(f"cannot save checkpoint {where}: meta is not JSON-able: "
+                                      f"{one_line(e)}") from None
+            (tmp / META).write_text(text + "\n", encoding="utf-8")
     except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise CheckpointError(f"cannot save checkpoint {where}: {_one_line(e)}") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        raise CheckpointError(f"cannot save checkpoint {where}: {one_line(e)}") from None
     return path
 
 
@@ -226,7 +172,7 @@ def read_meta(path: str | os.PathLike, expect_schema: int = SCHEMA_VERSION) -> d
     """meta.json of a checkpoint, with its schema checked (no tensor is read)."""
     path = Path(path).expanduser()
     where = str(path)
-    _recover(path)
+    recover(path)
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {where}: no such folder")
     if not path.is_dir():
@@ -236,7 +182,7 @@ def read_meta(path: str | os.PathLike, expect_schema: int = SCHEMA_VERSION) -> d
     try:
         meta = json.loads((path / META).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise CheckpointError(f"{where}: {META} is corrupt: {_one_line(e)}") from None
+        raise CheckpointError(f"{where}: {META} is corrupt: {one_line(e)}") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{where}: {META} is corrupt: a {type(meta).__name__}, not an object")
     if meta.get("schema") != SCHEMA_NAME:
@@ -276,7 +222,7 @@ def load_checkpoint(path: str | os.PathLike, expect_robot: str | None = None, ex
         raise CheckpointError(f"{where}: {WEIGHTS} holds a pickled object that is not a tensor{what}; "
                               "refused, nothing in it was run") from None
     except Exception as e:  # a truncated or foreign file
-        raise CheckpointError(f"{where}: {WEIGHTS} is corrupt: {_one_line(e)}") from None
+        raise CheckpointError(f"{where}: {WEIGHTS} is corrupt: {one_line(e)}") from None
     tensors = _check_tensors(tensors, where)
     if _manifest(tensors) != meta.get("tensors"):
         raise CheckpointError(f"{where}: {WEIGHTS} does not hold the tensors {META} lists")
@@ -296,5 +242,5 @@ def check_dataset(meta: dict, dataset, where: str = "checkpoint") -> None:
 
 
 __all__ = ["SCHEMA_NAME", "SCHEMA_VERSION", "Checkpoint", "CheckpointError", "check_dataset", "dataset_sha256",
-           "load_checkpoint", "numpy_rng", "numpy_rng_state", "package_versions", "read_meta", "save_checkpoint",
-           "torch_rng_state"]
+           "load_checkpoint", "numpy_rng", "numpy_rng_state", "package_versions", "read_meta", "recover",
+           "save_checkpoint", "torch_rng_state"]

@@ -28,7 +28,6 @@ import csv
 import io
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,13 +35,24 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib import colormaps
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
+from matplotlib.figure import (
+    Figure,  # figures without pyplot: no backend, no global state
+)
 
-from warp_dmpc.learn import checkpoint as ck
-from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
-from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
+from warp_dmpc.core.atomic import atomic_write_text, one_line
 from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict
-from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.datasets import open_dataset
 from warp_dmpc.datasets.splits import split_episodes
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.learn import checkpoint as ck
+from warp_dmpc.learn.value import ValueLearner
+from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
+from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
+from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 
 FHAT_CHECKPOINT = "fhat.ckpt"
 METRICS_CSV = "metrics_fhat.csv"
@@ -184,9 +194,9 @@ class _Trainer:
     def state(self) -> dict[str, torch.Tensor]:
         out = {f"param/{k}": p.detach() for k, p in zip(self.names, self.params)}
         law = self.law
-        for i, (m, v) in enumerate(zip(law._m, law._v)):  # Adam's moments (empty for the other laws)
+        for i, (m, v) in enumerate(zip(law.first_moments, law.second_moments)):  # Adam's moments (empty for the other laws)
             out[f"optim/m/{i}"], out[f"optim/v/{i}"] = torch.from_numpy(m), torch.from_numpy(v)
-        out["optim/t"] = torch.tensor(law._t, dtype=torch.int64)
+        out["optim/t"] = torch.tensor(law.steps, dtype=torch.int64)
         return out
 
     def restore(self, tensors: dict[str, torch.Tensor], where: str) -> None:
@@ -197,13 +207,13 @@ class _Trainer:
             with torch.no_grad():
                 p.copy_(t)
         law = self.law
-        for i in range(len(law._m)):
-            for moments, name in ((law._m, "m"), (law._v, "v")):
+        for i in range(len(law.first_moments)):
+            for moments, name in ((law.first_moments, "m"), (law.second_moments, "v")):
                 t = tensors.get(f"optim/{name}/{i}")
                 if t is None or tuple(t.shape) != moments[i].shape:
                     raise ck.CheckpointError(f"{where}: optimizer state optim/{name}/{i} is missing or of another shape")
                 moments[i] = t.numpy().astype(np.float64, copy=True)
-        law._t = int(tensors["optim/t"]) if "optim/t" in tensors else 0
+        law.steps = int(tensors["optim/t"]) if "optim/t" in tensors else 0
 
 
 def _diff(a, b, prefix: str = "") -> str | None:
@@ -223,17 +233,6 @@ def _get(d, dotted: str):
     return d
 
 
-def _write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_metrics_csv(path: Path, batch_loss: list[float], val_mae: list[float], zero_mae: float,
                       batches: int) -> Path:
     """Rows epoch,batch,train_loss,val_mae,val_mae_zero: epoch 0 (before training), then per epoch
@@ -246,7 +245,7 @@ def write_metrics_csv(path: Path, batch_loss: list[float], val_mae: list[float],
         losses = batch_loss[(e - 1) * batches:e * batches]
         w.writerows([e, b + 1, repr(v), "", ""] for b, v in enumerate(losses))
         w.writerow([e, "", repr(float(np.mean(losses))), repr(val_mae[e]), repr(zero_mae)])
-    _write_text(path, buf.getvalue())
+    atomic_write_text(path, buf.getvalue())
     return path
 
 
@@ -254,10 +253,6 @@ def plot_fhat_figures(out_dir: Path, batch_loss: list[float], val_mae: list[floa
                       batches: int, title: str = "") -> list[Path]:
     """The paper's Fig. 3 (validation MAE per epoch) and Fig. 4 (training loss per batch, coloured
     by epoch, log scale). Without pyplot: no global backend state."""
-    from matplotlib import colormaps
-    from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize
-    from matplotlib.figure import Figure
 
     paths = []
     fig = Figure(figsize=(6, 4), layout="constrained")
@@ -308,7 +303,6 @@ def train_fhat(dataset, dyn: ArmDynamics, config: FHatTrainConfig = FHatTrainCon
     (restored after). 1 by default: the result's bits depend on the thread count (a resume matches
     only at the same count), and on a 2-core machine with the other core busy a second thread made
     these small batches 20-100x slower (measured: about 1e5 to 3e5 transitions/s at one thread)."""
-    from warp_dmpc.datasets import open_dataset
 
     config.validate()
     opened = not hasattr(dataset, "transitions")
@@ -332,7 +326,7 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
         raise ConfigError(f"cannot create {out_dir}: {e.strerror or e}") from None
     path = out_dir / FHAT_CHECKPOINT
     where = str(path)
-    ck._recover(path)
+    ck.recover(path)
     if path.exists() and not resume and not overwrite:
         raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
     train_eps, val_eps = split_episodes(ds, config.validation_fraction)
@@ -414,7 +408,7 @@ def load_fhat(path: str | os.PathLike, expect_robot: str | None = None) -> tuple
         config = from_dict(FHatTrainConfig, (c.meta.get("config") or {}).get("fhat"), "fhat")
         net = UncertaintyNet(int(c.meta["n"]), config.network, config.seed)
     except (ConfigError, KeyError, TypeError, ValueError) as e:
-        raise ck.CheckpointError(f"{path}: its f_hat config is unusable: {ck._one_line(e)}") from None
+        raise ck.CheckpointError(f"{path}: its f_hat config is unusable: {one_line(e)}") from None
     trainer = _Trainer.__new__(_Trainer)  # only the parameter plumbing
     trainer.names = [k for k, _ in net.named_parameters()]
     trainer.params = list(net.parameters())
@@ -506,9 +500,6 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
     networks, Adam's state, the replay buffer, the fit's RNG), `metrics_vhat.csv` and
     `fig_value.png`. Resumed, a run ends with the same bits as an uninterrupted one: every random
     choice is a function of the seed and the round, or lives in the checkpoint."""
-    from warp_dmpc.datasets import open_dataset
-    from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
-    from warp_dmpc.learn.value import ValueConfig, ValueLearner
 
     config.validate()
     value = ValueConfig(seed=config.seed) if value is None else value
@@ -522,7 +513,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         path, where = out_dir / VALUE_CHECKPOINT, str(out_dir / VALUE_CHECKPOINT)
-        ck._recover(path)
+        ck.recover(path)
         if path.exists() and not resume and not overwrite:
             raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
         solver = SolverConfig(horizon=config.horizon)
@@ -577,7 +568,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
             save(rnd + 1)
             if on_round:
                 on_round(rnd + 1, {"loss": float(np.mean(losses[-20:])), "eval_error_rad": errors[-1]})
-        _write_text(out_dir / "metrics_vhat.csv", "round,eval_error_rad\n" +
+        atomic_write_text(out_dir / "metrics_vhat.csv", "round,eval_error_rad\n" +
                     "".join(f"{i},{e!r}\n" for i, e in enumerate(errors)))
         figure = _plot_value(out_dir, losses, errors, config.fit_steps, dyn.robot.name)
         return {"checkpoint": path, "losses": losses, "eval_error_rad": errors, "figure": figure, "learner": learner}
@@ -623,13 +614,12 @@ def _restore_learner(learner, c, where: str) -> None:
         learner.fit_steps = int(p["fit_steps"])
         learner.rng = ck.numpy_rng(p["rng"])
     except (KeyError, RuntimeError, ValueError) as exc:
-        raise ck.CheckpointError(f"{where}: not a V_hat checkpoint of this shape ({ck._one_line(exc)})") from None
+        raise ck.CheckpointError(f"{where}: not a V_hat checkpoint of this shape ({one_line(exc)})") from None
 
 
 def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
     """(the trained V_hat as the MPC's value term, the horizon it was trained at, the checkpoint)
     of a vhat checkpoint, checked as `load_checkpoint`."""
-    from warp_dmpc.learn.value import ValueConfig, ValueNet, ValueTerm
 
     c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="vhat")
     try:
@@ -639,12 +629,11 @@ def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
         net = ValueNet(int(c.meta["n"]), value)
         net.load_state_dict(_prefixed(c.tensors, "value/"))
     except (ConfigError, KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise ck.CheckpointError(f"{path}: its V_hat is unusable: {ck._one_line(e)}") from None
+        raise ck.CheckpointError(f"{path}: its V_hat is unusable: {one_line(e)}") from None
     return ValueTerm(net, value), horizon, c
 
 
 def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_steps: int, robot: str) -> Path:
-    from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, 3.8))
     a1, a2 = fig.subplots(1, 2)

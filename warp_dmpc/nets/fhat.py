@@ -22,7 +22,6 @@ from warp_dmpc.core.config import ConfigError, check_positive
 from warp_dmpc.core.errors import ShapeError
 from warp_dmpc.nets import fhat_kernels as kern
 
-
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU, "softplus": nn.Softplus}
 
 

@@ -10,7 +10,6 @@ import numpy as np
 
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
 
-
 LAWS = ("sign", "gradient", "adam")
 
 
@@ -50,13 +49,13 @@ class UpdateLaw:
         config.validate()
         self.params, self.config = params, config
         self.scales = [1.0] * len(params) if scales is None else scales
-        self._m = [np.zeros_like(p) for p in params] if config.law == "adam" else []
-        self._v = [np.zeros_like(p) for p in params] if config.law == "adam" else []
-        self._t = 0
+        self.first_moments = [np.zeros_like(p) for p in params] if config.law == "adam" else []
+        self.second_moments = [np.zeros_like(p) for p in params] if config.law == "adam" else []
+        self.steps = 0
 
     def step(self, grads: list[np.ndarray]) -> None:
         c = self.config
-        self._t += 1
+        self.steps += 1
         for i, (p, g) in enumerate(zip(self.params, grads)):
             rate = c.rate * self.scales[i]
             if c.law == "sign":
@@ -65,10 +64,10 @@ class UpdateLaw:
                 p -= rate * g
             else:
                 b1, b2 = self.ADAM_BETAS
-                self._m[i] = b1 * self._m[i] + (1 - b1) * g
-                self._v[i] = b2 * self._v[i] + (1 - b2) * g * g
-                m_hat = self._m[i] / (1 - b1**self._t)
-                v_hat = self._v[i] / (1 - b2**self._t)
+                self.first_moments[i] = b1 * self.first_moments[i] + (1 - b1) * g
+                self.second_moments[i] = b2 * self.second_moments[i] + (1 - b2) * g * g
+                m_hat = self.first_moments[i] / (1 - b1**self.steps)
+                v_hat = self.second_moments[i] / (1 - b2**self.steps)
                 p -= rate * m_hat / (np.sqrt(v_hat) + self.ADAM_EPS)
             if c.bound_mode == "sigma":  # (the leak is not preconditioned)
                 p *= 1.0 - c.rate * c.sigma
@@ -81,6 +80,6 @@ class UpdateLaw:
     def shift(self, i: int) -> None:
         """Advance parameter i's Adam moments by one row along axis 0, the last row repeated
         (a receding horizon shifts its plan, and the moments must stay with their stages)."""
-        for moments in (self._m, self._v):
+        for moments in (self.first_moments, self.second_moments):
             if moments:
                 moments[i][:-1] = moments[i][1:].copy()

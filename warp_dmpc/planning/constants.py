@@ -16,18 +16,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from warp_dmpc.core.atomic import atomic_write_text
 from warp_dmpc.core.config import ConfigError, check_positive
-from warp_dmpc.dynamics.arm import ArmDynamics, as_float64
 from warp_dmpc.core.errors import ShapeError
 from warp_dmpc.datasets.splits import split_episodes
+from warp_dmpc.dynamics.arm import ArmDynamics, as_float64
 from warp_dmpc.planning.cost import p_norm, tube_radius
 from warp_dmpc.planning.prediction import ModelRollout
 from warp_dmpc.robots.model import RobotModel
@@ -113,21 +112,10 @@ class RobustConstants:
         return cls(horizon=data["horizon"], robot=data["robot"], procedure=data.get("procedure", {}), **kw)
 
     def save(self, path: str | Path) -> Path:
-        """Write JSON atomically: a temp file in the same folder, then os.replace (no torn file)."""
+        """Write JSON atomically (no torn file)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(self.to_dict(), indent=2, allow_nan=False)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> RobustConstants:
@@ -464,6 +452,5 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
                           "undisturbed data shrink it)") from None
     procedure = dict(constants.procedure, dataset=str(dataset.url), episodes_fit=fit, episodes_held_out=held,
                      stages_held_out=int(len(held_out[0])), model="nominal" if net is None else "nominal + f_hat")
-    from dataclasses import replace
 
     return replace(constants, procedure=_plain(procedure))

@@ -35,12 +35,15 @@ class SolverConfig:
     multipliers: bool = True  # augmented Lagrangian on the stage constraints: update their multipliers
     # after every solve (the terminal set is a soft penalty of its own, CostConfig.terminal_mu)
 
-    def validate(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "solver") -> None:
+    def validate(self, where: str = "solver") -> None:
         if self.horizon < 1 or self.iterations < 1:
             raise ConfigError(f"{where}: horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
         check_positive(where, dt_mpc=self.dt_mpc, rate_acceleration=self.rate_acceleration, rate_setpoint=self.rate_setpoint)
         if self.residual not in RESIDUALS:
             raise ConfigError(f"{where}.residual: unknown {self.residual!r}; expected one of {', '.join(RESIDUALS)}")
+
+    def check_steps(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "solver") -> None:
+        """dt_mpc a multiple of the robot's plant step (and of the control step, when given)."""
         for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
             if step is not None:
                 multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
@@ -71,7 +74,8 @@ class GradientMPC:
         """constants: a `constants.RobustConstants` estimated for this robot and dt_mpc; it
         replaces the cost's rho, w_bar, alpha, c_j and P."""
         robot = dyn.robot
-        solver.validate(robot, dt_ctrl)
+        solver.validate()
+        solver.check_steps(robot, dt_ctrl)
         if constants is not None:
             check_constants(constants, robot, solver.dt_mpc, solver.horizon)
             cost = cost.with_constants(constants)
@@ -81,7 +85,8 @@ class GradientMPC:
             raise ConfigError(f"the learned model is for a {net.n}-joint arm, {robot.name} has {robot.n} joints")
         self.dyn, self.robot, self.n, self.net = dyn, robot, robot.n, net
         self.solver, self.cost_config, self.value_term = solver, cost, value_term
-        self.N = solver.horizon
+        self.N = self.horizon = solver.horizon
+        self.dt_mpc = solver.dt_mpc
         self.model = ModelRollout(dyn, 1, self.N, solver.dt_mpc, net, residual=solver.residual)
         self.cost = RolloutCost(robot, cost, 1, self.N)
         self._setpoint_lo, self._setpoint_hi = setpoint_bounds(robot, cost)
@@ -157,6 +162,9 @@ class GradientMPC:
         grad_v += g_tau[0]
         tick("adjoint", t)
         return value, grad_v, grad_q
+
+    def expand_about(self, states) -> None:
+        """Nothing to do: the solver expands f_hat itself, about its own warm start."""
 
     def solve(self, x0, reference, adjoint: bool = False) -> SolveResult:
         """Plan from the measured state x0 [2n] along reference [N+1, 2n] (stage times).

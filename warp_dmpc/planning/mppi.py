@@ -23,9 +23,9 @@ import numpy as np
 
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
 from warp_dmpc.core.errors import NonFiniteError
-from warp_dmpc.planning.cost import CostConfig, RolloutCost, setpoint_bounds
 from warp_dmpc.planning.base import SolveResult
-from warp_dmpc.planning.prediction import joint_inertia, reference_feedforward, steady_torque
+from warp_dmpc.planning.cost import CostConfig, RolloutCost, setpoint_bounds
+from warp_dmpc.planning.prediction import ModelRollout, joint_inertia, reference_feedforward, steady_torque
 from warp_dmpc.robots.model import RobotModel
 
 
@@ -39,13 +39,16 @@ class MPPIConfig:
     iterations: int = 1  # sample-and-update rounds per replan
     seed: int = 0
 
-    def validate(self, robot: RobotModel, where: str = "mppi") -> None:
+    def validate(self, where: str = "mppi") -> None:
         if self.samples < 2:
             raise ConfigError(f"{where}.samples: must be >= 2 (sample 0 is the noise-free mean), got {self.samples}")
         if self.horizon < 1 or self.iterations < 1:
             raise ConfigError(f"{where}: horizon and iterations must be >= 1, got {self.horizon}, {self.iterations}")
         check_positive(where, dt_mpc=self.dt_mpc, temperature=self.temperature)
         check_non_negative(where, noise=self.noise)
+
+    def check_steps(self, robot: RobotModel, where: str = "mppi") -> None:
+        """dt_mpc a multiple of the robot's plant step (one model step per stage)."""
         multiple_of(f"{where}.dt_mpc", self.dt_mpc, robot.timestep, "plant step")
 
 
@@ -59,10 +62,13 @@ class MPPI:
     def __init__(self, dyn, cost: CostConfig = CostConfig(), config: MPPIConfig = MPPIConfig(),
                  rollout=None, plan_rollout=None, net=None):
         robot = dyn.robot
-        config.validate(robot)
+        config.validate()
+        config.check_steps(robot)
         self.dyn, self.robot, self.n, self.config = dyn, robot, robot.n, config
         K, N, n = config.samples, config.horizon, robot.n
         self.K, self.N = K, N
+        self.horizon, self.dt_mpc = N, config.dt_mpc
+        self._expansions = []  # rollouts whose f_hat is linearised about a plan (`on_model`)
         self.rollout = rollout if rollout is not None else dyn.rollout_problem(K, N, dt=config.dt_mpc)
         if self.rollout.K != K:
             raise ConfigError(f"mppi.samples: {K} but the rollout has K = {self.rollout.K}")
@@ -87,6 +93,23 @@ class MPPI:
         self._end_q = None  # reference end whose gravity torque _v_zeta holds
         self.last_timing = {"rollout": 0.0, "cost": 0.0, "update": 0.0}
         self.reset(robot.home_q)
+
+    @classmethod
+    def on_model(cls, dyn, cost: CostConfig = CostConfig(), config: MPPIConfig = MPPIConfig(), net=None) -> MPPI:
+        """MPPI on the prediction model: the nominal dynamics, plus f_hat (`net`, shared) to first
+        order about the plan given to `expand_about` before each solve."""
+        config.validate()
+        config.check_steps(dyn.robot)
+        rollouts = [ModelRollout(dyn, K, config.horizon, config.dt_mpc, net, residual="linear")
+                    for K in (config.samples, 1)]
+        planner = cls(dyn, cost, config, rollout=rollouts[0], plan_rollout=rollouts[1], net=net)
+        planner._expansions = rollouts if net is not None else []
+        return planner
+
+    def expand_about(self, states) -> None:
+        """Linearise f_hat about states [N+1, 2n] (the shifted previous plan) for the next solve."""
+        for rollout in self._expansions:
+            rollout.linearise(states)
 
     def reset(self, q) -> None:
         """Start over from holding q (the gravity torque at every stage) and re-seed the noise;

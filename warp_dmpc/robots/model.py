@@ -75,7 +75,7 @@ def load_mjmodel(name_or_path: str | Path) -> mujoco.MjModel:
         raise ModelFormatError(f"MuJoCo cannot load {path}: {reason}") from exc
 
 
-def _quat_to_mat(quat_wxyz: np.ndarray) -> np.ndarray:
+def quat_to_mat(quat_wxyz: np.ndarray) -> np.ndarray:
     mat = np.zeros(9)
     quat = np.asarray(quat_wxyz, dtype=np.float64)
     mujoco.mju_quat2Mat(mat, quat / np.linalg.norm(quat))
@@ -153,12 +153,12 @@ class RobotModel:
     @property
     def tree_rot(self) -> np.ndarray:
         """[n, 3, 3] rotation matrices of `tree_quat`."""
-        return np.array([_quat_to_mat(q) for q in self.tree_quat])
+        return np.array([quat_to_mat(q) for q in self.tree_quat])
 
     @property
     def flange_rot(self) -> np.ndarray:
         """[3, 3] rotation matrix of `flange_quat`."""
-        return _quat_to_mat(self.flange_quat)
+        return quat_to_mat(self.flange_quat)
 
     def mjmodel(self) -> mujoco.MjModel:
         """A fresh MuJoCo model compiled from the same file."""
@@ -190,7 +190,7 @@ class RobotModel:
         # Pose of every body in the frame of the link it is welded to (at qpos0).
         pose_in_link: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for b in range(1, model.nbody):
-            rot_local = _quat_to_mat(model.body_quat[b])
+            rot_local = quat_to_mat(model.body_quat[b])
             if model.body_jntnum[b] > 0:
                 pose_in_link[b] = (np.zeros(3), np.eye(3))
                 continue
@@ -203,7 +203,7 @@ class RobotModel:
             parent = int(model.body_parentid[b])
             p_pos, p_rot = pose_in_link[parent] if parent > 0 else (np.zeros(3), np.eye(3))
             tree_pos[i] = p_pos + p_rot @ model.body_pos[b]
-            tree_quat[i] = _mat_to_quat(p_rot @ _quat_to_mat(model.body_quat[b]))
+            tree_quat[i] = _mat_to_quat(p_rot @ quat_to_mat(model.body_quat[b]))
 
         mass, com, inertia = np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3, 3))
         wrench_point = np.zeros((n, 3))
@@ -220,7 +220,7 @@ class RobotModel:
             m_b = float(model.body_mass[b])
             if m_b <= 0.0:
                 continue
-            r_i = rot @ _quat_to_mat(model.body_iquat[b])
+            r_i = rot @ quat_to_mat(model.body_iquat[b])
             i_b = r_i @ np.diag(model.body_inertia[b]) @ r_i.T
             m_tot = mass[link] + m_b
             c_new = (mass[link] * com[link] + m_b * body_com) / m_tot
@@ -247,7 +247,7 @@ class RobotModel:
             raise ModelFormatError(f"{path}: site {flange_site!r} is on the fixed base, not on a moving link")
         b_pos, b_rot = pose_in_link[site_body]
         flange_pos = b_pos + b_rot @ model.site_pos[site_id]
-        flange_quat = _mat_to_quat(b_rot @ _quat_to_mat(model.site_quat[site_id]))
+        flange_quat = _mat_to_quat(b_rot @ quat_to_mat(model.site_quat[site_id]))
 
         # What the MJCF's <flag> switches off is off in the model too.
         off = int(model.opt.disableflags)

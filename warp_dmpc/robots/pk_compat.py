@@ -36,12 +36,14 @@ Other facts and limits of pk's MJCF support:
 from __future__ import annotations
 
 import functools
+import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import mujoco
 import numpy as np
-import torch
 import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as pk_mjcf
+import torch
 from pytorch_kinematics.frame import Frame, Joint, Link
 from pytorch_kinematics.transforms import Transform3d
 
@@ -135,8 +137,6 @@ def standalone_xml(mjcf_path) -> str:
     folders (meshdir, texturedir, assetdir) and included files made absolute. pytorch-kinematics
     compiles from a string, which has no folder to resolve relative paths against. The XML text
     is otherwise kept as written (MjSpec.to_xml would round its numbers)."""
-    import xml.etree.ElementTree as ET
-    from pathlib import Path
 
     path = Path(mjcf_path).resolve()
     root = ET.fromstring(path.read_text())

@@ -10,14 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
-from warp_dmpc.control.cascade import CascadeConfig, CascadeController
-from warp_dmpc.control.computed_torque import ComputedTorque, ComputedTorqueConfig
+from warp_dmpc.control.base import Controller
+from warp_dmpc.control.registry import ControllerConfig, build_controller
+from warp_dmpc.core.reference import JointReference
 from warp_dmpc.datasets.schema import resolve_shapes
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.sim.paths import JointReference
-from warp_dmpc.sim.plant import Plant
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.plant import Plant
 from warp_dmpc.sim.scenarios import Scenario
 
 
@@ -33,33 +32,24 @@ class EpisodeSpec:
     scenario: Scenario  # already randomised
     seed: int
     dt_ctrl: float
-    controller: ComputedTorqueConfig | DynamicInversionConfig | CascadeConfig
-
-
-def make_controller(dyn: ArmDynamics, config, dt: float, seed: int, value_term=None):
-    """The controller a config describes; `value_term` (a trained V_hat) goes to a cascade's planner."""
-    if isinstance(config, CascadeConfig):
-        return CascadeController(dyn, config, dt=dt, seed=seed, value_term=value_term)
-    if isinstance(config, DynamicInversionConfig):
-        return AdaptiveDynamicInversion(dyn, config, dt=dt, seed=seed)
-    return ComputedTorque(dyn, config, seed=seed)
+    controller: ControllerConfig
 
 
 def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec,
-                controller=None) -> dict[str, np.ndarray]:
+                controller: Controller | None = None) -> dict[str, np.ndarray]:
     """Run one episode and return its record: {field: array [T, *shape]} (float64).
 
-    `controller`: one already built (to inspect it afterwards); by default the spec's, seeded."""
+    `controller`: one already built (to inspect it afterwards, or started from a trained model);
+    by default the spec's, seeded."""
     scenario = spec.scenario
     steps = len(reference.t)
     seeds = np.random.SeedSequence(spec.seed).spawn(2)
     plant = Plant(robot, scenario.uncertainty, scenario.disturbances, spec.dt_ctrl, seed=int(seeds[0].generate_state(1)[0]))
     if controller is None:
-        controller = make_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
+        controller = build_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
     plant.reset(reference.q[0], reference.qd[0])
     wrench = plant.schedule(steps)
-    if isinstance(controller, CascadeController):
-        controller.begin(reference)
+    controller.reset(reference)
 
     n = robot.n
     rec = {name: np.zeros((steps, *shape)) for name, shape in episode_fields(n).items()}
@@ -68,14 +58,8 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
         q_m, qd_m = plant.measure()
         rec["q_meas"][k], rec["qd_meas"][k] = q_m, qd_m
         rec["payload_mass"][k] = plant.payload_mass
-        if isinstance(controller, CascadeController):
-            tau, info = controller.step(k, q_m, qd_m)
-            rec["fault"][k] = bool(info.fault)
-        elif isinstance(controller, AdaptiveDynamicInversion):
-            tau, info = controller.step(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
-            rec["fault"][k] = bool(info.fault)
-        else:
-            tau = controller(q_m, qd_m, reference.q[k], reference.qd[k], reference.qdd[k])
+        tau, info = controller.step(k, q_m, qd_m)
+        rec["fault"][k] = bool(info.fault)
         rec["tau"][k] = tau
         rec["tau_applied"][k], rec["qdd"][k] = plant.step(tau)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from warp_dmpc.robots.model import RobotModel
+
 RECOVERY_THRESHOLD = 2e-3  # m: "back within 2 mm"
 FINAL_FRACTION = 0.25  # the final window: the last quarter of the run
 
@@ -48,3 +50,16 @@ def tracking_metrics(record: dict, onsets=(), torque_limit=None, threshold: floa
         else float(np.mean(np.any(np.abs(record["tau"]) >= np.asarray(torque_limit) - 1e-9, axis=1))),
         "faults": int(np.sum(record["fault"])) if "fault" in record else 0,
     }
+
+
+def constraint_violations(robot: RobotModel, record: dict) -> dict:
+    """What the plant did outside the original limits: steps past a joint range or speed limit,
+    and the largest excess of each."""
+    q, qd = record["q"], record["qd"]
+    lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
+    over_q = np.maximum(q - hi, lo - q)
+    over_qd = np.abs(qd) - robot.velocity_limit
+    return {"position_violation_steps": int(np.sum(np.any(over_q > 0, axis=1))),
+            "speed_violation_steps": int(np.sum(np.any(over_qd > 0, axis=1))),
+            "worst_position_excess_rad": float(max(over_q.max(), 0.0)),
+            "worst_speed_excess_rad_s": float(max(over_qd.max(), 0.0))}

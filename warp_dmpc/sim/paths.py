@@ -38,15 +38,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import time as _time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from warp_dmpc.robots import pk_compat
 from warp_dmpc.core.errors import DmpcError
-from warp_dmpc.robots.model import MODELS_DIR, SHIPPED_ROBOTS, RobotModel, _quat_to_mat
+from warp_dmpc.core.reference import JointReference
+from warp_dmpc.robots import pk_compat
+from warp_dmpc.robots.model import MODELS_DIR, SHIPPED_ROBOTS, RobotModel, quat_to_mat
 
 KINDS = ("circle", "figure_eight", "square", "helix", "via_points", "line")
 PLANES = ("xz", "yz", "xy")
@@ -109,21 +110,21 @@ class PathSpec:
 
     # -- checks --------------------------------------------------------------------------------
 
-    def validate(self) -> None:
+    def validate(self, where: str = "path") -> None:
         """Raise PathError with a one-line message naming the first bad field."""
         if self.kind not in KINDS:
-            raise PathError(f"path.kind: unknown kind {self.kind!r}; expected one of {', '.join(KINDS)}")
+            raise PathError(f"{where}.kind: unknown kind {self.kind!r}; expected one of {', '.join(KINDS)}")
         if self.plane not in PLANES:
-            raise PathError(f"path.plane: unknown plane {self.plane!r}; expected one of {', '.join(PLANES)}")
+            raise PathError(f"{where}.plane: unknown plane {self.plane!r}; expected one of {', '.join(PLANES)}")
         if self.rise_along not in RISE_ALONG:
-            raise PathError(f"path.rise_along: {self.rise_along!r}; expected one of {', '.join(RISE_ALONG)}")
+            raise PathError(f"{where}.rise_along: {self.rise_along!r}; expected one of {', '.join(RISE_ALONG)}")
         if len(self.center) != 3 or not all(math.isfinite(c) for c in self.center):
-            raise PathError(f"path.center: expected 3 finite numbers, got {list(self.center)}")
+            raise PathError(f"{where}.center: expected 3 finite numbers, got {list(self.center)}")
         for name in ("radius", "amplitude", "side", "rise", "turns", "length", "period", "segment_time",
                      "start_time", "ramp_time"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise PathError(f"path.{name}: expected a finite number, got {value!r}")
+                raise PathError(f"{where}.{name}: expected a finite number, got {value!r}")
         need_positive = {
             "circle": ("radius", "period", "ramp_time"),
             "figure_eight": ("amplitude", "period", "ramp_time"),
@@ -134,15 +135,15 @@ class PathSpec:
         }[self.kind]
         for name in need_positive:
             if getattr(self, name) <= 0:
-                raise PathError(f"path.{name}: must be > 0 for a {self.kind}, got {getattr(self, name)}")
+                raise PathError(f"{where}.{name}: must be > 0 for a {self.kind}, got {getattr(self, name)}")
         if self.start_time < 0:
-            raise PathError(f"path.start_time: must be >= 0, got {self.start_time}")
+            raise PathError(f"{where}.start_time: must be >= 0, got {self.start_time}")
         if self.kind == "via_points":
             if not self.points:
                 raise PathError("path.points: a via_points path needs at least one point")
             for i, p in enumerate(self.points):
                 if len(p) != 3 or not all(math.isfinite(c) for c in p):
-                    raise PathError(f"path.points[{i}]: expected 3 finite numbers, got {list(p)}")
+                    raise PathError(f"{where}.points[{i}]: expected 3 finite numbers, got {list(p)}")
 
     # -- plain data ----------------------------------------------------------------------------
 
@@ -300,29 +301,6 @@ def cartesian_path(spec: PathSpec, t: np.ndarray, origin: np.ndarray):
 # ---------------------------------------------------------------------------------------------
 # Joint references
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class JointReference:
-    """A joint reference on the grid t_k = k dt, k = 0 .. N-1 (N = round(duration / dt)).
-
-    t [T]; q, qd, qdd [T, n]; flange_pos, flange_vel, flange_acc [T, 3]: the Cartesian target and its
-    derivatives; flange_rot: the orientation target [3, 3] when the task holds the orientation
-    (task == "pose"), else [T, 3, 3] the orientation the reference happens to have. All float64.
-    task: "pose" (n >= 6), "plane" (planar arm, in-plane position) or "position".
-    stats: accuracy and timing figures (max_position_error, max_orientation_error, nodes, seconds).
-    """
-
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-    flange_pos: np.ndarray
-    flange_rot: np.ndarray
-    flange_vel: np.ndarray
-    flange_acc: np.ndarray
-    task: str = "pose"
-    stats: dict = field(default_factory=dict)
 
 
 class _Task:
@@ -770,7 +748,7 @@ def _robot_key(robot: RobotModel) -> tuple:
 def first_joint_anchor(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     """World position of the first joint's anchor and its unit axis. The anchor lies on the axis,
     so it does not move with that joint; the placement is the model's, at q = qpos_ref."""
-    R = _quat_to_mat(robot.tree_quat[0])
+    R = quat_to_mat(robot.tree_quat[0])
     axis = R @ robot.joint_axis[0]
     return robot.tree_pos[0] + R @ robot.joint_anchor[0], axis / np.linalg.norm(axis)
 

@@ -10,10 +10,12 @@ interface); wrenches through `xfrc_applied`. The plant never imports a controlle
 from __future__ import annotations
 
 import math
+
 import mujoco
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError, Uncertainty, WrenchDisturbance
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.core.errors import DmpcError, UnknownLinkError
 from warp_dmpc.robots.model import RobotModel
 

@@ -20,11 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_dmpc.core.config import (
-    ConfigError, PayloadChange, Uncertainty, WrenchDisturbance, check_non_negative, check_positive, from_dict,
-    load_toml, to_dict)
-from warp_dmpc.sim.paths import DEFAULT_PATHS, PathSpec, default_paths, motion_plane_normal, via_duration
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, from_dict, load_toml, to_dict
+from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.paths import DEFAULT_PATHS, PathSpec, default_paths, motion_plane_normal, via_duration
 
 # Which link plays which role in the scenario table, per shipped robot; other arms by position.
 LINK_ROLES = {
@@ -65,16 +64,17 @@ class Scenario:
     uncertainty: Uncertainty = Uncertainty()
     description: str = ""
 
-    def validate(self, robot: RobotModel) -> None:
-        where = f"scenario {self.name!r}"
+    def validate(self, where: str = "") -> None:
+        where = where or f"scenario {self.name!r}"
         check_positive(where, duration=self.duration)
         self.path.validate()
         self.uncertainty.validate(f"{where}.uncertainty")
         for i, d in enumerate(self.disturbances):
             d.validate(f"{where}.disturbances[{i}]")
-            if d.link != "*":
-                robot.link_index(d.link)  # UnknownLinkError names the choices
-        for link in self.uncertainty.link_scales:
+
+    def check_links(self, robot: RobotModel) -> None:
+        """Every link the scenario names exists on the robot (UnknownLinkError names the choices)."""
+        for link in [d.link for d in self.disturbances if d.link != "*"] + list(self.uncertainty.link_scales):
             robot.link_index(link)
 
     @property
@@ -210,7 +210,8 @@ def load_scenarios(spec: str, robot: RobotModel) -> list[Scenario]:
     if len(set(names)) != len(names):
         raise ConfigError(f"scenario names repeat: {names}")
     for s in scenarios:
-        s.validate(robot)
+        s.validate()
+        s.check_links(robot)
     return scenarios
 
 

@@ -1,0 +1,64 @@
+"""The registry: every controller it names builds and runs an episode through the one interface,
+and a TOML table changes a preset or adds a named controller, with errors that name the key."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from warp_dmpc.control.registry import EVALUATED, KINDS, build_controller, configure, names, preset, presets
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.scenarios import load_scenarios
+
+
+@pytest.mark.parametrize("name", names())
+def test_every_registered_controller_runs_an_episode(name, robots, cpu_dynamics):
+    robot, dyn = robots["planar2"], cpu_dynamics["planar2"]
+    scenario = dataclasses.replace(load_scenarios("a", robot)[0], duration=0.05)
+    reference = joint_reference(robot, scenario.path, scenario.duration, robot.timestep)
+    config = preset(name)
+    ctrl = build_controller(dyn, config, robot.timestep, seed=0)
+    record = run_episode(robot, dyn, reference, EpisodeSpec(scenario, 0, robot.timestep, config), controller=ctrl)
+    assert np.all(np.isfinite(record["tau"])) and not record["fault"].any()
+    # the first 50 ms of scenario a, before its disturbance: measured at most 0.31 mm (mppi; the
+    # inversions 1e-11 mm, the cascades 0.016 mm, the MPC without adaptation 0.23 mm)
+    assert np.linalg.norm(record["flange_pos"] - record["flange_ref"], axis=1).max() < 1e-3
+    summary = ctrl.summary()
+    assert isinstance(summary, dict)
+    if config.kind == "cascade":
+        assert summary["replans"] == 5  # every dt_mpc = 10 ms over 50 ms
+
+
+def test_names_and_presets():
+    assert set(EVALUATED) <= set(presets()) and set(KINDS) <= set(names())
+    assert preset("cascade") == KINDS["cascade"].config()  # a kind is its default config
+    with pytest.raises(ConfigError, match="unknown controller 'ilqr': expected one of computed-torque"):
+        preset("ilqr")
+
+    class Other:
+        kind = "other"
+
+    with pytest.raises(ConfigError, match="controller: unknown kind 'other'"):
+        build_controller(None, Other(), 1e-3)
+
+
+def test_configure_changes_only_the_keys_it_gives():
+    every = configure({"deep-mpc": {"solver": {"iterations": 20}}, "fast": {"kind": "cascade", "planner": "mppi"}})
+    deep = presets()["deep-mpc"]
+    assert every["deep-mpc"] == dataclasses.replace(deep, solver=dataclasses.replace(deep.solver, iterations=20))
+    assert every["fast"].planner == "mppi" and every["fast"].inner == KINDS["cascade"].config().inner
+    assert every["mpc"] == presets()["mpc"]
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"deep-mpc": {"reset_radus": 1.0}}, r"controller.deep-mpc.reset_radus: unknown key; expected one of cost"),
+    ({"deep-mpc": {"solver": {"iterations": 0}}}, r"controller.deep-mpc.solver: horizon and iterations must be >= 1"),
+    ({"mine": {"lam": 2.0}}, r"controller.mine: not a preset .*: give its kind = one of computed-torque"),
+    ({"mine": {"kind": "ilqr"}}, r"controller.mine.kind: unknown 'ilqr'"),
+    ({"deep-mpc": 3}, r"controller.deep-mpc: expected a table"),
+])
+def test_configure_errors_name_the_key(settings, message):
+    with pytest.raises(ConfigError, match=message):
+        configure(settings)

@@ -1,0 +1,61 @@
+"""The typer app, its command groups and what every command shares: one-line errors (exit
+code 2), quiet Warp, atomic JSON output. Commands live in one module per group beside this one."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from warp_dmpc.core.atomic import atomic_write_text
+from warp_dmpc.core.errors import DmpcError
+
+app = typer.Typer(
+    help="Self-adaptive robust deep MPC for robot arms, on differentiable Warp dynamics.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+bench_app = typer.Typer(help="Benchmarks: each prints a table; --json FILE writes the same figures.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+experiment_app = typer.Typer(help="The experiments behind the claims: each writes tables and figures to --out.",
+                             no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+dataset_app = typer.Typer(help="Inspect, validate and pack datasets (directories, .zarr.zip, http(s)/s3 URLs).",
+                          no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+console = Console(width=None if sys.stdout.isatty() else 140)
+
+
+def quiet_warp() -> None:
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+
+
+def handle_errors(fn):
+    """One-line message and exit code 2 for the errors users can cause."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except DmpcError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def write_json(path: Path, payload) -> None:
+    """Write JSON atomically: a half-written file never replaces a good one."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(payload, indent=2, default=float) + "\n")
+    except OSError as exc:
+        raise DmpcError(f"cannot write {path}: {exc.strerror or exc}") from None

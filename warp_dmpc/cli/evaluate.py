@@ -1,0 +1,67 @@
+"""`dmpc evaluate`: the deep MPC and its baselines online over the scenarios."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import typer
+
+from warp_dmpc.cli.app import (
+    app,
+    console,
+    handle_errors,
+    quiet_warp,
+)
+from warp_dmpc.core.errors import DmpcError
+
+
+@app.command()
+@handle_errors
+def evaluate(
+    checkpoint: Path = typer.Option(None, help="An f_hat checkpoint (dmpc train's fhat.ckpt) to start from [default: learn from zero]."),
+    scenarios: str = typer.Option(None, help="Built-in scenarios or a scenario TOML file [default: a,b,c,d,e,f]."),
+    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: ur5e]."),
+    controllers: str = typer.Option(None, help="Controllers to compare [default: computed-torque,mpc,gradient-law,mppi,deep-mpc]; also adaptive, or names of --config's [controller.NAME] tables."),
+    trials: int = typer.Option(None, min=0, help="Randomised trials per scenario besides the nominal one [default: 0]."),
+    max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
+    seed: int = typer.Option(None, help="Seed of the trials' randomisation and the controllers [default: 0]."),
+    value: bool = typer.Option(False, "--value", help="The deep MPC with the checkpoint's V_hat (vhat.ckpt beside it), at its training horizon."),
+    config: Path = typer.Option(None, help="An evaluate config TOML: top-level keys as the options above (which override it); [controller.NAME] tables set any controller's parameters."),
+    sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
+    video: str = typer.Option(None, help="Render this scenario's nominal episode (the last controller) to an MP4."),
+    out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
+) -> None:
+    """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
+    if video is not None:
+        from warp_dmpc.jobs.video import ensure_gl
+
+        ensure_gl()  # before mujoco's first import
+    quiet_warp()
+    from warp_dmpc.core.config import from_dict, load_toml
+    from warp_dmpc.jobs.evaluate import EvaluateConfig, disturbance_sweep
+    from warp_dmpc.jobs.evaluate import evaluate as run
+
+    cfg = from_dict(EvaluateConfig, load_toml(config), str(config)) if config else EvaluateConfig()
+    overrides = {"robot": robot, "scenarios": scenarios, "controllers": controllers, "trials": trials,
+                 "max_duration": max_duration, "seed": seed, "value": value or None}
+    cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    factors = None
+    if sweep is not None:
+        try:
+            factors = tuple(float(f) for f in sweep.split(",") if f.strip())
+        except ValueError:
+            raise DmpcError(f"--sweep: expected comma-separated numbers, got {sweep!r}") from None
+        if not factors or min(factors) <= 0:
+            raise DmpcError(f"--sweep: expected positive factors, got {sweep!r}")
+    result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"),
+                 video=video)
+    console.print((out / "report.md").read_text())
+    for path in result["videos"]:
+        console.print(f"video {path}")
+    if factors:
+        disturbance_sweep(cfg, out, factors, checkpoint,
+                          on_done=lambda s, c, f: console.print(f"sweep: scenario {s}, {c} at {f:g}x done"))
+        console.print((out / "sweep.md").read_text())
+    slowest = min(r["real_time_factor"] for r in result["rows"])
+    console.print(f"run directory {out}; slowest episode ran {slowest:.2f}x real time")

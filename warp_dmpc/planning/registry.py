@@ -1,0 +1,41 @@
+"""The planners by name: one place that builds them, so the cascade (and a user) only names one.
+Adding a planner: its module in planning/, one entry in PLANNERS."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.planning.base import Planner
+from warp_dmpc.planning.cost import CostConfig
+from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+from warp_dmpc.planning.mppi import MPPI, MPPIConfig
+
+
+def _gradient(dyn, cost: CostConfig, settings: SolverConfig, net, dt_ctrl, value_term) -> Planner:
+    return GradientMPC(dyn, cost, settings, net=net, dt_ctrl=dt_ctrl, value_term=value_term)
+
+
+def _mppi(dyn, cost: CostConfig, settings: MPPIConfig, net, dt_ctrl, value_term) -> Planner:
+    if value_term is not None:
+        raise ConfigError("the mppi planner takes no value term (V_hat serves the gradient planner)")
+    return MPPI.on_model(dyn, cost, settings, net=net)
+
+
+# name -> (the type of its settings, builder(dyn, cost, settings, net, dt_ctrl, value_term))
+PLANNERS: dict[str, tuple[type, Callable[..., Planner]]] = {
+    "gradient": (SolverConfig, _gradient),
+    "mppi": (MPPIConfig, _mppi),
+}
+
+
+def build_planner(name: str, dyn, cost: CostConfig, settings, net=None, dt_ctrl: float | None = None,
+                  value_term=None) -> Planner:
+    """The planner `name` with its settings (a SolverConfig for "gradient", an MPPIConfig for
+    "mppi"), planning on the nominal model plus `net` (f_hat, shared) when given."""
+    if name not in PLANNERS:
+        raise ConfigError(f"planner: unknown {name!r}; expected one of {', '.join(PLANNERS)}")
+    settings_type, build = PLANNERS[name]
+    if not isinstance(settings, settings_type):
+        raise ConfigError(f"planner {name!r}: expected {settings_type.__name__} settings, got {type(settings).__name__}")
+    return build(dyn, cost, settings, net, dt_ctrl, value_term)
