@@ -30,6 +30,7 @@ def test_evaluate_takes_controller_settings_from_toml(tmp_path):
     assert result["controllers"]["mppi-fine"]["mppi"]["noise"] == 0.4
 
 
+@pytest.mark.slow
 def test_a_bad_controller_key_is_one_line(tmp_path):
     config = tmp_path / "eval.toml"
     config.write_text('[controller.deep-mpc]\nreset_radus = 2.0\n')

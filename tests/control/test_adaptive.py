@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
+from warp_dmpc.core.config import ConfigError
 from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
-from warp_dmpc.core.config import ConfigError
 from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import PathSpec, joint_reference
@@ -45,6 +45,7 @@ def _run(robots, cpu_dynamics, uncertainty=Uncertainty(), disturbances=(), confi
     return np.array(q_err), np.array(obs_err), np.array(loss), ctrl
 
 
+@pytest.mark.slow
 def test_exact_model_tracks_within_1e_4_rad(robots, cpu_dynamics):
     q_err, obs_err, _, ctrl = _run(robots, cpu_dynamics, duration=2.0)
     assert q_err.max() < 1e-4
@@ -52,6 +53,7 @@ def test_exact_model_tracks_within_1e_4_rad(robots, cpu_dynamics):
     assert ctrl.faults == 0 and ctrl.saturated_steps == 0
 
 
+@pytest.mark.slow
 def test_observer_error_vanishes_for_a_payload(robots, cpu_dynamics):
     """A 2 kg payload (unknown to the model): the observer's velocity error and the tracking
     error shrink as f_hat learns it; without adaptation they stay."""
@@ -65,11 +67,12 @@ def test_observer_error_vanishes_for_a_payload(robots, cpu_dynamics):
     assert loss[late].mean() < 0.01 * loss0[late].mean()  # the sign law lowers the observer loss
 
 
+@pytest.mark.slow
 def test_observer_error_vanishes_for_a_constant_torque_offset(robots, cpu_dynamics):
     """A constant 3 N m actuator bias on every joint: the analytic case, f_check = M(q)^-1 d (the
     plant is the nominal model otherwise), which the learned f_hat is compared with along the
     states it visits. Measured over the last second (ur5e, the circle): M^-1 d is 0.8-30 rad/s^2
-    by joint (the wrists' small inertia); f_hat's mean is within 0.011 rad/s^2 of its mean on every
+    by joint (the wrists' small inertia); f_hat's mean is within 0.010 rad/s^2 of its mean on every
     joint, and its 50 ms moving average within 0.31 rad/s^2 of it at every step. Each step f_hat
     chatters by up to 2.7 rad/s^2 (the sign law's fixed step), which the moving average removes."""
     u = Uncertainty(torque_offset=3.0)
@@ -83,7 +86,7 @@ def test_observer_error_vanishes_for_a_constant_torque_offset(robots, cpu_dynami
     f_check = np.linalg.solve(mass, np.full((len(mass), n, 1), 3.0))[..., 0]  # M(q)^-1 d
     f_hat = trace["f_hat"]
     assert np.abs(f_check[late]).min() > 0.5 and np.abs(f_check[late]).max() > 20.0  # not a vanishing target
-    # the late means: 10x the measured 0.011 rad/s^2 (0.3% of the largest joint's f_check)
+    # the late means: 10x the measured 0.010 rad/s^2 (0.3% of the largest joint's f_check)
     np.testing.assert_allclose(f_hat[late].mean(0), f_check[late].mean(0), rtol=0, atol=0.1)
     # step by step, the 50 ms moving average (the window's middle): 2x the measured 0.31 rad/s^2
     smooth = np.stack([np.convolve(f_hat[:, j], np.ones(50) / 50, mode="valid") for j in range(n)], 1)
@@ -91,6 +94,7 @@ def test_observer_error_vanishes_for_a_constant_torque_offset(robots, cpu_dynami
     np.testing.assert_allclose(smooth[steps - 25], f_check[steps], rtol=0, atol=0.6)
 
 
+@pytest.mark.slow
 def test_observer_error_vanishes_for_a_constant_wrench(robots, cpu_dynamics):
     d = (WrenchDisturbance("forearm_link", "step", force=(0.0, 0.0, -40.0), start=0.5),)
     q_err, obs_err, loss, _ = _run(robots, cpu_dynamics, disturbances=d, duration=4.0)
@@ -98,6 +102,7 @@ def test_observer_error_vanishes_for_a_constant_wrench(robots, cpu_dynamics):
     assert q_err[3500:].max() < 1e-3
 
 
+@pytest.mark.slow
 def test_weights_stay_bounded_and_finite_under_a_1000_newton_impulse(robots, cpu_dynamics):
     d = (WrenchDisturbance("forearm_link", "impulse_train", force=(0.0, 1000.0, 0.0), start=1.0, period=10.0, width=0.05),)
     config = DynamicInversionConfig(update=UpdateLawConfig(rate=1e-3, bound=5.0))
@@ -217,13 +222,21 @@ def test_non_finite_input_and_weights_are_caught_and_the_run_goes_on(robots, cpu
     assert not info.fault and np.all(np.isfinite(tau3)) and ctrl.faults == 3
 
 
+@pytest.mark.slow
 def test_adaptive_controller_in_an_episode(robots, cpu_dynamics):
-    """The same controller runs inside the episode loop (what generate and evaluate use)."""
+    """The same controller runs inside the episode loop (what generate and evaluate use) and tracks
+    there as it does on its own: to 1e-4 rad on the exact model before the 40 N step at 0.3 s, a
+    few mrad at the step, learned away within 0.5 s. Measured (episode seeds 3, 0, 7): 4.4e-6 rad
+    before the step; a peak of 1.8-2.0e-3 rad 30 ms after it; 3.1-6.6e-5 rad over the last 0.2 s."""
     r = robots["ur5e"]
     s = Scenario("x", 1.0, CIRCLE, (WrenchDisturbance("forearm_link", "step", force=(0, 0, -40), start=0.3),))
     ref = joint_reference(r, s.path, s.duration, 1e-3)
     rec = run_episode(r, cpu_dynamics["ur5e"], ref, EpisodeSpec(s, 3, 1e-3, DynamicInversionConfig()))
-    assert np.all(np.isfinite(rec["tau"])) and np.abs(rec["q"] - rec["q_ref"]).max() < 0.05
+    assert np.all(np.isfinite(rec["tau"])) and not np.any(rec["fault"])
+    error = np.abs(rec["q"] - rec["q_ref"]).max(axis=1)
+    assert error[:300].max() < 1e-4  # the exact-model bound (test_exact_model_tracks_within_1e_4_rad)
+    assert 1e-3 < error[300:].max() < 3e-3  # the step was felt; 1.5x the measured peak
+    assert error[800:].max() < 2e-4  # 3x the worst seed's 6.6e-5 rad
 
 
 def test_bad_adaptive_config():
@@ -235,6 +248,7 @@ def test_bad_adaptive_config():
         replace(DynamicInversionConfig(), lam=0.0).validate()
 
 
+@pytest.mark.slow
 def test_numpy_and_torch_learning_give_the_same_controller(robots, cpu_dynamics):
     """The fast numpy pass and torch autograd (the benchmark's baseline) update identically."""
     u = Uncertainty(payload_mass=2.0)

@@ -9,14 +9,19 @@ import numpy as np
 import pytest
 
 from warp_dmpc.control.adaptive import DynamicInversionConfig
-from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
+from warp_dmpc.control.plan_following import (
+    FollowedPlan,
+    knot_velocities,
+    stage_reference,
+)
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.datasets import open_dataset
-from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.jobs.generate import GenerateConfig, generate
-from warp_dmpc.sim.metrics import tracking_metrics
+from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.sim.metrics import tracking_metrics
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios
 
@@ -36,6 +41,7 @@ def _run(robots, cpu_dynamics, scenario_a, config):
     return tracking_metrics(record, s.onsets, r.torque_limit), ctrl
 
 
+@pytest.mark.slow
 def test_cascade_learns_what_the_mpc_alone_cannot(robots, cpu_dynamics, scenario_a):
     """After the force steps on at 2 s the MPC without adaptation sits 8.5 mm off; the cascade
     learns it away to about 0.44 mm over the last 0.75 s (1.4 mm before the Euler reading of the
@@ -63,7 +69,7 @@ def test_the_plan_starts_from_the_desired_state(robots, cpu_dynamics, scenario_a
     ctrl.step(0, x[:2], x[2:])
     for k in range(1, 10):
         ctrl.step(k, x[:2] + 1e-4, x[2:])  # a measurement slightly off the plan
-    q_d, qd_d, qdd_d = ctrl._desired(10)
+    q_d, qd_d, qdd_d = ctrl._plan.desired(10)
     ctrl.step(10, x[:2] + 1e-4, x[2:])
     # z, with its speed in the Euler model's sense: the mean over the step before (euler_velocities)
     h = ctrl.config.dt_mpc
@@ -82,19 +88,25 @@ def test_plan_speeds_are_read_in_the_euler_models_sense(robots, cpu_dynamics):
     ctrl = CascadeController(dyn, CascadeConfig(), dt=r.timestep)
     a, h, N = np.array([2.0, -3.0]), ctrl.config.dt_mpc, ctrl.config.horizon
     t = np.arange(0, 1.0, r.timestep)
-    ctrl.reference = SimpleNamespace(t=t, q=0.5 * a * t[:, None] ** 2, qd=a * t[:, None], qdd=np.tile(a, (len(t), 1)))
+    reference = SimpleNamespace(t=t, q=0.5 * a * t[:, None] ** 2, qd=a * t[:, None], qdd=np.tile(a, (len(t), 1)))
     k = 100  # t_k = 0.1 s
-    stages = ctrl._stage_reference(k)
+    stages = stage_reference(reference, k, ctrl.hold, N, h, euler=True)
     ts = t[k] + h * np.arange(N + 1)
     np.testing.assert_allclose(stages[:, 2:], a * (ts[:, None] - h / 2), rtol=1e-9)
-    knots = ctrl._knot_velocities(stages, a * ts[0])
+    knots = knot_velocities(stages, a * ts[0], euler=True)
     np.testing.assert_allclose(knots, a * ts[:, None], rtol=1e-9)
-    off = replace(CascadeConfig(), euler_velocities=False)
-    plain = CascadeController(dyn, off, dt=r.timestep)
-    plain.reference = ctrl.reference
-    np.testing.assert_allclose(plain._stage_reference(k)[:, 2:], a * ts[:, None], rtol=1e-9)
+    np.testing.assert_allclose(stage_reference(reference, k, ctrl.hold, N, h, euler=False)[:, 2:], a * ts[:, None],
+                               rtol=1e-9)
+    # x_d between the knots: the Hermite segments reproduce the parabola (cubic in time: exact)
+    plan = FollowedPlan(k, np.concatenate([0.5 * a * ts[:, None] ** 2, stages[:, 2:]], 1), knots, r.timestep, h)
+    for j in (0, 3, 10, 57):
+        tj = t[k] + j * r.timestep
+        q_d, qd_d, qdd_d = plan.desired(k + j)
+        np.testing.assert_allclose(np.concatenate([q_d, qd_d, qdd_d]), np.concatenate([0.5 * a * tj**2, a * tj, a]),
+                                   rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_generate_runs_the_cascade(tmp_path):
     cfg = GenerateConfig(robot="planar2", scenarios="a", episodes=1, max_duration=0.3, controller=CascadeConfig())
     generate(cfg, tmp_path / "cascade.zarr")
@@ -104,10 +116,17 @@ def test_generate_runs_the_cascade(tmp_path):
     assert np.abs(e["q"] - e["q_ref"]).max() < 0.01 and np.all(np.isfinite(e["tau"]))
 
 
+@pytest.mark.slow
 def test_mppi_runs_in_the_cascade(robots, cpu_dynamics, scenario_a):
+    """MPPI in place of the gradient MPC, same inner loop, on planar2 (the 2-3 mm of
+    docs/results/mpc are the UR5e's). Measured here: RMS 6.36 mm, max 13.8 mm, final-window RMS
+    6.63 mm; over MPPI seeds 0-3 and controller seeds 0, 1, 5: RMS 6.0-8.0, max 12.2-17.9, final
+    5.0-6.6 mm. Bounds: 1.3x the worst of those; every replan on time, no fault, no tube reset."""
     metrics, ctrl = _run(robots, cpu_dynamics, scenario_a, CascadeConfig(planner="mppi"))
-    assert np.isfinite(metrics["rms_mm"]) and metrics["max_mm"] < 50.0
-    assert ctrl.stats.summary()["replans"] == 300
+    assert metrics["rms_mm"] < 10.5 and metrics["max_mm"] < 23.0 and metrics["final_rms_mm"] < 8.6, metrics
+    stats = ctrl.stats.summary()
+    assert stats["replans"] == 300 and stats["solver_faults"] == 0 and stats["plans_violating"] == 0
+    assert stats["tube_resets"] == 0
 
 
 def test_bad_cascade_configs(robots, cpu_dynamics):

@@ -6,7 +6,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from warp_dmpc.control.registry import EVALUATED, KINDS, build_controller, configure, names, preset, presets
+from warp_dmpc.control.registry import (
+    EVALUATED,
+    KINDS,
+    build_controller,
+    configure,
+    names,
+    preset,
+    presets,
+)
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import joint_reference
@@ -14,6 +22,7 @@ from warp_dmpc.sim.scenarios import load_scenarios
 
 
 @pytest.mark.parametrize("name", names())
+@pytest.mark.slow
 def test_every_registered_controller_runs_an_episode(name, robots, cpu_dynamics):
     robot, dyn = robots["planar2"], cpu_dynamics["planar2"]
     scenario = dataclasses.replace(load_scenarios("a", robot)[0], duration=0.05)

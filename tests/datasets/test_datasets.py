@@ -15,10 +15,21 @@ import numpy as np
 import pytest
 import zarr
 
-from warp_dmpc.datasets import (
-    DONE, FAILED, PENDING, DatasetError, DatasetExistsError, DatasetWriter, choose_chunk_len, config_sha256,
-    open_dataset, pack, unpack, validate_dataset)
 from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.datasets import (
+    DONE,
+    FAILED,
+    PENDING,
+    DatasetError,
+    DatasetExistsError,
+    DatasetWriter,
+    choose_chunk_len,
+    config_sha256,
+    open_dataset,
+    pack,
+    unpack,
+    validate_dataset,
+)
 
 N_JOINTS, N_LINKS = 3, 2
 FIELDS = {

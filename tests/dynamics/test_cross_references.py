@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 import torch
+from foreign_arm import FOREIGN, box_obj  # tests/foreign_arm.py
 
-from warp_dmpc.robots import pk_compat
-from warp_dmpc.jobs.check import random_states
 from warp_dmpc.dynamics.newton_reference import newton_accelerations, newton_step_grad
-from warp_dmpc.robots import SHIPPED_ROBOTS
+from warp_dmpc.jobs.check import random_states
+from warp_dmpc.robots import SHIPPED_ROBOTS, pk_compat
 
 
 @pytest.mark.parametrize("name", SHIPPED_ROBOTS)
@@ -61,12 +61,11 @@ def test_pytorch_kinematics_still_needs_the_mujoco4_shim():
 
 def test_pytorch_kinematics_on_a_foreign_mjcf_with_joint_anchors(tmp_path):
     """Off-origin joint anchors, welded bodies and a rotated pedestal: the anchor fix matters."""
-    from test_robots import FOREIGN, _box_obj
 
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.robots import RobotModel
 
-    _box_obj(tmp_path / "box.obj", (0.05, 0.04, 0.1))
+    box_obj(tmp_path / "box.obj", (0.05, 0.04, 0.1))
     path = tmp_path / "foreign.xml"
     path.write_text(FOREIGN.format(meshdir=tmp_path))
     robot = RobotModel.from_mjcf(path)

@@ -5,8 +5,8 @@ import pytest
 import torch
 import warp as wp
 
-from warp_dmpc.jobs.check import random_states
 from warp_dmpc.dynamics.arm import ArmDynamics, rollout_torch
+from warp_dmpc.jobs.check import random_states
 
 
 def _central_difference(fn, x, eps):
@@ -127,8 +127,8 @@ def test_tape_forward_dynamics_gradient(robots, rng):
 def test_hand_written_rollout_adjoint_matches_warp_tape(robots, rng):
     """The rollout kernel is differentiable by wp.Tape too (given a workspace with gradients):
     Warp's automatic adjoint and the hand-written backward pass agree to round-off."""
-    from warp_dmpc.dynamics.arm import workspace
     from warp_dmpc.dynamics import kernels as kern
+    from warp_dmpc.dynamics.arm import workspace
 
     r = robots["panda"]
     dyn = ArmDynamics(r)

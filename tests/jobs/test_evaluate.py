@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from warp_dmpc.learn.checkpoint import CheckpointError
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.core.errors import DmpcError
 from warp_dmpc.jobs.evaluate import EvaluateConfig, evaluate
 from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.learn.checkpoint import CheckpointError
 from warp_dmpc.learn.train import FHatTrainConfig, train_fhat
 
 SMALL = EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque,deep-mpc", trials=1, max_duration=0.3)
@@ -24,6 +24,7 @@ def fhat_checkpoint(tmp_path_factory, cpu_dynamics):
     return result.checkpoint, result.net
 
 
+@pytest.mark.slow
 def test_evaluate_writes_the_run_directory(tmp_path):
     result = evaluate(SMALL, tmp_path / "run")
     assert len(result["rows"]) == 4  # 1 scenario x (nominal + 1 trial) x 2 controllers
@@ -37,6 +38,7 @@ def test_evaluate_writes_the_run_directory(tmp_path):
     assert "## Robustness over the randomised trials" in report and "| a | deep-mpc |" in report
 
 
+@pytest.mark.slow
 def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypatch):
     path, trained = fhat_checkpoint
     import warp_dmpc.jobs.evaluate as ev
@@ -66,6 +68,7 @@ def test_evaluate_bad_input(tmp_path, fhat_checkpoint):
         evaluate(SMALL, blocker / "run")
 
 
+@pytest.mark.slow
 def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
     """Scaling scenario a's forearm force on planar2 (3 s, the force on for its last second):
     computed torque on the nominal model fails first (measured: survives 1x, fails at 4x), the
@@ -76,7 +79,11 @@ def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
     2528-2529 mm at 16x (the arm falls)."""
     from dataclasses import replace as change
 
-    from warp_dmpc.jobs.evaluate import SUCCESS_MM, disturbance_sweep, scale_disturbances
+    from warp_dmpc.jobs.evaluate import (
+        SUCCESS_MM,
+        disturbance_sweep,
+        scale_disturbances,
+    )
     from warp_dmpc.sim.scenarios import load_scenarios
 
     s = load_scenarios("a", _planar2())[0]
@@ -109,6 +116,7 @@ def _planar2():
     return RobotModel.from_mjcf("planar2")
 
 
+@pytest.mark.slow
 def test_video_renders_the_episode_with_its_forces(tmp_path):
     """`dmpc evaluate --video a` writes an MP4 of the nominal episode (EGL offscreen rendering,
     imageio-ffmpeg); skipped where neither is available."""

@@ -11,16 +11,21 @@ import pytest
 from typer.testing import CliRunner
 
 from warp_dmpc.cli import app
-from warp_dmpc.core.config import ConfigError, dumps_toml
-from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.control.computed_torque import ComputedTorqueConfig
-from warp_dmpc.datasets import DONE, PENDING, open_dataset
-from warp_dmpc.sim.episode import EpisodeSpec, run_episode
+from warp_dmpc.core.config import ConfigError, dumps_toml
 from warp_dmpc.core.errors import UnknownLinkError
+from warp_dmpc.datasets import DONE, PENDING, open_dataset
 from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.scenarios import (
-    NO_RANDOMIZATION, Randomization, builtin_scenarios, load_scenarios, scenarios_to_toml_data)
+    NO_RANDOMIZATION,
+    Randomization,
+    builtin_scenarios,
+    load_scenarios,
+    scenarios_to_toml_data,
+)
 
 runner = CliRunner()
 
@@ -48,6 +53,7 @@ def test_six_scenarios_on_every_shipped_robot(robots):
                 assert d.link == "*" or d.link in robot.link_names
 
 
+@pytest.mark.slow
 def test_nominal_plant_leaves_no_mismatch(robots, cpu_dynamics, ur5e_scenarios):
     """Without uncertainty or wrenches the plant is the nominal model: MuJoCo's qacc satisfies
     the Warp inverse dynamics exactly, and computed torque tracks the reference."""
@@ -57,6 +63,7 @@ def test_nominal_plant_leaves_no_mismatch(robots, cpu_dynamics, ur5e_scenarios):
     np.testing.assert_allclose(rec["tau_applied"], rec["tau"])
 
 
+@pytest.mark.slow
 def test_mismatch_of_a_pure_wrench_is_its_generalised_torque(robots, cpu_dynamics, ur5e_scenarios):
     s = replace(ur5e_scenarios["a"], uncertainty=Uncertainty(),
                 disturbances=(WrenchDisturbance("forearm_link", "step", force=(0, 10, -40), start=0.3),))
@@ -68,6 +75,7 @@ def test_mismatch_of_a_pure_wrench_is_its_generalised_torque(robots, cpu_dynamic
     assert np.all(rec["wrench"][300:, 2, 2] == -40.0) and np.all(rec["wrench"][:300] == 0)
 
 
+@pytest.mark.slow
 def test_payload_and_gain_error_show_up_in_the_mismatch(robots, cpu_dynamics, ur5e_scenarios):
     s = replace(ur5e_scenarios["a"], disturbances=(), uncertainty=Uncertainty(actuator_gain_error=-0.1, payload_mass=2.0))
     rec = _episode(robots, cpu_dynamics, s)
@@ -172,6 +180,7 @@ def _arrays(url):
         return {name: ds.array(name)[:] for name in ds.fields}, ds.status.copy()
 
 
+@pytest.mark.slow
 def test_generate_is_deterministic_and_valid(tmp_path):
     generate(SMALL, tmp_path / "one.zarr")
     generate(SMALL, tmp_path / "two.zarr")
@@ -190,6 +199,7 @@ def test_generate_is_deterministic_and_valid(tmp_path):
     assert np.abs(f_nominal).max() > 0 and not np.array_equal(f_nominal, f_random)
 
 
+@pytest.mark.slow
 def test_two_workers_write_the_same_dataset(tmp_path):
     generate(SMALL, tmp_path / "serial.zarr")
     generate(SMALL, tmp_path / "parallel.zarr", workers=2)
@@ -200,6 +210,7 @@ def test_two_workers_write_the_same_dataset(tmp_path):
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_half_written_episode_is_redone_on_resume(tmp_path):
     generate(SMALL, tmp_path / "ref.zarr")
     out = tmp_path / "broken.zarr"
@@ -223,6 +234,7 @@ def _cli(*args):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.slow
 def test_interrupted_generate_resumes_to_the_same_arrays(tmp_path, sig):
     args = ["--scenarios", "a", "--episodes", "10", "--max-duration", "6", "--seed", "9"]
     subprocess.run(_cli("--out", str(tmp_path / "clean.zarr"), *args), check=True, capture_output=True)
@@ -258,6 +270,7 @@ def test_interrupted_generate_resumes_to_the_same_arrays(tmp_path, sig):
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_generate_on_a_local_ray_instance(tmp_path):
     pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'warp-dmpc[ray]'")
     import ray
@@ -293,6 +306,7 @@ def test_generate_bad_input(tmp_path, args, message):
     assert not (tmp_path / "new").exists()  # nothing created, not even the folder
 
 
+@pytest.mark.slow
 def test_a_diverging_episode_is_marked_failed_and_the_rest_go_on(tmp_path):
     path = tmp_path / "blowup.toml"
     path.write_text(
@@ -316,6 +330,7 @@ def test_bad_dt_ctrl_is_refused_before_anything_is_written(tmp_path):
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.slow
 def test_seeds_follow_the_scenario_name_not_its_position(tmp_path):
     one = replace(SMALL, scenarios="f", episodes=2)
     generate(one, tmp_path / "f.zarr")
@@ -325,6 +340,7 @@ def test_seeds_follow_the_scenario_name_not_its_position(tmp_path):
     np.testing.assert_array_equal(f["q"], af["q"][3000:])
 
 
+@pytest.mark.slow
 def test_generate_refuses_an_existing_dataset_and_keeps_it(tmp_path):
     out = tmp_path / "d.zarr"
     generate(SMALL, out)
@@ -339,6 +355,7 @@ def test_generate_refuses_an_existing_dataset_and_keeps_it(tmp_path):
     assert result.exit_code == 2 and "config" in result.output
 
 
+@pytest.mark.slow
 def test_generate_with_the_adaptive_controller(tmp_path):
     out = tmp_path / "adaptive.zarr"
     result = runner.invoke(app, ["generate", "--out", str(out), "--scenarios", "a", "--episodes", "1",
@@ -353,6 +370,7 @@ def test_generate_with_the_adaptive_controller(tmp_path):
     assert bad.exit_code == 2 and "unknown controller 'pid'" in bad.output
 
 
+@pytest.mark.slow
 def test_dataset_cli_info_validate_pack(tmp_path):
     out = tmp_path / "d.zarr"
     generate(SMALL, out)

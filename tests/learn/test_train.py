@@ -11,15 +11,26 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.learn import checkpoint as ck
-from warp_dmpc.nets.fhat import NetworkConfig
-from warp_dmpc.learn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from warp_dmpc.core.config import ConfigError, dumps_toml, from_dict
-from warp_dmpc.planning.constants import constants_from_dataset
 from warp_dmpc.datasets import open_dataset
+from warp_dmpc.jobs.bench import bench_train
 from warp_dmpc.jobs.generate import GenerateConfig, generate
-from warp_dmpc.sim.scenarios import NO_RANDOMIZATION, builtin_scenarios, scenarios_to_toml_data
-from warp_dmpc.learn.train import FHatTrainConfig, TrainProgress, bench_train, fhat_targets, load_fhat, train_fhat
+from warp_dmpc.learn import checkpoint as ck
+from warp_dmpc.learn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from warp_dmpc.learn.train import (
+    FHatTrainConfig,
+    TrainProgress,
+    fhat_targets,
+    load_fhat,
+    train_fhat,
+)
+from warp_dmpc.nets.fhat import NetworkConfig
+from warp_dmpc.planning.constants import constants_from_dataset
+from warp_dmpc.sim.scenarios import (
+    NO_RANDOMIZATION,
+    builtin_scenarios,
+    scenarios_to_toml_data,
+)
 
 SMALL = NetworkConfig(hidden_layers=2, width=16)
 
@@ -377,6 +388,7 @@ def _train_cli(*args):
     return subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "train", *args], capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_dmpc_train_end_to_end_and_its_bad_input(dataset_w, tmp_path):
     """The CLI trains, writes the checkpoint, CSV and figures; then bad input gives one line,
     exit 2, and the checkpoint already written survives."""
@@ -399,6 +411,7 @@ def test_dmpc_train_end_to_end_and_its_bad_input(dataset_w, tmp_path):
     assert (out / "fhat.ckpt" / "weights.pt").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
     """Algorithm 1 in `dmpc train`: 1 round then resumed to 2 equals 2 rounds straight, every
     tensor (networks, Adam, replay buffer, metrics) bitwise."""

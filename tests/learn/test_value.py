@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from warp_dmpc.core.config import ConfigError
+from warp_dmpc.learn.value import ValueLearner, stage_costs
+from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios
-from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
-from warp_dmpc.learn.value import ValueLearner, stage_costs
 
 N = 10
 
@@ -155,6 +155,7 @@ def test_quadratic_value_vanishes_with_its_gradient_on_the_reference_only():
         ValueConfig(form="cubic").validate()
 
 
+@pytest.mark.slow
 def test_learned_value_lets_a_short_horizon_track_like_a_longer_one(cpu_dynamics):
     """Deep Value MPC's claim: with V_hat as terminal cost, N = 5 tracks as well as N = 10 without
     one. planar2, scenario a, nominal model, perturbed starts (0.1 rad, 0.3 rad/s): one round of
@@ -185,12 +186,18 @@ def test_learned_value_lets_a_short_horizon_track_like_a_longer_one(cpu_dynamics
     assert with_value["final_error_rad"] < 0.1 * without["final_error_rad"], (with_value, without)
 
 
+@pytest.mark.slow
 def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamics, monkeypatch):
     """`dmpc evaluate --value`: the V_hat `dmpc train` left beside the f_hat checkpoint is the deep
     MPC planner's value term, at the horizon it was trained at; without one, a one-line error."""
     import warp_dmpc.jobs.evaluate as ev
     from warp_dmpc.jobs.generate import GenerateConfig, generate
-    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
+    from warp_dmpc.learn.train import (
+        FHatTrainConfig,
+        ValueTrainConfig,
+        train_fhat,
+        train_value,
+    )
 
     dyn = cpu_dynamics["planar2"]
     generate(GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.3), tmp_path / "d.zarr")

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.planning import constants as rc
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.core.errors import NonFiniteError, ShapeError
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.planning import constants as rc
 
 SMALL = (0.005, 0.02)  # perturbations that nothing saturates on planar2
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.planning import constants as rc
-from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.core.config import ConfigError
+from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
+from warp_dmpc.planning import constants as rc
 from warp_dmpc.planning.cost import CostConfig, RolloutCost
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 
@@ -65,6 +65,7 @@ def _closed_loop(dyn, cost, disturbance, steps=300, seed=0, N=20):
     return np.array(elbow), tuple(np.array(a) for a in zip(*stages))
 
 
+@pytest.mark.slow
 def test_estimated_tightening_keeps_the_original_limits(robots):
     """Without tightening the plan rides the elbow's limit and the disturbance pushes it over
     (measured 2.912 > 2.9). With rho, w_bar and c_j estimated from that run (w_bar = 0.18 from

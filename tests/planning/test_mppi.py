@@ -56,6 +56,7 @@ def test_holding_still_stays_at_gravity_compensation(dyn):
     assert set(mppi.last_timing) == {"rollout", "cost", "update"} and res.seconds >= sum(mppi.last_timing.values())
 
 
+@pytest.mark.slow
 def test_tracking_a_nearby_posture_needs_the_sampling(dyn):
     """0.2 rad away: after 0.5 s the error stays below 0.02 rad (seeds 0-4: at most 0.009 over
     0.5-0.8 s; the residue is the noise left in the weighted mean). Zero noise leaves the plan

@@ -11,10 +11,19 @@ from typer.testing import CliRunner
 import warp_dmpc.sim.paths as paths_module
 from warp_dmpc.cli import app
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.sim.paths import (
-    DEFAULT_DURATIONS, FIT_SHIFT, REACH_SAMPLES, PathError, default_paths, first_joint_anchor, is_shipped,
-    joint_reference, reach, via_duration)
 from warp_dmpc.robots import MODELS_DIR, RobotModel
+from warp_dmpc.sim.paths import (
+    DEFAULT_DURATIONS,
+    FIT_SHIFT,
+    REACH_SAMPLES,
+    PathError,
+    default_paths,
+    first_joint_anchor,
+    is_shipped,
+    joint_reference,
+    reach,
+    via_duration,
+)
 
 DATA = Path(__file__).parents[1] / "data"
 ARM = DATA / "arm6.xml"
@@ -131,6 +140,7 @@ def test_a_path_that_cannot_be_fitted_is_a_one_line_error(tmp_path, monkeypatch)
         default_paths(RobotModel.from_mjcf(slow), ["g"])
 
 
+@pytest.mark.slow
 def test_evaluate_on_the_user_arm(tmp_path):
     """`dmpc evaluate --robot tests/data/arm6.xml`, scenario a, 3 s (the 8.2 N forearm force from
     2 s is on over the whole final window). Measured: deep MPC final-window RMS 0.124 mm (nominal

@@ -9,12 +9,21 @@ import re
 
 import numpy as np
 import pytest
+from foreign_arm import FOREIGN, box_obj  # tests/foreign_arm.py
 
-from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.core.errors import DmpcError
-from warp_dmpc.sim.paths import (
-    DEFAULT_DURATIONS, KINDS, PathError, PathSpec, cartesian_path, default_paths, joint_reference, via_duration)
+from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots import RobotModel
+from warp_dmpc.sim.paths import (
+    DEFAULT_DURATIONS,
+    KINDS,
+    PathError,
+    PathSpec,
+    cartesian_path,
+    default_paths,
+    joint_reference,
+    via_duration,
+)
 
 ORIGIN = np.array([0.3, -0.2, 0.5])
 SPECS = {
@@ -189,13 +198,12 @@ def test_default_paths_become_exact_joint_references(robots, dyn, robot_name, ke
 def test_reference_of_a_foreign_mjcf_with_a_relative_mesh_folder(tmp_path):
     """A user arm whose meshes sit in a folder next to its MJCF: pytorch-kinematics, which
     compiles from a string, still finds them."""
-    from test_robots import FOREIGN, _box_obj
 
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.robots import RobotModel
 
     (tmp_path / "meshes").mkdir()
-    _box_obj(tmp_path / "meshes" / "box.obj", (0.05, 0.04, 0.1))
+    box_obj(tmp_path / "meshes" / "box.obj", (0.05, 0.04, 0.1))
     path = tmp_path / "arm.xml"
     path.write_text(FOREIGN.format(meshdir="meshes"))
     robot = RobotModel.from_mjcf(path)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from warp_dmpc.core.config import ConfigError, dumps_toml, from_dict, to_dict
-from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
 from warp_dmpc.core.errors import UnknownLinkError
+from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.plant import Plant, WrenchProfile
 
 

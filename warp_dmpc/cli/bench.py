@@ -8,13 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import (
-    bench_app,
-    console,
-    handle_errors,
-    quiet_warp,
-    write_json,
-)
+from warp_dmpc.cli.app import bench_app, console, handle_errors, quiet_warp, write_json
 
 
 @bench_app.command("dynamics")
@@ -115,8 +109,7 @@ def bench_train_cmd(
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
     """Training throughput on this machine: f_hat (Adam, sign law) and V_hat (with and without the Sobolev term)."""
-    from warp_dmpc.learn.train import bench_train
-    from warp_dmpc.learn.value import bench_value_fit
+    from warp_dmpc.jobs.bench import bench_train, bench_value_fit
 
     rows = [bench_train(n=n, batch_size=batch_size, law=law, threads=1) for law in ("adam", "sign")]
     rows += [bench_value_fit(n=n, batch_size=batch_size, sobolev_weight=w) for w in (1.0, 0.0)]

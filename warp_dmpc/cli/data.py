@@ -48,9 +48,9 @@ def generate(
         TimeElapsedColumn,
     )
 
-    from warp_dmpc.core.config import from_dict, load_toml
     from warp_dmpc.control.computed_torque import ComputedTorqueConfig
     from warp_dmpc.control.registry import preset
+    from warp_dmpc.core.config import from_dict, load_toml
     from warp_dmpc.jobs.generate import EXPLORATION, GenerateConfig
     from warp_dmpc.jobs.generate import generate as run
 

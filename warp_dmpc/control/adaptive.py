@@ -154,7 +154,7 @@ class AdaptiveDynamicInversion:
         return self.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
 
     def summary(self) -> dict:
-        return {"updates": self.updates, "faults": self.faults}
+        return {"updates": self.updates}  # (its faults are the episode record's `fault` steps)
 
     def track(self, q, qd, q_ref, qd_ref, qdd_ref) -> tuple[np.ndarray, StepInfo]:
         """The torque [n] and what the step did, towards the reference point (q_ref, qd_ref, qdd_ref)."""

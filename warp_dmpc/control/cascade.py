@@ -11,9 +11,9 @@ When x leaves the tube (||x - z||_P > `reset_radius`, e.g. after an impulse the 
 know), z restarts at the measurement. `replan_from = "measured"` always plans from x instead.
 
 Between replans the inner loop tracks the plan stage by stage along cubic Hermite segments
-through the planned states (positions and velocities at both ends), so x_d is continuous and an
-on-time replan starts from the plan's own next state; a failed one leaves the inner loop on the
-last good plan.
+through the planned states (positions and velocities at both ends, plan_following.py), so x_d is
+continuous and an on-time replan starts from the plan's own next state; a failed one leaves the
+inner loop on the last good plan.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from warp_dmpc.control.base import StepInfo, check_reference_step
+from warp_dmpc.control.plan_following import FollowedPlan, knot_velocities, stage_reference
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -141,45 +142,12 @@ class CascadeController:
         self.planner.reset(reference.q[0])
         self.inner.reset()
         self.stats = CascadeStats()
-        self._plan = None  # (k at the replan, the plan's states [N+1, 2n])
+        self._plan: FollowedPlan | None = None  # the last good plan
         self._next_replan = 0
 
     def _stage_reference(self, k: int) -> np.ndarray:
-        r = self.reference
-        idx = np.minimum(k + self.hold * np.arange(self.config.horizon + 1), len(r.t) - 1)
-        qd = r.qd[idx]
-        if self.config.euler_velocities:
-            back = idx - self.hold
-            ok = back >= 0
-            qd = qd.copy()
-            qd[ok] = (r.q[idx[ok]] - r.q[back[ok]]) / self.config.dt_mpc
-        return np.concatenate([r.q[idx], qd], axis=1)
-
-    def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_d, qd_d, qdd_d) at step k on the plan: the cubic Hermite segment of stage i, which
-        meets the plan's states (q, qd) at both of its knots, so x_d is continuous across stages
-        and replans and an on-time replan's start z is the plan's own next state. Past the plan's
-        end it holds the last state."""
-        k0, plan, knot_velocity = self._plan
-        n, h = self.n, self.config.dt_mpc
-        s = (k - k0) * self.dt
-        i = min(int(np.floor(s / h + 1e-9)), len(plan) - 2)
-        u = min((s - i * h) / h, 1.0)
-        q0, v0, q1, v1 = plan[i, :n], knot_velocity[i] * h, plan[i + 1, :n], knot_velocity[i + 1] * h
-        q = (2 * u**3 - 3 * u**2 + 1) * q0 + (u**3 - 2 * u**2 + u) * v0 + (3 * u**2 - 2 * u**3) * q1 + (u**3 - u**2) * v1
-        qd = ((6 * u**2 - 6 * u) * q0 + (3 * u**2 - 4 * u + 1) * v0 + (6 * u - 6 * u**2) * q1 + (3 * u**2 - 2 * u) * v1) / h
-        qdd = ((12 * u - 6) * q0 + (6 * u - 4) * v0 + (6 - 12 * u) * q1 + (6 * u - 2) * v1) / (h * h)
-        return q, qd, qdd
-
-    def _knot_velocities(self, plan: np.ndarray, start_speed: np.ndarray) -> np.ndarray:
-        """[N+1, n] x_d's speed at each stage time of a plan [N+1, 2n]; see `euler_velocities`."""
-        n = self.n
-        v = plan[:, n:].copy()
-        if self.config.euler_velocities:
-            v[0] = start_speed
-            v[1:-1] = 0.5 * (plan[1:-1, n:] + plan[2:, n:])
-            v[-1] = plan[-1, n:] + 0.5 * (plan[-1, n:] - plan[-2, n:])
-        return v
+        c = self.config
+        return stage_reference(self.reference, k, self.hold, c.horizon, c.dt_mpc, c.euler_velocities)
 
     def _tube_distance(self, d: np.ndarray) -> float:
         return float(p_norm(d, terminal_metric(self.config.cost)))
@@ -192,7 +160,7 @@ class CascadeController:
         r = self.reference
         accel = r.qdd[min(k, len(r.t) - 1)]
         if self._plan is not None and self.config.replan_from == "desired":
-            q_d, qd_d, qdd_d = self._desired(k)
+            q_d, qd_d, qdd_d = self._plan.desired(k)
             z = np.concatenate([q_d, qd_d])  # on time: the plan's own next state
             if self._tube_distance(x - z) <= self.config.reset_radius:
                 start, accel = z, qdd_d
@@ -203,7 +171,7 @@ class CascadeController:
             start = np.concatenate([start[: self.n], speed - 0.5 * self.config.dt_mpc * accel])
         # the states the planner's model may be expanded about: the last plan, shifted a stage
         self.planner.expand_about(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
-                                  else np.vstack([self._plan[1][1:], self._plan[1][-1:]]))
+                                  else self._plan.shifted())
         result = self.planner.solve(start, self._stage_reference(k))
         st.solve_seconds.append(time.perf_counter() - clock)
         if result.fault or not np.all(np.isfinite(result.plan)):
@@ -214,7 +182,8 @@ class CascadeController:
         st.violation.append(result.violation)
         st.terminal_violation.append(result.terminal_violation)
         st.cost.append(result.cost)
-        self._plan = (k, result.plan.copy(), self._knot_velocities(result.plan, speed))
+        self._plan = FollowedPlan(k, result.plan.copy(), knot_velocities(result.plan, speed, self.config.euler_velocities),
+                                  self.dt, self.config.dt_mpc)
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""
@@ -226,7 +195,7 @@ class CascadeController:
         if self._plan is None:  # no plan yet (no finite measurement, or a failed first solve)
             r = self.reference
             return self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
-        return self.inner.track(q, qd, *self._desired(k))
+        return self.inner.track(q, qd, *self._plan.desired(k))
 
     def summary(self) -> dict:
         return self.stats.summary()

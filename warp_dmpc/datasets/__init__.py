@@ -7,10 +7,30 @@ writes and reads it.
 """
 
 from warp_dmpc.datasets.schema import (
-    DONE, FAILED, FIELDS, PENDING, REQUIRED_FIELDS, SCHEMA_NAME, SCHEMA_VERSION, DatasetError,
-    DatasetExistsError, FieldSpec, choose_chunk_len, config_sha256, mjcf_sha256, transition_fields)
+    DONE,
+    FAILED,
+    FIELDS,
+    PENDING,
+    REQUIRED_FIELDS,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    DatasetError,
+    DatasetExistsError,
+    FieldSpec,
+    choose_chunk_len,
+    config_sha256,
+    mjcf_sha256,
+    transition_fields,
+)
 from warp_dmpc.datasets.splits import split_episodes
-from warp_dmpc.datasets.store import DatasetWriter, TrajectoryDataset, open_dataset, pack, unpack, validate_dataset
+from warp_dmpc.datasets.store import (
+    DatasetWriter,
+    TrajectoryDataset,
+    open_dataset,
+    pack,
+    unpack,
+    validate_dataset,
+)
 
 __all__ = [
     "DONE",

@@ -42,9 +42,24 @@ from zarr.storage import LocalStore, ZipStore
 
 from warp_dmpc.core.atomic import atomic_folder, one_line
 from warp_dmpc.datasets.schema import (
-    DONE, FAILED, KNOWN_SCHEMA_VERSIONS, PENDING, RECORDED_PACKAGES, REQUIRED_ATTRS, REQUIRED_USER_ATTRS,
-    SCHEMA_NAME, SCHEMA_VERSION, STATUS_NAMES, DatasetError, DatasetExistsError, check_field_shapes,
-    choose_chunk_len, config_sha256, field_attrs, mjcf_sha256)
+    DONE,
+    FAILED,
+    KNOWN_SCHEMA_VERSIONS,
+    PENDING,
+    RECORDED_PACKAGES,
+    REQUIRED_ATTRS,
+    REQUIRED_USER_ATTRS,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    STATUS_NAMES,
+    DatasetError,
+    DatasetExistsError,
+    check_field_shapes,
+    choose_chunk_len,
+    config_sha256,
+    field_attrs,
+    mjcf_sha256,
+)
 
 # Codecs a dataset may use. Anything else (a plugin codec, numcodecs.* wrappers) is refused before
 # a chunk is decoded: a dataset from someone else's URL is data, never code.

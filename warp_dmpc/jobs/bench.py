@@ -13,16 +13,20 @@ import warp as wp
 from mujoco import rollout as mj_rollout
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
-from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
+from warp_dmpc.core.config import to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.check import chain_indices
 from warp_dmpc.jobs.generate import GenerateConfig, generate
+from warp_dmpc.learn.train import FHatTrainConfig, FHatTrainer
+from warp_dmpc.learn.value import ValueLearner
 from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
+from warp_dmpc.nets.value import ValueConfig
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.plant import Plant
 from warp_dmpc.sim.scenarios import builtin_scenarios
@@ -304,3 +308,57 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
     finally:
         torch.set_num_threads(threads)
     return {"robot": robot.name, "horizon": horizon, "dt_mpc": dt, "rows": rows, "rollout_passes": passes}
+
+
+def bench_train(n: int = 6, batch_size: int = 256, transitions: int = 16384, epochs: int = 3, law: str = "adam",
+                network: NetworkConfig = NetworkConfig(), seed: int = 0, threads: int | None = None) -> dict:
+    """f_hat training throughput on this machine: transitions per second through the real
+    training step (forward, backward, update law) on synthetic data of an n-joint arm; the first
+    epoch is a warm-up and not timed. threads: torch's intra-op threads for the run (default: as is)."""
+    config = FHatTrainConfig(epochs=epochs, batch_size=batch_size, law=law, seed=seed, network=network)
+    config.validate()
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([rng.uniform(-np.pi, np.pi, (transitions, n)), rng.normal(0, 1, (transitions, n))], 1)
+    f = np.sin(x[:, :n]) + 0.1 * x[:, n:]
+    trainer = FHatTrainer(n, config, x, f)
+    before = torch.get_num_threads()
+    try:
+        if threads:
+            torch.set_num_threads(threads)
+        trainer.epoch(0)
+        trainer.seconds = 0.0
+        for e in range(1, epochs + 1):
+            trainer.epoch(e)
+        used = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
+    seen = epochs * transitions
+    return {"stage": "fhat", "n": n, "batch_size": batch_size, "law": law, "transitions": seen,
+            "seconds": trainer.seconds, "transitions_per_s": seen / trainer.seconds,
+            "parameters": sum(p.numel() for p in trainer.params), "torch_threads": used,
+            "network": to_dict(network)}
+
+
+def bench_value_fit(n: int = 6, horizon: int = 30, plans: int = 512, steps: int = 50, batch_size: int = 256,
+                    sobolev_weight: float = 1.0, seed: int = 0) -> dict:
+    """V_hat's fit throughput on this machine: (state, target) samples per second through
+    Algorithm 1's fit step (targets from the target network, value and Sobolev loss, Adam, Polyak
+    step) on a synthetic buffer of an n-joint arm; one torch thread, the first 5 steps untimed."""
+
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        config = ValueConfig(batch_size=batch_size, sobolev_weight=sobolev_weight, value_scale=10.0, seed=seed)
+        learner = ValueLearner.fit_only(n, config, horizon, plans)  # the fit alone: no MPC needed
+        rng = np.random.default_rng(seed)
+        for _ in range(plans):
+            states = rng.normal(size=(horizon + 1, 2 * n))
+            learner.buffer.add(states, states + 0.01, rng.uniform(0, 1, horizon), rng.normal(size=states.shape))
+        learner.fit(5)
+        start = time.perf_counter()
+        learner.fit(steps)
+        seconds = time.perf_counter() - start
+    finally:
+        torch.set_num_threads(torch_threads)
+    return {"stage": "vhat", "n": n, "batch_size": batch_size, "sobolev_weight": sobolev_weight,
+            "samples": steps * batch_size, "seconds": seconds, "samples_per_s": steps * batch_size / seconds}

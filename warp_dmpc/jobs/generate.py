@@ -36,7 +36,6 @@ from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import Randomization, Scenario, load_scenarios
 
-
 EXPLORATION = 0.02  # the behaviour controller's torque noise, a fraction of the torque limit
 
 

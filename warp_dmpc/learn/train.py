@@ -149,7 +149,7 @@ def _check_dataset_robot(dataset, dyn: ArmDynamics) -> None:
 # ---- the training loop --------------------------------------------------------------------------
 
 
-class _Trainer:
+class FHatTrainer:
     """A network, its update law and the data; one epoch at a time, state to and from tensors."""
 
     def __init__(self, n: int, config: FHatTrainConfig, x, f, x_val=None, f_val=None):
@@ -330,7 +330,7 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
     if path.exists() and not resume and not overwrite:
         raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
     train_eps, val_eps = split_episodes(ds, config.validation_fraction)
-    trainer = _Trainer(dyn.n, config, *_xy(ds, dyn, train_eps, config), *_xy(ds, dyn, val_eps, config))
+    trainer = FHatTrainer(dyn.n, config, *_xy(ds, dyn, train_eps, config), *_xy(ds, dyn, val_eps, config))
     zero_mae = float(torch.mean(torch.abs(trainer.f_val)))
     batch_loss, val_mae, constants, start = [], [trainer.val_mae()], None, 0
     data_sha = ck.dataset_sha256(ds)
@@ -409,7 +409,7 @@ def load_fhat(path: str | os.PathLike, expect_robot: str | None = None) -> tuple
         net = UncertaintyNet(int(c.meta["n"]), config.network, config.seed)
     except (ConfigError, KeyError, TypeError, ValueError) as e:
         raise ck.CheckpointError(f"{path}: its f_hat config is unusable: {one_line(e)}") from None
-    trainer = _Trainer.__new__(_Trainer)  # only the parameter plumbing
+    trainer = FHatTrainer.__new__(FHatTrainer)  # only the parameter plumbing
     trainer.names = [k for k, _ in net.named_parameters()]
     trainer.params = list(net.parameters())
     if c.meta.get("param_order") != trainer.names:
@@ -424,35 +424,6 @@ def load_fhat(path: str | os.PathLike, expect_robot: str | None = None) -> tuple
 
 
 # ---- benchmark ----------------------------------------------------------------------------------
-
-
-def bench_train(n: int = 6, batch_size: int = 256, transitions: int = 16384, epochs: int = 3, law: str = "adam",
-                network: NetworkConfig = NetworkConfig(), seed: int = 0, threads: int | None = None) -> dict:
-    """f_hat training throughput on this machine: transitions per second through the real
-    training step (forward, backward, update law) on synthetic data of an n-joint arm; the first
-    epoch is a warm-up and not timed. threads: torch's intra-op threads for the run (default: as is)."""
-    config = FHatTrainConfig(epochs=epochs, batch_size=batch_size, law=law, seed=seed, network=network)
-    config.validate()
-    rng = np.random.default_rng(seed)
-    x = np.concatenate([rng.uniform(-np.pi, np.pi, (transitions, n)), rng.normal(0, 1, (transitions, n))], 1)
-    f = np.sin(x[:, :n]) + 0.1 * x[:, n:]
-    trainer = _Trainer(n, config, x, f)
-    before = torch.get_num_threads()
-    try:
-        if threads:
-            torch.set_num_threads(threads)
-        trainer.epoch(0)
-        trainer.seconds = 0.0
-        for e in range(1, epochs + 1):
-            trainer.epoch(e)
-        used = torch.get_num_threads()
-    finally:
-        torch.set_num_threads(before)
-    seen = epochs * transitions
-    return {"stage": "fhat", "n": n, "batch_size": batch_size, "law": law, "transitions": seen,
-            "seconds": trainer.seconds, "transitions_per_s": seen / trainer.seconds,
-            "parameters": sum(p.numel() for p in trainer.params), "torch_threads": used,
-            "network": to_dict(network)}
 
 
 VALUE_CHECKPOINT = "vhat.ckpt"
@@ -652,5 +623,5 @@ def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_ste
     return path
 
 
-__all__ = ["FHatResult", "ValueTrainConfig", "train_value", "FHatTrainConfig", "TrainProgress", "bench_train", "fhat_targets", "load_fhat",
+__all__ = ["FHatResult", "ValueTrainConfig", "train_value", "FHatTrainConfig", "TrainProgress", "fhat_targets", "load_fhat",
            "plot_fhat_figures", "train_fhat", "write_metrics_csv"]

@@ -20,7 +20,6 @@ reference, 0 inside; the MPC then has no dense tracking term and V_hat alone sha
 from __future__ import annotations
 
 import copy
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -86,6 +85,23 @@ class ValueLearner:
         self.warm_solves = warm_solves  # solves per start (warm-started) before its plan is stored
         self.fit_steps = 0
         self._objective_adjoint = config.sobolev_target == "objective"
+
+    @classmethod
+    def fit_only(cls, n: int, config: ValueConfig, horizon: int, capacity: int) -> ValueLearner:
+        """A learner with V_hat, its target network, optimizer and an empty buffer of `capacity`
+        plans, but no MPC: for fitting plans collected elsewhere (the training benchmark)."""
+        config.validate()
+        learner = cls.__new__(cls)
+        learner.config, learner.n, learner.fit_steps = config, n, 0
+        learner.value = ValueNet(n, config)
+        learner.target = copy.deepcopy(learner.value)
+        for p in learner.target.parameters():
+            p.requires_grad_(False)
+        learner.optimizer = torch.optim.Adam(learner.value.parameters(), lr=config.lr)
+        learner.rng = np.random.default_rng(config.seed)
+        learner.buffer = ReplayBuffer(capacity, horizon, n)
+        learner._objective_adjoint = config.sobolev_target == "objective"
+        return learner
 
     def record(self, result, reference: np.ndarray) -> None:
         """Store one solve's plan, right after the solve (the model still holds its forward pass).
@@ -209,33 +225,3 @@ class ValueLearner:
             final.append(error)
         return {"mean_error_rad": float(np.mean(tracking)), "final_error_rad": float(np.mean(final))}
 
-
-def bench_value_fit(n: int = 6, horizon: int = 30, plans: int = 512, steps: int = 50, batch_size: int = 256,
-                    sobolev_weight: float = 1.0, seed: int = 0) -> dict:
-    """V_hat's fit throughput on this machine: (state, target) samples per second through
-    Algorithm 1's fit step (targets from the target network, value and Sobolev loss, Adam, Polyak
-    step) on a synthetic buffer of an n-joint arm; one torch thread, the first 5 steps untimed."""
-
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        config = ValueConfig(batch_size=batch_size, sobolev_weight=sobolev_weight, value_scale=10.0, seed=seed)
-        learner = ValueLearner.__new__(ValueLearner)  # the fit alone: no MPC needed
-        learner.config, learner.n, learner.fit_steps = config, n, 0
-        learner.value = ValueNet(n, config)
-        learner.target = copy.deepcopy(learner.value)
-        learner.optimizer = torch.optim.Adam(learner.value.parameters(), lr=config.lr)
-        learner.rng = np.random.default_rng(seed)
-        learner.buffer = ReplayBuffer(plans, horizon, n)
-        rng = np.random.default_rng(seed)
-        for _ in range(plans):
-            states = rng.normal(size=(horizon + 1, 2 * n))
-            learner.buffer.add(states, states + 0.01, rng.uniform(0, 1, horizon), rng.normal(size=states.shape))
-        learner.fit(5)
-        start = time.perf_counter()
-        learner.fit(steps)
-        seconds = time.perf_counter() - start
-    finally:
-        torch.set_num_threads(torch_threads)
-    return {"stage": "vhat", "n": n, "batch_size": batch_size, "sobolev_weight": sobolev_weight,
-            "samples": steps * batch_size, "seconds": seconds, "samples_per_s": steps * batch_size / seconds}

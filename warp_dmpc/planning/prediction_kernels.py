@@ -13,8 +13,14 @@ f_hat's MLP functions come from warp_dmpc/nets/fhat_kernels.py.
 import warp as wp
 
 from warp_dmpc.dynamics.kernels import (
-    ChainModel, Workspace, articulated_body_accelerations, inverse_mass_solve, rnea_reverse, rnea_torques,
-    ws_row)
+    ChainModel,
+    Workspace,
+    articulated_body_accelerations,
+    inverse_mass_solve,
+    rnea_reverse,
+    rnea_torques,
+    ws_row,
+)
 from warp_dmpc.nets.fhat_kernels import NetParams, mlp_forward, mlp_vjp
 
 wp.set_module_options({"enable_backward": False})

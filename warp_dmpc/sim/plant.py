@@ -15,9 +15,9 @@ import mujoco
 import numpy as np
 
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.core.errors import DmpcError, UnknownLinkError
 from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 
 PAYLOAD_BODY = "dmpc_payload"
 
