@@ -6,15 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from warp_dmpc.control.registry import (
-    EVALUATED,
-    KINDS,
-    build_controller,
-    configure,
-    names,
-    preset,
-    presets,
-)
+from warp_dmpc.control.registry import EVALUATED, KINDS, build_controller, configure, names, preset, presets
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import joint_reference

@@ -5,12 +5,7 @@ import numpy as np
 import pytest
 
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.jobs.check import (
-    TOLERANCES,
-    compare_with_mujoco,
-    random_states,
-    reference_mjmodel,
-)
+from warp_dmpc.jobs.check import TOLERANCES, compare_with_mujoco, random_states, reference_mjmodel
 from warp_dmpc.robots import SHIPPED_ROBOTS
 
 

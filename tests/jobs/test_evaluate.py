@@ -79,11 +79,7 @@ def test_disturbance_sweep_finds_the_largest_survived_factor(tmp_path):
     2528-2529 mm at 16x (the arm falls)."""
     from dataclasses import replace as change
 
-    from warp_dmpc.jobs.evaluate import (
-        SUCCESS_MM,
-        disturbance_sweep,
-        scale_disturbances,
-    )
+    from warp_dmpc.jobs.evaluate import SUCCESS_MM, disturbance_sweep, scale_disturbances
     from warp_dmpc.sim.scenarios import load_scenarios
 
     s = load_scenarios("a", _planar2())[0]

@@ -17,20 +17,10 @@ from warp_dmpc.jobs.bench import bench_train
 from warp_dmpc.jobs.generate import GenerateConfig, generate
 from warp_dmpc.learn import checkpoint as ck
 from warp_dmpc.learn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from warp_dmpc.learn.train import (
-    FHatTrainConfig,
-    TrainProgress,
-    fhat_targets,
-    load_fhat,
-    train_fhat,
-)
+from warp_dmpc.learn.train import FHatTrainConfig, TrainProgress, fhat_targets, load_fhat, train_fhat
 from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.planning.constants import constants_from_dataset
-from warp_dmpc.sim.scenarios import (
-    NO_RANDOMIZATION,
-    builtin_scenarios,
-    scenarios_to_toml_data,
-)
+from warp_dmpc.sim.scenarios import NO_RANDOMIZATION, builtin_scenarios, scenarios_to_toml_data
 
 SMALL = NetworkConfig(hidden_layers=2, width=16)
 

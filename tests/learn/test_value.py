@@ -192,12 +192,7 @@ def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamic
     MPC planner's value term, at the horizon it was trained at; without one, a one-line error."""
     import warp_dmpc.jobs.evaluate as ev
     from warp_dmpc.jobs.generate import GenerateConfig, generate
-    from warp_dmpc.learn.train import (
-        FHatTrainConfig,
-        ValueTrainConfig,
-        train_fhat,
-        train_value,
-    )
+    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
 
     dyn = cpu_dynamics["planar2"]
     generate(GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.3), tmp_path / "d.zarr")

@@ -8,14 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from warp_dmpc.nets.fhat import (
-    ACTIVATIONS,
-    FastMLP,
-    NetworkConfig,
-    UncertaintyNet,
-    network_forward,
-    network_jacobian,
-)
+from warp_dmpc.nets.fhat import ACTIVATIONS, FastMLP, NetworkConfig, UncertaintyNet, network_forward, network_jacobian
 
 
 def _net(n, activation, seed=0):

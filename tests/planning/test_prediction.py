@@ -14,12 +14,7 @@ import torch
 
 from warp_dmpc.core.errors import ShapeError
 from warp_dmpc.jobs.check import random_states
-from warp_dmpc.nets.fhat import (
-    ACTIVATIONS,
-    NetworkConfig,
-    UncertaintyNet,
-    network_jacobian,
-)
+from warp_dmpc.nets.fhat import ACTIVATIONS, NetworkConfig, UncertaintyNet, network_jacobian
 from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
 
 DT = 0.01  # s per stage: the MPC's default dt_mpc, ten plant steps of the shipped robots

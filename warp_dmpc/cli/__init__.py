@@ -12,9 +12,12 @@ import sys
 
 import typer
 
-# Importing a group's module registers its commands, in the order `dmpc --help` lists them.
-from warp_dmpc.cli import bench, data, evaluate, experiment, learn, robots  # noqa: F401, I001
 from warp_dmpc.cli.app import app
+
+# isort: off
+# Importing a group's module registers its commands, in the order `dmpc --help` lists them.
+from warp_dmpc.cli import robots, data, learn, evaluate, experiment, bench  # noqa: F401
+# isort: on
 
 
 def main() -> None:

@@ -8,14 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import (
-    app,
-    console,
-    dataset_app,
-    handle_errors,
-    quiet_warp,
-    write_json,
-)
+from warp_dmpc.cli.app import app, console, dataset_app, handle_errors, quiet_warp, write_json
 from warp_dmpc.core.errors import DmpcError
 
 
@@ -40,13 +33,7 @@ def generate(
     quiet_warp()
     from dataclasses import replace
 
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from warp_dmpc.control.computed_torque import ComputedTorqueConfig
     from warp_dmpc.control.registry import preset

@@ -7,12 +7,7 @@ from pathlib import Path
 
 import typer
 
-from warp_dmpc.cli.app import (
-    app,
-    console,
-    handle_errors,
-    quiet_warp,
-)
+from warp_dmpc.cli.app import app, console, handle_errors, quiet_warp
 from warp_dmpc.core.errors import DmpcError
 
 

@@ -6,12 +6,7 @@ from pathlib import Path
 
 import typer
 
-from warp_dmpc.cli.app import (
-    console,
-    experiment_app,
-    handle_errors,
-    quiet_warp,
-)
+from warp_dmpc.cli.app import console, experiment_app, handle_errors, quiet_warp
 from warp_dmpc.core.errors import DmpcError
 
 

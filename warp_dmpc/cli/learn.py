@@ -7,12 +7,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import (
-    app,
-    console,
-    handle_errors,
-    quiet_warp,
-)
+from warp_dmpc.cli.app import app, console, handle_errors, quiet_warp
 from warp_dmpc.core.errors import DmpcError
 
 
@@ -38,24 +33,13 @@ def train(
 ) -> None:
     """f_hat offline on a dataset's transitions (Fig. 3 and 4), the MPC's constants with it, then V_hat (Algorithm 1)."""
     quiet_warp()
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from warp_dmpc.control.adaptive import DynamicInversionConfig
     from warp_dmpc.core.config import ConfigError
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
-    from warp_dmpc.learn.train import (
-        FHatTrainConfig,
-        ValueTrainConfig,
-        train_fhat,
-        train_value,
-    )
+    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
     from warp_dmpc.planning.constants import constants_from_dataset
     from warp_dmpc.robots import RobotModel
 

@@ -8,13 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import (
-    app,
-    console,
-    handle_errors,
-    quiet_warp,
-    write_json,
-)
+from warp_dmpc.cli.app import app, console, handle_errors, quiet_warp, write_json
 
 
 def _fmt_limit(values) -> str:

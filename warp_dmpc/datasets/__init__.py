@@ -23,14 +23,7 @@ from warp_dmpc.datasets.schema import (
     transition_fields,
 )
 from warp_dmpc.datasets.splits import split_episodes
-from warp_dmpc.datasets.store import (
-    DatasetWriter,
-    TrajectoryDataset,
-    open_dataset,
-    pack,
-    unpack,
-    validate_dataset,
-)
+from warp_dmpc.datasets.store import DatasetWriter, TrajectoryDataset, open_dataset, pack, unpack, validate_dataset
 
 __all__ = [
     "DONE",

@@ -28,12 +28,7 @@ from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
-from warp_dmpc.learn.train import (
-    VALUE_CHECKPOINT,
-    FHatTrainConfig,
-    load_fhat,
-    load_vhat,
-)
+from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.metrics import constraint_violations, flange_error, tracking_metrics

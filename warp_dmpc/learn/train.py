@@ -38,9 +38,7 @@ import torch
 from matplotlib import colormaps
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
-from matplotlib.figure import (
-    Figure,  # figures without pyplot: no backend, no global state
-)
+from matplotlib.figure import Figure  # figures without pyplot: no backend, no global state
 
 from warp_dmpc.core.atomic import atomic_write_text, one_line
 from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict

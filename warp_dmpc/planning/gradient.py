@@ -14,20 +14,8 @@ from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
 from warp_dmpc.dynamics.arm import as_float64
 from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
 from warp_dmpc.planning.base import SolveResult
-from warp_dmpc.planning.cost import (
-    CostConfig,
-    RolloutCost,
-    check_constants,
-    check_feasible,
-    setpoint_bounds,
-)
-from warp_dmpc.planning.prediction import (
-    RESIDUALS,
-    ModelRollout,
-    joint_inertia,
-    reference_feedforward,
-    steady_torque,
-)
+from warp_dmpc.planning.cost import CostConfig, RolloutCost, check_constants, check_feasible, setpoint_bounds
+from warp_dmpc.planning.prediction import RESIDUALS, ModelRollout, joint_inertia, reference_feedforward, steady_torque
 from warp_dmpc.robots.model import RobotModel
 
 

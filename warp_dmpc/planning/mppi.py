@@ -21,21 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.core.config import (
-    ConfigError,
-    check_non_negative,
-    check_positive,
-    multiple_of,
-)
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
 from warp_dmpc.core.errors import NonFiniteError
 from warp_dmpc.planning.base import SolveResult
 from warp_dmpc.planning.cost import CostConfig, RolloutCost, setpoint_bounds
-from warp_dmpc.planning.prediction import (
-    ModelRollout,
-    joint_inertia,
-    reference_feedforward,
-    steady_torque,
-)
+from warp_dmpc.planning.prediction import ModelRollout, joint_inertia, reference_feedforward, steady_torque
 from warp_dmpc.robots.model import RobotModel
 
 

@@ -25,12 +25,7 @@ import warp as wp
 
 from warp_dmpc.core.errors import ShapeError
 from warp_dmpc.dynamics.arm import ArmDynamics, as_float64, rollout_torch, workspace
-from warp_dmpc.nets.fhat import (
-    UncertaintyNet,
-    net_params,
-    network_forward,
-    network_jacobian,
-)
+from warp_dmpc.nets.fhat import UncertaintyNet, net_params, network_forward, network_jacobian
 from warp_dmpc.planning import prediction_kernels as kern
 
 RESIDUALS = ("linear", "frozen", "exact")  # how f_hat enters the rollout (module docstring)

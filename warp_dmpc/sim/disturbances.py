@@ -7,12 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from warp_dmpc.core.config import (
-    ConfigError,
-    check_finite,
-    check_non_negative,
-    check_positive,
-)
+from warp_dmpc.core.config import ConfigError, check_finite, check_non_negative, check_positive
 
 PROFILES = ("step", "ramp", "sinusoid", "impulse_train", "noise")
 

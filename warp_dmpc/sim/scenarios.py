@@ -20,23 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_dmpc.core.config import (
-    ConfigError,
-    check_non_negative,
-    check_positive,
-    from_dict,
-    load_toml,
-    to_dict,
-)
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, from_dict, load_toml, to_dict
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
-from warp_dmpc.sim.paths import (
-    DEFAULT_PATHS,
-    PathSpec,
-    default_paths,
-    motion_plane_normal,
-    via_duration,
-)
+from warp_dmpc.sim.paths import DEFAULT_PATHS, PathSpec, default_paths, motion_plane_normal, via_duration
 
 # Which link plays which role in the scenario table, per shipped robot; other arms by position.
 LINK_ROLES = {
