@@ -63,3 +63,47 @@ def test_configure_changes_only_the_keys_it_gives():
 def test_configure_errors_name_the_key(settings, message):
     with pytest.raises(ConfigError, match=message):
         configure(settings)
+
+
+@dataclasses.dataclass(frozen=True)
+class GravityConfig:
+    """A controller the package does not have: gravity compensation at the reference."""
+
+    kind = "gravity"  # a class attribute (not a field), as the package's configs declare it
+
+    def validate(self, where: str = "controller") -> None:
+        pass
+
+
+class GravityCompensation:
+    def __init__(self, dyn):
+        self.dyn = dyn
+
+    def reset(self, reference):
+        self.reference = reference
+
+    def step(self, k, q, qd):
+        from warp_dmpc.control.base import StepInfo
+
+        tau = self.dyn.bias_forces(self.reference.q[k][None], np.zeros((1, self.dyn.n)))[0]
+        return tau, StepInfo()
+
+    def summary(self):
+        return {}
+
+
+@pytest.mark.slow
+def test_a_new_controller_needs_only_a_registry_entry(tmp_path, monkeypatch):
+    """Adding a controller touches control/ only: with one entry in KINDS, `evaluate` runs it by
+    name from a [controller.NAME] table, beside the shipped ones."""
+    import warp_dmpc.control.registry as registry
+    from warp_dmpc.jobs.evaluate import EvaluateConfig, evaluate
+
+    monkeypatch.setitem(registry.KINDS, "gravity", registry.Kind(GravityConfig, lambda dyn, *rest: GravityCompensation(dyn)))
+    config = EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque,hold", max_duration=2.0,
+                            controller={"hold": {"kind": "gravity"}})
+    rows = evaluate(config, tmp_path / "run")["rows"]
+    assert [r["controller"] for r in rows] == ["computed-torque", "hold"]
+    # gravity torques of the reference do not move the arm along it once the path starts (after
+    # 0.5 s on planar2): measured 1.0e3 mm against computed torque's 0.022 mm over 2 s
+    assert rows[1]["max_mm"] > 10 * rows[0]["max_mm"] and np.isfinite(rows[1]["max_mm"])

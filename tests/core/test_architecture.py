@@ -103,12 +103,22 @@ def test_data_flows_one_way_between_subpackages():
 
 
 def test_no_private_names_across_modules():
+    """Neither imported (`from m import _x`) nor reached through a module (`m._x`)."""
     bad = []
     for name, path, tree in modules():
+        module_aliases = set()
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("warp_dmpc"):
                 bad += [f"{path}:{node.lineno}: {a.name}" for a in node.names
                         if a.name.startswith("_") and not a.name.startswith("__")]
+                module_aliases |= {a.asname or a.name for a in node.names
+                                   if f"{node.module}.{a.name}".replace(".", "/") in SOURCES}
+            if isinstance(node, ast.Import):
+                module_aliases |= {a.asname or a.name.split(".")[0] for a in node.names if a.name.startswith("warp_dmpc")}
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")
+                    and isinstance(node.value, ast.Name) and node.value.id in module_aliases):
+                bad.append(f"{path}:{node.lineno}: {node.value.id}.{node.attr}")
     assert not bad, "\n".join(bad)
 
 
