@@ -156,5 +156,11 @@ def bench_mpc_cmd(
     for p in result["rollout_passes"]:
         passes.add_row(p["rollout"], f"{p['forward_backward_us']:.0f}", f"{p['speedup_vs_torch_bridge']:.1f}x")
     console.print(passes)
+    jac = Table(title=f"Stage Jacobians A_i, B_i of all {horizon} stages (for Gauss-Newton solvers), one core")
+    for h in ("method", "p50 ms", "p99 ms", "speed-up vs differences"):
+        jac.add_column(h, justify="right" if h != "method" else "left")
+    for r in result["stage_jacobians"]:
+        jac.add_row(r["method"], f"{r['p50_ms']:.3f}", f"{r['p99_ms']:.3f}", f"{r['speedup_vs_differences']:.1f}x")
+    console.print(jac)
     if json_path is not None:
         write_json(json_path, {"benchmark": "mpc", **result})

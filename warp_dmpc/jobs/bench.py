@@ -24,7 +24,7 @@ from warp_dmpc.nets.value import ValueConfig
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
-from warp_dmpc.planning.prediction import ModelRollout, torch_bridge_rollout
+from warp_dmpc.planning.prediction import ModelRollout, StageLinearisation, torch_bridge_rollout
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.paths import joint_reference
@@ -305,9 +305,72 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
         passes.append({"rollout": "torch bridge (baseline)", "forward_backward_us": (time.perf_counter() - start) / 10 * 1e6})
         for p in passes:
             p["speedup_vs_torch_bridge"] = passes[-1]["forward_backward_us"] / p["forward_backward_us"]
+        linearisations = bench_stage_jacobians(dyn, net, stages[: horizon + 1], dt)
     finally:
         torch.set_num_threads(threads)
-    return {"robot": robot.name, "horizon": horizon, "dt_mpc": dt, "rows": rows, "rollout_passes": passes}
+    return {"robot": robot.name, "horizon": horizon, "dt_mpc": dt, "rows": rows, "rollout_passes": passes,
+            "stage_jacobians": linearisations}
+
+
+def bench_stage_jacobians(dyn, net, states: np.ndarray, dt: float, calls: int = 200) -> list[dict]:
+    """A_i, B_i of all N stages of a plan (states [N+1, 2n], the steady torques as controls):
+    `StageLinearisation` (one batched forward and one adjoint launch, f_hat's Jacobian in numpy)
+    nominal and with f_hat, against central finite differences of the nominal model in one batched
+    forward launch of all 2 (2n + n) perturbations of every stage (the baseline; the same model as
+    the first row)."""
+    N, n = len(states) - 1, dyn.n
+    x = states[:N]
+    u = dyn.bias_forces(x[:, :n], np.zeros((N, n)))
+    rows = []
+
+    def timed(label, fn):
+        fn()
+        seconds = []
+        for _ in range(calls):
+            start = time.perf_counter()
+            fn()
+            seconds.append(time.perf_counter() - start)
+        ms = np.asarray(seconds) * 1e3
+        rows.append({"method": label, "stages": N, "p50_ms": float(np.percentile(ms, 50)),
+                     "p99_ms": float(np.percentile(ms, 99))})
+
+    for label, model in (("adjoint, nominal", None), ("adjoint, f_hat", net)):
+        lin = StageLinearisation(dyn, N, dt, net=model)
+        timed(f"StageLinearisation ({label})", lambda lin=lin: lin(x, u))
+    eps, m = 1e-6, 3 * n  # central differences in x (2n) and u (n)
+    fd = ModelRollout(dyn, N * 2 * m, 1, dt)
+    dx = np.concatenate([np.eye(m), -np.eye(m)])  # [2m, m] the perturbations of (x, u)
+    x0 = np.repeat(x, 2 * m, axis=0) + eps * np.tile(dx[:, : 2 * n], (N, 1))
+    tau = (np.repeat(u, 2 * m, axis=0) + eps * np.tile(dx[:, 2 * n:], (N, 1)))[:, None]
+    timed("central differences, nominal (baseline)", lambda: fd.forward(x0, tau))
+    mj_rows = _mujoco_transition_fd(dyn.robot, x, u, dt)
+    timed("MuJoCo mjd_transitionFD, nominal (C, centred)", mj_rows)
+    for row in rows:
+        row["speedup_vs_differences"] = rows[2]["p50_ms"] / row["p50_ms"]
+    return rows
+
+
+def _mujoco_transition_fd(robot: RobotModel, x: np.ndarray, u: np.ndarray, dt: float):
+    """A call that runs MuJoCo's mjd_transitionFD at every stage of (x [N, 2n], u [N, n]) on the
+    model the prediction model is (Euler at dt, torques through the gear-1 motors unclamped,
+    contacts, limits and friction loss off: as tests/planning/test_linearisation.py checks)."""
+    m = robot.mjmodel()
+    off = mujoco.mjtDisableBit
+    m.opt.disableflags |= int(off.mjDSBL_CONTACT | off.mjDSBL_LIMIT | off.mjDSBL_FRICTIONLOSS)
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    m.opt.timestep = dt
+    m.actuator_ctrllimited[:] = 0
+    m.jnt_actfrclimited[:] = 0
+    d = mujoco.MjData(m)
+    joints = m.body_jntadr[robot.link_body_ids]
+    qadr, dofs, n = m.jnt_qposadr[joints], m.jnt_dofadr[joints], robot.n
+    A, B = np.zeros((2 * m.nv, 2 * m.nv)), np.zeros((2 * m.nv, m.nu))
+
+    def run():
+        for xi, ui in zip(x, u):
+            d.qpos[qadr], d.qvel[dofs], d.ctrl[:] = xi[:n], xi[n:], ui
+            mujoco.mjd_transitionFD(m, d, 1e-6, True, A, B, None, None)
+    return run
 
 
 def bench_train(n: int = 6, batch_size: int = 256, transitions: int = 16384, epochs: int = 3, law: str = "adam",

@@ -15,6 +15,8 @@ Implementations:
 - `ModelRollout(..., residual="frozen")`: f_hat of the expansion point only, no Jacobian.
 - `torch_bridge_rollout`: the nominal step through the `rollout_torch` bridge, f_hat in torch,
   one bridge call per stage, autograd for the gradients. The reference and the speed baseline.
+- `StageLinearisation`: A_i = dF/dx and B_i = dF/dv at every stage of a plan, for Gauss-Newton
+  solvers: all stages and output directions in one batched forward and one adjoint launch.
 """
 
 from __future__ import annotations
@@ -120,6 +122,45 @@ class ModelRollout:
         self.adj_x_view[...] = grad_x
         self._backward.launch()
         return self.adj_x0.numpy(), self.adj_tau.numpy()
+
+
+class StageLinearisation:
+    """The one-stage map F of the prediction model and its Jacobians at N stage points:
+    (x_next [N, 2n], A [N, 2n, 2n] = dF/dx, B [N, 2n, n] = dF/dv).
+
+    The nominal part is the rollout adjoint run backwards from each of the 2n outputs of each stage:
+    K = N * 2n one-stage samples in one forward and one adjoint launch (a row of [A_i B_i] per
+    sample). f_hat adds its acceleration after the nominal one, qd' = qd + dt (a + f_hat(x)),
+    q' = q + dt qd', so its Jacobian J(x_i) [n, 2n] (one batched numpy pass) enters as dt J on the
+    velocity rows and dt^2 J on the position rows; `net` is read at every call (it keeps learning).
+    """
+
+    def __init__(self, dyn: ArmDynamics, horizon: int, dt: float, net: UncertaintyNet | None = None,
+                 implicit_damping: bool | None = None):
+        if net is not None and net.n != dyn.n:
+            raise ShapeError(f"the learned model is for a {net.n}-joint arm, the dynamics have {dyn.n} joints")
+        n = dyn.n
+        self.N, self.n, self.dt, self.net = horizon, n, float(dt), net
+        self.model = ModelRollout(dyn, horizon * 2 * n, 1, dt, None, implicit_damping=implicit_damping)
+        self._seed = np.zeros((horizon * 2 * n, 2, 2 * n))
+        self._seed[np.arange(horizon * 2 * n), 1, np.tile(np.arange(2 * n), horizon)] = 1.0  # sample (i, j): output j
+
+    def __call__(self, states, controls) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        N, n, dt = self.N, self.n, self.dt
+        states = as_float64("states", states, (N, 2 * n))
+        controls = as_float64("controls", controls, (N, n))
+        x = self.model.forward(np.repeat(states, 2 * n, axis=0), np.repeat(controls, 2 * n, axis=0)[:, None])
+        x_next = x[:: 2 * n, 1].copy()
+        adj_x0, adj_tau = self.model.backward(self._seed)
+        A = adj_x0.reshape(N, 2 * n, 2 * n).copy()
+        B = adj_tau.reshape(N, 2 * n, n).copy()
+        if self.net is not None:
+            f, jac = network_jacobian(self.net, states)
+            x_next[:, n:] += dt * f
+            x_next[:, :n] += dt * dt * f
+            A[:, n:] += dt * jac
+            A[:, :n] += dt * dt * jac
+        return x_next, A, B
 
 
 def torch_bridge_rollout(dyn: ArmDynamics, net: UncertaintyNet | None, x0: torch.Tensor, tau: torch.Tensor,
