@@ -39,6 +39,13 @@ from warp_dmpc.sim.scenarios import Randomization, load_scenarios
 SUCCESS_MM = 10.0  # an episode succeeds when its final-window RMS stays below this (bounded error)
 
 
+def succeeded(metrics: dict) -> bool:
+    """Bounded error and no faulted step: a step that held a safe torque (a non-finite measurement,
+    network output or torque) is not control, whatever the error it left."""
+    return bool(np.isfinite(metrics["final_rms_mm"]) and metrics["final_rms_mm"] < SUCCESS_MM
+                and metrics.get("faults", 0) == 0)
+
+
 @dataclass(frozen=True)
 class EvaluateConfig:
     robot: str = "ur5e"  # a shipped robot or an MJCF path
@@ -125,7 +132,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 m = tracking_metrics(record, scenario.onsets, robot.torque_limit)
                 row = {"scenario": s.name, "trial": trial, "controller": name, **m,
                        **constraint_violations(robot, record), "real_time_factor": s.duration / wall,
-                       "success": bool(np.isfinite(m["final_rms_mm"]) and m["final_rms_mm"] < SUCCESS_MM)}
+                       "success": succeeded(m)}
                 stats = ctrl.summary()
                 if "replans" in stats:  # a planner's solve times
                     row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
@@ -145,8 +152,8 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
               "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
     keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
-            "position_violation_steps", "speed_violation_steps", "solve_p50_ms", "solve_p99_ms", "real_time_factor",
-            "success"]
+            "position_violation_steps", "speed_violation_steps", "faults", "solve_p50_ms", "solve_p99_ms",
+            "real_time_factor", "success"]
     with open(out / "metrics.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
@@ -185,11 +192,12 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                 if result.get("value_horizon") else "; no V_hat."),
              "", "## Nominal episodes", "",
              "| scenario | controller | RMS mm | max mm | final RMS mm | worst recovery s | saturation | limit violations "
-             "| solve p50 ms | solve p99 ms | real-time factor |", "|" + "---|" * 11]
+             "| faulted steps | success | solve p50 ms | solve p99 ms | real-time factor |", "|" + "---|" * 13]
     for r in (r for r in rows if r["trial"] == 0):
         lines.append(f"| {r['scenario']} | {r['controller']} | {fmt(r['rms_mm'])} | {fmt(r['max_mm'])} | "
                      f"{fmt(r['final_rms_mm'])} | {fmt(r['worst_recovery_s'])} | {fmt(r['saturation'])} | "
-                     f"{r['position_violation_steps'] + r['speed_violation_steps']} | {fmt(r.get('solve_p50_ms'))} | "
+                     f"{r['position_violation_steps'] + r['speed_violation_steps']} | {r['faults']} | "
+                     f"{'yes' if r['success'] else 'no'} | {fmt(r.get('solve_p50_ms'))} | "
                      f"{fmt(r.get('solve_p99_ms'))} | {fmt(r['real_time_factor'])} |")
     lines += ["", "![flange tracking error](tracking_error.png)", ""]
     if result["training_figures"]:
@@ -197,7 +205,7 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
         lines += [f"![{name}]({name})" for name in result["training_figures"]] + [""]
     if config.trials:
         lines += ["## Robustness over the randomised trials", "",
-                  f"Success: final-window RMS below {SUCCESS_MM:g} mm.", "",
+                  f"Success: final-window RMS below {SUCCESS_MM:g} mm and no faulted step.", "",
                   "| scenario | controller | success | final RMS mm, median | min | max |", "|---|---|---|---|---|---|"]
         for s in scenarios:
             for name in configs:
@@ -238,13 +246,13 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
                 scaled = scale_disturbances(s, factor)
                 try:
                     record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)
-                    final = tracking_metrics(record, scaled.onsets, robot.torque_limit)["final_rms_mm"]
+                    metrics = tracking_metrics(record, scaled.onsets, robot.torque_limit)
                 except PlantDivergedError:
-                    final = float("inf")
-                finals[factor] = final
+                    metrics = {"final_rms_mm": float("inf")}
+                finals[factor] = metrics["final_rms_mm"]
                 if on_done:
                     on_done(s.name, name, factor)
-                if not final < SUCCESS_MM:
+                if not succeeded(metrics):
                     break
                 survived = factor
             rows.append({"scenario": s.name, "controller": name, "largest_factor_survived": survived,
@@ -252,7 +260,8 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     result = {"config": to_dict(config), "robot": robot.name, "factors": list(factors), "success_mm": SUCCESS_MM,
               "rows": rows}
     (out / "sweep.json").write_text(json.dumps(result, indent=2, default=str))
-    lines = [f"Largest disturbance factor survived (final-window RMS below {SUCCESS_MM:g} mm), {robot.name}:", "",
+    lines = [f"Largest disturbance factor survived (final-window RMS below {SUCCESS_MM:g} mm, no faulted step), "
+             f"{robot.name}:", "",
              "| scenario | " + " | ".join(configs) + " |", "|---|" + "---|" * len(configs)]
     for s in scenarios:
         cells = [f"{next(r for r in rows if r['scenario'] == s.name and r['controller'] == c)['largest_factor_survived']:g}x"

@@ -200,8 +200,9 @@ def load_checkpoint(path: str | os.PathLike, expect_robot: str | None = None, ex
                     expect_kind: str | None = None) -> Checkpoint:
     """Read and check a checkpoint. Raises CheckpointError (one line, naming the path) for a
     missing folder, a missing or corrupt meta.json or weights.pt, another schema (version), kind
-    or robot, weights that do not match meta.json's hash or manifest, and anything in weights.pt
-    that is not a tensor (refused by the weights-only unpickler before it is built)."""
+    or robot, weights that do not match meta.json's hash or manifest, non-finite values in a
+    floating-point tensor, and anything in weights.pt that is not a tensor (refused by the
+    weights-only unpickler before it is built)."""
     path = Path(path).expanduser()
     where = str(path)
     meta = read_meta(path, expect_schema)
@@ -226,6 +227,10 @@ def load_checkpoint(path: str | os.PathLike, expect_robot: str | None = None, ex
     tensors = _check_tensors(tensors, where)
     if _manifest(tensors) != meta.get("tensors"):
         raise CheckpointError(f"{where}: {WEIGHTS} does not hold the tensors {META} lists")
+    for name, t in tensors.items():  # a network with NaN weights would fault at every control step
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise CheckpointError(f"{where}: tensor {name!r} has non-finite values ({int((~torch.isfinite(t)).sum())} "
+                                  f"of {t.numel()}); refused")
     return Checkpoint(path, tensors, meta)
 
 
