@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -47,8 +48,8 @@ def evaluate(
             factors = tuple(float(f) for f in sweep.split(",") if f.strip())
         except ValueError:
             raise DmpcError(f"--sweep: expected comma-separated numbers, got {sweep!r}") from None
-        if not factors or min(factors) <= 0:
-            raise DmpcError(f"--sweep: expected positive factors, got {sweep!r}")
+        if not factors or not all(math.isfinite(f) and f > 0 for f in factors):
+            raise DmpcError(f"--sweep: expected positive finite factors, got {sweep!r}")
     result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"),
                  video=video)
     console.print((out / "report.md").read_text())

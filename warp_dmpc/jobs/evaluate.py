@@ -66,6 +66,8 @@ class EvaluateConfig:
             raise ConfigError(f"{join_key(where, 'trials')}: must be >= 0, got {self.trials}")
         if not self.max_duration > 0:
             raise ConfigError(f"{join_key(where, 'max_duration')}: must be positive, got {self.max_duration}")
+        if self.seed < 0:
+            raise ConfigError(f"{join_key(where, 'seed')}: must be >= 0, got {self.seed}")
         known = configure(self.controller, where=join_key(where, "controller"))
         unknown = [c for c in self.names() if c not in known]
         if unknown or not self.names():

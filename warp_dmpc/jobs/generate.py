@@ -59,6 +59,8 @@ class GenerateConfig:
         check_positive(where or "generate", dt_ctrl=self.dt_ctrl)
         if not self.max_duration > 0:
             raise ConfigError(f"{join_key(where, 'max_duration')}: must be positive, got {self.max_duration}")
+        if self.seed < 0:
+            raise ConfigError(f"{join_key(where, 'seed')}: must be >= 0, got {self.seed}")
         self.controller.validate(join_key(where, "controller"))
         self.randomization.validate(join_key(where, "randomization"))
 

@@ -170,6 +170,8 @@ def _block_cholesky(metric) -> np.ndarray:
 
 
 def _ratio(name: str, big: float, small: float) -> int:
+    if not (math.isfinite(big) and big > 0):
+        raise ConfigError(f"{name}: expected a positive number of seconds, got {big}")
     k = round(big / small)
     if k < 1 or abs(k * small - big) > 1e-9 * big:
         raise ConfigError(f"{name}: {big} s is not a positive multiple of {small} s")
