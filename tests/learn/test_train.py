@@ -420,3 +420,37 @@ def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
     assert (tmp_path / "a" / "fig_value.png").exists() and (tmp_path / "a" / "metrics_vhat.csv").exists()
     with pytest.raises(ck.CheckpointError, match="already exists"):
         train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "a")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("killed_after_save", [1, 2])
+def test_value_training_killed_after_any_save_resumes_to_the_same_bits(dataset_a, dyn, tmp_path, monkeypatch,
+                                                                      killed_after_save):
+    """A kill right after the k-th checkpoint save (k = 1: the round-0 save, after the dataset's
+    plans and the baseline; k = 2: after round 1), then a resume, equals the uninterrupted run:
+    every tensor bitwise, the same error per round, and a metrics CSV with one row per round."""
+    import warp_dmpc.learn.train as train
+    from warp_dmpc.learn.train import ValueTrainConfig, train_value
+
+    cfg = ValueTrainConfig(rounds=2, fit_steps=10, starts=2, eval_starts=1, replans=5, horizon=5)
+    straight = train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "a")
+    saves, original = [], ck.save_checkpoint
+
+    def save_then_die(*args, **kwargs):
+        result = original(*args, **kwargs)
+        saves.append(args[0])
+        if len(saves) == killed_after_save:
+            raise KeyboardInterrupt  # as a SIGINT between the rename and the next round
+        return result
+
+    monkeypatch.setattr(train.ck, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "b")
+    monkeypatch.setattr(train.ck, "save_checkpoint", original)
+    resumed = train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "b", resume=True)
+    assert resumed["eval_error_rad"] == straight["eval_error_rad"] and len(straight["eval_error_rad"]) == 3
+    a, b = (ck.load_checkpoint(p / "vhat.ckpt", expect_kind="vhat") for p in (tmp_path / "a", tmp_path / "b"))
+    assert set(a.tensors) == set(b.tensors) and all(torch.equal(a.tensors[k], b.tensors[k]) for k in a.tensors)
+    assert a.meta["progress"] == b.meta["progress"]
+    rows = (tmp_path / "b" / "metrics_vhat.csv").read_text().splitlines()
+    assert rows == (tmp_path / "a" / "metrics_vhat.csv").read_text().splitlines() and len(rows) == 4

@@ -492,7 +492,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         need = config.horizon + config.replans + 2
         tr_refs, tr_x, tr_k = _stage_starts(ds, train_eps, hold, config.starts, need, np.random.default_rng([config.seed, 0]))
         ev_refs, ev_x, ev_k = _stage_starts(ds, val_eps, hold, config.eval_starts, need, np.random.default_rng([config.seed, 1]))
-        losses, errors, start = [], [], 0
+        losses, errors, start, restored = [], [], 0, False
         data_sha = ck.dataset_sha256(ds)
         configs = {"vhat": to_dict(config), "value": to_dict(value)}
         if resume and path.exists():
@@ -501,7 +501,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
             if {k: v for k, v in c.meta["config"]["vhat"].items() if k != "rounds"} != \
                     {k: v for k, v in configs["vhat"].items() if k != "rounds"} or c.meta["config"]["value"] != configs["value"]:
                 raise ConfigError(f"cannot resume {where}: it was trained with another value config")
-            start = int(c.meta["progress"]["round"])
+            start, restored = int(c.meta["progress"]["round"]), True
             _restore_learner(learner, c, where)
             losses, errors = c.tensors["metrics/loss"].tolist(), c.tensors["metrics/eval_error"].tolist()
 
@@ -525,7 +525,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
                 "metrics": {"eval_error_rad": errors[-1] if errors else None},
             })
 
-        if start == 0:
+        if not restored:  # round 0: the dataset's plans and the baseline without V_hat (in the checkpoint once saved)
             for r, x, k in zip(tr_refs, tr_x, tr_k):
                 learner.collect(x[None], r[np.minimum(np.arange(k, k + config.horizon + 1), len(r) - 1)][None])
             errors.append(episodes(ev_refs, ev_x, ev_k, False, GradientMPC(dyn, learner.cost, solver)))  # no V_hat
