@@ -423,11 +423,12 @@ def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("killed_after_save", [1, 2])
+@pytest.mark.parametrize("killed_after_save", [1, 2, 3])
 def test_value_training_killed_after_any_save_resumes_to_the_same_bits(dataset_a, dyn, tmp_path, monkeypatch,
                                                                       killed_after_save):
     """A kill right after the k-th checkpoint save (k = 1: the round-0 save, after the dataset's
-    plans and the baseline; k = 2: after round 1), then a resume, equals the uninterrupted run:
+    plans and the baseline; k = 2: after round 1; k = 3: after the last, before the CSV and the
+    figure), then a resume, equals the uninterrupted run:
     every tensor bitwise, the same error per round, and a metrics CSV with one row per round."""
     import warp_dmpc.learn.train as train
     from warp_dmpc.learn.train import ValueTrainConfig, train_value
