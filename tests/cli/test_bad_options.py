@@ -29,3 +29,17 @@ def test_bad_option_values_are_one_line(args, message, dataset, tmp_path):
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
     assert "Traceback" not in proc.stderr and not out.exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["experiment", "gradients", "--scenario", "a,b", "--out", "{out}"], "this experiment runs one scenario, got 2"),
+    (["experiment", "value", "--scenario", "a,b", "--out", "{out}"], "this experiment runs one scenario, got 2"),
+    (["experiment", "full-mode", "--robots", " ", "--out", "{out}"], "robots: none given"),
+])
+def test_experiments_refuse_what_they_would_silently_ignore(args, message, tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", *[a.format(out=out) for a in args]],
+                          capture_output=True, text=True)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
+    assert not out.exists()

@@ -11,7 +11,7 @@ import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from warp_dmpc.control.registry import build_controller, presets
-from warp_dmpc.core.config import to_dict
+from warp_dmpc.core.config import ConfigError, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors, plt
 from warp_dmpc.learn.value import ValueLearner
@@ -26,6 +26,14 @@ from warp_dmpc.sim.metrics import constraint_violations, flange_error, tracking_
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import load_scenarios
+
+
+def one_scenario(spec: str, robot: RobotModel):
+    """The one scenario an experiment runs: `spec` names exactly one (a built-in or a TOML's)."""
+    chosen = load_scenarios(spec, robot)
+    if len(chosen) != 1:
+        raise ConfigError(f"scenario: this experiment runs one scenario, got {len(chosen)} ({spec!r})")
+    return chosen[0]
 
 
 def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
@@ -78,11 +86,10 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     """The vanishing/exploding-gradient claim: one deep f_hat (same initial weights, same plant)
     trained online with the plain gradient law at several rates and with the sign law; per-layer
     gradient norms over time and the tracking error, plotted and tabulated."""
-
-    out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
-    s = replace(load_scenarios(scenario, robot)[0], duration=duration)
+    s = replace(one_scenario(scenario, robot), duration=duration)
+    out = out_dir(out)  # only once the robot and the scenario are known good
     ref = joint_reference(robot, s.path, s.duration, robot.timestep)
     network = NetworkConfig(hidden_layers=hidden_layers, width=width)
     laws = {f"gradient {rate:g}": UpdateLawConfig(law="gradient", rate=rate, bound=1e12) for rate in gradient_rates}
@@ -151,12 +158,14 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
               seed: int = 0) -> dict:
     """The `full` ("model-free") mode: f_hat learns the whole drift, B from the nominal mass
     matrix; compared with the residual mode and with no adaptation on the same scenario."""
+    if not robots:
+        raise ConfigError("robots: none given")
     out = out_dir(out)
     rows = []
     for name in robots:
         robot = RobotModel.from_mjcf(name)
         dyn = ArmDynamics(robot)
-        s = replace(load_scenarios(scenario, robot)[0], duration=duration)
+        s = replace(one_scenario(scenario, robot), duration=duration)
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
         for label, config in (
             ("no adaptation", DynamicInversionConfig(adapt=False)),
@@ -232,12 +241,10 @@ def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/
     `rounds` rounds (collect plans, fit, evaluate, then record online episodes) on the nominal
     model along the scenario's reference, from perturbed start states; the evaluation starts are
     held out. The measure is the mean joint error over the evaluation episodes (rad)."""
-
-
-    out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
-    s = load_scenarios(scenario, robot)[0]
+    s = one_scenario(scenario, robot)
+    out = out_dir(out)  # only once the robot and the scenario are known good
     ref = joint_reference(robot, s.path, s.duration, robot.timestep)
     hold = int(round(SolverConfig().dt_mpc / robot.timestep))
     stages = np.concatenate([ref.q[::hold], ref.qd[::hold]], axis=1)
