@@ -137,3 +137,14 @@ def test_video_renders_the_episode_with_its_forces(tmp_path):
                           "--max-duration", "0.1", "--video", "z", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2 and "--video: scenario 'z' is not evaluated" in bad.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_evaluate_into_the_checkpoints_own_folder(fhat_checkpoint):
+    """`--out` the folder `dmpc train` wrote: the training figures are already there (they were
+    copied onto themselves, a SameFileError after every episode had run) and the metrics land."""
+    path, _ = fhat_checkpoint
+    folder = path.parent
+    result = evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque", max_duration=0.05),
+                      folder, path)
+    assert {"fig3_validation_mae.png", "fig4_training_loss.png"} <= set(result["training_figures"])
+    assert (folder / "metrics.json").exists() and "](fig3_validation_mae.png)" in (folder / "report.md").read_text()

@@ -168,15 +168,16 @@ TRAINING_FIGURES = ("fig3_validation_mae.png", "fig4_training_loss.png", "fig_va
 
 
 def _copy_training_figures(checkpoint, out: Path) -> list[str]:
-    """The figures `dmpc train` left next to the checkpoint, copied into the run directory."""
-
+    """The figures `dmpc train` left next to the checkpoint, copied into the run directory (where
+    the run directory is the checkpoint's own folder, they are already in it)."""
     if checkpoint is None:
         return []
     copied = []
     for name in TRAINING_FIGURES:
         source = Path(checkpoint).parent / name
         if source.is_file():
-            shutil.copyfile(source, out / name)
+            if not (out / name).exists() or not (out / name).samefile(source):
+                shutil.copyfile(source, out / name)
             copied.append(name)
     return copied
 
