@@ -148,3 +148,15 @@ def test_evaluate_into_the_checkpoints_own_folder(fhat_checkpoint):
                       folder, path)
     assert {"fig3_validation_mae.png", "fig4_training_loss.png"} <= set(result["training_figures"])
     assert (folder / "metrics.json").exists() and "](fig3_validation_mae.png)" in (folder / "report.md").read_text()
+
+
+def test_a_reused_run_directory_keeps_no_stale_outputs(tmp_path):
+    """An earlier run's video, sweep and training figures go; other files stay."""
+    out = tmp_path / "run"
+    out.mkdir()
+    stale = ["video_a_deep-mpc.mp4", "sweep.md", "sweep.json", "fig3_validation_mae.png"]
+    for name in [*stale, "notes.txt"]:
+        (out / name).write_text("old")
+    evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque", max_duration=0.05), out)
+    assert not any((out / name).exists() for name in stale)
+    assert (out / "notes.txt").read_text() == "old" and (out / "metrics.json").exists()

@@ -118,6 +118,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
                           f"{', '.join(s.name for s in scenarios)}")
     out = out_dir(out)  # only once the robot, checkpoint, scenarios and video are known good
+    _remove_stale_outputs(out, checkpoint)
     randomization = Randomization()
     videos = []
     rows, curves = [], {}
@@ -165,6 +166,18 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
 
 
 TRAINING_FIGURES = ("fig3_validation_mae.png", "fig4_training_loss.png", "fig_value.png")
+
+
+def _remove_stale_outputs(out: Path, checkpoint) -> None:
+    """A run directory used before keeps only this run's outputs: an earlier run's videos, sweep
+    and training figures would otherwise sit beside tables they do not belong to. Only files of
+    the names this command writes are removed; the checkpoint's own folder keeps its figures."""
+    own_folder = checkpoint is not None and Path(checkpoint).parent.resolve() == out.resolve()
+    stale = [*out.glob("video_*.mp4"), out / "sweep.json", out / "sweep.md"]
+    stale += [] if own_folder else [out / name for name in TRAINING_FIGURES]
+    for path in stale:
+        if path.is_file():
+            path.unlink()
 
 
 def _copy_training_figures(checkpoint, out: Path) -> list[str]:
