@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import typer
@@ -64,7 +65,7 @@ def train(
 
         columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
-        with Progress(*columns, console=console) as progress:
+        with Progress(*columns, console=console) as progress, _report_interrupt(out):
             task = progress.add_task("f_hat epoch", total=epochs, info="")
 
             def on_progress(p) -> None:
@@ -93,6 +94,17 @@ def train(
         e = value["eval_error_rad"]
         console.print(f"V_hat: held-out mean joint error {e[0]:.4g} rad without it, {e[-1]:.4g} rad after "
                       f"{value_rounds} rounds; checkpoint {value['checkpoint']}, figure {value['figure']}")
+
+
+@contextlib.contextmanager
+def _report_interrupt(out: Path):
+    """Ctrl-C: say where the last checkpoint is and how to go on (each is saved whole), exit 130."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted; the checkpoints in {out} are whole: rerun the same command with --resume",
+                   err=True)
+        raise typer.Exit(130) from None
 
 
 @app.command()
