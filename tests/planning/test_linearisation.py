@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from warp_dmpc.core.errors import ShapeError
+from warp_dmpc.jobs.check import chain_indices, transition_mjmodel
 from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.planning.prediction import ModelRollout, StageLinearisation
 
@@ -65,16 +66,11 @@ def test_stage_jacobians_match_mujoco_transition_fd(robots, cpu_dynamics, name, 
     ranges lifted: mjd_transitionFD's A and B (centred, eps 1e-6) are ours. Measured: at most
     2.4e-9 relative; bound 1e-7."""
     r, dyn = robots[name], cpu_dynamics[name]
-    m = r.mjmodel()
-    off = mujoco.mjtDisableBit
-    m.opt.disableflags |= int(off.mjDSBL_CONTACT | off.mjDSBL_LIMIT | off.mjDSBL_FRICTIONLOSS)
-    m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
-    m.opt.timestep = DT
-    m.actuator_ctrllimited[:] = 0
-    m.jnt_actfrclimited[:] = 0
+    m = transition_mjmodel(r, DT)
+    qadr, dofs = chain_indices(m, r)
     joints = m.body_jntadr[r.link_body_ids]
-    qadr, dofs = m.jnt_qposadr[joints], m.jnt_dofadr[joints]
     assert m.nv == r.n and list(m.actuator_trnid[:, 0]) == list(joints) and np.all(m.actuator_gear[:, 0] == 1)
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and not m.actuator_ctrllimited.any()
     N, n = 4, r.n
     x, u = _stages(r, dyn, N, rng)
     _, A, B = StageLinearisation(dyn, N, DT)(x, u)

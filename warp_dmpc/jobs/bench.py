@@ -15,7 +15,7 @@ from mujoco import rollout as mj_rollout
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
 from warp_dmpc.core.config import to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.jobs.check import chain_indices
+from warp_dmpc.jobs.check import chain_indices, transition_mjmodel
 from warp_dmpc.jobs.generate import GenerateConfig, generate
 from warp_dmpc.learn.train import FHatTrainConfig, FHatTrainer
 from warp_dmpc.learn.value import ValueLearner
@@ -270,13 +270,10 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
         target = rows[0]["p50_ms"]
 
         def mppi(samples):
-            roll = ModelRollout(dyn, samples, horizon, dt, net, residual="linear")
-            plan = ModelRollout(dyn, 1, horizon, dt, net, residual="linear")
-            planner = MPPI(dyn, CostConfig(), MPPIConfig(samples=samples, horizon=horizon, dt_mpc=dt), roll, plan, net=net)
+            planner = MPPI.on_model(dyn, CostConfig(), MPPIConfig(samples=samples, horizon=horizon, dt_mpc=dt), net=net)
 
-            def expand(x):  # f_hat about the warm-started mean plan, as the cascade does
-                for r in (roll, plan):
-                    r.linearise(np.tile(x, (horizon + 1, 1)) if plan.x_view is None else plan.x_view[0])
+            def expand(x):  # f_hat about the last mean plan's states
+                planner.expand_about(planner.plan_rollout.x_view[0])
             return planner, expand
 
         probe = run(*mppi(64))
@@ -352,18 +349,10 @@ def bench_stage_jacobians(dyn, net, states: np.ndarray, dt: float, calls: int = 
 
 def _mujoco_transition_fd(robot: RobotModel, x: np.ndarray, u: np.ndarray, dt: float):
     """A call that runs MuJoCo's mjd_transitionFD at every stage of (x [N, 2n], u [N, n]) on the
-    model the prediction model is (Euler at dt, torques through the gear-1 motors unclamped,
-    contacts, limits and friction loss off: as tests/planning/test_linearisation.py checks)."""
-    m = robot.mjmodel()
-    off = mujoco.mjtDisableBit
-    m.opt.disableflags |= int(off.mjDSBL_CONTACT | off.mjDSBL_LIMIT | off.mjDSBL_FRICTIONLOSS)
-    m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
-    m.opt.timestep = dt
-    m.actuator_ctrllimited[:] = 0
-    m.jnt_actfrclimited[:] = 0
+    model the prediction model is (`check.transition_mjmodel`)."""
+    m = transition_mjmodel(robot, dt)
     d = mujoco.MjData(m)
-    joints = m.body_jntadr[robot.link_body_ids]
-    qadr, dofs, n = m.jnt_qposadr[joints], m.jnt_dofadr[joints], robot.n
+    (qadr, dofs), n = chain_indices(m, robot), robot.n
     A, B = np.zeros((2 * m.nv, 2 * m.nv)), np.zeros((2 * m.nv, m.nu))
 
     def run():

@@ -65,6 +65,17 @@ def reference_mjmodel(robot: RobotModel) -> mujoco.MjModel:
     return m
 
 
+def transition_mjmodel(robot: RobotModel, dt: float) -> mujoco.MjModel:
+    """`reference_mjmodel` stepped at dt with the torques through its gear-1 motors, their ranges
+    lifted: the model whose `mjd_transitionFD` is the prediction model's stage Jacobian."""
+    m = reference_mjmodel(robot)
+    m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+    m.opt.timestep = dt
+    m.actuator_ctrllimited[:] = 0
+    m.jnt_actfrclimited[:] = 0
+    return m
+
+
 def random_states(robot: RobotModel, samples: int, seed: int = 0) -> dict[str, np.ndarray]:
     """Random q in the joint ranges, qd, torques within the limits, and link wrenches."""
     rng = np.random.default_rng(seed)

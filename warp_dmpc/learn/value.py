@@ -72,19 +72,11 @@ class ValueLearner:
         config.validate()
         if config.cost == "sparse":  # no dense tracking: the value alone steers towards the reference
             cost = replace(cost, q_weight=0.0, qd_weight=0.0)
-        self.config, self.cost, self.solver, self.n = config, cost, solver, dyn.n
-        self.value = ValueNet(dyn.n, config)
-        self.target = copy.deepcopy(self.value)
-        for p in self.target.parameters():
-            p.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.value.parameters(), lr=config.lr)
+        self.cost, self.solver = cost, solver
+        self._start_fit(dyn.n, config, solver.horizon, config.buffer_size)
         self.term = ValueTerm(self.value, config)
         self.mpc = GradientMPC(dyn, cost, solver, net=net, value_term=self.term)
-        self.buffer = ReplayBuffer(config.buffer_size, solver.horizon, dyn.n)
-        self.rng = np.random.default_rng(config.seed)
         self.warm_solves = warm_solves  # solves per start (warm-started) before its plan is stored
-        self.fit_steps = 0
-        self._objective_adjoint = config.sobolev_target == "objective"
 
     @classmethod
     def fit_only(cls, n: int, config: ValueConfig, horizon: int, capacity: int) -> ValueLearner:
@@ -92,16 +84,20 @@ class ValueLearner:
         plans, but no MPC: for fitting plans collected elsewhere (the training benchmark)."""
         config.validate()
         learner = cls.__new__(cls)
-        learner.config, learner.n, learner.fit_steps = config, n, 0
-        learner.value = ValueNet(n, config)
-        learner.target = copy.deepcopy(learner.value)
-        for p in learner.target.parameters():
-            p.requires_grad_(False)
-        learner.optimizer = torch.optim.Adam(learner.value.parameters(), lr=config.lr)
-        learner.rng = np.random.default_rng(config.seed)
-        learner.buffer = ReplayBuffer(capacity, horizon, n)
-        learner._objective_adjoint = config.sobolev_target == "objective"
+        learner._start_fit(n, config, horizon, capacity)
         return learner
+
+    def _start_fit(self, n: int, config: ValueConfig, horizon: int, capacity: int) -> None:
+        """What the fit needs: V_hat, its frozen Polyak target, Adam, an empty buffer, the seeded RNG."""
+        self.config, self.n, self.fit_steps = config, n, 0
+        self.value = ValueNet(n, config)
+        self.target = copy.deepcopy(self.value)
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.value.parameters(), lr=config.lr)
+        self.buffer = ReplayBuffer(capacity, horizon, n)
+        self.rng = np.random.default_rng(config.seed)
+        self._objective_adjoint = config.sobolev_target == "objective"
 
     def record(self, result, reference: np.ndarray) -> None:
         """Store one solve's plan, right after the solve (the model still holds its forward pass).

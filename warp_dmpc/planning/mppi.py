@@ -98,8 +98,7 @@ class MPPI:
     def on_model(cls, dyn, cost: CostConfig = CostConfig(), config: MPPIConfig = MPPIConfig(), net=None) -> MPPI:
         """MPPI on the prediction model: the nominal dynamics, plus f_hat (`net`, shared) to first
         order about the plan given to `expand_about` before each solve."""
-        config.validate()
-        config.check_steps(dyn.robot)
+        config.validate()  # before the rollouts are allocated for it (the constructor checks the rest)
         rollouts = [ModelRollout(dyn, K, config.horizon, config.dt_mpc, net, residual="linear")
                     for K in (config.samples, 1)]
         planner = cls(dyn, cost, config, rollout=rollouts[0], plan_rollout=rollouts[1], net=net)
