@@ -55,6 +55,8 @@ def check_non_negative(where: str, **values) -> None:
 def multiple_of(where: str, value: float, step: float, step_name: str) -> int:
     """value / step when it is a whole number >= 1 (a stage of control steps, a control step of
     plant steps), else a ConfigError naming both."""
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{where}: expected a positive number of seconds, got {value}")
     ratio = value / step
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ConfigError(f"{where}: {value} s is not a multiple of the {step_name} {step} s")

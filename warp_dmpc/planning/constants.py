@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_dmpc.core.atomic import atomic_write_text
-from warp_dmpc.core.config import ConfigError, check_positive
+from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
 from warp_dmpc.core.errors import ShapeError
 from warp_dmpc.datasets.splits import split_episodes
 from warp_dmpc.dynamics.arm import ArmDynamics, as_float64
@@ -169,15 +169,6 @@ def _block_cholesky(metric) -> np.ndarray:
     return np.linalg.cholesky(np.array([[p_q, p_x], [p_x, p_qd]]))
 
 
-def _ratio(name: str, big: float, small: float) -> int:
-    if not (math.isfinite(big) and big > 0):
-        raise ConfigError(f"{name}: expected a positive number of seconds, got {big}")
-    k = round(big / small)
-    if k < 1 or abs(k * small - big) > 1e-9 * big:
-        raise ConfigError(f"{name}: {big} s is not a positive multiple of {small} s")
-    return k
-
-
 def linear_transition(lam: float, gamma: float, t: float) -> np.ndarray:
     """exp(A t) of one joint's unsaturated error, A = [[0, 1], [-lam gamma, -(lam + gamma)]] on
     (e, e_dot) (s' = -gamma s, e' = -lam e + s); eigenvalues -lam and -gamma."""
@@ -206,7 +197,8 @@ def estimate_rho(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_
     Raises ConfigError when rho >= 1."""
     check_positive("rho", lam=lam, gamma=gamma, dt_ctrl=dt_ctrl, dt_mpc=dt_mpc)
     robot, n = dyn.robot, dyn.n
-    steps, sub = _ratio("dt_mpc", dt_mpc, dt_ctrl), _ratio("dt_ctrl", dt_ctrl, robot.timestep)
+    steps = multiple_of("dt_mpc", dt_mpc, dt_ctrl, "control step")
+    sub = multiple_of("dt_ctrl", dt_ctrl, robot.timestep, "plant step")
     states = as_float64("states", states, (-1, 2 * n))
     w = _metric(p_q, p_qd, p_x)
     rng = np.random.default_rng(seed)
@@ -418,7 +410,7 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     if dataset.attrs.get("robot") != robot.name:
         raise ConfigError(f"{dataset.url}: a dataset of {dataset.attrs.get('robot')!r}, not {robot.name!r}")
     dt_ctrl = float(dataset.attrs["dt_ctrl"])
-    hold = _ratio("dt_mpc", dt_mpc, dt_ctrl)
+    hold = multiple_of("dt_mpc", dt_mpc, dt_ctrl, "control step")
     episodes = dataset.done_episodes()
     if len(episodes) < 2:
         raise ConfigError(f"{dataset.url}: needs at least 2 done episodes (one held out), has {len(episodes)}")
