@@ -165,7 +165,6 @@ def build_newton_arm(mjcf: str | Path, num_worlds: int, *, requires_grad: bool =
 
 
 def _make_solver(model):
-
     # angular_damping only affects free rigid bodies/particles, set to 0 anyway
     return newton.solvers.SolverFeatherstone(model, angular_damping=0.0, update_mass_matrix_interval=1)
 

@@ -154,7 +154,6 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     steady rate, counted from the moment the first `workers` episodes have finished (by then
     every worker is running), which is what a long generation job sees."""
 
-
     config = GenerateConfig(robot=robot_name, scenarios=scenarios, episodes=episodes, max_duration=max_duration)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -181,7 +180,6 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     closed loop of scenario a (the plant's step is not timed), against the same step with the
     network's forward, backward and update through torch autograd. Steps inside the dead zone
     skip the backward pass and the update: the figures over the update steps alone are given too."""
-
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -226,7 +224,6 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
     with the sample count that gives it the same median time per replan (the same budget). And
     the rollout's forward plus backward pass three ways: f_hat linearised in the Warp kernel,
     f_hat's MLP in the Warp kernel, and through the torch bridge (one Warp step per stage)."""
-
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

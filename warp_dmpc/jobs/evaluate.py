@@ -88,7 +88,6 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     if checkpoint is None:
         net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
     else:
-
         net, ck = load_fhat(checkpoint, expect_robot=robot.name)
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
         vhat = Path(checkpoint).parent / VALUE_CHECKPOINT
@@ -143,7 +142,6 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 if trial == 0:
                     curves[(s.name, name)] = (record["t"], flange_error(record))
                     if s.name == video and name == list(configs)[-1]:
-
                         videos.append(str(render_episode(robot, record, out / f"video_{s.name}_{name}.mp4")))
                 if on_done:
                     on_done(s.name, trial, name)

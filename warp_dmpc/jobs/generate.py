@@ -149,7 +149,6 @@ _CONTEXTS: dict = {}  # per process: (config, out) -> (plan, dynamics, writer), 
 def _context(config: GenerateConfig, out: str):
     key = (config, out)
     if key not in _CONTEXTS:
-
         wp.config.log_level = wp.LOG_WARNING
         p = plan(config)
         writer = DatasetWriter.open_for_resume(out, config_sha256=config_sha256(p.attrs()["config"]))

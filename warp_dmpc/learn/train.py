@@ -603,7 +603,6 @@ def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
 
 
 def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_steps: int, robot: str) -> Path:
-
     fig = Figure(figsize=(10, 3.8))
     a1, a2 = fig.subplots(1, 2)
     a1.plot(range(len(errors)), errors, "o-")

@@ -76,7 +76,6 @@ class UpdateLaw:
                 if norm > c.bound:
                     p *= c.bound / norm
 
-
     def shift(self, i: int) -> None:
         """Advance parameter i's Adam moments by one row along axis 0, the last row repeated
         (a receding horizon shifts its plan, and the moments must stay with their stages)."""

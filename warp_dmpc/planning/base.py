@@ -42,3 +42,4 @@ class SolveResult:
     timing: dict = field(default_factory=dict)  # seconds per phase of the solve
     fault: str = ""  # why the iterations stopped early (the plan is then the best finite one)
     adjoint: np.ndarray | None = None  # [N+1, 2n] dJ/dx_i along the plan (solve(adjoint=True)): the
+    # gradient of the cost-to-go from each stage, the value function's Sobolev target

@@ -49,9 +49,6 @@ class SolverConfig:
                 multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
 
 
-    # gradient of the cost-to-go from each stage, the value function's Sobolev target
-
-
 class GradientMPC:
     """Robust tracking MPC solved by gradient steps through the Warp rollout and cost adjoints.
 
