@@ -1,4 +1,4 @@
-"""The MPC's prediction model (model_rollout.py, kernels/learned.py) against independent references.
+"""The MPC's prediction model (planning/prediction.py, prediction_kernels.py) against independent references.
 
 Nominal model: MuJoCo's own Euler step at dt_mpc, and the plant's `RolloutProblem`. Learned
 residual: the stage-by-stage torch bridge (autograd through `rollout_torch` and the torch network),

@@ -107,7 +107,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     """Run every (scenario, trial, controller) episode; write metrics.json, metrics.csv,
     tracking_error.png (the nominal episodes: the paper's Fig. 2) and report.md into `out`.
     video: a scenario name: its nominal episode under the last controller (the deep MPC by
-    default) is rendered to `out/video_<scenario>_<controller>.mp4` (warp_dmpc.video)."""
+    default) is rendered to `out/video_<scenario>_<controller>.mp4` (warp_dmpc.jobs.video)."""
     config.validate()
     robot = RobotModel.from_mjcf(config.robot)
     dyn = ArmDynamics(robot)

@@ -464,7 +464,7 @@ def _stage_starts(ds, episodes: list[int], hold: int, count: int, need: int, rng
 def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrainConfig(), value=None,
                 out_dir: str | os.PathLike = ".", *, resume: bool = False, overwrite: bool = False,
                 on_round: Callable[[int, dict], None] | None = None) -> dict:
-    """V_hat by Algorithm 1 (value.ValueLearner) from the dataset's states, then online episodes
+    """V_hat by Algorithm 1 (learn.value.ValueLearner) from the dataset's states, then online episodes
     on the nominal model; `out_dir/vhat.ckpt` after every round (atomic: the value and target
     networks, Adam's state, the replay buffer, the fit's RNG), `metrics_vhat.csv` and
     `fig_value.png`. Resumed, a run ends with the same bits as an uninterrupted one: every random

@@ -385,7 +385,7 @@ def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: floa
 
 def model_predictor(dyn: ArmDynamics, dt_mpc: float, net=None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """The MPC's one-stage map F(x, v) as a batched callable: the nominal Warp model plus f_hat
-    (exact, the MLP in the kernel), one Euler step of dt_mpc (model_rollout.ModelRollout)."""
+    (exact, the MLP in the kernel), one Euler step of dt_mpc (prediction.ModelRollout)."""
     def predict(x, v):
         rollout = ModelRollout(dyn, len(x), 1, dt_mpc, net, residual="exact")
         return rollout.forward(x, np.asarray(v)[:, None]).copy()[:, 1]
@@ -400,7 +400,7 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
 
     1. its done episodes are cut into MPC stages (`stage_transitions` on the measured-free true
        state (q, qd) and the applied torque); the last `holdout` of every scenario's episodes
-       (train.split_episodes, f_hat's validation split) is held out, and w_bar is the `quantile`
+       (datasets.split_episodes, f_hat's validation split) is held out, and w_bar is the `quantile`
        of the model's one-stage error over their stages;
     2. rho and the c_j are measured at up to `max_states` states drawn from the other episodes;
     3. alpha is taken around setpoints at the reference's joint angles of every episode.

@@ -29,7 +29,7 @@ class SolverConfig:
     rate_acceleration: float = 1.0  # Adam step on the controls, rad/s^2 (times each joint's
     # inertia diag M(q) at the solve's start: a wrist and a shoulder move alike, as they should)
     rate_setpoint: float = 0.02  # Adam step on the setpoint's joint angles, rad
-    residual: str = "linear"  # how f_hat enters the rollout (see model_rollout.py): linear | frozen | exact
+    residual: str = "linear"  # how f_hat enters the rollout (see prediction.py): linear | frozen | exact
     relinearise: bool = False  # linear: expand f_hat about every iterate (True) or once per solve, about
     # the warm start (False: at 100 Hz the warm start is within a few iterations' steps of the solution)
     multipliers: bool = True  # augmented Lagrangian on the stage constraints: update their multipliers

@@ -5,7 +5,7 @@ acceleration a_nominal(x, v) + f_hat(x) (residual mode; the network is the contr
 
 Implementations:
 - `ModelRollout(..., residual="exact")`: f_hat is an MLP inside the Warp rollout kernel, weights
-  copied from torch by `sync()`; forward and backward are one launch each (kernels/learned.py).
+  copied from torch by `sync()`; forward and backward are one launch each (prediction_kernels.py).
 - `ModelRollout(..., residual="linear")`: f_hat to first order about a plan,
   f_hat(x_i) ~ f_hat(xr_i) + J(xr_i) (x_i - xr_i), with f_hat and J of every stage from one batched
   numpy pass (`linearise`). The solver expands about its warm start once per solve (or about every
