@@ -19,6 +19,37 @@ from warp_dmpc.robots.model import RobotModel
 
 
 @dataclass(frozen=True)
+class TaskConstraint:
+    """A half-space on a point of a link, in the world frame: normal . p(q) >= offset (metres), with
+    p(q) = the link frame's origin + its rotation @ point. `link` is a link of the robot or its
+    flange site (then `point` is in the site's frame). Tightened like the joint limits, by
+    c (1 - rho^i) / (1 - rho) w_bar, c = `tightening` in m per unit of the tube, or (None) the
+    c_q-weighted distance of the point from every joint axis before it at the home pose: how far
+    the point moves when each joint moves by c_q times the tube's radius (exact at home, a first-
+    order estimate elsewhere). The ilqr planner enforces them (planning/constraints.py)."""
+
+    link: str
+    point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    offset: float = 0.0
+    tightening: float | None = None
+
+    def validate(self, where: str = "constraint") -> None:
+        values = np.array([*self.point, *self.normal, self.offset], dtype=np.float64)
+        if not np.all(np.isfinite(values)):
+            raise ConfigError(f"{where}: point, normal and offset must be finite, got {self}")
+        if np.linalg.norm(self.normal) < 1e-9:
+            raise ConfigError(f"{where}.normal: must not be of zero length, got {list(self.normal)}")
+        if self.tightening is not None and not (np.isfinite(self.tightening) and self.tightening >= 0):
+            raise ConfigError(f"{where}.tightening: must be finite and >= 0, got {self.tightening}")
+
+    @property
+    def unit_normal(self) -> np.ndarray:
+        normal = np.asarray(self.normal, dtype=np.float64)
+        return normal / np.linalg.norm(normal)
+
+
+@dataclass(frozen=True)
 class CostConfig:
     """Weights of the rollout cost and the robustness constants (see cost_kernels.py)."""
 
@@ -45,6 +76,7 @@ class CostConfig:
     mu: float = 1e7  # penalty weight of the stage constraints (above the position weight, or they lose)
     terminal_mu: float = 1e4  # of the terminal set: soft, since a moving reference's stage N is
     # never at rest; stiff, it fights the tracking terms and stalls the gradient steps
+    constraints: tuple[TaskConstraint, ...] = ()  # task-space half-spaces (the ilqr planner's)
 
     def validate(self, where: str = "cost") -> None:
         for f in ("q_weight", "qd_weight", "r_weight", "offset_weight", "terminal_weight", "terminal_weight_qd",
@@ -63,6 +95,8 @@ class CostConfig:
             raise ConfigError(f"{where}: the terminal metric P is not positive semidefinite (p_x^2 > p_q p_qd)")
         if not 0.0 < self.rho < 1.0:
             raise ConfigError(f"{where}.rho: must be in (0, 1), got {self.rho}")
+        for i, constraint in enumerate(self.constraints):
+            constraint.validate(f"{where}.constraints[{i}]")
 
     def per_joint(self, name: str, n: int) -> np.ndarray:
         """c_q, c_qd or c_tau as [n] (a single value serves every joint)."""

@@ -17,6 +17,8 @@ Implementations:
   one bridge call per stage, autograd for the gradients. The reference and the speed baseline.
 - `StageLinearisation`: A_i = dF/dx and B_i = dF/dv at every stage of a plan, for Gauss-Newton
   solvers: all stages and output directions in one batched forward and one adjoint launch.
+- `FeedbackRollout`: the Gauss-Newton solvers' closed-loop forward pass, a batch of line-search
+  step sizes in one launch.
 """
 
 from __future__ import annotations
@@ -31,6 +33,25 @@ from warp_dmpc.nets.fhat import UncertaintyNet, net_params, network_forward, net
 from warp_dmpc.planning import prediction_kernels as kern
 
 RESIDUALS = ("linear", "frozen", "exact")  # how f_hat enters the rollout (module docstring)
+
+
+def linear_residual(N: int, n: int, device: str, active: bool) -> tuple[kern.LinearResidual, tuple[np.ndarray, ...]]:
+    """The kernels' first-order f_hat over N stages, and numpy views (x_ref, f, jac) that fill it."""
+    lin = kern.LinearResidual()
+    lin.active = int(active)
+    lin.x_ref, lin.f, lin.jac = (wp.zeros(shape, dtype=wp.float64, device=device)
+                                 for shape in ((N, 2 * n), (N, n), (N, n, 2 * n)))
+    return lin, (lin.x_ref.numpy(), lin.f.numpy(), lin.jac.numpy())
+
+
+def expand_residual(views: tuple[np.ndarray, ...], net: UncertaintyNet, x_ref, first_order: bool = True) -> None:
+    """Expand f_hat about the stage states x_ref [N(+1), 2n] into a `linear_residual`'s views: to
+    first order, or to zeroth (f_hat(xr_i) as a known acceleration per stage)."""
+    xr, f, jac = views
+    x_ref = np.asarray(x_ref)[: len(xr)]
+    xr[...] = x_ref
+    f[...], j = network_jacobian(net, x_ref)
+    jac[...] = j if first_order else 0.0
 
 
 class ModelRollout:
@@ -55,12 +76,7 @@ class ModelRollout:
         self.residual = residual if net is not None else "none"
         K, N, n, device = self.K, self.N, self.n, dyn.device
         self.params, width, widest = net_params(net if self.residual == "exact" else None, device)
-        lin = kern.LinearResidual()
-        lin.active = int(self.residual in ("linear", "frozen"))
-        lin.x_ref, lin.f, lin.jac = (wp.zeros(shape, dtype=wp.float64, device=device)
-                                     for shape in ((N, 2 * n), (N, n), (N, n, 2 * n)))
-        self.linear = lin
-        self._lin_views = (lin.x_ref.numpy(), lin.f.numpy(), lin.jac.numpy())
+        self.linear, self._lin_views = linear_residual(N, n, device, self.residual in ("linear", "frozen"))
         self._weights = self.params.weights.numpy()  # view: `sync` writes the torch weights here
         self._torch_params = [t for layer in net.linear_layers() for t in (layer.weight, layer.bias)] if net else []
 
@@ -76,7 +92,7 @@ class ModelRollout:
         scratch = [zeros((K, N, n)) for _ in range(3)] + [zeros((K, 2, widest))]
         self.ws = workspace(K, N, n, device, requires_grad=False, used_by="rollout")
         damping_dt = wp.float64(dt if implicit_damping else 0.0)
-        p, d = self.params, wp.float64(dt)
+        p, d, lin = self.params, wp.float64(dt), self.linear
         self._forward = wp.launch(
             kern.model_rollout_kernel, K,
             [dyn.model, p, lin, self.x0, self.tau, self.wrench, d, damping_dt, N, self.ws],
@@ -101,11 +117,7 @@ class ModelRollout:
         zeroth (frozen: f_hat(xr_i) as a known acceleration per stage, no Jacobian)."""
         if self.residual not in ("linear", "frozen"):
             return
-        x_ref = np.asarray(x_ref)[: self.N]
-        xr, f, jac = self._lin_views
-        xr[...] = x_ref
-        f[...], j = network_jacobian(self.net, x_ref)
-        jac[...] = j if self.residual == "linear" else 0.0
+        expand_residual(self._lin_views, self.net, x_ref, first_order=self.residual == "linear")
 
     def forward(self, x0, tau) -> np.ndarray:
         """States [K, N+1, 2n] from x0 [K, 2n] under the stage controls tau [K, N, n] (a view:
@@ -128,11 +140,13 @@ class StageLinearisation:
     """The one-stage map F of the prediction model and its Jacobians at N stage points:
     (x_next [N, 2n], A [N, 2n, 2n] = dF/dx, B [N, 2n, n] = dF/dv).
 
-    The nominal part is the rollout adjoint run backwards from each of the 2n outputs of each stage:
-    K = N * 2n one-stage samples in one forward and one adjoint launch (a row of [A_i B_i] per
-    sample). f_hat adds its acceleration after the nominal one, qd' = qd + dt (a + f_hat(x)),
-    q' = q + dt qd', so its Jacobian J(x_i) [n, 2n] (one batched numpy pass) enters as dt J on the
-    velocity rows and dt^2 J on the position rows; `net` is read at every call (it keeps learning).
+    The semi-implicit Euler step q' = q + dt qd' makes the position rows follow from the velocity
+    rows: [A B]_q = [I 0 0] + dt [A B]_qd. So the nominal part is the rollout adjoint run backwards
+    from each of the n velocity outputs of each stage: K = N n one-stage samples in one forward and
+    one adjoint launch (a velocity row of [A_i B_i] per sample). f_hat adds its acceleration after
+    the nominal one, qd' = qd + dt (a + f_hat(x)), so its Jacobian J(x_i) [n, 2n] (one batched numpy
+    pass) enters as dt J on the velocity rows (and dt^2 J on the position rows through them); `net`
+    is read at every call (it keeps learning).
     """
 
     def __init__(self, dyn: ArmDynamics, horizon: int, dt: float, net: UncertaintyNet | None = None,
@@ -141,26 +155,77 @@ class StageLinearisation:
             raise ShapeError(f"the learned model is for a {net.n}-joint arm, the dynamics have {dyn.n} joints")
         n = dyn.n
         self.N, self.n, self.dt, self.net = horizon, n, float(dt), net
-        self.model = ModelRollout(dyn, horizon * 2 * n, 1, dt, None, implicit_damping=implicit_damping)
-        self._seed = np.zeros((horizon * 2 * n, 2, 2 * n))
-        self._seed[np.arange(horizon * 2 * n), 1, np.tile(np.arange(2 * n), horizon)] = 1.0  # sample (i, j): output j
+        self.model = ModelRollout(dyn, horizon * n, 1, dt, None, implicit_damping=implicit_damping)
+        self._seed = np.zeros((horizon * n, 2, 2 * n))
+        self._seed[np.arange(horizon * n), 1, n + np.tile(np.arange(n), horizon)] = 1.0  # sample (i, j): qd'_j
+        self._position_rows = np.hstack([np.eye(n), np.zeros((n, 2 * n))])  # d q'/d(q, qd, v) without qd'
 
     def __call__(self, states, controls) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         N, n, dt = self.N, self.n, self.dt
         states = as_float64("states", states, (N, 2 * n))
         controls = as_float64("controls", controls, (N, n))
-        x = self.model.forward(np.repeat(states, 2 * n, axis=0), np.repeat(controls, 2 * n, axis=0)[:, None])
-        x_next = x[:: 2 * n, 1].copy()
+        x = self.model.forward(np.repeat(states, n, axis=0), np.repeat(controls, n, axis=0)[:, None])
+        x_next = x[::n, 1].copy()
         adj_x0, adj_tau = self.model.backward(self._seed)
-        A = adj_x0.reshape(N, 2 * n, 2 * n).copy()
-        B = adj_tau.reshape(N, 2 * n, n).copy()
+        velocity = np.concatenate([adj_x0.reshape(N, n, 2 * n), adj_tau.reshape(N, n, n)], axis=2)
         if self.net is not None:
             f, jac = network_jacobian(self.net, states)
             x_next[:, n:] += dt * f
             x_next[:, :n] += dt * dt * f
-            A[:, n:] += dt * jac
-            A[:, :n] += dt * dt * jac
-        return x_next, A, B
+            velocity[:, :, : 2 * n] += dt * jac
+        jacobian = np.concatenate([self._position_rows + dt * velocity, velocity], axis=1)  # [N, 2n, 3n]
+        return x_next, jacobian[:, :, : 2 * n], jacobian[:, :, 2 * n :]
+
+
+class FeedbackRollout:
+    """The closed-loop forward pass of a Gauss-Newton solver over `horizon` stages: from x0, with
+    u_i = clip(u_bar_i + a k_i + K_i (x_i - x_bar_i), lo_i, hi_i), for S step sizes a in one launch
+    (prediction_kernels.feedback_rollout_kernel). f_hat enters to first order about the nominal plan
+    (`expand`), as in `ModelRollout(residual="linear")`."""
+
+    def __init__(self, dyn: ArmDynamics, S: int, horizon: int, dt: float, net: UncertaintyNet | None = None,
+                 implicit_damping: bool | None = None):
+        if S < 1 or horizon < 1:
+            raise ShapeError(f"feedback rollout needs S >= 1 and horizon >= 1, got S={S}, horizon={horizon}")
+        if dyn.device != "cpu":
+            raise ShapeError(f"FeedbackRollout runs on the CPU device, got dynamics on {dyn.device!r}")
+        if implicit_damping is None:
+            implicit_damping = dyn.robot.implicit_damping
+        n, N, device = dyn.n, horizon, dyn.device
+        self.dyn, self.net, self.S, self.N, self.n, self.dt = dyn, net, S, N, n, float(dt)
+        self.linear, self._lin_views = linear_residual(N, n, device, net is not None)
+
+        def zeros(shape, dtype=wp.float64):
+            return wp.zeros(shape, dtype=dtype, device=device)
+
+        ins = [zeros(2 * n), zeros((N + 1, 2 * n)), zeros((N, n)), zeros((N, n)), zeros((N, n, 2 * n)), zeros(S),
+               zeros((N, n)), zeros((N, n))]
+        outs = [zeros((S, N, n)), zeros((S, N, n)), zeros((S, N, n)), zeros((S, N + 1, 2 * n))]
+        self.ws = workspace(S, N, n, device, requires_grad=False, used_by="rollout")
+        self._launch = wp.launch(
+            kern.feedback_rollout_kernel, S,
+            [dyn.model, self.linear, *ins, zeros((S, N, n), wp.spatial_vectord), wp.float64(dt),
+             wp.float64(dt if implicit_damping else 0.0), N, self.ws], outs, device=device, record_cmd=True)
+        (self._x0, self._x_bar, self._u_bar, self._k, self._gain, self._steps, self._lo, self._hi) = (
+            a.numpy() for a in ins)
+        self._tau, self._x = outs[0].numpy(), outs[3].numpy()
+
+    def set_bounds(self, lo, hi) -> None:
+        """The torque bounds [N, n] (or [n]) the controls are clipped to."""
+        self._lo[...], self._hi[...] = lo, hi
+
+    def expand(self, x_ref) -> None:
+        """f_hat to first order about the stage states x_ref [N(+1), 2n] (nothing without a net)."""
+        if self.net is not None:
+            expand_residual(self._lin_views, self.net, x_ref)
+
+    def __call__(self, x0, x_bar, u_bar, k, K, steps) -> tuple[np.ndarray, np.ndarray]:
+        """(states [S, N+1, 2n], controls [S, N, n]) for the S step sizes `steps` (views, overwritten
+        by the next call)."""
+        self._x0[...], self._x_bar[...], self._u_bar[...], self._k[...], self._gain[...] = x0, x_bar, u_bar, k, K
+        self._steps[...] = steps
+        self._launch.launch()
+        return self._x, self._tau
 
 
 def torch_bridge_rollout(dyn: ArmDynamics, net: UncertaintyNet | None, x0: torch.Tensor, tau: torch.Tensor,

@@ -140,3 +140,47 @@ def model_rollout_adjoint_kernel(
         rnea_reverse(model, x, qdd_nominal, wrench, ws, k, t, neg_lambda, adj_x, adj_wrench)
     for i in range(2 * n):
         adj_x0[k, i] = adj_x[k, 0, i]
+
+
+@wp.kernel
+def feedback_rollout_kernel(
+    model: ChainModel,
+    lin: LinearResidual,
+    x0: wp.array(dtype=wp.float64),  # [2n] the measured start
+    x_bar: wp.array2d(dtype=wp.float64),  # [T+1, 2n] the nominal plan
+    u_bar: wp.array2d(dtype=wp.float64),  # [T, n] its controls
+    feedforward: wp.array2d(dtype=wp.float64),  # [T, n] the step's open-loop part k_i
+    gain: wp.array3d(dtype=wp.float64),  # [T, n, 2n] the feedback K_i
+    steps: wp.array(dtype=wp.float64),  # [S] line-search step sizes, one sample each
+    u_lo: wp.array2d(dtype=wp.float64),  # [T, n] torque bounds per stage
+    u_hi: wp.array2d(dtype=wp.float64),
+    wrench: wp.array3d(dtype=wp.spatial_vectord),  # [S, T, n] zero
+    dt: wp.float64,
+    implicit_damping_dt: wp.float64,
+    horizon: int,
+    ws: Workspace,
+    tau: wp.array3d(dtype=wp.float64),  # [S, T, n] out: u_i = clip(u_bar_i + a k_i + K_i (x_i - x_bar_i))
+    qdd_nominal: wp.array3d(dtype=wp.float64),  # [S, T, n] out
+    f_hat: wp.array3d(dtype=wp.float64),  # [S, T, n] out
+    x: wp.array3d(dtype=wp.float64),  # [S, T+1, 2n] out
+):
+    """The closed-loop forward pass of iLQR/DDP: the new controls are computed stage by stage from
+    the states they produce (Li and Todorov 2004), one line-search step size per thread."""
+    k = wp.tid()
+    n = model.n
+    a = steps[k]
+    for i in range(2 * n):
+        x[k, 0, i] = x0[i]
+    for t in range(horizon):
+        for o in range(n):
+            u = u_bar[t, o] + a * feedforward[t, o]
+            for j in range(2 * n):
+                u += gain[t, o, j] * (x[k, t, j] - x_bar[t, j])
+            tau[k, t, o] = wp.min(wp.max(u, u_lo[t, o]), u_hi[t, o])
+        articulated_body_accelerations(model, x, tau, wrench, implicit_damping_dt, ws, k, t, qdd_nominal)
+        if lin.active != 0:
+            linear_residual(lin, x, k, t, n, f_hat)
+        for i in range(n):
+            qd_next = x[k, t, n + i] + dt * (qdd_nominal[k, t, i] + f_hat[k, t, i])
+            x[k, t + 1, n + i] = qd_next
+            x[k, t + 1, i] = x[k, t, i] + dt * qd_next

@@ -1,0 +1,132 @@
+"""The MPC's stage constraints as rows g(x) <= 0 with their Jacobians, for the Gauss-Newton solvers
+(METHOD section 6): the joint position and speed limits and the task-space half-spaces of
+`CostConfig.constraints`, each tightened by c (1 - rho^i) / (1 - rho) w_bar at stage i, and the
+torque limits as the stages' control bounds. The joint rows are the cost kernels' own
+(cost_kernels.stage_cost_kernel writes the same values; tests/planning/test_constraints.py checks
+it), split into two smooth rows for the speed; the task-space rows take the link poses from the
+Warp forward kinematics (one launch for every stage) and assemble the point Jacobians from them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.planning.cost import CostConfig, TaskConstraint, tightening
+from warp_dmpc.robots.model import RobotModel
+
+
+def constraint_point(robot: RobotModel, constraint: TaskConstraint) -> tuple[int, np.ndarray]:
+    """(link index, the point in that link's frame) of a constraint; its link may be the flange
+    site. An unknown link is refused naming the choices."""
+    point = np.asarray(constraint.point, dtype=np.float64)
+    if constraint.link == robot.flange_site:
+        return robot.flange_link, robot.flange_pos + robot.flange_rot @ point
+    return robot.link_index(constraint.link), point
+
+
+class StageConstraints:
+    """Rows g_c(x_i) <= 0 at stages 0 .. N of a plan, and the stages' torque bounds.
+
+    Rows, for the joints whose limit is finite: q_j <= q_max - c_q m, q_j >= q_min + c_q m,
+    qd_j <= qd_max - c_qd m, -qd_j <= qd_max - c_qd m; then one per task-space half-space,
+    offset - normal . p(q) + c m <= 0. `names` says which is which (for reports and errors)."""
+
+    def __init__(self, dyn, cost: CostConfig, horizon: int):
+        robot = dyn.robot
+        n = robot.n
+        self.dyn, self.robot, self.n, self.N = dyn, robot, n, horizon
+        self.margin = tightening(cost, np.arange(horizon + 1))  # [N+1] the tube's radius per stage
+        c_q, c_qd, c_tau = (cost.per_joint(name, n) for name in ("c_q", "c_qd", "c_tau"))
+        lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
+        speed = robot.velocity_limit
+        rows = []  # (state index, sign, limit, c, name): sign x[index] - limit + c m <= 0
+        for j in range(n):
+            name = robot.joint_names[j]
+            if np.isfinite(hi[j]):
+                rows.append((j, 1.0, hi[j], c_q[j], f"{name} upper position limit"))
+            if np.isfinite(lo[j]):
+                rows.append((j, -1.0, -lo[j], c_q[j], f"{name} lower position limit"))
+            if np.isfinite(speed[j]):
+                rows.append((n + j, 1.0, speed[j], c_qd[j], f"{name} speed limit"))
+                rows.append((n + j, -1.0, speed[j], c_qd[j], f"{name} speed limit (negative)"))
+        self._index = np.array([r[0] for r in rows], dtype=np.int64)
+        self._sign = np.array([r[1] for r in rows])
+        self._limit = np.array([r[2] for r in rows])
+        self._c = np.array([r[3] for r in rows])
+        self.names = [r[4] for r in rows]
+        self.task = []  # (link, point in its frame, unit normal, offset, c)
+        for i, constraint in enumerate(cost.constraints):
+            constraint.validate(f"cost.constraints[{i}]")
+            link, point = constraint_point(robot, constraint)
+            self.task.append((link, point, constraint.unit_normal, float(constraint.offset), constraint.tightening))
+            self.names.append(f"half-space {i} on {constraint.link}")
+        if self.task:
+            self._task_c = np.array([self._default_tightening(link, point, c_q) if c is None else c
+                                     for link, point, _, _, c in self.task])
+        self.m = len(self.names)
+        big = 1e9  # stands for "no limit"
+        tau = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, big)
+        self.torque_bound = tau[None] - c_tau[None] * self.margin[:horizon, None]  # [N, n]
+        if np.any(self.torque_bound <= 0):
+            raise ConfigError("infeasible limits: the tightening c_tau w_bar (1 - rho^i)/(1 - rho) uses up a torque limit")
+
+    def _default_tightening(self, link: int, point: np.ndarray, c_q: np.ndarray) -> float:
+        """sum over the joints before the point of c_q times the point's distance from their axis,
+        at the home pose: its displacement when each joint moves by c_q per unit of the tube."""
+        kin, axes, anchors = self._frames(self.robot.home_q[None])
+        p = kin.link_pos[0, link] + kin.link_rot[0, link] @ point
+        lever = np.cross(axes[0, : link + 1], p - anchors[0, : link + 1])
+        return float(np.sum(c_q[: link + 1] * np.linalg.norm(lever, axis=1)))
+
+    def _frames(self, q: np.ndarray):
+        """(Warp forward kinematics, joint axes [P, n, 3], points on them [P, n, 3]) in the world."""
+        kin = self.dyn.kinematics(q)
+        axes = np.einsum("pjab,jb->pja", kin.link_rot, self.robot.joint_axis)
+        anchors = kin.link_pos + np.einsum("pjab,jb->pja", kin.link_rot, self.robot.joint_anchor)
+        return kin, axes, anchors
+
+    def task_points(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions [P, T, 3], translational Jacobians [P, T, 3, n]) of the T constrained points at
+        the configurations q [P, n] (one forward-kinematics launch)."""
+        kin, axes, anchors = self._frames(q)
+        positions = np.empty((len(q), len(self.task), 3))
+        jac = np.zeros((len(q), len(self.task), 3, self.n))
+        for t, (link, point, _, _, _) in enumerate(self.task):
+            p = kin.link_pos[:, link] + kin.link_rot[:, link] @ point
+            positions[:, t] = p
+            lever = np.cross(axes[:, : link + 1], p[:, None] - anchors[:, : link + 1])  # [P, joints, 3]
+            jac[:, t, :, : link + 1] = lever.transpose(0, 2, 1)
+        return positions, jac
+
+    def evaluate(self, states: np.ndarray, jacobian: bool = True):
+        """g [..., N+1, m] (and dg/dx [..., N+1, m, 2n]) of plans states [..., N+1, 2n]."""
+        shape = states.shape[:-1]
+        x = states.reshape(-1, states.shape[-1])
+        stage = np.broadcast_to(np.arange(self.N + 1), shape).reshape(-1)
+        margin = self.margin[stage]
+        g_joint = self._sign * x[:, self._index] - self._limit + self._c * margin[:, None]
+        G = None
+        if jacobian:
+            G = np.zeros((len(x), self.m, 2 * self.n))
+            G[:, np.arange(len(self._index)), self._index] = self._sign
+        if self.task:
+            positions, jac = self.task_points(x[:, : self.n])
+            normals = np.array([t[2] for t in self.task])
+            offsets = np.array([t[3] for t in self.task])
+            g_task = offsets - np.einsum("ptk,tk->pt", positions, normals) + self._task_c * margin[:, None]
+            g = np.concatenate([g_joint, g_task], axis=1)
+            if jacobian:
+                G[:, len(self._index):, : self.n] = -np.einsum("ptkj,tk->ptj", jac, normals)
+        else:
+            g = g_joint
+        g = g.reshape(*shape, self.m)
+        return (g, G.reshape(*shape, self.m, 2 * self.n)) if jacobian else g
+
+    def check_start(self, x0: np.ndarray, tolerance: float = 1e-9) -> None:
+        """Refuse a start state that already violates an untightened constraint: no plan from it
+        can be feasible."""
+        g = self.evaluate(np.tile(x0, (self.N + 1, 1)), jacobian=False)[0]
+        if self.m and g.max() > tolerance:
+            c = int(np.argmax(g))
+            raise ConfigError(f"the start state violates the {self.names[c]} by {g[c]:.3g}: no feasible plan starts there")

@@ -1,0 +1,378 @@
+"""The robust tracking MPC solved by Gauss-Newton steps (METHOD section 6): constrained iLQR, the
+design of Crocoddyl's BoxFDDP and ALTRO. The torque limits are hard bounds of a box QP at every
+stage of the Riccati pass (Tassa, Mansard and Todorov 2014); the joint position and speed limits,
+the task-space half-spaces and the terminal set are rows g <= 0 of an augmented Lagrangian whose
+multipliers are updated when the inner problem is solved (Howell, Jackson and Manchester 2019),
+so they hold exactly at convergence, not as a penalty's compromise.
+
+The problem, over the controls v_0 .. v_{N-1} from the start x_0:
+
+  min  sum_{i<N} ||x_i - r_i||_Q^2 + ||v_i - u_i^r||_R^2 + ||x_N - c||_Q^2
+  s.t. x_{i+1} = F(x_i, v_i)                                    (nominal + f_hat, prediction.py)
+       |v_i| <= tau_max - c_tau m_i                               (box, hard)
+       g_j(x_i) + c_j m_i <= 0, i = 1 .. N                        (joint and task rows, constraints.py)
+       ||x_N - c||_P^2 <= (alpha - m_N)^2                         (terminal set)
+
+with m_i = (1 - rho^i) / (1 - rho) w_bar the tube's radius, u^r the reference's own feedforward
+torques (the controls under which the model follows it, so a feasible reference is the optimum),
+and the terminal set centred on the reference's last state with its joint angles projected into
+the tightened position limits (c: a trajectory-tracking terminal ingredient, in place of the
+artificial steady setpoint, which a moving reference's end never is).
+
+One iteration: the warm start's closed-loop rollout, the stage Jacobians of the dynamics and
+constraints (one batched launch each), the Riccati pass in numpy, and a batch of line-search step
+sizes in one closed-loop rollout launch. Each solve reports its iterations, the KKT stationarity
+residual, the largest violation and its time by phase.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
+from warp_dmpc.dynamics.arm import as_float64
+from warp_dmpc.planning.base import SolveResult
+from warp_dmpc.planning.constraints import StageConstraints
+from warp_dmpc.planning.cost import CostConfig, check_feasible, terminal_metric
+from warp_dmpc.planning.prediction import FeedbackRollout, StageLinearisation, reference_feedforward, steady_torque
+from warp_dmpc.robots.model import RobotModel
+
+
+@dataclass(frozen=True)
+class ILQRConfig:
+    """The Gauss-Newton MPC's horizon, budget and tolerances."""
+
+    horizon: int = 30  # N stages
+    dt_mpc: float = 0.01  # s per stage, a multiple of the control step
+    iterations: int = 1  # Gauss-Newton iterations per replan at most (1: real-time iteration, warm-started)
+    tolerance: float = 1e-6  # a solve stops when the relative KKT stationarity and the largest violation are below
+    line_search: int = 4  # step sizes 1, 1/2, ... tried in one launch
+    penalty_growth: float = 10.0  # mu grows by this when a multiplier update shrank the violation less than 4x
+    penalty_max: float = 1e12
+    regularisation: float = 1e-9  # on Quu, relative to its largest diagonal entry (grows on a failed step)
+
+    def validate(self, where: str = "ilqr") -> None:
+        for name in ("horizon", "iterations", "line_search"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{where}.{name}: must be an integer >= 1, got {value!r}")
+        if self.line_search > 16:
+            raise ConfigError(f"{where}.line_search: at most 16 step sizes, got {self.line_search}")
+        check_positive(where, dt_mpc=self.dt_mpc, tolerance=self.tolerance, penalty_max=self.penalty_max)
+        if not self.tolerance < 1:
+            raise ConfigError(f"{where}.tolerance: must be in (0, 1), got {self.tolerance}")
+        if not (np.isfinite(self.penalty_growth) and self.penalty_growth > 1):
+            raise ConfigError(f"{where}.penalty_growth: must be > 1, got {self.penalty_growth}")
+        if not (np.isfinite(self.regularisation) and 0 <= self.regularisation < 1):
+            raise ConfigError(f"{where}.regularisation: must be in [0, 1), got {self.regularisation}")
+
+    def check_steps(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "ilqr") -> None:
+        """dt_mpc a multiple of the robot's plant step (and of the control step, when given)."""
+        for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
+            if step is not None:
+                multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
+
+
+MAX_MULTIPLIER_UPDATES = 30  # per solve: the method of multipliers converges linearly, fast at a large mu
+
+
+def _psi(g, lam, mu):
+    """The augmented Lagrangian term of g <= 0 (cost_kernels.lagrangian_term's twin)."""
+    over = np.maximum(lam + mu * g, 0.0)
+    return 0.5 * (over * over - lam * lam) / mu
+
+
+class ConstrainedILQR:
+    """Constrained iLQR on the Warp prediction model (module docstring). `net`: f_hat (shared,
+    read at every solve), or None for the nominal model."""
+
+    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: ILQRConfig = ILQRConfig(), net=None,
+                 dt_ctrl: float | None = None):
+        robot = dyn.robot
+        solver.validate()
+        solver.check_steps(robot, dt_ctrl)
+        cost.validate()
+        check_feasible(robot, cost, solver.horizon)
+        if net is not None and net.n != robot.n:
+            raise ConfigError(f"the learned model is for a {net.n}-joint arm, {robot.name} has {robot.n} joints")
+        n, N = robot.n, solver.horizon
+        self.dyn, self.robot, self.n, self.net = dyn, robot, n, net
+        self.solver, self.cost_config = solver, cost
+        self.N = self.horizon = N
+        self.dt_mpc = solver.dt_mpc
+        self.constraints = StageConstraints(dyn, cost, N)
+        self.linearisation = StageLinearisation(dyn, N, solver.dt_mpc, net)
+        self.rollout = FeedbackRollout(dyn, solver.line_search, N, solver.dt_mpc, net)
+        self.warm_rollout = FeedbackRollout(dyn, 1, N, solver.dt_mpc, net)
+        bound = self.constraints.torque_bound
+        for r in (self.rollout, self.warm_rollout):
+            r.set_bounds(-bound, bound)
+        self.bound = bound
+        self.steps = 0.5 ** np.arange(solver.line_search)
+        self.Q = np.concatenate([np.full(n, cost.q_weight), np.full(n, cost.qd_weight)])
+        self.R = np.full(n, cost.r_weight)
+        p_q, p_qd, p_x = terminal_metric(cost)
+        eye = np.eye(n)
+        self.P = np.block([[p_q * eye, p_x * eye], [p_x * eye, p_qd * eye]])
+        margin_N = self.constraints.margin[N]
+        self.terminal_radius = cost.alpha - margin_N
+        c_q = cost.per_joint("c_q", n)
+        self._centre_lo = robot.joint_range[:, 0] + c_q * margin_N
+        self._centre_hi = robot.joint_range[:, 1] - c_q * margin_N
+        self.reset(robot.home_q)
+
+    def reset(self, q) -> None:
+        """Start over from holding q: the steady torque at every stage, no gains, no multipliers."""
+        q = np.asarray(q, dtype=np.float64)
+        n, N, m = self.n, self.N, self.constraints.m
+        self.u = np.tile(np.clip(steady_torque(self.dyn, self.net, q[None])[0], -self.bound[0], self.bound[0]), (N, 1))
+        self.K = np.zeros((N, n, 2 * n))
+        self.x_bar = np.tile(np.concatenate([q, np.zeros(n)]), (N + 1, 1))
+        self.lam = np.zeros((N + 1, m))
+        self.lam_terminal = 0.0
+        self.mu, self.mu_terminal = self.cost_config.mu, self.cost_config.terminal_mu
+        self._fresh = True
+
+    def expand_about(self, states) -> None:
+        """Nothing to do: the solver linearises about its own iterates."""
+
+    # -- the problem's pieces -------------------------------------------------------------------
+
+    def _centre(self, reference):
+        c = reference[-1].copy()
+        c[: self.n] = np.clip(c[: self.n], self._centre_lo, self._centre_hi)
+        return c
+
+    def _merit(self, x, u, reference, ur, centre):
+        """The augmented Lagrangian [S] of plans x [S, N+1, 2n], u [S, N, n]; and (the tracking cost
+        [S], stage constraint values [S, N+1, m], terminal constraint [S])."""
+        d = x - reference[None]
+        d[:, -1] = x[:, -1] - centre
+        track = np.einsum("sij,j,sij->s", d, self.Q, d)
+        du = u - ur[None]
+        track = track + np.einsum("sij,j,sij->s", du, self.R, du)
+        g = self.constraints.evaluate(x, jacobian=False)
+        e = x[:, -1] - centre
+        g_terminal = np.einsum("si,ij,sj->s", e, self.P, e) - self.terminal_radius ** 2
+        merit = track + _psi(g[:, 1:], self.lam[None, 1:], self.mu).sum((1, 2))
+        merit = merit + _psi(g_terminal, self.lam_terminal, self.mu_terminal)
+        return merit, track, g, g_terminal
+
+    def _derivatives(self, x, u, reference, ur, centre):
+        """The Gauss-Newton model of the merit: (lx [N+1, 2n], lxx [N+1, 2n, 2n], lu [N, n]),
+        luu = 2 R; and (g [N+1, m], terminal g)."""
+        N = self.N
+        d = x - reference
+        d[-1] = x[-1] - centre
+        lx = 2 * self.Q * d
+        lxx = np.tile(np.diag(2 * self.Q), (N + 1, 1, 1))
+        lu = 2 * self.R * (u - ur)
+        g, G = self.constraints.evaluate(x)
+        nu = np.maximum(self.lam + self.mu * g, 0.0)
+        nu[0] = 0.0  # the start is not the plan's to choose
+        active = (nu > 0).astype(np.float64)
+        lx += np.einsum("imk,im->ik", G, nu)
+        lxx += self.mu * np.einsum("imk,im,iml->ikl", G, active, G)
+        e = x[-1] - centre
+        g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
+        nu_t = max(self.lam_terminal + self.mu_terminal * g_terminal, 0.0)
+        if nu_t > 0:
+            grad = 2 * self.P @ e
+            lx[-1] += nu_t * grad
+            lxx[-1] += self.mu_terminal * np.outer(grad, grad) + nu_t * 2 * self.P
+        return lx, lxx, lu, g, g_terminal
+
+    def _kkt(self, A, B, lx, lu, u):
+        """(relative KKT stationarity, costates [N+1, 2n]) of the merit at the current plan: the
+        gradient in each control, zero where a bound holds it back, relative to the larger of 1
+        and the gradient's terms."""
+        N = self.N
+        p = np.empty_like(lx)
+        p[N] = lx[N]
+        grad = np.empty_like(lu)
+        for i in range(N - 1, -1, -1):
+            push = B[i].T @ p[i + 1]
+            grad[i] = lu[i] + push
+            p[i] = lx[i] + A[i].T @ p[i + 1]
+        scale = max(1.0, float(np.abs(lu).max()), float(np.abs(grad - lu).max()))
+        at_upper = u >= self.bound - 1e-9
+        at_lower = u <= -self.bound + 1e-9
+        residual = np.where((at_upper & (grad < 0)) | (at_lower & (grad > 0)), 0.0, grad)
+        return float(np.abs(residual).max()) / scale, p
+
+    def _box_step(self, Quu, Qu, Qux, lo, hi):
+        """(k, K) of min 0.5 du' Quu du + Qu' du within lo <= du <= hi, by projected Newton
+        (Tassa et al. 2014); K is zero in the rows the bounds hold."""
+        sol = np.linalg.solve(Quu, -np.column_stack([Qu, Qux]))
+        k = sol[:, 0]
+        if np.all((k >= lo - 1e-12) & (k <= hi + 1e-12)):
+            return k, sol[:, 1:]
+        du = np.clip(k, lo, hi)
+        free = np.ones(len(k), dtype=bool)
+        for _ in range(20):
+            grad = Qu + Quu @ du
+            clamped = ((du <= lo + 1e-12) & (grad > 0)) | ((du >= hi - 1e-12) & (grad < 0))
+            free = ~clamped
+            if not free.any():
+                break
+            step = np.zeros_like(du)
+            step[free] = -np.linalg.solve(Quu[np.ix_(free, free)], grad[free])
+            value = 0.5 * du @ Quu @ du + Qu @ du
+            for a in (1.0, 0.5, 0.25, 0.1, 0.01):
+                trial = np.clip(du + a * step, lo, hi)
+                if 0.5 * trial @ Quu @ trial + Qu @ trial <= value + 1e-14 * abs(value):
+                    break
+            moved = np.abs(trial - du).max()
+            du = trial
+            if moved < 1e-12:
+                break
+        K = np.zeros_like(Qux)
+        if free.any():
+            K[free] = -np.linalg.solve(Quu[np.ix_(free, free)], Qux[free])
+        return du, K
+
+    def _backward(self, A, B, lx, lxx, lu, reg):
+        """The Riccati pass: (k [N, n], K [N, n, 2n], expected decrease of a full step)."""
+        N, n = self.N, self.n
+        k, K = np.empty((N, n)), np.empty((N, n, 2 * n))
+        Vx, Vxx = lx[N], lxx[N]
+        luu = np.diag(2 * self.R)
+        expected = 0.0
+        for i in range(N - 1, -1, -1):
+            Ai, Bi = A[i], B[i]
+            VA, VB = Vxx @ Ai, Vxx @ Bi
+            Qx = lx[i] + Ai.T @ Vx
+            Qu = lu[i] + Bi.T @ Vx
+            Qxx = lxx[i] + Ai.T @ VA
+            Quu = luu + Bi.T @ VB
+            Qux = Bi.T @ VA
+            Quu = Quu + reg * Quu.diagonal().max() * np.eye(n)
+            ki, Ki = self._box_step(Quu, Qu, Qux, -self.bound[i] - self.u[i], self.bound[i] - self.u[i])
+            k[i], K[i] = ki, Ki
+            KQuu = Ki.T @ Quu
+            Vx = Qx + KQuu @ ki + Ki.T @ Qu + Qux.T @ ki
+            Vxx = Qxx + KQuu @ Ki + Ki.T @ Qux + Qux.T @ Ki
+            Vxx = 0.5 * (Vxx + Vxx.T)
+            expected += ki @ Qu + 0.5 * ki @ Quu @ ki
+        return k, K, expected
+
+    # -- the solve ------------------------------------------------------------------------------
+
+    def solve(self, x0, reference, adjoint: bool = False) -> SolveResult:
+        """Plan from x0 [2n] along reference [N+1, 2n] (stage times). adjoint: also return the
+        costates dJ/dx_i at the plan."""
+        clock = time.perf_counter
+        start = clock()
+        n, N, cfg = self.n, self.N, self.solver
+        x0 = as_float64("x0", x0, (2 * n,))
+        reference = as_float64("reference", reference, (N + 1, 2 * n))
+        timing = dict.fromkeys(("rollout", "linearise", "backward", "forward", "update"), 0.0)
+
+        def tick(name, since):
+            now = clock()
+            timing[name] += now - since
+            return now
+
+        t = clock()
+        ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.bound[0])
+        centre = self._centre(reference)
+        if self._fresh:
+            self.u[...] = ur
+            self._fresh = False
+        else:
+            self.u[-1] = ur[-1]
+        # the warm start from the measured x0: the shifted plan under its own feedback
+        self.warm_rollout.expand(self.x_bar)
+        xs, us = self.warm_rollout(x0, self.x_bar, self.u, np.zeros((N, n)), self.K, np.zeros(1))
+        x, u = xs[0].copy(), us[0].copy()
+        self.u[...] = u
+        merit, track, g, g_terminal = (a[0] for a in self._merit(x[None], u[None], reference, ur, centre))
+        t = tick("rollout", t)
+        fault, iterations, updates, reg = "", 0, 0, cfg.regularisation
+        stationarity, p, A, B = np.inf, None, None, None
+        violation_before = np.inf
+        while True:
+            if A is None:  # the dynamics' Jacobians at a new point
+                self.rollout.expand(x)
+                _, A, B = self.linearisation(x[:-1], u)
+            lx, lxx, lu, g, g_terminal = self._derivatives(x, u, reference, ur, centre)
+            stationarity, p = self._kkt(A, B, lx, lu, u)
+            violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
+            t = tick("linearise", t)
+            if not (np.isfinite(stationarity) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+                fault = f"non-finite linearisation at iteration {iterations}"
+                break
+            if stationarity <= cfg.tolerance:
+                if violation <= cfg.tolerance or updates >= MAX_MULTIPLIER_UPDATES:
+                    break
+                # the augmented Lagrangian's inner problem is solved: its multipliers next
+                self._update_multipliers(g, g_terminal, violation, violation_before)
+                violation_before, updates = violation, updates + 1
+                merit = float(self._merit(x[None], u[None], reference, ur, centre)[0][0])
+                t = tick("update", t)
+                continue
+            if iterations == cfg.iterations:
+                break
+            k, K, expected = self._backward(A, B, lx, lxx, lu, reg)
+            t = tick("backward", t)
+            xs, us = self.rollout(x0, x, u, k, K, self.steps)
+            merits, tracks, _, _ = self._merit(xs, us, reference, ur, centre)
+            t = tick("forward", t)
+            iterations += 1
+            ok = np.isfinite(merits) & (merits <= merit + 1e-4 * self.steps * min(expected, 0.0))
+            if not ok.any():
+                if not np.all(np.isfinite(merits)):
+                    fault = f"non-finite rollout at iteration {iterations}"
+                    break
+                reg = max(10 * reg, 1e-8)  # a failed step: closer to gradient descent next time
+                continue
+            s = int(np.argmax(ok))
+            x, u = xs[s].copy(), us[s].copy()
+            merit, track = float(merits[s]), float(tracks[s])
+            self.u[...], self.K[...] = u, K
+            reg = max(reg / 10, cfg.regularisation)
+            A = None
+        if cfg.iterations == 1 and not fault and stationarity > cfg.tolerance:
+            # real-time iteration: the multipliers move once per replan, from the plan it hands over
+            g = self.constraints.evaluate(x, jacobian=False)
+            e = x[-1] - centre
+            g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
+            self._update_multipliers(g, g_terminal, np.inf, np.inf)
+            tick("update", t)
+        g = self.constraints.evaluate(x, jacobian=False)
+        e = x[-1] - centre
+        terminal_violation = float(np.sqrt(e @ self.P @ e) + self.constraints.margin[N] - self.cost_config.alpha)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            fault = fault or "non-finite plan"
+        result = SolveResult(
+            control=u[0].copy(), state=x[1].copy(), plan=x, controls=u.copy(), setpoint=centre, cost=float(track),
+            violation=float(g[1:].max(initial=-np.inf)) if self.constraints.m else -np.inf,
+            terminal_violation=terminal_violation, seconds=0.0, timing=timing, fault=fault,
+            adjoint=p.copy() if (adjoint and p is not None) else None, iterations=iterations,
+            stationarity=float(stationarity),
+        )
+        if fault:
+            self.reset(x0[:n])
+        else:  # warm start: everything shifted by a stage
+            self.x_bar = np.vstack([x[1:], x[-1:]])
+            self.u[:-1] = u[1:]
+            self.K[:-1] = self.K[1:].copy()
+            self.lam[:-1] = self.lam[1:].copy()
+        result.seconds = clock() - start
+        return result
+
+    def _terminal_excess(self, g_terminal: float) -> float:
+        """How far the plan's end lies outside the (tightened) terminal set, in P-norm."""
+        return float(np.sqrt(max(g_terminal + self.terminal_radius ** 2, 0.0)) - self.terminal_radius)
+
+    def _update_multipliers(self, g, g_terminal, violation, violation_before) -> None:
+        """lambda <- max(0, lambda + mu g); mu grows when the violation did not shrink 4x."""
+        self.lam = np.maximum(self.lam + self.mu * g, 0.0)
+        self.lam[0] = 0.0
+        self.lam_terminal = max(self.lam_terminal + self.mu_terminal * g_terminal, 0.0)
+        if np.isfinite(violation_before) and violation > 0.25 * violation_before:
+            self.mu = min(self.mu * self.solver.penalty_growth, self.solver.penalty_max)
+            self.mu_terminal = min(self.mu_terminal * self.solver.penalty_growth, self.solver.penalty_max)
