@@ -32,6 +32,7 @@ from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.planning.ilqr import ILQRConfig
 from warp_dmpc.planning.mppi import MPPIConfig
 from warp_dmpc.planning.registry import PLANNERS, build_planner
 
@@ -43,8 +44,9 @@ class CascadeConfig:
 
     kind: ClassVar[str] = "cascade"
 
-    planner: str = "gradient"  # the gradient MPC, or MPPI on the same rollout and cost kernels
+    planner: str = "ilqr"  # constrained iLQR (Gauss-Newton, converged); the gradient MPC (Adam) or MPPI
     cost: CostConfig = field(default_factory=CostConfig)
+    ilqr: ILQRConfig = field(default_factory=ILQRConfig)
     # The plan is the inner loop's x_d: Adam's steps dither its accelerations by about the step
     # size, a ripple the inner loop cannot follow; 10x finer steps than the MPC alone takes tracked
     # 2-6x more precisely on the UR5e's six scenarios (README, the cascade's precision)
@@ -63,12 +65,17 @@ class CascadeConfig:
     # the means of the steps on either side. False: speeds taken as instantaneous
 
     @property
+    def planner_settings(self):
+        """The chosen planner's settings (ilqr, solver or mppi)."""
+        return {"ilqr": self.ilqr, "gradient": self.solver, "mppi": self.mppi}[self.planner]
+
+    @property
     def dt_mpc(self) -> float:
-        return self.solver.dt_mpc if self.planner == "gradient" else self.mppi.dt_mpc
+        return self.planner_settings.dt_mpc
 
     @property
     def horizon(self) -> int:
-        return self.solver.horizon if self.planner == "gradient" else self.mppi.horizon
+        return self.planner_settings.horizon
 
     def validate(self, where: str = "controller") -> None:
         if self.replan_from not in ("desired", "measured"):
@@ -79,6 +86,7 @@ class CascadeConfig:
             raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
         self.cost.validate(f"{where}.cost")
         self.solver.validate(f"{where}.solver")
+        self.ilqr.validate(f"{where}.ilqr")
         self.mppi.validate(f"{where}.mppi")
         self.inner.validate(f"{where}.inner")
         if self.inner.network.mode != "residual":
@@ -94,6 +102,8 @@ class CascadeStats:
     violation: list[float] = field(default_factory=list)  # largest tightened stage-constraint value of each plan
     terminal_violation: list[float] = field(default_factory=list)
     cost: list[float] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)  # the solver's steps per replan
+    stationarity: list[float] = field(default_factory=list)  # relative KKT stationarity (nan: not measured)
     resets: int = 0  # replans from the measurement because it left the tube
     faults: int = 0  # solves that stopped on a non-finite value (the previous plan went on)
 
@@ -110,6 +120,9 @@ class CascadeStats:
             # the terminal set is a soft penalty: how often a plan's end lay outside it
             "plans_outside_terminal_set": int(np.sum(np.asarray(self.terminal_violation) > 1e-9)),
             "worst_terminal_violation": float(np.max(self.terminal_violation)) if self.terminal_violation else float("nan"),
+            "iterations_mean": float(np.mean(self.iterations)) if self.iterations else float("nan"),
+            "stationarity_p99": (float(np.nanpercentile(self.stationarity, 99))
+                                 if np.isfinite(self.stationarity).any() else float("nan")),
             "tube_resets": self.resets,
             "solver_faults": self.faults,
         }
@@ -129,8 +142,7 @@ class CascadeController:
         self.dyn, self.config, self.n = dyn, config, robot.n
         self.inner = AdaptiveDynamicInversion(dyn, config.inner, dt=self.dt, seed=seed, fhat=fhat)
         net = self.inner.net if (config.learned_plan and config.inner.adapt) else None
-        settings = config.solver if config.planner == "gradient" else config.mppi
-        self.planner = build_planner(config.planner, dyn, config.cost, settings, net=net, dt_ctrl=self.dt,
+        self.planner = build_planner(config.planner, dyn, config.cost, config.planner_settings, net=net, dt_ctrl=self.dt,
                                      value_term=value_term)
         self.reference: JointReference | None = None
         self.stats = CascadeStats()
@@ -182,6 +194,8 @@ class CascadeController:
         st.violation.append(result.violation)
         st.terminal_violation.append(result.terminal_violation)
         st.cost.append(result.cost)
+        st.iterations.append(result.iterations)
+        st.stationarity.append(result.stationarity)
         self._plan = FollowedPlan(k, result.plan.copy(), knot_velocities(result.plan, speed, self.config.euler_velocities),
                                   self.dt, self.config.dt_mpc)
 

@@ -97,7 +97,8 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     every = configure(config.controller, network)
     if value is not None:
         deep = every["deep-mpc"]
-        every["deep-mpc"] = replace(deep, solver=replace(deep.solver, horizon=value[1]))
+        # V_hat's term serves the gradient planner, at the horizon V_hat was trained at
+        every["deep-mpc"] = replace(deep, planner="gradient", solver=replace(deep.solver, horizon=value[1]))
     configs = {name: every[name] for name in config.names()}
     return net, configs, {"deep-mpc": value[0]} if value is not None and "deep-mpc" in configs else {}
 

@@ -195,6 +195,7 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
         every = presets()  # the baselines at the settings `dmpc evaluate` uses
         controllers = {
             "cascade": every["deep-mpc"],
+            "cascade, adam planner": replace(every["deep-mpc"], planner="gradient"),  # the previous design
             "mpc, no adaptation": every["mpc"],
             "mppi + adaptive inner": every["mppi"],
             "cascade, f_hat in plan": replace(every["deep-mpc"], learned_plan=True,

@@ -44,4 +44,5 @@ class SolveResult:
     adjoint: np.ndarray | None = None  # [N+1, 2n] dJ/dx_i along the plan (solve(adjoint=True)): the
     # gradient of the cost-to-go from each stage, the value function's Sobolev target
     iterations: int = 0  # the solver's steps in this solve
-    stationarity: float = float("nan")  # relative KKT stationarity at the plan (nan: not measured)
+    stationarity: float = float("nan")  # relative KKT stationarity at the solve's last linearisation
+    # point (the returned plan once converged; its warm start after one real-time iteration); nan: not measured

@@ -31,9 +31,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
 from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
 from warp_dmpc.dynamics.arm import as_float64
+from warp_dmpc.planning import riccati_kernels as kern
 from warp_dmpc.planning.base import SolveResult
 from warp_dmpc.planning.constraints import StageConstraints
 from warp_dmpc.planning.cost import CostConfig, check_feasible, terminal_metric
@@ -85,6 +87,54 @@ def _psi(g, lam, mu):
     return 0.5 * (over * over - lam * lam) / mu
 
 
+class RiccatiPass:
+    """The backward passes of the Gauss-Newton solver as Warp launches (riccati_kernels.py), with
+    numpy views of their inputs and outputs (writing the views is the whole transfer)."""
+
+    def __init__(self, N: int, n: int, device: str = "cpu"):
+        nx = 2 * n
+
+        def zeros(shape, dtype=wp.float64):
+            return wp.zeros(shape, dtype=dtype, device=device)
+
+        self.inputs = dict(A=zeros((N, nx, nx)), B=zeros((N, nx, n)), lx=zeros((N + 1, nx)),
+                           lxx=zeros((N + 1, nx, nx)), lu=zeros((N, n)), luu=zeros(n), du_lo=zeros((N, n)),
+                           du_hi=zeros((N, n)))
+        scratch = [zeros((1, nx)), zeros((nx, nx)), zeros((nx, nx)), zeros((nx, n)), zeros((1, nx)), zeros((1, n)),
+                   zeros((nx, nx)), zeros((n, n)), zeros((n, nx)), zeros((n, n)), zeros((4, n)),
+                   zeros(n, wp.int32)]
+        self.k, self.K, self.expected = zeros((N, n)), zeros((N, n, nx)), zeros(1)
+        self.p, self.push, self.grad = zeros((N + 1, nx)), zeros((N, n)), zeros((N, n))
+        i = self.inputs
+        self._reg = wp.float64(0.0)
+        self._riccati_args = [i["A"], i["B"], i["lx"], i["lxx"], i["lu"], i["luu"], i["du_lo"], i["du_hi"]]
+        self._riccati_rest = [N, *scratch]
+        self._riccati_out = [self.k, self.K, self.expected]
+        self._costate = wp.launch(kern.costate_kernel, 1, [i["A"], i["B"], i["lx"], i["lu"], N],
+                                  [self.p, self.push, self.grad], device=device, record_cmd=True)
+        self._launches: dict[float, object] = {}  # one recorded launch per regularisation value
+        self.device = device
+        self.view = {name: a.numpy() for name, a in i.items()}
+        self.out = {name: a.numpy() for name, a in (("k", self.k), ("K", self.K), ("expected", self.expected),
+                                                     ("p", self.p), ("push", self.push), ("grad", self.grad))}
+
+    def riccati(self, reg: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(k [N, n], K [N, n, 2n], the predicted change of a full step) from the inputs' views."""
+        launch = self._launches.get(reg)
+        if launch is None:
+            launch = wp.launch(kern.riccati_kernel, 1, [*self._riccati_args, wp.float64(reg), *self._riccati_rest],
+                               self._riccati_out, device=self.device, record_cmd=True)
+            if len(self._launches) < 32:
+                self._launches[reg] = launch
+        launch.launch()
+        return self.out["k"], self.out["K"], float(self.out["expected"][0])
+
+    def costates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p [N+1, 2n], B' p [N, n], dJ/du [N, n]) from the inputs' views."""
+        self._costate.launch()
+        return self.out["p"], self.out["push"], self.out["grad"]
+
+
 class ConstrainedILQR:
     """Constrained iLQR on the Warp prediction model (module docstring). `net`: f_hat (shared,
     read at every solve), or None for the nominal model."""
@@ -112,8 +162,10 @@ class ConstrainedILQR:
             r.set_bounds(-bound, bound)
         self.bound = bound
         self.steps = 0.5 ** np.arange(solver.line_search)
+        self.passes = RiccatiPass(N, n, dyn.device)
         self.Q = np.concatenate([np.full(n, cost.q_weight), np.full(n, cost.qd_weight)])
         self.R = np.full(n, cost.r_weight)
+        self.passes.view["luu"][...] = 2 * self.R
         p_q, p_qd, p_x = terminal_metric(cost)
         eye = np.eye(n)
         self.P = np.block([[p_q * eye, p_x * eye], [p_x * eye, p_qd * eye]])
@@ -175,7 +227,7 @@ class ConstrainedILQR:
         nu[0] = 0.0  # the start is not the plan's to choose
         active = (nu > 0).astype(np.float64)
         lx += np.einsum("imk,im->ik", G, nu)
-        lxx += self.mu * np.einsum("imk,im,iml->ikl", G, active, G)
+        lxx += np.matmul(G.transpose(0, 2, 1) * (self.mu * active)[:, None, :], G)
         e = x[-1] - centre
         g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
         nu_t = max(self.lam_terminal + self.mu_terminal * g_terminal, 0.0)
@@ -185,79 +237,29 @@ class ConstrainedILQR:
             lxx[-1] += self.mu_terminal * np.outer(grad, grad) + nu_t * 2 * self.P
         return lx, lxx, lu, g, g_terminal
 
-    def _kkt(self, A, B, lx, lu, u):
-        """(relative KKT stationarity, costates [N+1, 2n]) of the merit at the current plan: the
+    def _load(self, A, B, lx, lxx, lu) -> None:
+        v = self.passes.view
+        v["A"][...], v["B"][...], v["lx"][...], v["lxx"][...], v["lu"][...] = A, B, lx, lxx, lu
+
+    def _kkt(self, u):
+        """(relative KKT stationarity, costates [N+1, 2n]) of the merit at the loaded plan: the
         gradient in each control, zero where a bound holds it back, relative to the larger of 1
-        and the gradient's terms."""
-        N = self.N
-        p = np.empty_like(lx)
-        p[N] = lx[N]
-        grad = np.empty_like(lu)
-        for i in range(N - 1, -1, -1):
-            push = B[i].T @ p[i + 1]
-            grad[i] = lu[i] + push
-            p[i] = lx[i] + A[i].T @ p[i + 1]
-        scale = max(1.0, float(np.abs(lu).max()), float(np.abs(grad - lu).max()))
+        and the gradient's terms (lu and B' p)."""
+        p, push, grad = self.passes.costates()
+        lu = self.passes.view["lu"]
+        scale = max(1.0, float(np.abs(lu).max()), float(np.abs(push).max()))
         at_upper = u >= self.bound - 1e-9
         at_lower = u <= -self.bound + 1e-9
         residual = np.where((at_upper & (grad < 0)) | (at_lower & (grad > 0)), 0.0, grad)
         return float(np.abs(residual).max()) / scale, p
 
-    def _box_step(self, Quu, Qu, Qux, lo, hi):
-        """(k, K) of min 0.5 du' Quu du + Qu' du within lo <= du <= hi, by projected Newton
-        (Tassa et al. 2014); K is zero in the rows the bounds hold."""
-        sol = np.linalg.solve(Quu, -np.column_stack([Qu, Qux]))
-        k = sol[:, 0]
-        if np.all((k >= lo - 1e-12) & (k <= hi + 1e-12)):
-            return k, sol[:, 1:]
-        du = np.clip(k, lo, hi)
-        free = np.ones(len(k), dtype=bool)
-        for _ in range(20):
-            grad = Qu + Quu @ du
-            clamped = ((du <= lo + 1e-12) & (grad > 0)) | ((du >= hi - 1e-12) & (grad < 0))
-            free = ~clamped
-            if not free.any():
-                break
-            step = np.zeros_like(du)
-            step[free] = -np.linalg.solve(Quu[np.ix_(free, free)], grad[free])
-            value = 0.5 * du @ Quu @ du + Qu @ du
-            for a in (1.0, 0.5, 0.25, 0.1, 0.01):
-                trial = np.clip(du + a * step, lo, hi)
-                if 0.5 * trial @ Quu @ trial + Qu @ trial <= value + 1e-14 * abs(value):
-                    break
-            moved = np.abs(trial - du).max()
-            du = trial
-            if moved < 1e-12:
-                break
-        K = np.zeros_like(Qux)
-        if free.any():
-            K[free] = -np.linalg.solve(Quu[np.ix_(free, free)], Qux[free])
-        return du, K
-
-    def _backward(self, A, B, lx, lxx, lu, reg):
-        """The Riccati pass: (k [N, n], K [N, n, 2n], expected decrease of a full step)."""
-        N, n = self.N, self.n
-        k, K = np.empty((N, n)), np.empty((N, n, 2 * n))
-        Vx, Vxx = lx[N], lxx[N]
-        luu = np.diag(2 * self.R)
-        expected = 0.0
-        for i in range(N - 1, -1, -1):
-            Ai, Bi = A[i], B[i]
-            VA, VB = Vxx @ Ai, Vxx @ Bi
-            Qx = lx[i] + Ai.T @ Vx
-            Qu = lu[i] + Bi.T @ Vx
-            Qxx = lxx[i] + Ai.T @ VA
-            Quu = luu + Bi.T @ VB
-            Qux = Bi.T @ VA
-            Quu = Quu + reg * Quu.diagonal().max() * np.eye(n)
-            ki, Ki = self._box_step(Quu, Qu, Qux, -self.bound[i] - self.u[i], self.bound[i] - self.u[i])
-            k[i], K[i] = ki, Ki
-            KQuu = Ki.T @ Quu
-            Vx = Qx + KQuu @ ki + Ki.T @ Qu + Qux.T @ ki
-            Vxx = Qxx + KQuu @ Ki + Ki.T @ Qux + Qux.T @ Ki
-            Vxx = 0.5 * (Vxx + Vxx.T)
-            expected += ki @ Qu + 0.5 * ki @ Quu @ ki
-        return k, K, expected
+    def _backward(self, u, reg):
+        """The box-constrained Riccati pass at the loaded plan: (k, K, the predicted change)."""
+        v = self.passes.view
+        np.subtract(-self.bound, u, out=v["du_lo"])
+        np.subtract(self.bound, u, out=v["du_hi"])
+        k, K, expected = self.passes.riccati(reg)
+        return k.copy(), K.copy(), expected
 
     # -- the solve ------------------------------------------------------------------------------
 
@@ -299,7 +301,8 @@ class ConstrainedILQR:
                 self.rollout.expand(x)
                 _, A, B = self.linearisation(x[:-1], u)
             lx, lxx, lu, g, g_terminal = self._derivatives(x, u, reference, ur, centre)
-            stationarity, p = self._kkt(A, B, lx, lu, u)
+            self._load(A, B, lx, lxx, lu)
+            stationarity, p = self._kkt(u)
             violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
             t = tick("linearise", t)
             if not (np.isfinite(stationarity) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
@@ -316,7 +319,7 @@ class ConstrainedILQR:
                 continue
             if iterations == cfg.iterations:
                 break
-            k, K, expected = self._backward(A, B, lx, lxx, lu, reg)
+            k, K, expected = self._backward(u, reg)
             t = tick("backward", t)
             xs, us = self.rollout(x0, x, u, k, K, self.steps)
             merits, tracks, _, _ = self._merit(xs, us, reference, ur, centre)
@@ -335,6 +338,8 @@ class ConstrainedILQR:
             self.u[...], self.K[...] = u, K
             reg = max(reg / 10, cfg.regularisation)
             A = None
+            if iterations == cfg.iterations:
+                break  # (real-time iteration: the residuals stay those of the last linearisation point)
         if cfg.iterations == 1 and not fault and stationarity > cfg.tolerance:
             # real-time iteration: the multipliers move once per replan, from the plan it hands over
             g = self.constraints.evaluate(x, jacobian=False)
