@@ -32,7 +32,7 @@ from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
-from warp_dmpc.planning.ilqr import ILQRConfig
+from warp_dmpc.planning.ilqr import GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPIConfig
 from warp_dmpc.planning.registry import PLANNERS, build_planner
 
@@ -44,9 +44,10 @@ class CascadeConfig:
 
     kind: ClassVar[str] = "cascade"
 
-    planner: str = "ilqr"  # constrained iLQR (Gauss-Newton, converged); the gradient MPC (Adam) or MPPI
+    planner: str = "sqp"  # SQP-RTI (a QP per Gauss-Newton step, planning/sqp.py); "ilqr" (constrained
+    # iLQR on the same problem); "gradient" (Adam, the previous design) or "mppi"
     cost: CostConfig = field(default_factory=CostConfig)
-    ilqr: ILQRConfig = field(default_factory=ILQRConfig)
+    gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)  # sqp's and ilqr's settings
     # The plan is the inner loop's x_d: Adam's steps dither its accelerations by about the step
     # size, a ripple the inner loop cannot follow; 10x finer steps than the MPC alone takes tracked
     # 2-6x more precisely on the UR5e's six scenarios (README, the cascade's precision)
@@ -66,8 +67,9 @@ class CascadeConfig:
 
     @property
     def planner_settings(self):
-        """The chosen planner's settings (ilqr, solver or mppi)."""
-        return {"ilqr": self.ilqr, "gradient": self.solver, "mppi": self.mppi}[self.planner]
+        """The chosen planner's settings (gauss_newton, solver or mppi)."""
+        return {"sqp": self.gauss_newton, "ilqr": self.gauss_newton, "gradient": self.solver,
+                "mppi": self.mppi}[self.planner]
 
     @property
     def dt_mpc(self) -> float:
@@ -86,7 +88,7 @@ class CascadeConfig:
             raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
         self.cost.validate(f"{where}.cost")
         self.solver.validate(f"{where}.solver")
-        self.ilqr.validate(f"{where}.ilqr")
+        self.gauss_newton.validate(f"{where}.gauss_newton")
         self.mppi.validate(f"{where}.mppi")
         self.inner.validate(f"{where}.inner")
         if self.inner.network.mode != "residual":

@@ -28,7 +28,7 @@ residual, the largest violation and its time by phase.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import warp as wp
@@ -44,20 +44,22 @@ from warp_dmpc.robots.model import RobotModel
 
 
 @dataclass(frozen=True)
-class ILQRConfig:
-    """The Gauss-Newton MPC's horizon, budget and tolerances."""
+class GaussNewtonConfig:
+    """The Gauss-Newton MPCs' horizon, budget and tolerances (the ilqr and sqp planners)."""
 
     horizon: int = 30  # N stages
     dt_mpc: float = 0.01  # s per stage, a multiple of the control step
     iterations: int = 1  # Gauss-Newton iterations per replan at most (1: real-time iteration, warm-started)
+    first_iterations: int = 30  # of the first solve after a reset: a cold start converges before it is followed
     tolerance: float = 1e-6  # a solve stops when the relative KKT stationarity and the largest violation are below
     line_search: int = 4  # step sizes 1, 1/2, ... tried in one launch
     penalty_growth: float = 10.0  # mu grows by this when a multiplier update shrank the violation less than 4x
-    penalty_max: float = 1e12
+    penalty_max: float = 1e9  # a violation the dynamics cannot avoid (a start beyond a limit) must not drive
+    # mu on: at 1e12 the Gauss-Newton steps lost the stationarity they had at 1e7
     regularisation: float = 1e-9  # on Quu, relative to its largest diagonal entry (grows on a failed step)
 
-    def validate(self, where: str = "ilqr") -> None:
-        for name in ("horizon", "iterations", "line_search"):
+    def validate(self, where: str = "gauss_newton") -> None:
+        for name in ("horizon", "iterations", "first_iterations", "line_search"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{where}.{name}: must be an integer >= 1, got {value!r}")
@@ -71,13 +73,14 @@ class ILQRConfig:
         if not (np.isfinite(self.regularisation) and 0 <= self.regularisation < 1):
             raise ConfigError(f"{where}.regularisation: must be in [0, 1), got {self.regularisation}")
 
-    def check_steps(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "ilqr") -> None:
+    def check_steps(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "gauss_newton") -> None:
         """dt_mpc a multiple of the robot's plant step (and of the control step, when given)."""
         for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
             if step is not None:
                 multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
 
 
+RTI_UPDATE = 1e9 # the largest stationarity at which a real-time iteration updates its multipliers
 MAX_MULTIPLIER_UPDATES = 30  # per solve: the method of multipliers converges linearly, fast at a large mu
 
 
@@ -139,7 +142,7 @@ class ConstrainedILQR:
     """Constrained iLQR on the Warp prediction model (module docstring). `net`: f_hat (shared,
     read at every solve), or None for the nominal model."""
 
-    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: ILQRConfig = ILQRConfig(), net=None,
+    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: GaussNewtonConfig = GaussNewtonConfig(), net=None,
                  dt_ctrl: float | None = None):
         robot = dyn.robot
         solver.validate()
@@ -164,7 +167,7 @@ class ConstrainedILQR:
         self.steps = 0.5 ** np.arange(solver.line_search)
         self.passes = RiccatiPass(N, n, dyn.device)
         self.Q = np.concatenate([np.full(n, cost.q_weight), np.full(n, cost.qd_weight)])
-        self.R = np.full(n, cost.r_weight)
+        self.R = np.full(n, cost.feedforward_weight)
         self.passes.view["luu"][...] = 2 * self.R
         p_q, p_qd, p_x = terminal_metric(cost)
         eye = np.eye(n)
@@ -177,8 +180,13 @@ class ConstrainedILQR:
         self.reset(robot.home_q)
 
     def reset(self, q) -> None:
-        """Start over from holding q: the steady torque at every stage, no gains, no multipliers."""
-        q = np.asarray(q, dtype=np.float64)
+        """Start over from holding q: the steady torque at every stage, no gains, no multipliers.
+        A q that already violates a constraint is refused (ConfigError naming it)."""
+        q = as_float64("q", q, (self.n,))
+        self.constraints.check_start(np.concatenate([q, np.zeros(self.n)]))
+        self._restart(q)
+
+    def _restart(self, q) -> None:
         n, N, m = self.n, self.N, self.constraints.m
         self.u = np.tile(np.clip(steady_torque(self.dyn, self.net, q[None])[0], -self.bound[0], self.bound[0]), (N, 1))
         self.K = np.zeros((N, n, 2 * n))
@@ -263,12 +271,16 @@ class ConstrainedILQR:
 
     # -- the solve ------------------------------------------------------------------------------
 
-    def solve(self, x0, reference, adjoint: bool = False) -> SolveResult:
+    def solve(self, x0, reference, adjoint: bool = False, iterations: int | None = None) -> SolveResult:
         """Plan from x0 [2n] along reference [N+1, 2n] (stage times). adjoint: also return the
-        costates dJ/dx_i at the plan."""
+        costates dJ/dx_i at the plan; iterations: this solve's budget instead of the configured one."""
         clock = time.perf_counter
         start = clock()
         n, N, cfg = self.n, self.N, self.solver
+        if iterations is not None:
+            if not (isinstance(iterations, int) and iterations >= 1):
+                raise ConfigError(f"ilqr.solve: iterations must be an integer >= 1, got {iterations!r}")
+            cfg = replace(cfg, iterations=iterations)
         x0 = as_float64("x0", x0, (2 * n,))
         reference = as_float64("reference", reference, (N + 1, 2 * n))
         timing = dict.fromkeys(("rollout", "linearise", "backward", "forward", "update"), 0.0)
@@ -284,8 +296,10 @@ class ConstrainedILQR:
         if self._fresh:
             self.u[...] = ur
             self._fresh = False
-        else:
-            self.u[-1] = ur[-1]
+            if iterations is None:
+                cfg = replace(cfg, iterations=max(cfg.iterations, cfg.first_iterations))
+        else:  # the new last stage: the previous plan's last control, moved as the reference's moves
+            self.u[-1] = np.clip(self.u[-1] + ur[-1] - ur[-2], -self.bound[-1], self.bound[-1])
         # the warm start from the measured x0: the shifted plan under its own feedback
         self.warm_rollout.expand(self.x_bar)
         xs, us = self.warm_rollout(x0, self.x_bar, self.u, np.zeros((N, n)), self.K, np.zeros(1))
@@ -340,8 +354,9 @@ class ConstrainedILQR:
             A = None
             if iterations == cfg.iterations:
                 break  # (real-time iteration: the residuals stay those of the last linearisation point)
-        if cfg.iterations == 1 and not fault and stationarity > cfg.tolerance:
-            # real-time iteration: the multipliers move once per replan, from the plan it hands over
+        if cfg.iterations == 1 and not fault and cfg.tolerance < stationarity <= RTI_UPDATE:
+            # real-time iteration: the multipliers move once per replan, from the plan it hands over,
+            # when its warm start was nearly stationary (far from it, an update overshoots)
             g = self.constraints.evaluate(x, jacobian=False)
             e = x[-1] - centre
             g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
@@ -360,7 +375,7 @@ class ConstrainedILQR:
             stationarity=float(stationarity),
         )
         if fault:
-            self.reset(x0[:n])
+            self._restart(x0[:n])
         else:  # warm start: everything shifted by a stage
             self.x_bar = np.vstack([x[1:], x[-1:]])
             self.u[:-1] = u[1:]

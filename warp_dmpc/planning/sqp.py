@@ -1,0 +1,189 @@
+"""The robust tracking MPC by sequential quadratic programming, real-time iteration style (Diehl,
+Bock and Schloeder 2005; acados' SQP-RTI): the same problem as the constrained iLQR
+(planning/ilqr.py: its cost, constraints and terminal set), but every Gauss-Newton step is one
+QP in which the linearised constraints hold exactly, solved by DAQP (Arnstroem, Bemporad and
+Axehill 2022: a dual active-set solver for dense QPs, made for MPC). So the plan after one
+warm-started iteration already meets the constraints to the linearisation's error, where an
+augmented Lagrangian still needs its multipliers to settle.
+
+The QP is condensed onto the controls' steps (single shooting: x_{i+1} - xbar_{i+1} =
+sum_j S_ij du_j from the stage Jacobians A_i, B_i): min 0.5 du' H du + grad' du subject to the
+torque box and the constraint rows g + C du <= 0 near activity (rows with g above -`screen`),
+H = S' W S + 2 R. A line search on the l1 merit (J + nu sum max(g, 0), nu above the duals) over a
+batch of step sizes in one closed-loop rollout launch keeps full convergence safe.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import daqp
+import numpy as np
+
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.dynamics.arm import as_float64
+from warp_dmpc.planning.base import SolveResult
+from warp_dmpc.planning.cost import CostConfig
+from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
+from warp_dmpc.planning.prediction import reference_feedforward
+
+SCREEN = 0.5  # constraint rows with g > -SCREEN enter the QP (rad, rad/s or m from their limit)
+
+
+def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """S [N, 2n, N n]: d x_{i+1} / d u_j of the linearised rollout (zero for j > i)."""
+    N, nx, n = B.shape
+    S = np.zeros((N, nx, N * n))
+    S[0, :, :n] = B[0]
+    for i in range(1, N):
+        S[i, :, : i * n] = A[i] @ S[i - 1, :, : i * n]
+        S[i, :, i * n : (i + 1) * n] = B[i]
+    return S
+
+
+class SQPRTI(ConstrainedILQR):
+    """SQP on the iLQR's problem (module docstring): it shares the problem's definition and the
+    Warp launches (stage Jacobians, constraint rows, the batched rollout) and replaces the
+    Riccati pass and the multiplier updates by one DAQP solve per iteration."""
+
+    def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: GaussNewtonConfig = GaussNewtonConfig(), net=None,
+                 dt_ctrl: float | None = None):
+        super().__init__(dyn, cost, solver, net=net, dt_ctrl=dt_ctrl)
+        self.qp_faults = 0
+
+    def _restart(self, q) -> None:
+        super()._restart(q)
+        self.duals = np.zeros((self.N + 1, self.constraints.m))
+        self.dual_terminal = 0.0
+
+    def _l1_merit(self, x, u, reference, ur, centre, nu):
+        """(J + nu (sum of the violations), J) of plans x [S, N+1, 2n], u [S, N, n]."""
+        _, track, g, g_terminal = self._merit(x, u, reference, ur, centre)
+        excess = np.sqrt(np.maximum(g_terminal + self.terminal_radius ** 2, 0)) - self.terminal_radius
+        return track + nu * (np.maximum(g[:, 1:], 0).sum((1, 2)) + np.maximum(excess, 0)), track
+
+    def solve(self, x0, reference, adjoint: bool = False, iterations: int | None = None) -> SolveResult:
+        """Plan from x0 [2n] along reference [N+1, 2n]; as ConstrainedILQR.solve."""
+        clock = time.perf_counter
+        start = clock()
+        n, N, cfg = self.n, self.N, self.solver
+        if iterations is not None:
+            if not (isinstance(iterations, int) and iterations >= 1):
+                raise ConfigError(f"sqp.solve: iterations must be an integer >= 1, got {iterations!r}")
+            cfg = replace(cfg, iterations=iterations)
+        x0 = as_float64("x0", x0, (2 * n,))
+        reference = as_float64("reference", reference, (N + 1, 2 * n))
+        timing = dict.fromkeys(("rollout", "linearise", "qp", "forward"), 0.0)
+
+        def tick(name, since):
+            now = clock()
+            timing[name] += now - since
+            return now
+
+        t = clock()
+        ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.bound[0])
+        centre = self._centre(reference)
+        if self._fresh:
+            self.u[...] = ur
+            self._fresh = False
+            if iterations is None:
+                cfg = replace(cfg, iterations=max(cfg.iterations, cfg.first_iterations))
+        else:
+            self.u[-1] = np.clip(self.u[-1] + ur[-1] - ur[-2], -self.bound[-1], self.bound[-1])
+        zeros_k, zeros_K = np.zeros((N, n)), np.zeros((N, n, 2 * n))
+        self.warm_rollout.expand(self.x_bar)
+        xs, us = self.warm_rollout(x0, self.x_bar, self.u, zeros_k, zeros_K, np.zeros(1))
+        x, u = xs[0].copy(), us[0].copy()
+        t = tick("rollout", t)
+        weights = np.tile(2 * self.Q, N)  # W: stages 1 .. N
+        Nn = N * n
+        lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
+        fault, iters, stationarity, track = "", 0, np.inf, np.nan
+        while True:
+            self.rollout.expand(x)
+            _, A, B = self.linearisation(x[:-1], u)
+            S = condense(A, B)
+            g, G = self.constraints.evaluate(x)
+            d = x - reference
+            d[-1] = x[-1] - centre
+            hx = (2 * self.Q * d)[1:]
+            hu = 2 * self.R * (u - ur)
+            Sf = S.reshape(N * 2 * n, Nn)
+            push = Sf.T @ hx.ravel()
+            grad = hu.ravel() + push
+            C = np.matmul(G[1:], S).reshape(N * self.constraints.m, Nn)  # rows at stages 1 .. N
+            e = x[-1] - centre
+            g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
+            c_terminal = 2 * (self.P @ e) @ S[-1]
+            # the KKT conditions with the last QP's duals
+            lagrangian = grad + C.T @ self.duals[1:].ravel() + self.dual_terminal * c_terminal
+            lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
+            held = ((hi <= 1e-9) & (lagrangian < 0)) | ((lo >= -1e-9) & (lagrangian > 0))
+            residual = np.where(held, 0.0, lagrangian)
+            scale = max(1.0, float(np.abs(hu).max()), float(np.abs(push).max()),
+                        float(np.abs(lagrangian - grad).max()))
+            stationarity = float(np.abs(residual).max()) / scale
+            violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
+            t = tick("linearise", t)
+            if not (np.isfinite(stationarity) and np.all(np.isfinite(S))):
+                fault = f"non-finite linearisation at iteration {iters}"
+                break
+            if stationarity <= cfg.tolerance and violation <= cfg.tolerance:
+                break
+            H = (Sf.T * weights) @ Sf
+            H[np.diag_indices(Nn)] += np.tile(2 * self.R, N)
+            if self.dual_terminal > 0:  # the terminal set's curvature at its multiplier
+                SN = S[-1]
+                H += self.dual_terminal * 2 * SN.T @ self.P @ SN
+            rows = np.flatnonzero(g[1:].ravel() > -SCREEN)
+            A_qp = np.vstack([C[rows], c_terminal[None]])
+            upper = np.concatenate([hi, -g[1:].ravel()[rows], [-g_terminal]])
+            lower = np.concatenate([lo, np.full(len(rows) + 1, -1e30)])
+            step, _, flag, info = daqp.solve(H, grad, A_qp, upper, lower)
+            t = tick("qp", t)
+            iters += 1
+            if flag < 1 or not np.all(np.isfinite(step)):
+                self.qp_faults += 1
+                fault = f"the QP failed (DAQP exit flag {flag}) at iteration {iters}"
+                break
+            duals = np.asarray(info["lam"])
+            self.duals[...] = 0.0
+            self.duals[1:].reshape(-1)[rows] = np.maximum(duals[Nn : Nn + len(rows)], 0.0)
+            self.dual_terminal = max(float(duals[-1]), 0.0)
+            nu = 2.0 * max(float(self.duals.max(initial=0.0)), self.dual_terminal) + 1.0
+            du = step.reshape(N, n)
+            current, _ = self._l1_merit(x[None], u[None], reference, ur, centre, nu)
+            xs, us = self.rollout(x0, x, u, du, zeros_K, self.steps)  # u + a du, open loop
+            merits, tracks = self._l1_merit(xs, us, reference, ur, centre, nu)
+            t = tick("forward", t)
+            ok = np.isfinite(merits) & (merits < current[0])
+            if not ok.any():
+                break  # no step size helps: this is as far as Gauss-Newton goes from here
+            s = int(np.argmax(ok))
+            x, u = xs[s].copy(), us[s].copy()
+            track = float(tracks[s])
+            if iters == cfg.iterations:
+                break  # (real-time iteration: the residuals stay those of the last linearisation point)
+        if not np.isfinite(track):
+            track = float(self._merit(x[None], u[None], reference, ur, centre)[1][0])
+        g = self.constraints.evaluate(x, jacobian=False)
+        e = x[-1] - centre
+        terminal_violation = float(np.sqrt(e @ self.P @ e) + self.constraints.margin[N] - self.cost_config.alpha)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            fault = fault or "non-finite plan"
+        result = SolveResult(
+            control=u[0].copy(), state=x[1].copy(), plan=x, controls=u.copy(), setpoint=centre, cost=track,
+            violation=float(g[1:].max(initial=-np.inf)) if self.constraints.m else -np.inf,
+            terminal_violation=terminal_violation, seconds=0.0, timing=timing, fault=fault, iterations=iters,
+            stationarity=stationarity,
+        )
+        if fault:
+            self._restart(x0[:n])
+        else:
+            self.x_bar = np.vstack([x[1:], x[-1:]])
+            self.u[:-1] = u[1:]
+            self.u[-1] = u[-1]
+            self.duals[:-1] = self.duals[1:].copy()
+        result.seconds = clock() - start
+        return result
