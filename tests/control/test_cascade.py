@@ -108,7 +108,7 @@ def test_generate_runs_the_cascade(tmp_path):
     generate(cfg, tmp_path / "cascade.zarr")
     with open_dataset(tmp_path / "cascade.zarr") as ds:
         e = ds.episode(0, ["q", "q_ref", "tau"])
-        assert ds.attrs["config"]["generate"]["controller"]["planner"] == "gradient"
+        assert ds.attrs["config"]["generate"]["controller"]["planner"] == "sqp"
     assert np.abs(e["q"] - e["q_ref"]).max() < 0.01 and np.all(np.isfinite(e["tau"]))
 
 
@@ -127,8 +127,8 @@ def test_mppi_runs_in_the_cascade(robots, cpu_dynamics, scenario_a):
 
 def test_bad_cascade_configs(robots, cpu_dynamics):
     dyn = cpu_dynamics["planar2"]
-    with pytest.raises(ConfigError, match="planner: unknown 'ilqr'"):
-        CascadeController(dyn, CascadeConfig(planner="ilqr"))
+    with pytest.raises(ConfigError, match="planner: unknown 'acados'"):
+        CascadeController(dyn, CascadeConfig(planner="acados"))
     with pytest.raises(ConfigError, match="not a multiple of the control step 0.003"):
         CascadeController(dyn, CascadeConfig(), dt=0.003)
     with pytest.raises(ConfigError, match="mode: the MPC plans with a residual f_hat"):

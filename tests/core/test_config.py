@@ -25,7 +25,7 @@ def test_a_tagged_union_round_trips_through_toml(controller):
 
 def test_errors_name_the_member_the_kind_names():
     with pytest.raises(ConfigError, match=r"^gen.controller.reset_radus: unknown key; expected one of cost, "
-                                          r"euler_velocities, inner, .*reset_radius"):
+                                          r"euler_velocities, gauss_newton, inner, .*reset_radius"):
         from_dict(GenerateConfig, {"controller": {"kind": "cascade", "reset_radus": 1.0}}, "gen")
     with pytest.raises(ConfigError, match=r"^gen.controller.kind: unknown 'mpc'; expected one of 'computed-torque', "
                                           r"'adaptive', 'cascade'"):

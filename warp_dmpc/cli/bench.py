@@ -136,19 +136,25 @@ def bench_mpc_cmd(
     replans: int = typer.Option(1000, min=10, help="Replans to time (p99 needs many: the machine adds outliers)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
-    """Replan latency of the gradient MPC with a learned f_hat, by phase, next to MPPI at the same budget."""
+    """Replan latency and precision of the Gauss-Newton planners (sqp, ilqr: one warm-started iteration
+    and converged) and the gradient MPC, by phase, next to MPPI at the gradient MPC's budget."""
     quiet_warp()
     from warp_dmpc.jobs.bench import bench_mpc
 
     result = bench_mpc(robot, horizon, iterations, replans)
-    table = Table(title=f"MPC replan, {robot}, N = {horizon}, dt_mpc = {result['dt_mpc']} s, one core")
-    phases = ("expand", "rollout", "cost", "adjoint", "update")
-    for h in ("planner", "p50 ms", "p99 ms", "max ms", *[f"{p} ms" for p in phases]):
+    table = Table(title=f"MPC replan along scenario a, {robot}, N = {horizon}, dt_mpc = {result['dt_mpc']} s, one core")
+    phases = ("rollout", "linearise", "qp", "backward", "forward", "update", "expand", "cost", "adjoint")
+    shown = [p for p in phases if any(p in r["phases_ms"] for r in result["rows"])]
+    quality = (("iterations_mean", "iters", ".2f"), ("stationarity_max", "KKT max", ".1e"),
+               ("violation_max", "violation max", ".1e"), ("max_rad_from_reference", "rad from ref", ".1e"),
+               ("max_rad_from_converged", "rad from converged", ".1e"))
+    for h in ("planner", "p50 ms", "p99 ms", *[f"{p} ms" for p in shown], *[q[1] for q in quality]):
         table.add_column(h, justify="right")
     for r in result["rows"]:
         ph = r["phases_ms"]
-        table.add_row(r["planner"], f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}", f"{r['max_ms']:.2f}",
-                      *[f"{ph[p]:.2f}" if p in ph else "" for p in phases])
+        table.add_row(r["planner"], f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}",
+                      *[f"{ph[p]:.2f}" if p in ph else "" for p in shown],
+                      *[format(r[key], fmt) if key in r else "" for key, _, fmt in quality])
     console.print(table)
     passes = Table(title=f"Rollout forward + backward, N = {horizon}, one sample")
     for h in ("implementation", "us", "vs torch bridge"):

@@ -26,7 +26,7 @@ import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from warp_dmpc.control.base import StepInfo, check_reference_step
-from warp_dmpc.control.plan_following import FollowedPlan, knot_velocities, stage_reference
+from warp_dmpc.control.plan_following import FollowedPlan, knot_velocities, reference_at, stage_reference
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -123,7 +123,8 @@ class CascadeStats:
             "plans_outside_terminal_set": int(np.sum(np.asarray(self.terminal_violation) > 1e-9)),
             "worst_terminal_violation": float(np.max(self.terminal_violation)) if self.terminal_violation else float("nan"),
             "iterations_mean": float(np.mean(self.iterations)) if self.iterations else float("nan"),
-            "stationarity_p99": (float(np.nanpercentile(self.stationarity, 99))
+            # the KKT residual at each replan's warm start (its linearisation point), before the step it hands over
+            "warm_start_stationarity_p50": (float(np.nanpercentile(self.stationarity, 50))
                                  if np.isfinite(self.stationarity).any() else float("nan")),
             "tube_resets": self.resets,
             "solver_faults": self.faults,
@@ -186,20 +187,26 @@ class CascadeController:
         # the states the planner's model may be expanded about: the last plan, shifted a stage
         self.planner.expand_about(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
                                   else self._plan.shifted())
-        result = self.planner.solve(start, self._stage_reference(k))
+        stages = self._stage_reference(k)
+        result = self.planner.solve(start, stages)
         st.solve_seconds.append(time.perf_counter() - clock)
         if result.fault or not np.all(np.isfinite(result.plan)):
             st.faults += 1
             # restart the planner; the inner loop follows the last good plan meanwhile
-            self.planner.reset(self.reference.q[min(k, len(self.reference.t) - 1)])
+            try:
+                self.planner.reset(self.reference.q[min(k, len(self.reference.t) - 1)])
+            except ConfigError:  # a reference beyond a constraint: the planner restarted itself on the fault
+                pass
             return
         st.violation.append(result.violation)
         st.terminal_violation.append(result.terminal_violation)
         st.cost.append(result.cost)
         st.iterations.append(result.iterations)
         st.stationarity.append(result.stationarity)
-        self._plan = FollowedPlan(k, result.plan.copy(), knot_velocities(result.plan, speed, self.config.euler_velocities),
-                                  self.dt, self.config.dt_mpc)
+        euler = self.config.euler_velocities
+        self._plan = FollowedPlan(k, result.plan.copy(), knot_velocities(result.plan, speed, euler), self.dt,
+                                  self.config.dt_mpc, reference=r, reference_states=stages,
+                                  reference_velocity=knot_velocities(stages, reference_at(r, k)[1], euler))
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""

@@ -18,16 +18,30 @@ from warp_dmpc.core.reference import JointReference
 
 def stage_reference(reference: JointReference, k: int, hold: int, horizon: int, dt_mpc: float,
                     euler: bool) -> np.ndarray:
-    """[N+1, 2n] the reference at the stage times from control step k, every `hold` steps (held
-    at its end); speeds as position differences over a stage when `euler`."""
-    idx = np.minimum(k + hold * np.arange(horizon + 1), len(reference.t) - 1)
-    qd = reference.qd[idx]
+    """[N+1, 2n] the reference at the stage times from control step k, every `hold` steps; speeds
+    as position differences over a stage when `euler` (the start's: qd - h/2 qdd). Past its end
+    the reference goes on at its last speed (a plan asked to stop there would brake through the
+    episode's last horizon)."""
+    last = len(reference.t) - 1
+    dt = dt_mpc / hold  # the control step
+
+    def positions(steps):
+        idx = np.clip(steps, 0, last)
+        beyond = np.maximum(steps - last, 0) * dt
+        return reference.q[idx] + beyond[:, None] * reference.qd[last]
+
+    steps = k + hold * np.arange(horizon + 1)
+    q = positions(steps)
+    qd = reference.qd[np.minimum(steps, last)]
     if euler:
-        back = idx - hold
-        ok = back >= 0
         qd = qd.copy()
-        qd[ok] = (reference.q[idx[ok]] - reference.q[back[ok]]) / dt_mpc
-    return np.concatenate([reference.q[idx], qd], axis=1)
+        qd[1:] = (q[1:] - q[:-1]) / dt_mpc
+        # the start as the cascade reads its own: the mean speed over the step before (qd - h/2 qdd),
+        # so the model, started at the reference, follows it exactly under its feedforward torques
+        first = min(k, last)
+        qdd0 = reference.qdd[first] if k <= last else np.zeros_like(qd[0])
+        qd[0] = reference.qd[first] - 0.5 * dt_mpc * qdd0
+    return np.concatenate([q, qd], axis=1)
 
 
 def knot_velocities(plan: np.ndarray, start_speed: np.ndarray, euler: bool) -> np.ndarray:
@@ -42,32 +56,60 @@ def knot_velocities(plan: np.ndarray, start_speed: np.ndarray, euler: bool) -> n
     return v
 
 
+def reference_at(reference: JointReference, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, qd, qdd) of the reference at control step k; past its end, on at its last speed."""
+    last = len(reference.t) - 1
+    if k <= last:
+        return reference.q[k], reference.qd[k], reference.qdd[k]
+    dt = reference.t[1] - reference.t[0] if last > 0 else 0.0
+    return reference.q[last] + (k - last) * dt * reference.qd[last], reference.qd[last], np.zeros_like(reference.qd[last])
+
+
+def hermite(knots: np.ndarray, knot_velocity: np.ndarray, h: float, s: float):
+    """(q, qd, qdd) at time s of the cubic Hermite segments through knots [N+1, n] (positions) with
+    speeds knot_velocity [N+1, n], h apart; past the end, the last segment's end."""
+    i = min(int(np.floor(s / h + 1e-9)), len(knots) - 2)
+    u = min((s - i * h) / h, 1.0)
+    q0, v0, q1, v1 = knots[i], knot_velocity[i] * h, knots[i + 1], knot_velocity[i + 1] * h
+    q = (2 * u**3 - 3 * u**2 + 1) * q0 + (u**3 - 2 * u**2 + u) * v0 + (3 * u**2 - 2 * u**3) * q1 + (u**3 - u**2) * v1
+    qd = ((6 * u**2 - 6 * u) * q0 + (3 * u**2 - 4 * u + 1) * v0 + (6 * u - 6 * u**2) * q1 + (3 * u**2 - 2 * u) * v1) / h
+    qdd = ((12 * u - 6) * q0 + (6 * u - 4) * v0 + (6 - 12 * u) * q1 + (6 * u - 2) * v1) / (h * h)
+    return q, qd, qdd
+
+
 @dataclass(frozen=True)
 class FollowedPlan:
     """A plan made at control step `start_step`: its states [N+1, 2n] at the stage times and x_d's
-    knot speeds [N+1, n]; `dt` the control step, `dt_mpc` the stage."""
+    knot speeds [N+1, n]; `dt` the control step, `dt_mpc` the stage.
+
+    With `reference` (and the stage reference the plan was asked for, `reference_states`, with its
+    knot speeds `reference_velocity`), x_d is the reference itself plus the plan's deviation from it,
+    interpolated: a plan that is the reference hands the inner loop the exact reference (its
+    accelerations included, which Hermite segments through 10 ms knots would only approximate), and
+    a plan that departs from it (a limit, a tube reset) moves x_d by exactly that departure."""
 
     start_step: int
     states: np.ndarray
     knot_velocity: np.ndarray
     dt: float
     dt_mpc: float
+    reference: JointReference | None = None
+    reference_states: np.ndarray | None = None
+    reference_velocity: np.ndarray | None = None
 
     def desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) at control step k: the cubic Hermite segment of stage i, which meets
-        the plan's positions and knot speeds at both of its ends, so x_d is continuous across
-        stages and replans, and an on-time replan's start is the plan's own next state. Past the
-        plan's end it holds the last state."""
-        plan, h = self.states, self.dt_mpc
-        n = plan.shape[1] // 2
+        the plan's positions and knot speeds at both of its ends (or those of its deviation from
+        the reference), so x_d is continuous across stages and replans, and an on-time replan's
+        start is the plan's own next state. Past the plan's end it holds the last state (deviation)."""
+        n = self.states.shape[1] // 2
         s = (k - self.start_step) * self.dt
-        i = min(int(np.floor(s / h + 1e-9)), len(plan) - 2)
-        u = min((s - i * h) / h, 1.0)
-        q0, v0, q1, v1 = plan[i, :n], self.knot_velocity[i] * h, plan[i + 1, :n], self.knot_velocity[i + 1] * h
-        q = (2 * u**3 - 3 * u**2 + 1) * q0 + (u**3 - 2 * u**2 + u) * v0 + (3 * u**2 - 2 * u**3) * q1 + (u**3 - u**2) * v1
-        qd = ((6 * u**2 - 6 * u) * q0 + (3 * u**2 - 4 * u + 1) * v0 + (6 * u - 6 * u**2) * q1 + (3 * u**2 - 2 * u) * v1) / h
-        qdd = ((12 * u - 6) * q0 + (6 * u - 4) * v0 + (6 - 12 * u) * q1 + (6 * u - 2) * v1) / (h * h)
-        return q, qd, qdd
+        if self.reference is None:
+            return hermite(self.states[:, :n], self.knot_velocity, self.dt_mpc, s)
+        dq, dqd, dqdd = hermite(self.states[:, :n] - self.reference_states[:, :n],
+                                self.knot_velocity - self.reference_velocity, self.dt_mpc, s)
+        q, qd, qdd = reference_at(self.reference, k)
+        return q + dq, qd + dqd, qdd + dqdd
 
     def shifted(self) -> np.ndarray:
         """[N+1, 2n] the plan's states a stage on (the last one repeated): where the next solve's

@@ -23,8 +23,10 @@ from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.value import ValueConfig
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.planning.prediction import ModelRollout, StageLinearisation, torch_bridge_rollout
+from warp_dmpc.planning.sqp import SQPRTI
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.paths import joint_reference
@@ -218,9 +220,11 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
 
 
 def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10, replans: int = 1000) -> dict:
-    """Replan latency of the gradient MPC with a learned f_hat (a 4 x 64 tanh network with a
-    non-zero head, as after training), one core, along scenario a's reference at 100 Hz, each
-    replan from the previous plan's first stage; broken into its phases. MPPI runs next to it
+    """Replan latency of the MPC planners, one core, along scenario a's reference at 100 Hz, each
+    replan from the previous plan's first stage; broken into its phases. The Gauss-Newton planners
+    (sqp, ilqr) with one warm-started iteration (measured against a converged twin solving from the
+    same states) and converged to 1e-6, on the nominal model and with f_hat linearised; the gradient
+    MPC with a learned f_hat (a 4 x 64 tanh network with a non-zero head, as after training). MPPI runs next to it
     with the sample count that gives it the same median time per replan (the same budget). And
     the rollout's forward plus backward pass three ways: f_hat linearised in the Warp kernel,
     f_hat's MLP in the Warp kernel, and through the torch bridge (one Warp step per stage)."""
@@ -242,20 +246,34 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
         if len(stages) < replans + horizon + 1:
             stages = np.concatenate([stages, np.repeat(stages[-1:], replans + horizon + 1 - len(stages), axis=0)])
 
-        def run(planner, before=None):
-            x, seconds, phases = stages[0].copy(), [], {}
+        def run(planner, before=None, twin=None):
+            """Replan along the stages from each plan's next state. twin: a converged planner solving
+            from the same states (untimed), whose plans the timed one's are measured against."""
+            x, seconds, phases, quality = stages[0].copy(), [], {}, []
             for k in range(replans):
+                ref = stages[k : k + horizon + 1]
                 start = time.perf_counter()
                 if before is not None:
                     before(x)
-                res = planner.solve(x, stages[k : k + horizon + 1])
+                res = planner.solve(x, ref)
                 seconds.append(time.perf_counter() - start)
                 for name, value in res.timing.items():
                     phases[name] = phases.get(name, 0.0) + value
+                gap = np.nan if twin is None else np.abs(twin.solve(x, ref).plan[:, :n] - res.plan[:, :n]).max()
+                quality.append((np.abs(res.plan[:, :n] - ref[:, :n]).max(), res.stationarity, max(res.violation, 0.0),
+                                res.iterations, gap))
                 x = res.state
             ms = np.asarray(seconds[5:]) * 1e3  # the first replans warm the caches
-            return {"replans": len(ms), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-                    "max_ms": float(ms.max()), "phases_ms": {k: v / replans * 1e3 for k, v in phases.items()}}
+            q = np.asarray(quality[5:], dtype=np.float64)
+            row = {"replans": len(ms), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+                   "max_ms": float(ms.max()), "phases_ms": {k: v / replans * 1e3 for k, v in phases.items()},
+                   "max_rad_from_reference": float(q[:, 0].max())}
+            if np.isfinite(q[:, 1]).any():  # the Gauss-Newton planners measure their KKT conditions
+                row.update(stationarity_max=float(np.nanmax(q[:, 1])), violation_max=float(q[:, 2].max()),
+                           iterations_mean=float(q[:, 3].mean()))
+            if twin is not None:
+                row["max_rad_from_converged"] = float(np.nanmax(q[:, 4]))
+            return row
 
         rows = []
         for label, residual, model in (("gradient, f_hat linearised", "linear", net),
@@ -276,6 +294,15 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
         probe = run(*mppi(64))
         samples = int(np.clip(round(64 * target / probe["p50_ms"] / 8) * 8, 8, 1024))
         rows.append({"planner": f"MPPI, same budget ({samples} samples)", "samples": samples, **run(*mppi(samples))})
+        for name, cls in (("sqp", SQPRTI), ("ilqr", ConstrainedILQR)):
+            for model_label, model in (("nominal model", None), ("f_hat linearised", net)):
+                one = cls(dyn, CostConfig(), GaussNewtonConfig(horizon=horizon, iterations=1), net=model)
+                full = cls(dyn, CostConfig(), GaussNewtonConfig(horizon=horizon, iterations=50), net=model)
+                twin = cls(dyn, CostConfig(), GaussNewtonConfig(horizon=horizon, iterations=50), net=model)
+                rows.append({"planner": f"{name}, one warm-started iteration, {model_label}", "iterations": 1,
+                             **run(one, twin=twin)})
+                rows.append({"planner": f"{name}, converged (1e-6), {model_label}", "iterations": 50, **run(full)})
+
 
         passes = []
         x0 = stages[:1]

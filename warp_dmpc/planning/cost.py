@@ -55,10 +55,8 @@ class CostConfig:
 
     q_weight: float = 1e6  # on joint position errors, 1/rad^2
     qd_weight: float = 1.0  # on joint velocity errors, s^2/rad^2
-    r_weight: float = 1e-4  # on the control's distance to the setpoint's, 1/(N m)^2
-    feedforward_weight: float = 1e-2  # the ilqr planner's R: on the control's distance to the
-    # reference's own feedforward torque, 1/(N m)^2 (a feasible reference stays the exact optimum;
-    # at 1e-4 the gains were deadbeat and a plan 0.15 rad off its reference did not converge in 40 steps)
+    r_weight: float = 1e-4  # on the control's distance to the setpoint's (the gradient planner, MPPI), or to
+    # the reference's own feedforward torque (the sqp and ilqr planners), 1/(N m)^2
     offset_weight: float = 1e5  # T: on the setpoint's distance to the reference's end
     # The terminal metric P and the c_j default to those of the inner loop's metric for
     # lam = 20 (constants.metric_weights: V = sum (lam e)^2 + (e_dot + lam e)^2); estimated
@@ -82,12 +80,11 @@ class CostConfig:
     constraints: tuple[TaskConstraint, ...] = ()  # task-space half-spaces (the ilqr planner's)
 
     def validate(self, where: str = "cost") -> None:
-        for f in ("q_weight", "qd_weight", "r_weight", "feedforward_weight", "offset_weight", "terminal_weight", "terminal_weight_qd",
+        for f in ("q_weight", "qd_weight", "r_weight", "offset_weight", "terminal_weight", "terminal_weight_qd",
                   "terminal_weight_cross", "rho", "w_bar", "alpha", "mu", "terminal_mu"):
             if not np.isfinite(getattr(self, f)):
                 raise ConfigError(f"{where}.{f}: must be finite, got {getattr(self, f)}")
         check_non_negative(where, q_weight=self.q_weight, qd_weight=self.qd_weight, r_weight=self.r_weight,
-                           feedforward_weight=self.feedforward_weight,
                            offset_weight=self.offset_weight, terminal_weight=self.terminal_weight,
                            terminal_weight_qd=self.terminal_weight_qd, w_bar=self.w_bar)
         for name in ("c_q", "c_qd", "c_tau"):

@@ -167,7 +167,7 @@ class ConstrainedILQR:
         self.steps = 0.5 ** np.arange(solver.line_search)
         self.passes = RiccatiPass(N, n, dyn.device)
         self.Q = np.concatenate([np.full(n, cost.q_weight), np.full(n, cost.qd_weight)])
-        self.R = np.full(n, cost.feedforward_weight)
+        self.R = np.full(n, cost.r_weight)
         self.passes.view["luu"][...] = 2 * self.R
         p_q, p_qd, p_x = terminal_metric(cost)
         eye = np.eye(n)
