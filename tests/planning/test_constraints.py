@@ -4,8 +4,9 @@ flange site names its point."""
 
 import numpy as np
 
+from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.planning.constraints import StageConstraints
-from warp_dmpc.planning.cost import CostConfig, RolloutCost, TaskConstraint
+from warp_dmpc.planning.cost import CostConfig, RolloutCost
 
 N = 5
 

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from warp_dmpc.core.config import ConfigError
+from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.core.errors import NonFiniteError, UnknownLinkError
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.planning.cost import CostConfig, TaskConstraint
+from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
 from warp_dmpc.planning.prediction import ModelRollout
 from warp_dmpc.planning.sqp import SQPRTI
@@ -164,7 +165,7 @@ def test_bad_settings_are_refused_in_one_line(robots, cpu_dynamics):
         ConstrainedILQR(dyn, CostConfig(constraints=(TaskConstraint(link=r.flange_site, normal=(0, 0, 0)),)))
     above = TaskConstraint(link=r.flange_site, offset=5.0)  # the flange 5 m up: the start violates it
     with pytest.raises(ConfigError, match="the start state violates the half-space 0"):
-        ConstrainedILQR(dyn, CostConfig(constraints=(above,)))
+        ConstrainedILQR(dyn, CostConfig(constraints=(above,))).reset(r.home_q)
     for bad in (dict(iterations=0), dict(tolerance=2.0), dict(line_search=40), dict(penalty_growth=1.0),
                 dict(regularisation=float("nan"))):
         with pytest.raises(ConfigError, match="gauss_newton"):

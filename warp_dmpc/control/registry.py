@@ -64,6 +64,16 @@ def build_controller(dyn: ArmDynamics, config: ControllerConfig, dt: float, seed
     return KINDS[kind].build(dyn, config, dt, seed, fhat, value_term)
 
 
+def with_constraints(config: ControllerConfig, constraints) -> ControllerConfig:
+    """The controller with a scenario's task-space constraints added to its planner's cost, when its
+    planner enforces them (sqp, ilqr). Controllers without a planner, and the gradient and MPPI
+    baselines, run as they are: the metrics then show what ignoring the constraints does."""
+    constraints = tuple(constraints)
+    if not constraints or not isinstance(config, CascadeConfig) or config.planner not in ("sqp", "ilqr"):
+        return config
+    return replace(config, cost=replace(config.cost, constraints=config.cost.constraints + constraints))
+
+
 def presets(network: NetworkConfig | None = None) -> dict[str, ControllerConfig]:
     """The named controllers, each at its best measured setting; `network`: the f_hat
     architecture of a checkpoint (so its weights fit every adaptive network)."""

@@ -74,7 +74,9 @@ def to_dict(cfg: Any) -> Any:
     if dataclasses.is_dataclass(cfg):
         tag = kind_of(type(cfg))
         data = {"kind": tag} if tag else {}
-        data.update({f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)})
+        # a field left at its default None is left out (TOML has no null; from_dict restores the default)
+        data.update({f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)
+                     if not (getattr(cfg, f.name) is None and f.default is None)})
         return data
     if isinstance(cfg, (tuple, list)):
         return [to_dict(v) for v in cfg]

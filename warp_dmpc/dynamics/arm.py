@@ -363,6 +363,25 @@ class ArmDynamics:
         fields = ("link_pos", "link_rot", "flange_pos", "flange_rot", "flange_jac")
         return Kinematics(*self._evaluate("launch_kinematics", fields, q))
 
+    def link_points(self, q, links, points, jacobians: bool = False):
+        """World positions [P, T, 3] of T points (points [T, 3], each in the frame of its link
+        links[t]) at the configurations q [P, n], from one forward-kinematics launch; with
+        `jacobians`, also their translational Jacobians [P, T, 3, n]: column j is
+        axis_j x (p - anchor_j) for the joints j up to the point's link (a serial chain)."""
+        kin = self.kinematics(q)
+        positions = np.stack([kin.link_pos[:, link] + kin.link_rot[:, link] @ np.asarray(point, dtype=np.float64)
+                              for link, point in zip(links, points)], axis=1)
+        if not jacobians:
+            return positions
+        robot = self.robot
+        axes = np.einsum("pjab,jb->pja", kin.link_rot, robot.joint_axis)
+        anchors = kin.link_pos + np.einsum("pjab,jb->pja", kin.link_rot, robot.joint_anchor)
+        jac = np.zeros((*positions.shape, self.n))
+        for t, link in enumerate(links):
+            lever = np.cross(axes[:, : link + 1], positions[:, t, None] - anchors[:, : link + 1])  # [P, joints, 3]
+            jac[:, t, :, : link + 1] = lever.transpose(0, 2, 1)
+        return positions, jac
+
     def rollout(self, x0, tau, wrench=None) -> np.ndarray:
         """States [K, T+1, 2n] of K rollouts; T is tau's second dimension."""
         shape = np.shape(tau)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from warp_dmpc.control.registry import EVALUATED, build_controller, configure
+from warp_dmpc.control.registry import EVALUATED, build_controller, configure, with_constraints
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
@@ -128,13 +128,15 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
             scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
             for name, cfg in configs.items():
+                cfg = with_constraints(cfg, scenario.constraints)
                 ctrl = build_controller(dyn, cfg, robot.timestep, seed, fhat=net, value_term=values.get(name))
                 start = time.perf_counter()
                 record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
                 wall = time.perf_counter() - start
                 m = tracking_metrics(record, scenario.onsets, robot.torque_limit)
                 row = {"scenario": s.name, "trial": trial, "controller": name, **m,
-                       **constraint_violations(robot, record), "real_time_factor": s.duration / wall,
+                       **constraint_violations(robot, record, dyn, scenario.constraints),
+                       "real_time_factor": s.duration / wall,
                        "success": succeeded(m)}
                 stats = ctrl.summary()
                 if "replans" in stats:  # a planner's solve times
@@ -257,7 +259,8 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = build_controller(dyn, cfg, robot.timestep, config.seed, fhat=net, value_term=values.get(name))
+                ctrl = build_controller(dyn, with_constraints(cfg, s.constraints), robot.timestep, config.seed, fhat=net,
+                                        value_term=values.get(name))
                 scaled = scale_disturbances(s, factor)
                 try:
                     record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)

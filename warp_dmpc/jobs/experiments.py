@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
-from warp_dmpc.control.registry import build_controller, presets
+from warp_dmpc.control.registry import build_controller, presets, with_constraints
 from warp_dmpc.core.config import ConfigError, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors, plt
@@ -206,12 +206,13 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
     for s in chosen:
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
         for label, cfg in controllers.items():
+            cfg = with_constraints(cfg, s.constraints)
             ctrl = build_controller(dyn, cfg, robot.timestep, seed)
             start = time.perf_counter()
             record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, cfg), controller=ctrl)
             wall = time.perf_counter() - start
             row = {"scenario": s.name, "controller": label, **tracking_metrics(record, s.onsets, robot.torque_limit),
-                   **constraint_violations(robot, record), "real_time_factor": s.duration / wall}
+                   **constraint_violations(robot, record, dyn, s.constraints), "real_time_factor": s.duration / wall}
             row.update(ctrl.summary())  # the planner's statistics, the inner loop's updates
             rows.append(row)
             curves[(s.name, label)] = (record["t"], flange_error(record))

@@ -12,17 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.planning.cost import CostConfig, TaskConstraint, tightening
-from warp_dmpc.robots.model import RobotModel
-
-
-def constraint_point(robot: RobotModel, constraint: TaskConstraint) -> tuple[int, np.ndarray]:
-    """(link index, the point in that link's frame) of a constraint; its link may be the flange
-    site. An unknown link is refused naming the choices."""
-    point = np.asarray(constraint.point, dtype=np.float64)
-    if constraint.link == robot.flange_site:
-        return robot.flange_link, robot.flange_pos + robot.flange_rot @ point
-    return robot.link_index(constraint.link), point
+from warp_dmpc.planning.cost import CostConfig, tightening
 
 
 class StageConstraints:
@@ -58,7 +48,7 @@ class StageConstraints:
         self.task = []  # (link, point in its frame, unit normal, offset, c)
         for i, constraint in enumerate(cost.constraints):
             constraint.validate(f"cost.constraints[{i}]")
-            link, point = constraint_point(robot, constraint)
+            link, point = robot.point_on(constraint.link, constraint.point)
             self.task.append((link, point, constraint.unit_normal, float(constraint.offset), constraint.tightening))
             self.names.append(f"half-space {i} on {constraint.link}")
         if self.task:
@@ -74,30 +64,13 @@ class StageConstraints:
     def _default_tightening(self, link: int, point: np.ndarray, c_q: np.ndarray) -> float:
         """sum over the joints before the point of c_q times the point's distance from their axis,
         at the home pose: its displacement when each joint moves by c_q per unit of the tube."""
-        kin, axes, anchors = self._frames(self.robot.home_q[None])
-        p = kin.link_pos[0, link] + kin.link_rot[0, link] @ point
-        lever = np.cross(axes[0, : link + 1], p - anchors[0, : link + 1])
-        return float(np.sum(c_q[: link + 1] * np.linalg.norm(lever, axis=1)))
-
-    def _frames(self, q: np.ndarray):
-        """(Warp forward kinematics, joint axes [P, n, 3], points on them [P, n, 3]) in the world."""
-        kin = self.dyn.kinematics(q)
-        axes = np.einsum("pjab,jb->pja", kin.link_rot, self.robot.joint_axis)
-        anchors = kin.link_pos + np.einsum("pjab,jb->pja", kin.link_rot, self.robot.joint_anchor)
-        return kin, axes, anchors
+        _, jac = self.dyn.link_points(self.robot.home_q[None], [link], [point], jacobians=True)
+        return float(np.sum(c_q * np.linalg.norm(jac[0, 0], axis=0)))
 
     def task_points(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(positions [P, T, 3], translational Jacobians [P, T, 3, n]) of the T constrained points at
         the configurations q [P, n] (one forward-kinematics launch)."""
-        kin, axes, anchors = self._frames(q)
-        positions = np.empty((len(q), len(self.task), 3))
-        jac = np.zeros((len(q), len(self.task), 3, self.n))
-        for t, (link, point, _, _, _) in enumerate(self.task):
-            p = kin.link_pos[:, link] + kin.link_rot[:, link] @ point
-            positions[:, t] = p
-            lever = np.cross(axes[:, : link + 1], p[:, None] - anchors[:, : link + 1])  # [P, joints, 3]
-            jac[:, t, :, : link + 1] = lever.transpose(0, 2, 1)
-        return positions, jac
+        return self.dyn.link_points(q, [t[0] for t in self.task], [t[1] for t in self.task], jacobians=True)
 
     def evaluate(self, states: np.ndarray, jacobian: bool = True):
         """g [..., N+1, m] (and dg/dx [..., N+1, m, 2n]) of plans states [..., N+1, 2n]."""

@@ -13,40 +13,10 @@ import numpy as np
 import warp as wp
 
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.dynamics.arm import as_float64
 from warp_dmpc.planning import cost_kernels as kern
 from warp_dmpc.robots.model import RobotModel
-
-
-@dataclass(frozen=True)
-class TaskConstraint:
-    """A half-space on a point of a link, in the world frame: normal . p(q) >= offset (metres), with
-    p(q) = the link frame's origin + its rotation @ point. `link` is a link of the robot or its
-    flange site (then `point` is in the site's frame). Tightened like the joint limits, by
-    c (1 - rho^i) / (1 - rho) w_bar, c = `tightening` in m per unit of the tube, or (None) the
-    c_q-weighted distance of the point from every joint axis before it at the home pose: how far
-    the point moves when each joint moves by c_q times the tube's radius (exact at home, a first-
-    order estimate elsewhere). The ilqr planner enforces them (planning/constraints.py)."""
-
-    link: str
-    point: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    offset: float = 0.0
-    tightening: float | None = None
-
-    def validate(self, where: str = "constraint") -> None:
-        values = np.array([*self.point, *self.normal, self.offset], dtype=np.float64)
-        if not np.all(np.isfinite(values)):
-            raise ConfigError(f"{where}: point, normal and offset must be finite, got {self}")
-        if np.linalg.norm(self.normal) < 1e-9:
-            raise ConfigError(f"{where}.normal: must not be of zero length, got {list(self.normal)}")
-        if self.tightening is not None and not (np.isfinite(self.tightening) and self.tightening >= 0):
-            raise ConfigError(f"{where}.tightening: must be finite and >= 0, got {self.tightening}")
-
-    @property
-    def unit_normal(self) -> np.ndarray:
-        normal = np.asarray(self.normal, dtype=np.float64)
-        return normal / np.linalg.norm(normal)
 
 
 @dataclass(frozen=True)

@@ -177,7 +177,7 @@ class ConstrainedILQR:
         c_q = cost.per_joint("c_q", n)
         self._centre_lo = robot.joint_range[:, 0] + c_q * margin_N
         self._centre_hi = robot.joint_range[:, 1] - c_q * margin_N
-        self.reset(robot.home_q)
+        self._restart(robot.home_q)  # (reset(q) checks an episode's start against the constraints)
 
     def reset(self, q) -> None:
         """Start over from holding q: the steady torque at every stage, no gains, no multipliers.

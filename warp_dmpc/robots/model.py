@@ -150,6 +150,14 @@ class RobotModel:
             )
         return self.link_names.index(link)
 
+    def point_on(self, name: str, point=(0.0, 0.0, 0.0)) -> tuple[int, np.ndarray]:
+        """(link index, the point in that link's frame) of a point given in the frame of a link or
+        of the flange site `name`. An unknown name is refused naming the choices."""
+        point = np.asarray(point, dtype=np.float64)
+        if name == self.flange_site:
+            return self.flange_link, self.flange_pos + self.flange_rot @ point
+        return self.link_index(name), point
+
     @property
     def tree_rot(self) -> np.ndarray:
         """[n, 3, 3] rotation matrices of `tree_quat`."""

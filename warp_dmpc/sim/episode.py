@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from warp_dmpc.control.base import Controller
-from warp_dmpc.control.registry import ControllerConfig, build_controller
+from warp_dmpc.control.registry import ControllerConfig, build_controller, with_constraints
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.datasets.schema import resolve_shapes
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -46,7 +46,8 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
     seeds = np.random.SeedSequence(spec.seed).spawn(2)
     plant = Plant(robot, scenario.uncertainty, scenario.disturbances, spec.dt_ctrl, seed=int(seeds[0].generate_state(1)[0]))
     if controller is None:
-        controller = build_controller(dyn, spec.controller, spec.dt_ctrl, seed=int(seeds[1].generate_state(1)[0]))
+        controller = build_controller(dyn, with_constraints(spec.controller, scenario.constraints), spec.dt_ctrl,
+                                      seed=int(seeds[1].generate_state(1)[0]))
     plant.reset(reference.q[0], reference.qd[0])
     wrench = plant.schedule(steps)
     controller.reset(reference)

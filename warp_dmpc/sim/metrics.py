@@ -52,14 +52,24 @@ def tracking_metrics(record: dict, onsets=(), torque_limit=None, threshold: floa
     }
 
 
-def constraint_violations(robot: RobotModel, record: dict) -> dict:
+def constraint_violations(robot: RobotModel, record: dict, dyn=None, constraints=()) -> dict:
     """What the plant did outside the original limits: steps past a joint range or speed limit,
-    and the largest excess of each."""
+    and the largest excess of each; with task-space `constraints` (and the Warp dynamics `dyn`
+    for the kinematics), the steps a constrained point spent beyond its half-space and the
+    largest distance beyond it (m)."""
     q, qd = record["q"], record["qd"]
     lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
     over_q = np.maximum(q - hi, lo - q)
     over_qd = np.abs(qd) - robot.velocity_limit
-    return {"position_violation_steps": int(np.sum(np.any(over_q > 0, axis=1))),
-            "speed_violation_steps": int(np.sum(np.any(over_qd > 0, axis=1))),
-            "worst_position_excess_rad": float(max(over_q.max(), 0.0)),
-            "worst_speed_excess_rad_s": float(max(over_qd.max(), 0.0))}
+    out = {"position_violation_steps": int(np.sum(np.any(over_q > 0, axis=1))),
+           "speed_violation_steps": int(np.sum(np.any(over_qd > 0, axis=1))),
+           "worst_position_excess_rad": float(max(over_q.max(), 0.0)),
+           "worst_speed_excess_rad_s": float(max(over_qd.max(), 0.0))}
+    if constraints:
+        frames = [robot.point_on(c.link, c.point) for c in constraints]
+        points = dyn.link_points(q, [f[0] for f in frames], [f[1] for f in frames])  # [T, C, 3]
+        normals = np.array([c.unit_normal for c in constraints])
+        beyond = np.array([c.offset for c in constraints]) - np.einsum("tck,ck->tc", points, normals)
+        out.update(task_violation_steps=int(np.sum(np.any(beyond > 0, axis=1))),
+                   worst_task_excess_m=float(max(beyond.max(), 0.0)))
+    return out

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, from_dict, load_toml, to_dict
+from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.paths import DEFAULT_PATHS, PathSpec, default_paths, motion_plane_normal, via_duration
@@ -63,6 +64,7 @@ class Scenario:
     disturbances: tuple[WrenchDisturbance, ...] = ()
     uncertainty: Uncertainty = Uncertainty()
     description: str = ""
+    constraints: tuple[TaskConstraint, ...] = ()  # task-space half-spaces the planners must keep
 
     def validate(self, where: str = "") -> None:
         where = where or f"scenario {self.name!r}"
@@ -71,11 +73,15 @@ class Scenario:
         self.uncertainty.validate(f"{where}.uncertainty")
         for i, d in enumerate(self.disturbances):
             d.validate(f"{where}.disturbances[{i}]")
+        for i, c in enumerate(self.constraints):
+            c.validate(f"{where}.constraints[{i}]")
 
     def check_links(self, robot: RobotModel) -> None:
         """Every link the scenario names exists on the robot (UnknownLinkError names the choices)."""
         for link in [d.link for d in self.disturbances if d.link != "*"] + list(self.uncertainty.link_scales):
             robot.link_index(link)
+        for c in self.constraints:  # a link or the flange site
+            robot.point_on(c.link)
 
     @property
     def onsets(self) -> tuple[float, ...]:
