@@ -6,8 +6,18 @@ import dataclasses
 import numpy as np
 import pytest
 
-from warp_dmpc.control.registry import EVALUATED, KINDS, build_controller, configure, names, preset, presets
+from warp_dmpc.control.registry import (
+    EVALUATED,
+    KINDS,
+    build_controller,
+    configure,
+    names,
+    preset,
+    presets,
+    with_constraints,
+)
 from warp_dmpc.core.config import ConfigError
+from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios
@@ -53,11 +63,28 @@ def test_configure_changes_only_the_keys_it_gives():
     assert every["mpc"] == presets()["mpc"]
 
 
+def test_a_toml_table_adds_solver_settings_and_task_space_constraints():
+    """The table of docs/architecture.md: the Gauss-Newton budget and a half-space on the flange;
+    a preset's constraints travel to its planner, a baseline that cannot keep them runs without."""
+    table = {"kind": "cascade", "gauss_newton": {"iterations": 20},
+             "cost": {"constraints": [{"link": "flange", "normal": [0, 0, 1], "offset": 0.3}]}}
+    mine = configure({"deep-mpc-converged": table})["deep-mpc-converged"]
+    assert mine.gauss_newton.iterations == 20 and mine.planner == "sqp"
+    assert mine.cost.constraints == (TaskConstraint(link="flange", offset=0.3),)
+    plane = TaskConstraint(link="flange", offset=0.2)
+    assert with_constraints(presets()["deep-mpc"], (plane,)).cost.constraints == (plane,)
+    assert with_constraints(presets()["mppi"], (plane,)) == presets()["mppi"]
+    assert with_constraints(presets()["adaptive"], (plane,)) == presets()["adaptive"]
+    with pytest.raises(ConfigError, match=r"cost.constraints\[0\].normal: must not be of zero length"):
+        configure({"deep-mpc": {"cost": {"constraints": [{"link": "flange", "normal": [0, 0, 0]}]}}})
+
+
 @pytest.mark.parametrize("settings, message", [
     ({"deep-mpc": {"reset_radus": 1.0}}, r"controller.deep-mpc.reset_radus: unknown key; expected one of cost"),
     ({"deep-mpc": {"solver": {"iterations": 0}}}, r"controller.deep-mpc.solver: horizon and iterations must be >= 1"),
     ({"mine": {"lam": 2.0}}, r"controller.mine: not a preset .*: give its kind = one of computed-torque"),
-    ({"mine": {"kind": "ilqr"}}, r"controller.mine.kind: unknown 'ilqr'"),
+    ({"mine": {"kind": "acados"}}, r"controller.mine.kind: unknown 'acados'"),
+    ({"deep-mpc": {"gauss_newton": {"tolerance": 2.0}}}, r"controller.deep-mpc.gauss_newton.tolerance: must be in"),
     ({"deep-mpc": 3}, r"controller.deep-mpc: expected a table"),
 ])
 def test_configure_errors_name_the_key(settings, message):

@@ -12,14 +12,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from warp_dmpc.control.cascade import CascadeConfig, CascadeController
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.core.errors import NonFiniteError, UnknownLinkError
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.planning import sqp
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
 from warp_dmpc.planning.prediction import ModelRollout
 from warp_dmpc.planning.sqp import SQPRTI
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.scenarios import load_scenarios
 
 PLANNERS = {"sqp": SQPRTI, "ilqr": ConstrainedILQR}
 
@@ -173,3 +177,26 @@ def test_bad_settings_are_refused_in_one_line(robots, cpu_dynamics):
     mpc = ConstrainedILQR(dyn, CostConfig(), GaussNewtonConfig(horizon=N))
     with pytest.raises(NonFiniteError, match="reference"):
         mpc.solve(np.concatenate([r.home_q, np.zeros(6)]), np.full((N + 1, 12), np.nan))
+
+
+def test_a_failed_qp_keeps_the_previous_plan_and_is_counted(robots, cpu_dynamics, monkeypatch):
+    """DAQP reporting an infeasible QP: the solve says so in `fault`, the planner counts it and
+    restarts; in the cascade the inner loop follows the last good plan and the fault is counted."""
+    r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+    scenario = load_scenarios("a", r)[0]
+    ref = joint_reference(r, scenario.path, 0.1, r.timestep)
+    ctrl = CascadeController(dyn, CascadeConfig(), dt=r.timestep)
+    ctrl.reset(ref)
+    ctrl.step(0, ref.q[0], ref.qd[0])
+    good = ctrl._plan
+    real = sqp.daqp.solve
+    monkeypatch.setattr(sqp.daqp, "solve", lambda H, f, *a, **k: (np.zeros(len(f)), 0.0, -1, {"lam": None}))
+    ctrl.planner.u += 1.0  # (a warm start that needs a step)
+    for k in range(1, 11):
+        ctrl.step(k, ref.q[k], ref.qd[k])
+    assert ctrl.summary()["solver_faults"] == 1 and ctrl.planner.qp_faults == 1
+    assert ctrl._plan is good  # the last good plan goes on
+    monkeypatch.setattr(sqp.daqp, "solve", real)
+    for k in range(11, 21):
+        ctrl.step(k, ref.q[k], ref.qd[k])
+    assert ctrl._plan is not good and ctrl.summary()["solver_faults"] == 1

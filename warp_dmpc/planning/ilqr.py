@@ -80,7 +80,23 @@ class GaussNewtonConfig:
                 multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
 
 
-RTI_UPDATE = 1e9 # the largest stationarity at which a real-time iteration updates its multipliers
+class PhaseTimer:
+    """Seconds per phase of a solve: tick(name) books the time since the last tick to `name`."""
+
+    def __init__(self, names):
+        self.timing = dict.fromkeys(names, 0.0)
+        self.start = self.last = time.perf_counter()
+
+    def tick(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timing[name] += now - self.last
+        self.last = now
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+
+RTI_UPDATE = 1e-3  # the largest stationarity at which a real-time iteration updates its multipliers
 MAX_MULTIPLIER_UPDATES = 30  # per solve: the method of multipliers converges linearly, fast at a large mu
 
 
@@ -271,26 +287,19 @@ class ConstrainedILQR:
 
     # -- the solve ------------------------------------------------------------------------------
 
-    def solve(self, x0, reference, adjoint: bool = False, iterations: int | None = None) -> SolveResult:
-        """Plan from x0 [2n] along reference [N+1, 2n] (stage times). adjoint: also return the
-        costates dJ/dx_i at the plan; iterations: this solve's budget instead of the configured one."""
-        clock = time.perf_counter
-        start = clock()
+    def _begin(self, x0, reference, iterations, phases, gains):
+        """The part of a solve both Gauss-Newton planners share: the inputs checked, the budget,
+        the reference's feedforward torques and terminal centre, and the warm start (the shifted
+        plan, its new last stage moved as the reference's feedforward moves, rolled out from x0
+        under the feedback `gains`). Returns (settings, x0, reference, u^r, centre, x, u, timer)."""
         n, N, cfg = self.n, self.N, self.solver
+        timer = PhaseTimer(phases)
         if iterations is not None:
             if not (isinstance(iterations, int) and iterations >= 1):
-                raise ConfigError(f"ilqr.solve: iterations must be an integer >= 1, got {iterations!r}")
+                raise ConfigError(f"solve: iterations must be an integer >= 1, got {iterations!r}")
             cfg = replace(cfg, iterations=iterations)
         x0 = as_float64("x0", x0, (2 * n,))
         reference = as_float64("reference", reference, (N + 1, 2 * n))
-        timing = dict.fromkeys(("rollout", "linearise", "backward", "forward", "update"), 0.0)
-
-        def tick(name, since):
-            now = clock()
-            timing[name] += now - since
-            return now
-
-        t = clock()
         ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.bound[0])
         centre = self._centre(reference)
         if self._fresh:
@@ -300,13 +309,47 @@ class ConstrainedILQR:
                 cfg = replace(cfg, iterations=max(cfg.iterations, cfg.first_iterations))
         else:  # the new last stage: the previous plan's last control, moved as the reference's moves
             self.u[-1] = np.clip(self.u[-1] + ur[-1] - ur[-2], -self.bound[-1], self.bound[-1])
-        # the warm start from the measured x0: the shifted plan under its own feedback
         self.warm_rollout.expand(self.x_bar)
-        xs, us = self.warm_rollout(x0, self.x_bar, self.u, np.zeros((N, n)), self.K, np.zeros(1))
+        xs, us = self.warm_rollout(x0, self.x_bar, self.u, np.zeros((N, n)), gains, np.zeros(1))
         x, u = xs[0].copy(), us[0].copy()
         self.u[...] = u
+        timer.tick("rollout")
+        return cfg, x0, reference, ur, centre, x, u, timer
+
+    def _finish(self, x0, x, u, centre, track, timer, fault, iterations, stationarity, adjoint=None) -> SolveResult:
+        """The result of a solve; then the warm start for the next one (`_shift`), or a restart
+        after a fault."""
+        g = self.constraints.evaluate(x, jacobian=False)
+        e = x[-1] - centre
+        terminal_violation = float(np.sqrt(e @ self.P @ e) + self.constraints.margin[self.N] - self.cost_config.alpha)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            fault = fault or "non-finite plan"
+        result = SolveResult(
+            control=u[0].copy(), state=x[1].copy(), plan=x, controls=u.copy(), setpoint=centre, cost=float(track),
+            violation=float(g[1:].max(initial=-np.inf)) if self.constraints.m else -np.inf,
+            terminal_violation=terminal_violation, seconds=0.0, timing=timer.timing, fault=fault,
+            adjoint=adjoint, iterations=iterations, stationarity=float(stationarity),
+        )
+        if fault:
+            self._restart(x0[: self.n])
+        else:  # warm start: everything shifted by a stage
+            self.x_bar = np.vstack([x[1:], x[-1:]])
+            self.u[:-1] = u[1:]
+            self._shift()
+        result.seconds = timer.elapsed()
+        return result
+
+    def _shift(self) -> None:
+        self.K[:-1] = self.K[1:].copy()
+        self.lam[:-1] = self.lam[1:].copy()
+
+    def solve(self, x0, reference, adjoint: bool = False, iterations: int | None = None) -> SolveResult:
+        """Plan from x0 [2n] along reference [N+1, 2n] (stage times). adjoint: also return the
+        costates dJ/dx_i at the plan; iterations: this solve's budget instead of the configured one."""
+        cfg, x0, reference, ur, centre, x, u, timer = self._begin(
+            x0, reference, iterations, ("rollout", "linearise", "backward", "forward", "update"), self.K)
+        tick = timer.tick
         merit, track, g, g_terminal = (a[0] for a in self._merit(x[None], u[None], reference, ur, centre))
-        t = tick("rollout", t)
         fault, iterations, updates, reg = "", 0, 0, cfg.regularisation
         stationarity, p, A, B = np.inf, None, None, None
         violation_before = np.inf
@@ -318,7 +361,7 @@ class ConstrainedILQR:
             self._load(A, B, lx, lxx, lu)
             stationarity, p = self._kkt(u)
             violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
-            t = tick("linearise", t)
+            tick("linearise")
             if not (np.isfinite(stationarity) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
                 fault = f"non-finite linearisation at iteration {iterations}"
                 break
@@ -329,15 +372,15 @@ class ConstrainedILQR:
                 self._update_multipliers(g, g_terminal, violation, violation_before)
                 violation_before, updates = violation, updates + 1
                 merit = float(self._merit(x[None], u[None], reference, ur, centre)[0][0])
-                t = tick("update", t)
+                tick("update")
                 continue
             if iterations == cfg.iterations:
                 break
             k, K, expected = self._backward(u, reg)
-            t = tick("backward", t)
+            tick("backward")
             xs, us = self.rollout(x0, x, u, k, K, self.steps)
             merits, tracks, _, _ = self._merit(xs, us, reference, ur, centre)
-            t = tick("forward", t)
+            tick("forward")
             iterations += 1
             ok = np.isfinite(merits) & (merits <= merit + 1e-4 * self.steps * min(expected, 0.0))
             if not ok.any():
@@ -361,28 +404,9 @@ class ConstrainedILQR:
             e = x[-1] - centre
             g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
             self._update_multipliers(g, g_terminal, np.inf, np.inf)
-            tick("update", t)
-        g = self.constraints.evaluate(x, jacobian=False)
-        e = x[-1] - centre
-        terminal_violation = float(np.sqrt(e @ self.P @ e) + self.constraints.margin[N] - self.cost_config.alpha)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-            fault = fault or "non-finite plan"
-        result = SolveResult(
-            control=u[0].copy(), state=x[1].copy(), plan=x, controls=u.copy(), setpoint=centre, cost=float(track),
-            violation=float(g[1:].max(initial=-np.inf)) if self.constraints.m else -np.inf,
-            terminal_violation=terminal_violation, seconds=0.0, timing=timing, fault=fault,
-            adjoint=p.copy() if (adjoint and p is not None) else None, iterations=iterations,
-            stationarity=float(stationarity),
-        )
-        if fault:
-            self._restart(x0[:n])
-        else:  # warm start: everything shifted by a stage
-            self.x_bar = np.vstack([x[1:], x[-1:]])
-            self.u[:-1] = u[1:]
-            self.K[:-1] = self.K[1:].copy()
-            self.lam[:-1] = self.lam[1:].copy()
-        result.seconds = clock() - start
-        return result
+            tick("update")
+        return self._finish(x0, x, u, centre, track, timer, fault, iterations, stationarity,
+                            adjoint=p.copy() if (adjoint and p is not None) else None)
 
     def _terminal_excess(self, g_terminal: float) -> float:
         """How far the plan's end lies outside the (tightened) terminal set, in P-norm."""

@@ -8,25 +8,19 @@ augmented Lagrangian still needs its multipliers to settle.
 
 The QP is condensed onto the controls' steps (single shooting: x_{i+1} - xbar_{i+1} =
 sum_j S_ij du_j from the stage Jacobians A_i, B_i): min 0.5 du' H du + grad' du subject to the
-torque box and the constraint rows g + C du <= 0 near activity (rows with g above -`screen`),
+torque box and the constraint rows g + C du <= 0 near activity (g above -SCREEN, or holding a dual),
 H = S' W S + 2 R. A line search on the l1 merit (J + nu sum max(g, 0), nu above the duals) over a
 batch of step sizes in one closed-loop rollout launch keeps full convergence safe.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import replace
-
 import daqp
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError
-from warp_dmpc.dynamics.arm import as_float64
 from warp_dmpc.planning.base import SolveResult
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
-from warp_dmpc.planning.prediction import reference_feedforward
 
 SCREEN = 0.5  # constraint rows with g > -SCREEN enter the QP (rad, rad/s or m from their limit)
 
@@ -65,37 +59,11 @@ class SQPRTI(ConstrainedILQR):
 
     def solve(self, x0, reference, adjoint: bool = False, iterations: int | None = None) -> SolveResult:
         """Plan from x0 [2n] along reference [N+1, 2n]; as ConstrainedILQR.solve."""
-        clock = time.perf_counter
-        start = clock()
-        n, N, cfg = self.n, self.N, self.solver
-        if iterations is not None:
-            if not (isinstance(iterations, int) and iterations >= 1):
-                raise ConfigError(f"sqp.solve: iterations must be an integer >= 1, got {iterations!r}")
-            cfg = replace(cfg, iterations=iterations)
-        x0 = as_float64("x0", x0, (2 * n,))
-        reference = as_float64("reference", reference, (N + 1, 2 * n))
-        timing = dict.fromkeys(("rollout", "linearise", "qp", "forward"), 0.0)
-
-        def tick(name, since):
-            now = clock()
-            timing[name] += now - since
-            return now
-
-        t = clock()
-        ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.bound[0])
-        centre = self._centre(reference)
-        if self._fresh:
-            self.u[...] = ur
-            self._fresh = False
-            if iterations is None:
-                cfg = replace(cfg, iterations=max(cfg.iterations, cfg.first_iterations))
-        else:
-            self.u[-1] = np.clip(self.u[-1] + ur[-1] - ur[-2], -self.bound[-1], self.bound[-1])
-        zeros_k, zeros_K = np.zeros((N, n)), np.zeros((N, n, 2 * n))
-        self.warm_rollout.expand(self.x_bar)
-        xs, us = self.warm_rollout(x0, self.x_bar, self.u, zeros_k, zeros_K, np.zeros(1))
-        x, u = xs[0].copy(), us[0].copy()
-        t = tick("rollout", t)
+        n, N = self.n, self.N
+        zeros_K = np.zeros((N, n, 2 * n))
+        cfg, x0, reference, ur, centre, x, u, timer = self._begin(
+            x0, reference, iterations, ("rollout", "linearise", "qp", "forward"), zeros_K)
+        tick = timer.tick
         weights = np.tile(2 * self.Q, N)  # W: stages 1 .. N
         Nn = N * n
         lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
@@ -112,12 +80,15 @@ class SQPRTI(ConstrainedILQR):
             Sf = S.reshape(N * 2 * n, Nn)
             push = Sf.T @ hx.ravel()
             grad = hu.ravel() + push
-            C = np.matmul(G[1:], S).reshape(N * self.constraints.m, Nn)  # rows at stages 1 .. N
+            # the constraint rows near activity or holding a dual, as rows in du (stages 1 .. N)
+            rows = np.flatnonzero((g[1:].ravel() > -SCREEN) | (self.duals[1:].ravel() > 0))
+            stage, row = np.divmod(rows, self.constraints.m)
+            C = np.einsum("rk,rkj->rj", G[1:][stage, row], S[stage])
             e = x[-1] - centre
             g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
             c_terminal = 2 * (self.P @ e) @ S[-1]
             # the KKT conditions with the last QP's duals
-            lagrangian = grad + C.T @ self.duals[1:].ravel() + self.dual_terminal * c_terminal
+            lagrangian = grad + C.T @ self.duals[1:].ravel()[rows] + self.dual_terminal * c_terminal
             lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
             held = ((hi <= 1e-9) & (lagrangian < 0)) | ((lo >= -1e-9) & (lagrangian > 0))
             residual = np.where(held, 0.0, lagrangian)
@@ -125,7 +96,7 @@ class SQPRTI(ConstrainedILQR):
                         float(np.abs(lagrangian - grad).max()))
             stationarity = float(np.abs(residual).max()) / scale
             violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
-            t = tick("linearise", t)
+            tick("linearise")
             if not (np.isfinite(stationarity) and np.all(np.isfinite(S))):
                 fault = f"non-finite linearisation at iteration {iters}"
                 break
@@ -136,12 +107,11 @@ class SQPRTI(ConstrainedILQR):
             if self.dual_terminal > 0:  # the terminal set's curvature at its multiplier
                 SN = S[-1]
                 H += self.dual_terminal * 2 * SN.T @ self.P @ SN
-            rows = np.flatnonzero(g[1:].ravel() > -SCREEN)
-            A_qp = np.vstack([C[rows], c_terminal[None]])
+            A_qp = np.vstack([C, c_terminal[None]])
             upper = np.concatenate([hi, -g[1:].ravel()[rows], [-g_terminal]])
             lower = np.concatenate([lo, np.full(len(rows) + 1, -1e30)])
             step, _, flag, info = daqp.solve(H, grad, A_qp, upper, lower)
-            t = tick("qp", t)
+            tick("qp")
             iters += 1
             if flag < 1 or not np.all(np.isfinite(step)):
                 self.qp_faults += 1
@@ -156,7 +126,7 @@ class SQPRTI(ConstrainedILQR):
             current, _ = self._l1_merit(x[None], u[None], reference, ur, centre, nu)
             xs, us = self.rollout(x0, x, u, du, zeros_K, self.steps)  # u + a du, open loop
             merits, tracks = self._l1_merit(xs, us, reference, ur, centre, nu)
-            t = tick("forward", t)
+            tick("forward")
             ok = np.isfinite(merits) & (merits < current[0])
             if not ok.any():
                 break  # no step size helps: this is as far as Gauss-Newton goes from here
@@ -167,23 +137,7 @@ class SQPRTI(ConstrainedILQR):
                 break  # (real-time iteration: the residuals stay those of the last linearisation point)
         if not np.isfinite(track):
             track = float(self._merit(x[None], u[None], reference, ur, centre)[1][0])
-        g = self.constraints.evaluate(x, jacobian=False)
-        e = x[-1] - centre
-        terminal_violation = float(np.sqrt(e @ self.P @ e) + self.constraints.margin[N] - self.cost_config.alpha)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-            fault = fault or "non-finite plan"
-        result = SolveResult(
-            control=u[0].copy(), state=x[1].copy(), plan=x, controls=u.copy(), setpoint=centre, cost=track,
-            violation=float(g[1:].max(initial=-np.inf)) if self.constraints.m else -np.inf,
-            terminal_violation=terminal_violation, seconds=0.0, timing=timing, fault=fault, iterations=iters,
-            stationarity=stationarity,
-        )
-        if fault:
-            self._restart(x0[:n])
-        else:
-            self.x_bar = np.vstack([x[1:], x[-1:]])
-            self.u[:-1] = u[1:]
-            self.u[-1] = u[-1]
-            self.duals[:-1] = self.duals[1:].copy()
-        result.seconds = clock() - start
-        return result
+        return self._finish(x0, x, u, centre, track, timer, fault, iters, stationarity)
+
+    def _shift(self) -> None:
+        self.duals[:-1] = self.duals[1:].copy()
