@@ -13,6 +13,7 @@ import warp as wp
 from mujoco import rollout as mj_rollout
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
+from warp_dmpc.control.plan_following import stage_reference
 from warp_dmpc.core.config import to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.check import chain_indices, transition_mjmodel
@@ -242,16 +243,20 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
         scenario = builtin_scenarios(robot)["a"]
         duration = (replans + horizon + 2) * dt
         path_ref = joint_reference(robot, scenario.path, min(scenario.duration, duration), robot.timestep)
-        stages = np.concatenate([path_ref.q[::hold], path_ref.qd[::hold]], axis=1)
-        if len(stages) < replans + horizon + 1:
-            stages = np.concatenate([stages, np.repeat(stages[-1:], replans + horizon + 1 - len(stages), axis=0)])
+        # every replan's stage reference as the cascade asks for it (speeds in the Euler model's sense)
+        stage_refs = [stage_reference(path_ref, k * hold, hold, horizon, dt, euler=True) for k in range(replans)]
+        stages = np.stack([r[0] for r in stage_refs] + list(stage_refs[-1][1:]))  # stage k's state, for the start
 
         def run(planner, before=None, twin=None):
-            """Replan along the stages from each plan's next state. twin: a converged planner solving
+            """Replan along the stages from each plan's next state, moved by a seeded offset of
+            1e-4 rad and 1e-3 rad/s RMS (the inner loop's tracking error: from the plan's own next
+            state a feasible reference needs no step at all). twin: a converged planner solving
             from the same states (untimed), whose plans the timed one's are measured against."""
-            x, seconds, phases, quality = stages[0].copy(), [], {}, []
+            x, seconds, phases, quality = stage_refs[0][0].copy(), [], {}, []
+            offsets = np.random.default_rng(0).normal(0.0, 1.0, (replans, 2 * n)) * np.repeat([1e-4, 1e-3], n)
             for k in range(replans):
-                ref = stages[k : k + horizon + 1]
+                x = x + offsets[k]
+                ref = stage_refs[k]
                 start = time.perf_counter()
                 if before is not None:
                     before(x)
