@@ -1,7 +1,10 @@
-"""Print the README's MPC tables from the committed result files, so the README follows a rerun:
+"""Print the README's result tables from the committed result files, so the README follows a rerun:
 
-    python scripts/results_tables.py mpc     # docs/results/mpc/mpc.json       (dmpc experiment mpc)
-    python scripts/results_tables.py bench   # docs/results/mpc/bench_mpc.json (dmpc bench mpc --json)
+    python scripts/results_tables.py mpc                 # docs/results/mpc/mpc.json (dmpc experiment mpc)
+    python scripts/results_tables.py bench               # docs/results/mpc/bench_mpc.json (dmpc bench mpc --json)
+    python scripts/results_tables.py evaluate [NAME]     # docs/results/NAME/metrics.json (dmpc evaluate), default
+                                                         # "evaluate": final-window RMS of the nominal episodes
+    python scripts/results_tables.py sweep               # docs/results/sweep/sweep.json (dmpc evaluate --sweep)
 """
 
 from __future__ import annotations
@@ -10,7 +13,8 @@ import json
 import sys
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results" / "mpc"
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "results"
+RESULTS = DOCS / "mpc"
 
 
 def fmt(v: float) -> str:
@@ -47,6 +51,36 @@ def bench_table(path: Path = RESULTS / "bench_mpc.json") -> str:
     return "\n".join(lines)
 
 
+def evaluate_table(name: str = "evaluate") -> str:
+    data = json.loads((DOCS / name / "metrics.json").read_text())
+    rows = data["rows"]
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    lines = ["| scenario | " + " | ".join(controllers) + " |", "|" + " --- |" * (len(controllers) + 1)]
+    for scenario in dict.fromkeys(r["scenario"] for r in rows):
+        by = {r["controller"]: r for r in rows if r["scenario"] == scenario and r["trial"] == 0}
+        lines.append(f"| {scenario} | " + " | ".join(fmt(by[c]["final_rms_mm"]) for c in controllers) + " |")
+    wins = {c: sum(bool(r["success"]) for r in rows if r["controller"] == c) for c in controllers}
+    episodes = sum(1 for r in rows if r["controller"] == controllers[0])
+    slowest = min(r["real_time_factor"] for r in rows if r["controller"] == controllers[-1])
+    lines.append("")
+    lines.append(f"success over {episodes} episodes: " + ", ".join(f"{c} {wins[c]}" for c in controllers)
+                 + f"; slowest {controllers[-1]} episode at {slowest:.2f}x real time")
+    return "\n".join(lines)
+
+
+def sweep_table(path: Path = DOCS / "sweep" / "sweep.json") -> str:
+    rows = json.loads(path.read_text())["rows"]
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    lines = ["| scenario | " + " | ".join(controllers) + " |", "|" + " --- |" * (len(controllers) + 1)]
+    for scenario in dict.fromkeys(r["scenario"] for r in rows):
+        by = {r["controller"]: r for r in rows if r["scenario"] == scenario}
+        lines.append(f"| {scenario} | " + " | ".join(f"{by[c]['largest_factor_survived']:g}x" for c in controllers) + " |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     which = sys.argv[1] if len(sys.argv) > 1 else "mpc"
-    print({"mpc": mpc_table, "bench": bench_table}[which]())
+    if which == "evaluate":
+        print(evaluate_table(*sys.argv[2:3]))
+    else:
+        print({"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table}[which]())
