@@ -9,6 +9,8 @@ from typing import Protocol
 
 import numpy as np
 
+from warp_dmpc.core.config import multiple_of
+
 
 class Planner(Protocol):
     """A receding-horizon planner over `horizon` stages of `dt_mpc` seconds.
@@ -46,3 +48,11 @@ class SolveResult:
     iterations: int = 0  # the solver's steps in this solve
     stationarity: float = float("nan")  # relative KKT stationarity at the solve's last linearisation
     # point (the returned plan once converged; its warm start after one real-time iteration); nan: not measured
+
+
+def check_stage_steps(where: str, dt_mpc: float, robot, dt_ctrl: float | None = None) -> None:
+    """A planner's dt_mpc a whole multiple of the robot's plant step (and of the control step,
+    when given): a ConfigError naming both otherwise."""
+    for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
+        if step is not None:
+            multiple_of(f"{where}.dt_mpc", dt_mpc, step, name)

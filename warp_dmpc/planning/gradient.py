@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
+from warp_dmpc.core.config import ConfigError, check_positive
 from warp_dmpc.dynamics.arm import as_float64
 from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
-from warp_dmpc.planning.base import SolveResult
+from warp_dmpc.planning.base import SolveResult, check_stage_steps
 from warp_dmpc.planning.cost import CostConfig, RolloutCost, check_constants, check_feasible, setpoint_bounds
 from warp_dmpc.planning.prediction import RESIDUALS, ModelRollout, joint_inertia, reference_feedforward, steady_torque
 from warp_dmpc.robots.model import RobotModel
@@ -44,9 +44,7 @@ class SolverConfig:
 
     def check_steps(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "solver") -> None:
         """dt_mpc a multiple of the robot's plant step (and of the control step, when given)."""
-        for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
-            if step is not None:
-                multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
+        check_stage_steps(where, self.dt_mpc, robot, dt_ctrl)
 
 
 class GradientMPC:

@@ -33,10 +33,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
+from warp_dmpc.core.config import ConfigError, check_positive
 from warp_dmpc.dynamics.arm import as_float64
 from warp_dmpc.planning import riccati_kernels as kern
-from warp_dmpc.planning.base import SolveResult
+from warp_dmpc.planning.base import SolveResult, check_stage_steps
 from warp_dmpc.planning.constraints import StageConstraints
 from warp_dmpc.planning.cost import CostConfig, check_feasible, terminal_metric
 from warp_dmpc.planning.prediction import FeedbackRollout, StageLinearisation, reference_feedforward, steady_torque
@@ -75,9 +75,7 @@ class GaussNewtonConfig:
 
     def check_steps(self, robot: RobotModel, dt_ctrl: float | None = None, where: str = "gauss_newton") -> None:
         """dt_mpc a multiple of the robot's plant step (and of the control step, when given)."""
-        for step, name in ((robot.timestep, "plant step"), (dt_ctrl, "control step")):
-            if step is not None:
-                multiple_of(f"{where}.dt_mpc", self.dt_mpc, step, name)
+        check_stage_steps(where, self.dt_mpc, robot, dt_ctrl)
 
 
 class PhaseTimer:

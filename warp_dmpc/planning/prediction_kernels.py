@@ -59,6 +59,16 @@ def linear_residual_vjp(lin: LinearResidual, k: int, t: int, n: int, f_bar: wp.a
         adj_x[k, t, j] = adj_x[k, t, j] + g
 
 
+@wp.func
+def euler_step(x: wp.array3d(dtype=wp.float64), qdd_nominal: wp.array3d(dtype=wp.float64),
+               f_hat: wp.array3d(dtype=wp.float64), dt: wp.float64, k: int, t: int, n: int):
+    """x[k, t+1] from x[k, t]: semi-implicit Euler with the acceleration a_nominal + f_hat."""
+    for i in range(n):
+        qd_next = x[k, t, n + i] + dt * (qdd_nominal[k, t, i] + f_hat[k, t, i])
+        x[k, t + 1, n + i] = qd_next
+        x[k, t + 1, i] = x[k, t, i] + dt * qd_next
+
+
 @wp.kernel
 def model_rollout_kernel(
     model: ChainModel,
@@ -87,10 +97,7 @@ def model_rollout_kernel(
             mlp_forward(net, x, k, t, n, pre, post, f_hat)
         elif lin.active != 0:
             linear_residual(lin, x, k, t, n, f_hat)
-        for i in range(n):
-            qd_next = x[k, t, n + i] + dt * (qdd_nominal[k, t, i] + f_hat[k, t, i])
-            x[k, t + 1, n + i] = qd_next
-            x[k, t + 1, i] = x[k, t, i] + dt * qd_next
+        euler_step(x, qdd_nominal, f_hat, dt, k, t, n)
 
 
 @wp.kernel
@@ -180,7 +187,4 @@ def feedback_rollout_kernel(
         articulated_body_accelerations(model, x, tau, wrench, implicit_damping_dt, ws, k, t, qdd_nominal)
         if lin.active != 0:
             linear_residual(lin, x, k, t, n, f_hat)
-        for i in range(n):
-            qd_next = x[k, t, n + i] + dt * (qdd_nominal[k, t, i] + f_hat[k, t, i])
-            x[k, t + 1, n + i] = qd_next
-            x[k, t + 1, i] = x[k, t, i] + dt * qd_next
+        euler_step(x, qdd_nominal, f_hat, dt, k, t, n)
