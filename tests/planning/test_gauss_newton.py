@@ -200,3 +200,17 @@ def test_a_failed_qp_keeps_the_previous_plan_and_is_counted(robots, cpu_dynamics
     for k in range(11, 21):
         ctrl.step(k, ref.q[k], ref.qd[k])
     assert ctrl._plan is not good and ctrl.summary()["solver_faults"] == 1
+
+
+def test_condensing_is_the_linear_rollout(rng):
+    """S of sqp.condense maps the controls' steps to the states' steps of x_{i+1} = A_i x_i + B_i u_i
+    from x_0 = 0, exactly (random A_i, B_i; bound 1e-12)."""
+    N, nx, n = 5, 4, 2
+    A, B = rng.normal(0, 0.5, (N, nx, nx)), rng.normal(0, 1, (N, nx, n))
+    du = rng.normal(0, 1, (N, n))
+    x, states = np.zeros(nx), []
+    for i in range(N):
+        x = A[i] @ x + B[i] @ du[i]
+        states.append(x)
+    S = sqp.condense(A, B)
+    np.testing.assert_allclose(S @ du.ravel(), np.array(states), rtol=0, atol=1e-12)
