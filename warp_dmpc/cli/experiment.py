@@ -63,7 +63,7 @@ def experiment_mpc(
     max_duration: float = typer.Option(float("inf"), help="Cut every scenario to at most this many seconds."),
     out: Path = typer.Option(Path("runs/mpc"), help="Folder for mpc.json, mpc.md, tracking_error.png."),
 ) -> None:
-    """The cascade (robust MPC + adaptive inversion) vs the MPC without adaptation, MPPI, and more."""
+    """The cascade (robust MPC + adaptive inversion) vs its Adam-planner twin, the MPC alone, MPPI and more."""
     quiet_warp()
     from warp_dmpc.jobs.experiments import mpc_comparison
 

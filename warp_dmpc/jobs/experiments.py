@@ -184,9 +184,10 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
 
 def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/mpc", seed: int = 0,
                    max_duration: float = float("inf"), controllers: dict | None = None, on_done=None) -> dict:
-    """The cascade (robust MPC + self-adaptive dynamic inversion) against the robust MPC without
-    adaptation, MPPI on the same kernels and inner loop, the cascade planning with f_hat, and the
-    adaptive inversion alone on the reference: tracking, recovery, saturation, limits, solve times."""
+    """The cascade (robust MPC + self-adaptive dynamic inversion) against the same cascade planning
+    with the Adam solver (the previous design), the robust MPC without adaptation, MPPI on the same
+    kernels and inner loop, the cascade planning with f_hat, and the adaptive inversion alone on the
+    reference: tracking, recovery, saturation, limits, solve times."""
     out = out_dir(out)
     robot = RobotModel.from_mjcf(robot_name)
     dyn = ArmDynamics(robot)
