@@ -43,3 +43,36 @@ def test_experiments_refuse_what_they_would_silently_ignore(args, message, tmp_p
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("data, shown", [("5 nan", "nan"), ("5 -1", "-1.0"), ("0 5", "0.0")])
+def test_a_speed_limit_that_is_not_positive_is_refused_at_load(data, shown, tmp_path):
+    """A MJCF whose velocity_limit is NaN, negative or zero: `dmpc check` says which joint, in one
+    line, instead of checking against it (or, in generate, reporting 'speed 0.000 rad/s exceeds
+    its limit -1.000')."""
+    from warp_dmpc.robots.model import resolve_mjcf
+
+    text = resolve_mjcf("planar2").read_text().replace('name="velocity_limit" data="5 5"', f'name="velocity_limit" data="{data}"')
+    arm = tmp_path / "arm.xml"
+    arm.write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "check", str(arm)], capture_output=True, text=True)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and len(errors) == 1, proc.stderr
+    assert "speed limit must be positive, got " + shown in errors[0] and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("table, message", [
+    ("magnitude = [0.7, inf]", "randomization.magnitude: expected factors 0 <= low <= high <= 10"),
+    ("payload = [1.0, 1e308]", "randomization.payload: expected factors 0 <= low <= high <= 10"),
+    ("onset_jitter = inf", "randomization.onset_jitter: must be >= 0, got inf"),
+    ("gain_error = 1.5", "randomization.gain_error: must be below 1"),
+])
+def test_unbounded_randomisation_is_refused_before_any_episode(table, message, tmp_path):
+    config = tmp_path / "gen.toml"
+    config.write_text(f"robot = \"planar2\"\nepisodes = 1\n[randomization]\n{table}\n")
+    out = tmp_path / "d.zarr"
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "generate", "--config", str(config), "--out", str(out)],
+                          capture_output=True, text=True)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
+    assert not out.exists()

@@ -399,4 +399,10 @@ def _velocity_limits(model: mujoco.MjModel, n: int, path: Path) -> np.ndarray:
     adr, size = int(model.numeric_adr[numeric]), int(model.numeric_size[numeric])
     if size != n:
         raise ModelFormatError(f"{path}: custom numeric {VELOCITY_LIMIT_NUMERIC!r} has {size} values for {n} joints")
-    return model.numeric_data[adr : adr + size].astype(np.float64)
+    limits = model.numeric_data[adr : adr + size].astype(np.float64)
+    bad = ~(limits > 0)  # NaN and non-positive: a speed limit must be a positive number of rad/s
+    if bad.any():
+        j = int(np.argmax(bad))
+        raise ModelFormatError(f"{path}: custom numeric {VELOCITY_LIMIT_NUMERIC!r}: joint {j}'s speed limit must be "
+                               f"positive, got {limits[j]}")
+    return limits

@@ -90,6 +90,9 @@ class Scenario:
         return tuple(sorted(t for t in times if t < self.duration))
 
 
+MAX_FACTOR = 10.0  # the largest factor a randomisation range may reach (beyond: a different scenario, not a variation)
+
+
 @dataclass(frozen=True)
 class Randomization:
     """Per-episode seeded variation of a scenario. Each factor is drawn uniformly in its range."""
@@ -104,9 +107,12 @@ class Randomization:
     def validate(self, where: str = "randomization") -> None:
         for name in ("magnitude", "payload", "link_mass", "damping"):
             lo, hi = getattr(self, name)
-            if not (0 <= lo <= hi):
-                raise ConfigError(f"{where}.{name}: expected 0 <= low <= high, got {[lo, hi]}")
+            if not (0 <= lo <= hi <= MAX_FACTOR):
+                raise ConfigError(f"{where}.{name}: expected factors 0 <= low <= high <= {MAX_FACTOR:g}, got {[lo, hi]}")
         check_non_negative(where, onset_jitter=self.onset_jitter, gain_error=self.gain_error)
+        if not self.gain_error < 1:
+            raise ConfigError(f"{where}.gain_error: must be below 1 (a gain error of 100% removes the actuator), "
+                              f"got {self.gain_error}")
 
     def apply(self, scenario: Scenario, rng: np.random.Generator) -> Scenario:
         """One random variation of `scenario` (the nominal one when every range is a point)."""
