@@ -23,25 +23,25 @@ def stage_reference(reference: JointReference, k: int, hold: int, horizon: int, 
     the reference goes on at its last speed (a plan asked to stop there would brake through the
     episode's last horizon)."""
     last = len(reference.t) - 1
-    dt = dt_mpc / hold  # the control step
-
-    def positions(steps):
-        idx = np.clip(steps, 0, last)
-        beyond = np.maximum(steps - last, 0) * dt
-        return reference.q[idx] + beyond[:, None] * reference.qd[last]
-
     steps = k + hold * np.arange(horizon + 1)
-    q = positions(steps)
+    q = reference_positions(reference, steps)
     qd = reference.qd[np.minimum(steps, last)]
     if euler:
-        qd = qd.copy()
         qd[1:] = (q[1:] - q[:-1]) / dt_mpc
         # the start as the cascade reads its own: the mean speed over the step before (qd - h/2 qdd),
         # so the model, started at the reference, follows it exactly under its feedforward torques
-        first = min(k, last)
-        qdd0 = reference.qdd[first] if k <= last else np.zeros_like(qd[0])
-        qd[0] = reference.qd[first] - 0.5 * dt_mpc * qdd0
+        _, qd0, qdd0 = reference_at(reference, k)
+        qd[0] = qd0 - 0.5 * dt_mpc * qdd0
     return np.concatenate([q, qd], axis=1)
+
+
+def reference_positions(reference: JointReference, steps: np.ndarray) -> np.ndarray:
+    """[len(steps), n] the reference's joint angles at control steps `steps`; past its end, on at
+    its last speed."""
+    last = len(reference.t) - 1
+    dt = reference.t[1] - reference.t[0] if last > 0 else 0.0
+    beyond = np.maximum(steps - last, 0) * dt
+    return reference.q[np.clip(steps, 0, last)] + beyond[:, None] * reference.qd[last]
 
 
 def knot_velocities(plan: np.ndarray, start_speed: np.ndarray, euler: bool) -> np.ndarray:
@@ -61,8 +61,7 @@ def reference_at(reference: JointReference, k: int) -> tuple[np.ndarray, np.ndar
     last = len(reference.t) - 1
     if k <= last:
         return reference.q[k], reference.qd[k], reference.qdd[k]
-    dt = reference.t[1] - reference.t[0] if last > 0 else 0.0
-    return reference.q[last] + (k - last) * dt * reference.qd[last], reference.qd[last], np.zeros_like(reference.qd[last])
+    return reference_positions(reference, np.array([k]))[0], reference.qd[last], np.zeros_like(reference.qd[last])
 
 
 def hermite(knots: np.ndarray, knot_velocity: np.ndarray, h: float, s: float):

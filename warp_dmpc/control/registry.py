@@ -21,6 +21,7 @@ from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.nets.update_laws import UpdateLawConfig
 from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.planning.registry import TASK_CONSTRAINT_PLANNERS
 
 # Every controller config, as a TOML table's union: its `kind` key picks the member.
 ControllerConfig = Union[ComputedTorqueConfig, DynamicInversionConfig, CascadeConfig]
@@ -69,7 +70,7 @@ def with_constraints(config: ControllerConfig, constraints) -> ControllerConfig:
     planner enforces them (sqp, ilqr). Controllers without a planner, and the gradient and MPPI
     baselines, run as they are: the metrics then show what ignoring the constraints does."""
     constraints = tuple(constraints)
-    if not constraints or not isinstance(config, CascadeConfig) or config.planner not in ("sqp", "ilqr"):
+    if not constraints or not isinstance(config, CascadeConfig) or config.planner not in TASK_CONSTRAINT_PLANNERS:
         return config
     return replace(config, cost=replace(config.cost, constraints=config.cost.constraints + constraints))
 

@@ -45,15 +45,18 @@ class StageConstraints:
         self._limit = np.array([r[2] for r in rows])
         self._c = np.array([r[3] for r in rows])
         self.names = [r[4] for r in rows]
-        self.task = []  # (link, point in its frame, unit normal, offset, c)
+        # the task-space half-spaces: the links and points in their frames, unit normals, offsets, c
+        self._links, self._points = [], []
         for i, constraint in enumerate(cost.constraints):
             constraint.validate(f"cost.constraints[{i}]")
             link, point = robot.point_on(constraint.link, constraint.point)
-            self.task.append((link, point, constraint.unit_normal, float(constraint.offset), constraint.tightening))
+            self._links.append(link)
+            self._points.append(point)
             self.names.append(f"half-space {i} on {constraint.link}")
-        if self.task:
-            self._task_c = np.array([self._default_tightening(link, point, c_q) if c is None else c
-                                     for link, point, _, _, c in self.task])
+        self._normals = np.array([c.unit_normal for c in cost.constraints]).reshape(-1, 3)
+        self._offsets = np.array([float(c.offset) for c in cost.constraints])
+        self._task_c = np.array([self._default_tightening(link, point, c_q) if c.tightening is None else c.tightening
+                                 for link, point, c in zip(self._links, self._points, cost.constraints)])
         self.m = len(self.names)
         big = 1e9  # stands for "no limit"
         tau = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, big)
@@ -67,11 +70,6 @@ class StageConstraints:
         _, jac = self.dyn.link_points(self.robot.home_q[None], [link], [point], jacobians=True)
         return float(np.sum(c_q * np.linalg.norm(jac[0, 0], axis=0)))
 
-    def task_points(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(positions [P, T, 3], translational Jacobians [P, T, 3, n]) of the T constrained points at
-        the configurations q [P, n] (one forward-kinematics launch)."""
-        return self.dyn.link_points(q, [t[0] for t in self.task], [t[1] for t in self.task], jacobians=True)
-
     def evaluate(self, states: np.ndarray, jacobian: bool = True):
         """g [..., N+1, m] (and dg/dx [..., N+1, m, 2n]) of plans states [..., N+1, 2n]."""
         shape = states.shape[:-1]
@@ -83,14 +81,13 @@ class StageConstraints:
         if jacobian:
             G = np.zeros((len(x), self.m, 2 * self.n))
             G[:, np.arange(len(self._index)), self._index] = self._sign
-        if self.task:
-            positions, jac = self.task_points(x[:, : self.n])
-            normals = np.array([t[2] for t in self.task])
-            offsets = np.array([t[3] for t in self.task])
-            g_task = offsets - np.einsum("ptk,tk->pt", positions, normals) + self._task_c * margin[:, None]
+        if self._links:  # one forward-kinematics launch for every stage (and the Jacobians when asked)
+            points = self.dyn.link_points(x[:, : self.n], self._links, self._points, jacobians=jacobian)
+            positions, jac = points if jacobian else (points, None)
+            g_task = self._offsets - np.einsum("ptk,tk->pt", positions, self._normals) + self._task_c * margin[:, None]
             g = np.concatenate([g_joint, g_task], axis=1)
             if jacobian:
-                G[:, len(self._index):, : self.n] = -np.einsum("ptkj,tk->ptj", jac, normals)
+                G[:, len(self._index):, : self.n] = -np.einsum("ptkj,tk->ptj", jac, self._normals)
         else:
             g = g_joint
         g = g.reshape(*shape, self.m)

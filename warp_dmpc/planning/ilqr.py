@@ -35,6 +35,7 @@ import warp as wp
 
 from warp_dmpc.core.config import ConfigError, check_positive
 from warp_dmpc.dynamics.arm import as_float64
+from warp_dmpc.nets.fhat import network_jacobian
 from warp_dmpc.planning import riccati_kernels as kern
 from warp_dmpc.planning.base import SolveResult, check_stage_steps
 from warp_dmpc.planning.constraints import StageConstraints
@@ -123,7 +124,6 @@ class RiccatiPass:
         self.k, self.K, self.expected = zeros((N, n)), zeros((N, n, nx)), zeros(1)
         self.p, self.push, self.grad = zeros((N + 1, nx)), zeros((N, n)), zeros((N, n))
         i = self.inputs
-        self._reg = wp.float64(0.0)
         self._riccati_args = [i["A"], i["B"], i["lx"], i["lxx"], i["lu"], i["luu"], i["du_lo"], i["du_hi"]]
         self._riccati_rest = [N, *scratch]
         self._riccati_out = [self.k, self.K, self.expected]
@@ -220,6 +220,24 @@ class ConstrainedILQR:
         c[: self.n] = np.clip(c[: self.n], self._centre_lo, self._centre_hi)
         return c
 
+    def _linearise(self, x, u):
+        """(A, B) of every stage at the plan (x, u), f_hat expanded there for the line search too;
+        the network's Jacobian is evaluated once for both."""
+        values = None if self.net is None else network_jacobian(self.net, x[:-1])
+        self.rollout.expand(x, values)
+        _, A, B = self.linearisation(x[:-1], u, values)
+        return A, B
+
+    def _terminal_g(self, x_end, centre):
+        """||x_N - c||_P^2 - (alpha - margin_N)^2 of plans' last states x_end [..., 2n]: <= 0 inside
+        the (tightened) terminal set."""
+        e = x_end - centre
+        return np.einsum("...i,ij,...j->...", e, self.P, e) - self.terminal_radius ** 2
+
+    def _terminal_excess(self, g_terminal):
+        """How far the plans' ends lie outside the (tightened) terminal set, in P-norm (< 0 inside)."""
+        return np.sqrt(np.maximum(g_terminal + self.terminal_radius ** 2, 0.0)) - self.terminal_radius
+
     def _merit(self, x, u, reference, ur, centre):
         """The augmented Lagrangian [S] of plans x [S, N+1, 2n], u [S, N, n]; and (the tracking cost
         [S], stage constraint values [S, N+1, m], terminal constraint [S])."""
@@ -229,8 +247,7 @@ class ConstrainedILQR:
         du = u - ur[None]
         track = track + np.einsum("sij,j,sij->s", du, self.R, du)
         g = self.constraints.evaluate(x, jacobian=False)
-        e = x[:, -1] - centre
-        g_terminal = np.einsum("si,ij,sj->s", e, self.P, e) - self.terminal_radius ** 2
+        g_terminal = self._terminal_g(x[:, -1], centre)
         merit = track + _psi(g[:, 1:], self.lam[None, 1:], self.mu).sum((1, 2))
         merit = merit + _psi(g_terminal, self.lam_terminal, self.mu_terminal)
         return merit, track, g, g_terminal
@@ -250,11 +267,10 @@ class ConstrainedILQR:
         active = (nu > 0).astype(np.float64)
         lx += np.einsum("imk,im->ik", G, nu)
         lxx += np.matmul(G.transpose(0, 2, 1) * (self.mu * active)[:, None, :], G)
-        e = x[-1] - centre
-        g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
+        g_terminal = float(self._terminal_g(x[-1], centre))
         nu_t = max(self.lam_terminal + self.mu_terminal * g_terminal, 0.0)
         if nu_t > 0:
-            grad = 2 * self.P @ e
+            grad = 2 * self.P @ (x[-1] - centre)
             lx[-1] += nu_t * grad
             lxx[-1] += self.mu_terminal * np.outer(grad, grad) + nu_t * 2 * self.P
         return lx, lxx, lu, g, g_terminal
@@ -314,12 +330,10 @@ class ConstrainedILQR:
         timer.tick("rollout")
         return cfg, x0, reference, ur, centre, x, u, timer
 
-    def _finish(self, x0, x, u, centre, track, timer, fault, iterations, stationarity, adjoint=None) -> SolveResult:
-        """The result of a solve; then the warm start for the next one (`_shift`), or a restart
-        after a fault."""
-        g = self.constraints.evaluate(x, jacobian=False)
-        e = x[-1] - centre
-        terminal_violation = float(np.sqrt(e @ self.P @ e) + self.constraints.margin[self.N] - self.cost_config.alpha)
+    def _finish(self, x0, x, u, centre, track, g, timer, fault, iterations, stationarity, adjoint=None) -> SolveResult:
+        """The result of a solve (g: the constraint rows at the plan x); then the warm start for the
+        next one (`_shift`), or a restart after a fault."""
+        terminal_violation = float(self._terminal_excess(self._terminal_g(x[-1], centre)))
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
             fault = fault or "non-finite plan"
         result = SolveResult(
@@ -353,12 +367,11 @@ class ConstrainedILQR:
         violation_before = np.inf
         while True:
             if A is None:  # the dynamics' Jacobians at a new point
-                self.rollout.expand(x)
-                _, A, B = self.linearisation(x[:-1], u)
+                A, B = self._linearise(x, u)
             lx, lxx, lu, g, g_terminal = self._derivatives(x, u, reference, ur, centre)
             self._load(A, B, lx, lxx, lu)
             stationarity, p = self._kkt(u)
-            violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
+            violation = max(float(g[1:].max(initial=0.0)), float(self._terminal_excess(g_terminal)), 0.0)
             tick("linearise")
             if not (np.isfinite(stationarity) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
                 fault = f"non-finite linearisation at iteration {iterations}"
@@ -377,7 +390,7 @@ class ConstrainedILQR:
             k, K, expected = self._backward(u, reg)
             tick("backward")
             xs, us = self.rollout(x0, x, u, k, K, self.steps)
-            merits, tracks, _, _ = self._merit(xs, us, reference, ur, centre)
+            merits, tracks, gs, g_terminals = self._merit(xs, us, reference, ur, centre)
             tick("forward")
             iterations += 1
             ok = np.isfinite(merits) & (merits <= merit + 1e-4 * self.steps * min(expected, 0.0))
@@ -389,7 +402,7 @@ class ConstrainedILQR:
                 continue
             s = int(np.argmax(ok))
             x, u = xs[s].copy(), us[s].copy()
-            merit, track = float(merits[s]), float(tracks[s])
+            merit, track, g, g_terminal = float(merits[s]), float(tracks[s]), gs[s], float(g_terminals[s])
             self.u[...], self.K[...] = u, K
             reg = max(reg / 10, cfg.regularisation)
             A = None
@@ -398,17 +411,10 @@ class ConstrainedILQR:
         if cfg.iterations == 1 and not fault and cfg.tolerance < stationarity <= RTI_UPDATE:
             # real-time iteration: the multipliers move once per replan, from the plan it hands over,
             # when its warm start was nearly stationary (far from it, an update overshoots)
-            g = self.constraints.evaluate(x, jacobian=False)
-            e = x[-1] - centre
-            g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
             self._update_multipliers(g, g_terminal, np.inf, np.inf)
             tick("update")
-        return self._finish(x0, x, u, centre, track, timer, fault, iterations, stationarity,
+        return self._finish(x0, x, u, centre, track, g, timer, fault, iterations, stationarity,
                             adjoint=p.copy() if (adjoint and p is not None) else None)
-
-    def _terminal_excess(self, g_terminal: float) -> float:
-        """How far the plan's end lies outside the (tightened) terminal set, in P-norm."""
-        return float(np.sqrt(max(g_terminal + self.terminal_radius ** 2, 0.0)) - self.terminal_radius)
 
     def _update_multipliers(self, g, g_terminal, violation, violation_before) -> None:
         """lambda <- max(0, lambda + mu g); mu grows when the violation did not shrink 4x."""

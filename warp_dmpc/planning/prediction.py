@@ -44,13 +44,15 @@ def linear_residual(N: int, n: int, device: str, active: bool) -> tuple[kern.Lin
     return lin, (lin.x_ref.numpy(), lin.f.numpy(), lin.jac.numpy())
 
 
-def expand_residual(views: tuple[np.ndarray, ...], net: UncertaintyNet, x_ref, first_order: bool = True) -> None:
+def expand_residual(views: tuple[np.ndarray, ...], net: UncertaintyNet, x_ref, first_order: bool = True,
+                    values=None) -> None:
     """Expand f_hat about the stage states x_ref [N(+1), 2n] into a `linear_residual`'s views: to
-    first order, or to zeroth (f_hat(xr_i) as a known acceleration per stage)."""
+    first order, or to zeroth (f_hat(xr_i) as a known acceleration per stage). values: (f_hat,
+    its Jacobian) at those states when the caller has them already (network_jacobian)."""
     xr, f, jac = views
     x_ref = np.asarray(x_ref)[: len(xr)]
     xr[...] = x_ref
-    f[...], j = network_jacobian(net, x_ref)
+    f[...], j = network_jacobian(net, x_ref) if values is None else values
     jac[...] = j if first_order else 0.0
 
 
@@ -160,7 +162,8 @@ class StageLinearisation:
         self._seed[np.arange(horizon * n), 1, n + np.tile(np.arange(n), horizon)] = 1.0  # sample (i, j): qd'_j
         self._position_rows = np.hstack([np.eye(n), np.zeros((n, 2 * n))])  # d q'/d(q, qd, v) without qd'
 
-    def __call__(self, states, controls) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, states, controls, values=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """values: (f_hat, its Jacobian) at the states when the caller has them (network_jacobian)."""
         N, n, dt = self.N, self.n, self.dt
         states = as_float64("states", states, (N, 2 * n))
         controls = as_float64("controls", controls, (N, n))
@@ -169,7 +172,7 @@ class StageLinearisation:
         adj_x0, adj_tau = self.model.backward(self._seed)
         velocity = np.concatenate([adj_x0.reshape(N, n, 2 * n), adj_tau.reshape(N, n, n)], axis=2)
         if self.net is not None:
-            f, jac = network_jacobian(self.net, states)
+            f, jac = network_jacobian(self.net, states) if values is None else values
             x_next[:, n:] += dt * f
             x_next[:, :n] += dt * dt * f
             velocity[:, :, : 2 * n] += dt * jac
@@ -214,10 +217,11 @@ class FeedbackRollout:
         """The torque bounds [N, n] (or [n]) the controls are clipped to."""
         self._lo[...], self._hi[...] = lo, hi
 
-    def expand(self, x_ref) -> None:
-        """f_hat to first order about the stage states x_ref [N(+1), 2n] (nothing without a net)."""
+    def expand(self, x_ref, values=None) -> None:
+        """f_hat to first order about the stage states x_ref [N(+1), 2n] (nothing without a net);
+        values: (f_hat, its Jacobian) there, when the caller has them."""
         if self.net is not None:
-            expand_residual(self._lin_views, self.net, x_ref)
+            expand_residual(self._lin_views, self.net, x_ref, values=values)
 
     def __call__(self, x0, x_bar, u_bar, k, K, steps) -> tuple[np.ndarray, np.ndarray]:
         """(states [S, N+1, 2n], controls [S, N, n]) for the S step sizes `steps` (views, overwritten

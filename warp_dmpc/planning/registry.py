@@ -36,6 +36,8 @@ def _mppi(dyn, cost: CostConfig, settings: MPPIConfig, net, dt_ctrl, value_term)
     return MPPI.on_model(dyn, cost, settings, net=net)
 
 
+TASK_CONSTRAINT_PLANNERS = ("sqp", "ilqr")  # the planners that keep task-space constraints
+
 # name -> (the type of its settings, builder(dyn, cost, settings, net, dt_ctrl, value_term))
 PLANNERS: dict[str, tuple[type, Callable[..., Planner]]] = {
     "sqp": (GaussNewtonConfig, _sqp),
@@ -52,7 +54,7 @@ def build_planner(name: str, dyn, cost: CostConfig, settings, net=None, dt_ctrl:
     if name not in PLANNERS:
         raise ConfigError(f"planner: unknown {name!r}; expected one of {', '.join(PLANNERS)}")
     settings_type, build = PLANNERS[name]
-    if cost.constraints and name not in ("sqp", "ilqr"):
+    if cost.constraints and name not in TASK_CONSTRAINT_PLANNERS:
         raise ConfigError(f"planner {name!r}: task-space constraints (cost.constraints) are enforced by the sqp and "
                           "ilqr planners only")
     if not isinstance(settings, settings_type):

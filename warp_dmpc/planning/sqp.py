@@ -52,10 +52,10 @@ class SQPRTI(ConstrainedILQR):
         self.dual_terminal = 0.0
 
     def _l1_merit(self, x, u, reference, ur, centre, nu):
-        """(J + nu (sum of the violations), J) of plans x [S, N+1, 2n], u [S, N, n]."""
+        """(J + nu (sum of the violations), J, the constraint rows) of plans x [S, N+1, 2n], u [S, N, n]."""
         _, track, g, g_terminal = self._merit(x, u, reference, ur, centre)
-        excess = np.sqrt(np.maximum(g_terminal + self.terminal_radius ** 2, 0)) - self.terminal_radius
-        return track + nu * (np.maximum(g[:, 1:], 0).sum((1, 2)) + np.maximum(excess, 0)), track
+        excess = np.maximum(self._terminal_excess(g_terminal), 0)
+        return track + nu * (np.maximum(g[:, 1:], 0).sum((1, 2)) + excess), track, g
 
     def solve(self, x0, reference, adjoint: bool = False, iterations: int | None = None) -> SolveResult:
         """Plan from x0 [2n] along reference [N+1, 2n]; as ConstrainedILQR.solve."""
@@ -66,11 +66,9 @@ class SQPRTI(ConstrainedILQR):
         tick = timer.tick
         weights = np.tile(2 * self.Q, N)  # W: stages 1 .. N
         Nn = N * n
-        lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
         fault, iters, stationarity, track = "", 0, np.inf, np.nan
         while True:
-            self.rollout.expand(x)
-            _, A, B = self.linearisation(x[:-1], u)
+            A, B = self._linearise(x, u)
             S = condense(A, B)
             g, G = self.constraints.evaluate(x)
             d = x - reference
@@ -84,9 +82,8 @@ class SQPRTI(ConstrainedILQR):
             rows = np.flatnonzero((g[1:].ravel() > -SCREEN) | (self.duals[1:].ravel() > 0))
             stage, row = np.divmod(rows, self.constraints.m)
             C = np.einsum("rk,rkj->rj", G[1:][stage, row], S[stage])
-            e = x[-1] - centre
-            g_terminal = float(e @ self.P @ e - self.terminal_radius ** 2)
-            c_terminal = 2 * (self.P @ e) @ S[-1]
+            g_terminal = float(self._terminal_g(x[-1], centre))
+            c_terminal = 2 * (self.P @ (x[-1] - centre)) @ S[-1]
             # the KKT conditions with the last QP's duals
             lagrangian = grad + C.T @ self.duals[1:].ravel()[rows] + self.dual_terminal * c_terminal
             lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
@@ -95,7 +92,7 @@ class SQPRTI(ConstrainedILQR):
             scale = max(1.0, float(np.abs(hu).max()), float(np.abs(push).max()),
                         float(np.abs(lagrangian - grad).max()))
             stationarity = float(np.abs(residual).max()) / scale
-            violation = max(float(g[1:].max(initial=0.0)), self._terminal_excess(g_terminal), 0.0)
+            violation = max(float(g[1:].max(initial=0.0)), float(self._terminal_excess(g_terminal)), 0.0)
             tick("linearise")
             if not (np.isfinite(stationarity) and np.all(np.isfinite(S))):
                 fault = f"non-finite linearisation at iteration {iters}"
@@ -123,21 +120,21 @@ class SQPRTI(ConstrainedILQR):
             self.dual_terminal = max(float(duals[-1]), 0.0)
             nu = 2.0 * max(float(self.duals.max(initial=0.0)), self.dual_terminal) + 1.0
             du = step.reshape(N, n)
-            current, _ = self._l1_merit(x[None], u[None], reference, ur, centre, nu)
+            current = self._l1_merit(x[None], u[None], reference, ur, centre, nu)[0]
             xs, us = self.rollout(x0, x, u, du, zeros_K, self.steps)  # u + a du, open loop
-            merits, tracks = self._l1_merit(xs, us, reference, ur, centre, nu)
+            merits, tracks, gs = self._l1_merit(xs, us, reference, ur, centre, nu)
             tick("forward")
             ok = np.isfinite(merits) & (merits < current[0])
             if not ok.any():
                 break  # no step size helps: this is as far as Gauss-Newton goes from here
             s = int(np.argmax(ok))
-            x, u = xs[s].copy(), us[s].copy()
+            x, u, g = xs[s].copy(), us[s].copy(), gs[s]
             track = float(tracks[s])
             if iters == cfg.iterations:
                 break  # (real-time iteration: the residuals stay those of the last linearisation point)
         if not np.isfinite(track):
             track = float(self._merit(x[None], u[None], reference, ur, centre)[1][0])
-        return self._finish(x0, x, u, centre, track, timer, fault, iters, stationarity)
+        return self._finish(x0, x, u, centre, track, g, timer, fault, iters, stationarity)
 
     def _shift(self) -> None:
         self.duals[:-1] = self.duals[1:].copy()
