@@ -115,6 +115,7 @@ class AdaptiveDynamicInversion:
         self.x_hat: np.ndarray | None = None  # observer prediction for the coming step
         self._have_forward = False  # the MLP holds the forward pass of x_prev, for the update
         self.last_safe_tau: np.ndarray | None = None  # None: hold gravity compensation
+        self.f_hat = np.zeros(self.n)  # the last step's estimate of what the model misses (rad/s^2)
         self.saturated_steps = 0
         self.steps = 0
         self.updates = 0
@@ -186,6 +187,7 @@ class AdaptiveDynamicInversion:
             f_hat = self._forward(x)
             fault = "non-finite network output: weights reset"
             self.faults += 1
+        self.f_hat = f_hat
         err, derr = q - q_ref, qd - qd_ref
         s = derr + c.lam * err
         qdd_cmd = qdd_ref - c.lam * derr - c.gamma * s - f_hat

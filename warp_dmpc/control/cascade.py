@@ -58,6 +58,10 @@ class CascadeConfig:
     # nominal model, which the inner loop makes the plant follow (measured: the online-learned
     # f_hat is right only near the states it just saw; planning with it over 0.3 s tracked 2-8x
     # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
+    torque_budget: str = "learned"  # learned: the torque bounds of the plan shifted by the inner loop's
+    # compensation of its current f_hat (-M f_hat, held over the horizon), so the torque it will
+    # apply keeps the limits; nominal: the plan's own nominal torque kept within them (the inner
+    # loop then saturates where f_hat asks for more). With learned_plan, f_hat is in the plan's model
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
     euler_velocities: bool = True  # the plan's speeds in the semi-implicit Euler model's own sense:
@@ -84,6 +88,8 @@ class CascadeConfig:
             raise ConfigError(f"{where}.replan_from: expected 'desired' or 'measured', got {self.replan_from!r}")
         if not self.reset_radius > 0:
             raise ConfigError(f"{where}.reset_radius: must be positive, got {self.reset_radius}")
+        if self.torque_budget not in ("learned", "nominal"):
+            raise ConfigError(f"{where}.torque_budget: expected 'learned' or 'nominal', got {self.torque_budget!r}")
         if self.planner not in PLANNERS:
             raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
         self.cost.validate(f"{where}.cost")
@@ -106,6 +112,8 @@ class CascadeStats:
     cost: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)  # the solver's steps per replan
     stationarity: list[float] = field(default_factory=list)  # relative KKT stationarity (nan: not measured)
+    tube: list[float] = field(default_factory=list)  # ||x - z||_P at each on-time replan: how far the
+    # inner loop let the arm stray from the plan it followed (what the tightening's rho and w_bar bound)
     resets: int = 0  # replans from the measurement because it left the tube
     faults: int = 0  # solves that stopped on a non-finite value (the previous plan went on)
 
@@ -126,6 +134,8 @@ class CascadeStats:
             # the KKT residual at each replan's warm start (its linearisation point), before the step it hands over
             "warm_start_stationarity_p50": (float(np.nanpercentile(self.stationarity, 50))
                                  if np.isfinite(self.stationarity).any() else float("nan")),
+            "tube_p50": float(np.percentile(self.tube, 50)) if self.tube else float("nan"),
+            "tube_max": float(np.max(self.tube)) if self.tube else float("nan"),
             "tube_resets": self.resets,
             "solver_faults": self.faults,
         }
@@ -149,12 +159,17 @@ class CascadeController:
                                      value_term=value_term)
         self.reference: JointReference | None = None
         self.stats = CascadeStats()
+        # only a plan without f_hat in its model, on a planner with hard torque bounds, and an inner loop that learns
+        self._learned_budget = (config.torque_budget == "learned" and net is None and config.inner.adapt
+                                and hasattr(self.planner, "set_torque_offset"))
 
     def reset(self, reference: JointReference) -> None:
         """A new episode along `reference` (at the control step): planner and observer restart,
         the network keeps what it learned."""
         self.reference = check_reference_step(reference, self.dt)
         self.planner.reset(reference.q[0])
+        if self._learned_budget:
+            self.planner.set_torque_offset(np.zeros(self.n))
         self.inner.reset()
         self.stats = CascadeStats()
         self._plan: FollowedPlan | None = None  # the last good plan
@@ -177,7 +192,9 @@ class CascadeController:
         if self._plan is not None and self.config.replan_from == "desired":
             q_d, qd_d, qdd_d = self._plan.desired(k)
             z = np.concatenate([q_d, qd_d])  # on time: the plan's own next state
-            if self._tube_distance(x - z) <= self.config.reset_radius:
+            distance = self._tube_distance(x - z)
+            st.tube.append(distance)
+            if distance <= self.config.reset_radius:
                 start, accel = z, qdd_d
             else:
                 st.resets += 1
@@ -187,6 +204,9 @@ class CascadeController:
         # the states the planner's model may be expanded about: the last plan, shifted a stage
         self.planner.expand_about(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
                                   else self._plan.shifted())
+        if self._learned_budget:  # the torque the inner loop adds for f_hat, held over the horizon
+            mass = self.dyn.mass_matrix(start[None, : self.n])[0]
+            self.planner.set_torque_offset(-mass @ self.inner.f_hat)
         stages = self._stage_reference(k)
         result = self.planner.solve(start, stages)
         st.solve_seconds.append(time.perf_counter() - clock)

@@ -95,7 +95,7 @@ def presets(network: NetworkConfig | None = None) -> dict[str, ControllerConfig]
 
 
 # The names `dmpc evaluate` runs unless told otherwise.
-EVALUATED = ("computed-torque", "mpc", "gradient-law", "mppi", "deep-mpc")
+EVALUATED = ("computed-torque", "adaptive", "mpc", "gradient-law", "mppi", "deep-mpc")
 
 
 def names() -> list[str]:

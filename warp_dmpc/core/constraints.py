@@ -41,3 +41,26 @@ class TaskConstraint:
     def unit_normal(self) -> np.ndarray:
         normal = np.asarray(self.normal, dtype=np.float64)
         return normal / np.linalg.norm(normal)
+
+
+@dataclass(frozen=True)
+class JointLimit:
+    """A joint's limits narrower than the arm's own: a work cell's safety limits (as a UR's safety
+    configuration or a Franka's Desk sets them). The controllers and planners see the arm with
+    them (`RobotModel.with_limits`), the plant the arm as it is, and the metrics count the steps
+    beyond them. Unset fields keep the arm's own limit."""
+
+    joint: str
+    lower: float = -np.inf  # rad
+    upper: float = np.inf  # rad
+    speed: float = np.inf  # rad/s
+    torque: float = np.inf  # N m, a torque budget: the controllers' torque limit
+
+    def validate(self, where: str = "joint limit") -> None:
+        if np.isnan([self.lower, self.upper, self.speed, self.torque]).any():
+            raise ConfigError(f"{where}: lower, upper, speed and torque must not be NaN, got {self}")
+        if not self.lower < self.upper:
+            raise ConfigError(f"{where}: lower {self.lower} must be below upper {self.upper}")
+        for name in ("speed", "torque"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{where}.{name}: must be positive, got {getattr(self, name)}")

@@ -29,3 +29,10 @@ class JointReference:
     flange_acc: np.ndarray
     task: str = "pose"
     stats: dict = field(default_factory=dict)
+    episode_steps: int | None = None  # the episode's control steps; the samples after them are a
+    # preview of the path that a planner looks ahead into at the episode's end (None: all samples)
+
+    @property
+    def steps(self) -> int:
+        """The episode's length in control steps (the preview excluded)."""
+        return len(self.t) if self.episode_steps is None else self.episode_steps

@@ -3,6 +3,7 @@ baselines on the same seeds, with a run directory of metrics, the paper's Fig. 2
 
 Controllers (the names of `--controllers`):
 - computed-torque: on the nominal model, no adaptation;
+- adaptive: the paper's sign-law adaptive dynamic inversion alone, on the reference (no MPC);
 - mpc: the robust MPC without adaptation (its inner loop nominal dynamic inversion);
 - gradient-law: the adaptive dynamic inversion with the plain-gradient update law;
 - mppi: MPPI on the same kernels, with the adaptive inner loop;
@@ -23,16 +24,16 @@ from typing import Any
 
 import numpy as np
 
-from warp_dmpc.control.registry import EVALUATED, build_controller, configure, with_constraints
+from warp_dmpc.control.registry import EVALUATED, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
 from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 from warp_dmpc.robots.model import RobotModel
-from warp_dmpc.sim.episode import EpisodeSpec, run_episode
-from warp_dmpc.sim.metrics import constraint_violations, flange_error, tracking_metrics
-from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
+from warp_dmpc.sim.metrics import episode_metrics, flange_error
+from warp_dmpc.sim.paths import PREVIEW, joint_reference
 from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import Randomization, load_scenarios
 
@@ -123,21 +124,18 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     videos = []
     rows, curves = [], {}
     for s in scenarios:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
         for trial in range(config.trials + 1):
             seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
             scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
             for name, cfg in configs.items():
-                cfg = with_constraints(cfg, scenario.constraints)
-                ctrl = build_controller(dyn, cfg, robot.timestep, seed, fhat=net, value_term=values.get(name))
+                ctrl = scenario_controller(dyn, cfg, scenario, robot.timestep, seed, fhat=net, value_term=values.get(name))
                 start = time.perf_counter()
                 record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
                 wall = time.perf_counter() - start
-                m = tracking_metrics(record, scenario.onsets, robot.torque_limit)
+                m = episode_metrics(robot, dyn, scenario, record)
                 row = {"scenario": s.name, "trial": trial, "controller": name, **m,
-                       **constraint_violations(robot, record, dyn, scenario.constraints),
-                       "real_time_factor": s.duration / wall,
-                       "success": succeeded(m)}
+                       "real_time_factor": s.duration / wall, "success": succeeded(m)}
                 stats = ctrl.summary()
                 if "replans" in stats:  # a planner's solve times
                     row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
@@ -156,7 +154,8 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
               "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
     keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
-            "position_violation_steps", "speed_violation_steps", "faults", "solve_p50_ms", "solve_p99_ms",
+            "position_violation_steps", "speed_violation_steps", "worst_position_excess_rad", "worst_speed_excess_rad_s",
+            "task_violation_steps", "worst_task_excess_m", "faults", "solve_p50_ms", "solve_p99_ms",
             "real_time_factor", "success"]
     with open(out / "metrics.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
@@ -208,12 +207,13 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
              + (f"; the deep MPC with the checkpoint's V_hat as terminal value, horizon {result['value_horizon']}."
                 if result.get("value_horizon") else "; no V_hat."),
              "", "## Nominal episodes", "",
-             "| scenario | controller | RMS mm | max mm | final RMS mm | worst recovery s | saturation | limit violations "
-             "| faulted steps | success | solve p50 ms | solve p99 ms | real-time factor |", "|" + "---|" * 13]
+             "| scenario | controller | RMS mm | max mm | final RMS mm | worst recovery s | saturation | steps past a limit "
+             "| worst excess rad, rad/s, mm | faulted steps | success | solve p50 ms | solve p99 ms | real-time factor |",
+             "|" + "---|" * 14]
     for r in (r for r in rows if r["trial"] == 0):
         lines.append(f"| {r['scenario']} | {r['controller']} | {fmt(r['rms_mm'])} | {fmt(r['max_mm'])} | "
                      f"{fmt(r['final_rms_mm'])} | {fmt(r['worst_recovery_s'])} | {fmt(r['saturation'])} | "
-                     f"{r['position_violation_steps'] + r['speed_violation_steps']} | {r['faults']} | "
+                     f"{_limit_steps(r)} | {_worst_excess(r)} | {r['faults']} | "
                      f"{'yes' if r['success'] else 'no'} | {fmt(r.get('solve_p50_ms'))} | "
                      f"{fmt(r.get('solve_p99_ms'))} | {fmt(r['real_time_factor'])} |")
     lines += ["", "![flange tracking error](tracking_error.png)", ""]
@@ -231,6 +231,19 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                 lines.append(f"| {s.name} | {name} | {sum(r['success'] for r in rs)}/{len(rs)} | {np.median(f):.3g} | "
                              f"{f.min():.3g} | {f.max():.3g} |")
     return "\n".join(lines) + "\n"
+
+
+def _limit_steps(row: dict) -> str:
+    """Steps past a joint range, a speed limit and a task-space constraint (when the scenario has one)."""
+    cells = [row["position_violation_steps"], row["speed_violation_steps"]] + (
+        [row["task_violation_steps"]] if "task_violation_steps" in row else [])
+    return " / ".join(str(c) for c in cells)
+
+
+def _worst_excess(row: dict) -> str:
+    cells = [f"{row['worst_position_excess_rad']:.3g}", f"{row['worst_speed_excess_rad_s']:.3g}"] + (
+        [f"{1e3 * row['worst_task_excess_m']:.3g}"] if "worst_task_excess_m" in row else [])
+    return " / ".join(cells)
 
 
 def scale_disturbances(scenario, factor: float):
@@ -255,16 +268,15 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     out = out_dir(out)
     rows = []
     for s in scenarios:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = build_controller(dyn, with_constraints(cfg, s.constraints), robot.timestep, config.seed, fhat=net,
-                                        value_term=values.get(name))
+                ctrl = scenario_controller(dyn, cfg, s, robot.timestep, config.seed, fhat=net, value_term=values.get(name))
                 scaled = scale_disturbances(s, factor)
                 try:
                     record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)
-                    metrics = tracking_metrics(record, scaled.onsets, robot.torque_limit)
+                    metrics = episode_metrics(robot, dyn, scaled, record)
                 except PlantDivergedError:
                     metrics = {"final_rms_mm": float("inf")}
                 finals[factor] = metrics["final_rms_mm"]

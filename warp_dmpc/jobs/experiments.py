@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
-from warp_dmpc.control.registry import build_controller, presets, with_constraints
+from warp_dmpc.control.registry import presets
 from warp_dmpc.core.config import ConfigError, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors, plt
@@ -21,9 +21,9 @@ from warp_dmpc.nets.value import ValueConfig
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.robots.model import RobotModel
-from warp_dmpc.sim.episode import EpisodeSpec, run_episode
-from warp_dmpc.sim.metrics import constraint_violations, flange_error, tracking_metrics
-from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
+from warp_dmpc.sim.metrics import episode_metrics, flange_error, tracking_metrics
+from warp_dmpc.sim.paths import PREVIEW, joint_reference
 from warp_dmpc.sim.plant import PlantDivergedError
 from warp_dmpc.sim.scenarios import load_scenarios
 
@@ -48,11 +48,10 @@ def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f"
     controllers = {"nominal": replace(config, adapt=False), "adaptive": config}
     rows, curves = [], {}
     for s in chosen:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
         for label, ctrl in controllers.items():
             record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, ctrl))
-            m = tracking_metrics(record, s.onsets, robot.torque_limit)
-            rows.append({"scenario": s.name, "controller": label, **m})
+            rows.append({"scenario": s.name, "controller": label, **episode_metrics(robot, dyn, s, record)})
             curves[(s.name, label)] = (record["t"], flange_error(record))
             if on_done:
                 on_done(s.name, label)
@@ -90,7 +89,7 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     dyn = ArmDynamics(robot)
     s = replace(one_scenario(scenario, robot), duration=duration)
     out = out_dir(out)  # only once the robot and the scenario are known good
-    ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+    ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
     network = NetworkConfig(hidden_layers=hidden_layers, width=width)
     laws = {f"gradient {rate:g}": UpdateLawConfig(law="gradient", rate=rate, bound=1e12) for rate in gradient_rates}
     laws["sign"] = UpdateLawConfig(law="sign")
@@ -99,7 +98,7 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
         config = DynamicInversionConfig(network=network, update=law)
         ctrl = AdaptiveDynamicInversion(dyn, config, seed=seed)  # the same initial weights for every law
         ctrl.record_gradients = True
-        diverged, error = "", np.full(len(ref.t), np.nan)
+        diverged, error = "", np.full(ref.steps, np.nan)
         try:
             record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, config), controller=ctrl)
             error = flange_error(record)
@@ -117,7 +116,7 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
         ax.set_xlabel("update")
     axes[0].legend(fontsize=6, ncol=2)
     for name in laws:
-        axes[-1].semilogy(ref.t, np.maximum(runs[name]["error"] * 1e3, 1e-4), lw=0.8, label=name)
+        axes[-1].semilogy(ref.t[: ref.steps], np.maximum(runs[name]["error"] * 1e3, 1e-4), lw=0.8, label=name)
     axes[-1].set_title("flange error [mm]", fontsize=9)
     axes[-1].set_xlabel("t [s]")
     axes[-1].legend(fontsize=6)
@@ -166,7 +165,7 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
         robot = RobotModel.from_mjcf(name)
         dyn = ArmDynamics(robot)
         s = replace(one_scenario(scenario, robot), duration=duration)
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
         for label, config in (
             ("no adaptation", DynamicInversionConfig(adapt=False)),
             ("residual", DynamicInversionConfig()),
@@ -205,15 +204,14 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
         }
     rows, curves = [], {}
     for s in chosen:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
         for label, cfg in controllers.items():
-            cfg = with_constraints(cfg, s.constraints)
-            ctrl = build_controller(dyn, cfg, robot.timestep, seed)
+            ctrl = scenario_controller(dyn, cfg, s, robot.timestep, seed)
             start = time.perf_counter()
             record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, cfg), controller=ctrl)
             wall = time.perf_counter() - start
-            row = {"scenario": s.name, "controller": label, **tracking_metrics(record, s.onsets, robot.torque_limit),
-                   **constraint_violations(robot, record, dyn, s.constraints), "real_time_factor": s.duration / wall}
+            row = {"scenario": s.name, "controller": label, **episode_metrics(robot, dyn, s, record),
+                   "real_time_factor": s.duration / wall}
             row.update(ctrl.summary())  # the planner's statistics, the inner loop's updates
             rows.append(row)
             curves[(s.name, label)] = (record["t"], flange_error(record))

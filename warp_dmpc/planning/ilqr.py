@@ -174,10 +174,8 @@ class ConstrainedILQR:
         self.linearisation = StageLinearisation(dyn, N, solver.dt_mpc, net)
         self.rollout = FeedbackRollout(dyn, solver.line_search, N, solver.dt_mpc, net)
         self.warm_rollout = FeedbackRollout(dyn, 1, N, solver.dt_mpc, net)
-        bound = self.constraints.torque_bound
-        for r in (self.rollout, self.warm_rollout):
-            r.set_bounds(-bound, bound)
-        self.bound = bound
+        self.bound = self.constraints.torque_bound  # [N, n] the (tightened) torque limits
+        self.set_torque_offset(np.zeros(n))
         self.steps = 0.5 ** np.arange(solver.line_search)
         self.passes = RiccatiPass(N, n, dyn.device)
         self.Q = np.concatenate([np.full(n, cost.q_weight), np.full(n, cost.qd_weight)])
@@ -193,6 +191,17 @@ class ConstrainedILQR:
         self._centre_hi = robot.joint_range[:, 1] - c_q * margin_N
         self._restart(robot.home_q)  # (reset(q) checks an episode's start against the constraints)
 
+    def set_torque_offset(self, offset) -> None:
+        """The torque [n] (or [N, n]) the inner loop will add to each stage's control: its
+        compensation of f_hat, -M f_hat, which the plan's nominal model does not contain. The
+        bounds on the controls shift by it, so that the torque applied, not the plan's own, keeps
+        within the (tightened) limits: the learned part of the torque budget."""
+        offset = np.broadcast_to(as_float64("torque offset", offset, (self.n,) if np.ndim(offset) == 1 else
+                                            (self.N, self.n)), (self.N, self.n))
+        self.lower, self.upper = -self.bound - offset, self.bound - offset
+        for r in (self.rollout, self.warm_rollout):
+            r.set_bounds(self.lower, self.upper)
+
     def reset(self, q) -> None:
         """Start over from holding q: the steady torque at every stage, no gains, no multipliers.
         A q that already violates a constraint is refused (ConfigError naming it)."""
@@ -202,7 +211,7 @@ class ConstrainedILQR:
 
     def _restart(self, q) -> None:
         n, N, m = self.n, self.N, self.constraints.m
-        self.u = np.tile(np.clip(steady_torque(self.dyn, self.net, q[None])[0], -self.bound[0], self.bound[0]), (N, 1))
+        self.u = np.tile(np.clip(steady_torque(self.dyn, self.net, q[None])[0], self.lower[0], self.upper[0]), (N, 1))
         self.K = np.zeros((N, n, 2 * n))
         self.x_bar = np.tile(np.concatenate([q, np.zeros(n)]), (N + 1, 1))
         self.lam = np.zeros((N + 1, m))
@@ -286,16 +295,16 @@ class ConstrainedILQR:
         p, push, grad = self.passes.costates()
         lu = self.passes.view["lu"]
         scale = max(1.0, float(np.abs(lu).max()), float(np.abs(push).max()))
-        at_upper = u >= self.bound - 1e-9
-        at_lower = u <= -self.bound + 1e-9
+        at_upper = u >= self.upper - 1e-9
+        at_lower = u <= self.lower + 1e-9
         residual = np.where((at_upper & (grad < 0)) | (at_lower & (grad > 0)), 0.0, grad)
         return float(np.abs(residual).max()) / scale, p
 
     def _backward(self, u, reg):
         """The box-constrained Riccati pass at the loaded plan: (k, K, the predicted change)."""
         v = self.passes.view
-        np.subtract(-self.bound, u, out=v["du_lo"])
-        np.subtract(self.bound, u, out=v["du_hi"])
+        np.subtract(self.lower, u, out=v["du_lo"])
+        np.subtract(self.upper, u, out=v["du_hi"])
         k, K, expected = self.passes.riccati(reg)
         return k.copy(), K.copy(), expected
 
@@ -314,7 +323,7 @@ class ConstrainedILQR:
             cfg = replace(cfg, iterations=iterations)
         x0 = as_float64("x0", x0, (2 * n,))
         reference = as_float64("reference", reference, (N + 1, 2 * n))
-        ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.bound[0])
+        ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.lower[0], self.upper[0])
         centre = self._centre(reference)
         if self._fresh:
             self.u[...] = ur
@@ -322,7 +331,7 @@ class ConstrainedILQR:
             if iterations is None:
                 cfg = replace(cfg, iterations=max(cfg.iterations, cfg.first_iterations))
         else:  # the new last stage: the previous plan's last control, moved as the reference's moves
-            self.u[-1] = np.clip(self.u[-1] + ur[-1] - ur[-2], -self.bound[-1], self.bound[-1])
+            self.u[-1] = np.clip(self.u[-1] + ur[-1] - ur[-2], self.lower[-1], self.upper[-1])
         self.warm_rollout.expand(self.x_bar)
         xs, us = self.warm_rollout(x0, self.x_bar, self.u, np.zeros((N, n)), gains, np.zeros(1))
         x, u = xs[0].copy(), us[0].copy()

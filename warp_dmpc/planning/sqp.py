@@ -86,7 +86,7 @@ class SQPRTI(ConstrainedILQR):
             c_terminal = 2 * (self.P @ (x[-1] - centre)) @ S[-1]
             # the KKT conditions with the last QP's duals
             lagrangian = grad + C.T @ self.duals[1:].ravel()[rows] + self.dual_terminal * c_terminal
-            lo, hi = (-self.bound - u).ravel(), (self.bound - u).ravel()
+            lo, hi = (self.lower - u).ravel(), (self.upper - u).ravel()
             held = ((hi <= 1e-9) & (lagrangian < 0)) | ((lo >= -1e-9) & (lagrangian > 0))
             residual = np.where(held, 0.0, lagrangian)
             scale = max(1.0, float(np.abs(hu).max()), float(np.abs(push).max()),

@@ -19,7 +19,7 @@ accepts (meshes, defaults, includes) loads the same way. Conventions:
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -157,6 +157,26 @@ class RobotModel:
         if name == self.flange_site:
             return self.flange_link, self.flange_pos + self.flange_rot @ point
         return self.link_index(name), point
+
+    def with_limits(self, joint_limits) -> "RobotModel":
+        """This arm with narrower joint limits (`core.constraints.JointLimit`s: a work cell's safety
+        limits): each joint's range, speed and torque limit the tighter of its own and the given. The
+        MJCF, and so the plant, is unchanged. An unknown joint is refused naming the choices."""
+        if not joint_limits:
+            return self
+        lo, hi = self.joint_range[:, 0].copy(), self.joint_range[:, 1].copy()
+        speed, torque = self.velocity_limit.copy(), self.torque_limit.copy()
+        for limit in joint_limits:
+            if limit.joint not in self.joint_names:
+                raise UnknownLinkError(f"unknown joint {limit.joint!r} of {self.name}: expected one of "
+                                       f"{', '.join(self.joint_names)}")
+            j = self.joint_names.index(limit.joint)
+            lo[j], hi[j], speed[j] = max(lo[j], limit.lower), min(hi[j], limit.upper), min(speed[j], limit.speed)
+            torque[j] = min(torque[j], limit.torque)
+            if not lo[j] < hi[j]:
+                raise ModelFormatError(f"joint {limit.joint}: the limit {limit} leaves no range inside "
+                                       f"{self.joint_range[j].tolist()}")
+        return replace(self, joint_range=np.stack([lo, hi], axis=1), velocity_limit=speed, torque_limit=torque)
 
     @property
     def tree_rot(self) -> np.ndarray:

@@ -35,6 +35,28 @@ class EpisodeSpec:
     controller: ControllerConfig
 
 
+_LIMITED: dict = {}  # (the arm's dynamics, a scenario's joint limits) -> the dynamics with them
+
+
+def controlled_dynamics(dyn: ArmDynamics, scenario: Scenario) -> ArmDynamics:
+    """The nominal model a scenario's controllers run on: the arm with the scenario's joint limits
+    (a work cell's, `Scenario.joint_limits`) or, without any, `dyn` itself."""
+    if not scenario.joint_limits:
+        return dyn
+    key = (id(dyn), scenario.joint_limits)
+    if key not in _LIMITED:
+        _LIMITED[key] = (dyn, ArmDynamics(scenario.controlled_robot(dyn.robot), dyn.device))  # dyn kept: id stays its
+    return _LIMITED[key][1]
+
+
+def scenario_controller(dyn: ArmDynamics, config: ControllerConfig, scenario: Scenario, dt: float, seed: int,
+                        **kwargs) -> Controller:
+    """`config` built for `scenario`: on the arm with its joint limits, its task-space constraints
+    given to the planners that keep them (kwargs: build_controller's fhat, value_term)."""
+    return build_controller(controlled_dynamics(dyn, scenario), with_constraints(config, scenario.constraints), dt,
+                            seed, **kwargs)
+
+
 def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec,
                 controller: Controller | None = None) -> dict[str, np.ndarray]:
     """Run one episode and return its record: {field: array [T, *shape]} (float64).
@@ -42,12 +64,11 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
     `controller`: one already built (to inspect it afterwards, or started from a trained model);
     by default the spec's, seeded."""
     scenario = spec.scenario
-    steps = len(reference.t)
+    steps = reference.steps  # the samples after them are the planners' preview of the path
     seeds = np.random.SeedSequence(spec.seed).spawn(2)
     plant = Plant(robot, scenario.uncertainty, scenario.disturbances, spec.dt_ctrl, seed=int(seeds[0].generate_state(1)[0]))
     if controller is None:
-        controller = build_controller(dyn, with_constraints(spec.controller, scenario.constraints), spec.dt_ctrl,
-                                      seed=int(seeds[1].generate_state(1)[0]))
+        controller = scenario_controller(dyn, spec.controller, scenario, spec.dt_ctrl, int(seeds[1].generate_state(1)[0]))
     plant.reset(reference.q[0], reference.qd[0])
     wrench = plant.schedule(steps)
     controller.reset(reference)
@@ -65,10 +86,11 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
         rec["tau_applied"][k], rec["qdd"][k] = plant.step(tau)
 
     rec["saturated"][:] = np.any(np.abs(rec["tau"]) >= robot.torque_limit - 1e-9, axis=1)
-    rec["t"][:] = reference.t
+    rec["t"][:] = reference.t[:steps]
     rec["wrench"][:] = wrench
-    rec["q_ref"][:], rec["qd_ref"][:], rec["qdd_ref"][:] = reference.q, reference.qd, reference.qdd
-    rec["flange_ref"][:] = reference.flange_pos
+    rec["q_ref"][:], rec["qd_ref"][:], rec["qdd_ref"][:] = (reference.q[:steps], reference.qd[:steps],
+                                                            reference.qdd[:steps])
+    rec["flange_ref"][:] = reference.flange_pos[:steps]
     # Batched over the episode on the nominal Warp model (its kinematics are the plant's):
     zeros = np.zeros((steps, n))
     rec["tau_ext"][:] = dyn.inverse_dynamics(rec["q"], zeros, zeros) - dyn.inverse_dynamics(rec["q"], zeros, zeros, wrench)

@@ -73,3 +73,12 @@ def constraint_violations(robot: RobotModel, record: dict, dyn=None, constraints
         out.update(task_violation_steps=int(np.sum(np.any(beyond > 0, axis=1))),
                    worst_task_excess_m=float(max(beyond.max(), 0.0)))
     return out
+
+
+def episode_metrics(robot: RobotModel, dyn, scenario, record: dict) -> dict:
+    """Tracking (`tracking_metrics`) and limits (`constraint_violations`) of an episode of
+    `scenario`, against the limits its controllers were given: the arm's own narrowed by the
+    scenario's joint limits, and its task-space constraints."""
+    limited = scenario.controlled_robot(robot)
+    return {**tracking_metrics(record, scenario.onsets, limited.torque_limit),
+            **constraint_violations(limited, record, dyn, scenario.constraints)}

@@ -470,9 +470,17 @@ def _solve_nodes(task: _Task, targets: np.ndarray, q_init: np.ndarray, iters: in
     return q, ep, eo
 
 
+PREVIEW = 0.5  # s of the path past an episode's end that the planners see (their horizon is 0.3 s)
+
+
 def joint_reference(robot: RobotModel, spec: PathSpec, duration: float, dt: float,
-                    node_spacing: float = 0.05) -> JointReference:
+                    node_spacing: float = 0.05, preview: float = 0.0) -> JointReference:
     """Joint reference following `spec` on t_k = k dt, k = 0 .. round(duration/dt) - 1 (end exclusive).
+
+    preview: seconds of the path past the episode's end, sampled too (`episode_steps` marks the
+    end): a planner near the end then plans along the path, not along a straight continuation of
+    its last speed. Where the path cannot be continued (it would leave the workspace or a limit),
+    the reference ends with the episode instead.
 
     Method (all kinematics by pytorch-kinematics, float64):
     1. IK nodes at most `node_spacing` s (and 1 cm of path) apart, plus every breakpoint of the path.
@@ -494,6 +502,14 @@ def joint_reference(robot: RobotModel, spec: PathSpec, duration: float, dt: floa
     the arm's plane, takes a joint out of its range or above its speed limit, or jumps.
     """
     spec.validate()
+    if preview > 0:
+        episode = len(_time_grid(duration, dt))
+        try:
+            longer = joint_reference(robot, spec, duration + preview, dt, node_spacing)
+        except PathError:
+            return joint_reference(robot, spec, duration, dt, node_spacing)
+        longer.episode_steps = episode
+        return longer
     t0_clock = _time.perf_counter()
     t = _time_grid(duration, dt)
     task = _Task(robot)
@@ -654,6 +670,11 @@ _CENTERS = {
 def via_duration(spec: PathSpec, hold: float = 1.0) -> float:
     """Start hold + all via segments + a final `hold` at the last point (s)."""
     return spec.start_time + len(spec.points) * spec.segment_time + hold
+
+
+def path_positions(robot: RobotModel, spec: PathSpec, duration: float, dt: float = 0.01) -> np.ndarray:
+    """[T, 3] the flange targets of `spec` for `robot` every `dt` over `duration` (no IK)."""
+    return cartesian_path(spec, np.arange(0.0, duration, dt), _Task(robot).home_pos)[0]
 
 
 def motion_plane_normal(robot: RobotModel) -> np.ndarray | None:
@@ -832,7 +853,9 @@ def _fit(robot: RobotModel, task: _Task, key: str, spec: PathSpec, scale: float)
 
 
 __all__ = [
-    "DEFAULT_DURATIONS", "DEFAULT_PATHS", "JointReference", "KINDS", "PLANES", "PathError", "PathSpec", "cartesian_path",
-    "default_paths", "first_joint_anchor", "is_shipped", "joint_reference", "motion_plane_normal", "reach",
+    "DEFAULT_DURATIONS", "DEFAULT_PATHS", "JointReference", "KINDS", "PLANES", "PREVIEW", "PathError", "PathSpec",
+    "cartesian_path",
+    "default_paths", "first_joint_anchor", "is_shipped", "joint_reference", "motion_plane_normal", "path_positions",
+    "reach",
     "via_duration",
 ]

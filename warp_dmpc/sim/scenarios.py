@@ -21,10 +21,20 @@ from pathlib import Path
 import numpy as np
 
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, from_dict, load_toml, to_dict
-from warp_dmpc.core.constraints import TaskConstraint
+from warp_dmpc.core.constraints import JointLimit, TaskConstraint
+from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
-from warp_dmpc.sim.paths import DEFAULT_PATHS, PathSpec, default_paths, motion_plane_normal, via_duration
+from warp_dmpc.sim.paths import (
+    DEFAULT_PATHS,
+    PathError,
+    PathSpec,
+    default_paths,
+    joint_reference,
+    motion_plane_normal,
+    path_positions,
+    via_duration,
+)
 
 # Which link plays which role in the scenario table, per shipped robot; other arms by position.
 LINK_ROLES = {
@@ -65,6 +75,7 @@ class Scenario:
     uncertainty: Uncertainty = Uncertainty()
     description: str = ""
     constraints: tuple[TaskConstraint, ...] = ()  # task-space half-spaces the planners must keep
+    joint_limits: tuple[JointLimit, ...] = ()  # a work cell's joint limits, narrower than the arm's
 
     def validate(self, where: str = "") -> None:
         where = where or f"scenario {self.name!r}"
@@ -75,6 +86,8 @@ class Scenario:
             d.validate(f"{where}.disturbances[{i}]")
         for i, c in enumerate(self.constraints):
             c.validate(f"{where}.constraints[{i}]")
+        for i, c in enumerate(self.joint_limits):
+            c.validate(f"{where}.joint_limits[{i}]")
 
     def check_links(self, robot: RobotModel) -> None:
         """Every link the scenario names exists on the robot (UnknownLinkError names the choices)."""
@@ -82,6 +95,11 @@ class Scenario:
             robot.link_index(link)
         for c in self.constraints:  # a link or the flange site
             robot.point_on(c.link)
+        self.controlled_robot(robot)
+
+    def controlled_robot(self, robot: RobotModel) -> RobotModel:
+        """The arm as the controllers see it: with the scenario's joint limits (the plant keeps its own)."""
+        return robot.with_limits(self.joint_limits)
 
     @property
     def onsets(self) -> tuple[float, ...]:
@@ -150,21 +168,44 @@ NO_RANDOMIZATION = Randomization((1.0, 1.0), 0.0, (1.0, 1.0), (1.0, 1.0), (1.0, 
 UR5E_MOVING_MASS = 16.9949  # kg: the forces and payloads of the table are the UR5e's
 
 
-def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
-    """The six scenarios of METHOD section 9 for `robot`, keyed "a" to "f" (or those in `names`).
+CONSTRAINT_SCENARIOS = ("g", "h", "i")  # where a controller that ignores limits fails
+SCENARIOS = DEFAULT_PATHS + CONSTRAINT_SCENARIOS
+_PATH_OF = {"g": "a", "h": "b", "i": "f"}  # the constraint scenarios' paths are variations of these
+RATED_PAYLOAD = {"ur5e": 5.0, "panda": 3.0}  # kg, the makers' rated payloads; other arms: scaled from the UR5e's
 
+
+def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
+    """The built-in scenarios for `robot` in `names` (default: the six of METHOD section 9, "a" to "f").
+
+    a-f are the six of METHOD section 9. g-i are where the constraints bind (a controller that
+    ignores them crosses):
+      g "table": a's circle, whose lowest third dips 5 cm (for the UR5e) through a table the flange
+        must stay above, under a's 40 N push down on the forearm;
+      h "torque budget": b's figure-eight at 1.5 s per loop (smaller where the arm is too slow), a payload at the arm's rated maximum
+        picked at 2 s, and a torque budget on the joint that payload loads most: 85 % of the
+        torque the reference then needs (the point-mass payload on the nominal model), so the
+        reference cannot be followed at full speed in parts of each loop;
+      i "limits": f's line at twice its speed, with work-cell joint limits the reference runs
+        0.15 rad past (on the joint that moves the flange furthest; half its stroke if that is
+        shorter) and 20 % past (the speed limit of the joint that moves the flange fastest) in
+        every cycle, under band-limited 25 N on every link.
     The table's forces and payloads are the UR5e's; another arm gets them scaled by its moving
     mass (the Panda: x0.99, the 2 kg planar arm: x0.12), so that each task stays within the
     arm's torque limits as it does for the UR5e. A user's arm gets the paths scaled to its reach
     and fitted into its workspace (`paths.default_paths`): only the named ones, as each is checked."""
-    paths = default_paths(robot, names)
+    names = list(DEFAULT_PATHS if names is None else names)
+    for name in names:
+        if name not in SCENARIOS:
+            raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(SCENARIOS)} or a .toml file")
+    paths = default_paths(robot, sorted({_PATH_OF.get(name, name) for name in names}))
     k = 1.0 if robot.name == "ur5e" else robot.total_mass / UR5E_MOVING_MASS
     link = lambda role: role_link(robot, role)  # noqa: E731
     normal = motion_plane_normal(robot)
     force = lambda f: tuple(k * c for c in in_motion_plane(normal, f))  # noqa: E731
+    push_a = lambda: (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),)  # noqa: E731
+    noise = lambda: (WrenchDisturbance("*", "noise", force=(25.0 * k, 25.0 * k, 25.0 * k), bandwidth=2.0, start=1.0),)  # noqa: E731
     table = {
-        "a": lambda: Scenario("a", 8.0, paths["a"],
-                              (WrenchDisturbance(link("forearm"), "step", force=force((0, 0, -40)), start=2.0),),
+        "a": lambda: Scenario("a", 8.0, paths["a"], push_a(),
                               description="circle, vertical plane; 40 N down on the forearm from t = 2 s"),
         "b": lambda: Scenario("b", 12.0, paths["b"],
                               (WrenchDisturbance(link("wrist_3"), "sinusoid", force=force((0, 30, 0)), frequency=1.0, start=1.5),),
@@ -181,12 +222,73 @@ def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
                               (WrenchDisturbance(link("wrist_1"), "step", force=force((0, 20, 0)), start=1.0),),
                               Uncertainty(payload_changes=(PayloadChange(_second_via_time(paths["e"]), 3.0 * k),)),
                               description="pick and place through four via points; 3 kg picked at the second, 20 N on wrist 1"),
-        "f": lambda: Scenario("f", 8.0, paths["f"],
-                              (WrenchDisturbance("*", "noise", force=(25.0 * k, 25.0 * k, 25.0 * k), bandwidth=2.0, start=1.0),),
+        "f": lambda: Scenario("f", 8.0, paths["f"], noise(),
                               Uncertainty(damping_scale=2.0, friction_loss=0.5 * k),
                               description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
+        "g": lambda: _table_scenario(robot, paths["a"], push_a()),
+        "h": lambda: _torque_budget_scenario(robot, replace(paths["b"], period=1.5), RATED_PAYLOAD.get(robot.name, 5.0 * k)),
+        "i": lambda: _limits_scenario(robot, replace(paths["f"], period=paths["f"].period / 2), noise()),
     }
-    return {key: table[key]() for key in paths}
+    return {key: table[key]() for key in names}
+
+
+def _table_scenario(robot: RobotModel, circle: PathSpec, push) -> Scenario:
+    duration = 8.0
+    pos = path_positions(robot, circle, duration)
+    radius = circle.radius
+    offset = float(pos[:, 2].min() + radius / 3)  # the circle's lowest third below the table: 5 cm for r = 15 cm
+    table = TaskConstraint(link=robot.flange_site, normal=(0.0, 0.0, 1.0), offset=offset)
+    return Scenario("g", duration, circle, push, constraints=(table,),
+                    description=f"table: a's circle dips {100 * radius / 3:.3g} cm through a table the flange must stay "
+                                "above; 40 N down on the forearm from t = 2 s")
+
+
+def _torque_budget_scenario(robot: RobotModel, eight: PathSpec, payload: float) -> Scenario:
+    duration, pick = 8.0, 2.0
+    for shrink in (1.0, 0.8, 0.6):  # the eight made smaller where an arm cannot run it at 1.5 s per loop
+        try:
+            candidate = replace(eight, amplitude=shrink * eight.amplitude)
+            ref = joint_reference(robot, candidate, duration, robot.timestep)
+            eight = candidate
+            break
+        except PathError:
+            if shrink == 0.6:
+                raise
+    dyn = ArmDynamics(robot)
+    after = ref.t >= pick
+    tau = dyn.inverse_dynamics(ref.q[after], ref.qd[after], ref.qdd[after])
+    _, jac = dyn.link_points(ref.q[after], [robot.flange_link], [robot.flange_pos], jacobians=True)
+    tau = tau + payload * np.einsum("tkj,tk->tj", jac[:, 0], ref.flange_acc[after] - robot.gravity)
+    need = np.abs(tau).max(axis=0)
+    j = int(np.argmax(need / robot.torque_limit))
+    budget = JointLimit(robot.joint_names[j], torque=float(0.85 * need[j]))
+    return Scenario("h", duration, eight, (), Uncertainty(payload_changes=(PayloadChange(pick, payload),)),
+                    joint_limits=(budget,),
+                    description=f"torque budget: b's figure-eight ({eight.amplitude:g} m) at 1.5 s per loop, {payload:g} kg picked at 2 s, "
+                                f"{robot.joint_names[j]} limited to {budget.torque:.3g} N m (85 % of what the reference needs)")
+
+
+def _limits_scenario(robot: RobotModel, line: PathSpec, noise) -> Scenario:
+    duration = 8.0
+    ref = joint_reference(robot, line, duration, robot.timestep)
+    q0 = ref.q[0]
+    reach_up, reach_down = ref.q.max(0) - q0, q0 - ref.q.min(0)
+    _, jac = ArmDynamics(robot).link_points(q0[None], [robot.flange_link], [robot.flange_pos], jacobians=True)
+    lever = np.linalg.norm(jac[0, 0], axis=0)  # m/rad: how far the flange moves per radian of each joint
+    j = int(np.argmax(np.maximum(reach_up, reach_down) * lever))  # the joint that moves the flange most
+    excursion = max(reach_up[j], reach_down[j])
+    if excursion < 0.02:
+        raise ConfigError(f"scenario i: the line moves no joint of {robot.name} by 0.02 rad from its start")
+    past = min(0.15, excursion / 2)  # rad the reference runs past the range (half the way there on a short stroke)
+    position = (JointLimit(robot.joint_names[j], upper=float(ref.q[:, j].max() - past)) if reach_up[j] >= reach_down[j]
+                else JointLimit(robot.joint_names[j], lower=float(ref.q[:, j].min() + past)))
+    s = int(np.argmax(np.abs(ref.qd).max(0) * lever))  # the joint that moves the flange fastest
+    speed = JointLimit(robot.joint_names[s], speed=float(np.abs(ref.qd[:, s]).max() / 1.2))
+    limits = (position, speed) if s != j else (replace(position, speed=speed.speed),)
+    return Scenario("i", duration, line, noise, joint_limits=limits,
+                    description=f"limits: f's line at twice its speed; {robot.joint_names[j]}'s range {past:.3g} rad short of "
+                                f"the reference, {robot.joint_names[s]}'s speed limit 20 % below it; band-limited 25 N "
+                                "on every link")
 
 
 def _second_via_time(path: PathSpec) -> float:
@@ -212,8 +314,8 @@ def load_scenarios(spec: str, robot: RobotModel) -> list[Scenario]:
     else:
         names = [s.strip() for s in spec.split(",") if s.strip()]
         for name in names:
-            if name not in DEFAULT_PATHS:
-                raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(DEFAULT_PATHS)} or a .toml file")
+            if name not in SCENARIOS:
+                raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(SCENARIOS)} or a .toml file")
         builtin = builtin_scenarios(robot, names) if names else {}
         scenarios = [builtin[name] for name in names]
     if not scenarios:
@@ -232,6 +334,6 @@ def scenarios_to_toml_data(scenarios: list[Scenario]) -> dict:
 
 
 __all__ = [
-    "LINK_ROLES", "NO_RANDOMIZATION", "Randomization", "Scenario", "builtin_scenarios", "load_scenarios",
+    "CONSTRAINT_SCENARIOS", "LINK_ROLES", "RATED_PAYLOAD", "SCENARIOS", "NO_RANDOMIZATION", "Randomization", "Scenario", "builtin_scenarios", "load_scenarios",
     "role_link", "scenario_from_dict", "scenarios_to_toml_data",
 ]
