@@ -5,11 +5,16 @@
     python scripts/results_tables.py evaluate [NAME]     # docs/results/NAME/metrics.json (dmpc evaluate), default
                                                          # "evaluate": final-window RMS of the nominal episodes
     python scripts/results_tables.py sweep               # docs/results/sweep/sweep.json (dmpc evaluate --sweep)
+    python scripts/results_tables.py constraints ROBOT   # docs/results/constraints/ROBOT/metrics.json (g, h, i)
+
+The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
+against this script's output by tests/test_readme.py; `--write` rewrites them in README.md.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -78,9 +83,47 @@ def sweep_table(path: Path = DOCS / "sweep" / "sweep.json") -> str:
     return "\n".join(lines)
 
 
+def constraints_table(robot: str = "ur5e") -> str:
+    """The constraint scenarios' nominal episodes: steps past a limit and the worst excess, the
+    tracking where no limit binds, saturation and success."""
+    rows = json.loads((DOCS / "constraints" / robot / "metrics.json").read_text())["rows"]
+    lines = ["| scenario | controller | steps past a limit (range / speed / task) | worst excess (rad / rad/s / mm) "
+             "| RMS where no limit binds, mm | saturation | success |", "|" + " --- |" * 7]
+    for r in (r for r in rows if r["trial"] == 0):
+        task = "task_violation_steps" in r
+        steps = [r["position_violation_steps"], r["speed_violation_steps"]] + ([r["task_violation_steps"]] if task else [])
+        excess = [fmt(r["worst_position_excess_rad"]), fmt(r["worst_speed_excess_rad_s"])] + (
+            [fmt(1e3 * r["worst_task_excess_m"])] if task else [])
+        lines.append(f"| {r['scenario']} | {r['controller']} | {' / '.join(map(str, steps))} | {' / '.join(excess)} | "
+                     f"{fmt(r['free_rms_mm'])} | {fmt(r['saturation'])} | {'yes' if r['success'] else 'no'} |")
+    return "\n".join(lines)
+
+
+TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
+          "constraints": constraints_table}
+MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n<!-- end results -->)", re.S)
+
+
+def table_lines(which: str, args) -> str:
+    """The table rows of a result table (the lines that follow it, such as success counts, left out)."""
+    return "\n".join(line for line in TABLES[which](*args).splitlines() if line.startswith("|"))
+
+
+def readme_tables(text: str):
+    """(which, args, the table in the text, the table from the results) of each marked table."""
+    for m in MARKER.finditer(text):
+        which, args = m.group(2), m.group(3).split()
+        yield which, args, m.group(4), table_lines(which, args)
+
+
+def write_readme(path: Path = DOCS.parent.parent / "README.md") -> None:
+    text = path.read_text()
+    path.write_text(MARKER.sub(lambda m: m.group(1) + table_lines(m.group(2), m.group(3).split()) + m.group(5), text))
+
+
 if __name__ == "__main__":
-    which = sys.argv[1] if len(sys.argv) > 1 else "mpc"
-    if which == "evaluate":
-        print(evaluate_table(*sys.argv[2:3]))
+    if sys.argv[1:] == ["--write"]:
+        write_readme()
     else:
-        print({"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table}[which]())
+        which = sys.argv[1] if len(sys.argv) > 1 else "mpc"
+        print(TABLES[which](*sys.argv[2:]))

@@ -37,3 +37,18 @@ def workdir(tmp_path_factory):
 def test_python_block_runs(code, workdir, monkeypatch):
     monkeypatch.chdir(workdir)
     exec(compile(code, "<doc block>", "exec"), {"__name__": "__doc_block__"})
+
+
+def test_the_readmes_result_tables_are_the_committed_results():
+    """Every result table of the README marked `<!-- results: ... -->` is what
+    scripts/results_tables.py makes from the committed result files (docs/results/*.json): a
+    rerun that changes a figure fails here until `python scripts/results_tables.py --write`."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("results_tables", ROOT / "scripts" / "results_tables.py")
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    found = list(tables.readme_tables((ROOT / "README.md").read_text()))
+    assert {w for w, *_ in found} >= {"mpc", "bench", "sweep", "evaluate", "constraints"}
+    for which, args, in_readme, from_results in found:
+        assert in_readme == from_results, f"README table {which} {' '.join(args)} differs from its results"

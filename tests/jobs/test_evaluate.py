@@ -44,8 +44,8 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     import warp_dmpc.jobs.evaluate as ev
 
     seen = []
-    original = ev.build_controller
-    monkeypatch.setattr(ev, "build_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
+    original = ev.scenario_controller
+    monkeypatch.setattr(ev, "scenario_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
     evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05), tmp_path, path)
     inner = seen[0].inner
     # it started from the trained weights (and adapted from there: the fallback is the trained f_hat)

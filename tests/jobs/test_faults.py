@@ -50,13 +50,13 @@ def test_an_episode_whose_steps_faulted_is_a_failure(tmp_path, monkeypatch):
     with torch.no_grad():
         for p in nan_net.parameters():
             p.fill_(float("nan"))
-    original = ev.build_controller
+    original = ev.scenario_controller
 
-    def build(dyn, config, dt, seed=0, fhat=None, value_term=None):
+    def build(dyn, config, scenario, dt, seed=0, fhat=None, value_term=None):
         poisoned = nan_net if config.kind == "adaptive" else fhat
-        return original(dyn, config, dt, seed, fhat=poisoned, value_term=value_term)
+        return original(dyn, config, scenario, dt, seed, fhat=poisoned, value_term=value_term)
 
-    monkeypatch.setattr(ev, "build_controller", build)
+    monkeypatch.setattr(ev, "scenario_controller", build)
     config = EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque,adaptive", max_duration=0.3)
     rows = {r["controller"]: r for r in evaluate(config, tmp_path / "run")["rows"]}
     assert rows["computed-torque"]["faults"] == 0 and rows["computed-torque"]["success"]

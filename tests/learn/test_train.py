@@ -455,3 +455,29 @@ def test_value_training_killed_after_any_save_resumes_to_the_same_bits(dataset_a
     assert a.meta["progress"] == b.meta["progress"]
     rows = (tmp_path / "b" / "metrics_vhat.csv").read_text().splitlines()
     assert rows == (tmp_path / "a" / "metrics_vhat.csv").read_text().splitlines() and len(rows) == 4
+
+
+def test_the_tube_comes_from_the_inner_loops_closed_loop(dataset_w, dyn):
+    """The cascade's tube (`dmpc train` stores it): the adaptive inner loop on the dataset's own
+    scenario (recorded in its attributes), its deviation from the reference every stage; w_bar is
+    their 99 % quantile in P over 1 + rho, rho the tube design's 0.1. The dataset's episodes, under
+    computed torque with exploration, stray far further from their reference: they would not do."""
+    from warp_dmpc.jobs.tube import closed_loop_deviations, dataset_scenarios
+    from warp_dmpc.planning.constants import TUBE_QUANTILE, TUBE_RHO, metric_weights, tube_w_bar
+    from warp_dmpc.planning.cost import p_norm
+
+    (scenario,) = dataset_scenarios(dataset_w)
+    assert scenario.name == "w" and scenario.duration == 1.0
+    deviations = closed_loop_deviations(dyn, [scenario], hold=10)
+    assert deviations.shape == (100, 2 * dyn.n)
+    metric = metric_weights(20.0)
+    d = p_norm(deviations, metric)
+    c = constants_from_dataset(dataset_w, dyn, 20.0, 20.0, 0.01, 10, tube=deviations, quantile=TUBE_QUANTILE)
+    assert c.rho == TUBE_RHO and c.w_bar == pytest.approx(np.quantile(d, 0.99) / 1.1, rel=1e-12)
+    assert c.w_bar < 0.05 and c.alpha > 0
+    e = dataset_w.episode(dataset_w.done_episodes()[1], ["q", "qd", "q_ref", "qd_ref"])
+    recorded = np.concatenate([e["q"] - e["q_ref"], e["qd"] - e["qd_ref"]], axis=1).astype(np.float64)
+    assert np.quantile(p_norm(recorded, metric), 0.99) > 3 * np.quantile(d, 0.99)
+    # the quantile's bounds, in one line
+    with pytest.raises(ConfigError, match=r"w_bar.quantile: must be in \(0, 1\]"):
+        tube_w_bar(deviations, *metric[:2], quantile=0.0)

@@ -204,8 +204,8 @@ def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamic
     train_value(tmp_path / "d.zarr", dyn, ValueTrainConfig(rounds=1, fit_steps=5, starts=2, eval_starts=1, replans=3,
                                                            horizon=5), out_dir=tmp_path / "ck")
     seen = []
-    original = ev.build_controller
-    monkeypatch.setattr(ev, "build_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
+    original = ev.scenario_controller
+    monkeypatch.setattr(ev, "scenario_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
     result = ev.evaluate(config, tmp_path / "run", fhat)
     planner = seen[0].planner
     assert isinstance(planner.value_term, ValueTerm) and planner.N == 5 and result["value_horizon"] == 5

@@ -214,3 +214,28 @@ def test_condensing_is_the_linear_rollout(rng):
         states.append(x)
     S = sqp.condense(A, B)
     np.testing.assert_allclose(S @ du.ravel(), np.array(states), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_the_torque_bounds_make_room_for_the_inner_loops_compensation(robots, cpu_dynamics, planner):
+    """With the inner loop adding `offset` to every stage's control (its -M f_hat), the plan's own
+    controls keep u + offset within the limits: holding home with an offset that leaves the
+    shoulder lift half its gravity torque, that control sits at its shifted bound at every stage
+    (the plan sags), and the applied torque never passes the limit. Without the offset the same
+    plan holds home exactly."""
+    r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+    mpc = PLANNERS[planner](dyn, CostConfig(), CONVERGE)
+    hold = _hold(r, r.home_q)
+    mpc.reset(r.home_q)
+    free = mpc.solve(hold[0], hold)
+    assert np.abs(free.plan[:, : r.n] - r.home_q).max() < 1e-6
+    gravity = dyn.bias_forces(r.home_q[None], np.zeros((1, r.n)))[0]
+    offset = np.zeros(r.n)
+    offset[1] = np.sign(gravity[1]) * (r.torque_limit[1] - 0.5 * abs(gravity[1]))
+    mpc.set_torque_offset(offset)
+    mpc.reset(r.home_q)
+    res = mpc.solve(hold[0], hold)
+    applied = res.controls + offset
+    assert np.all(np.abs(applied) <= r.torque_limit + 1e-9)
+    np.testing.assert_allclose(applied[:, 1], np.sign(gravity[1]) * r.torque_limit[1], atol=1e-6)
+    assert np.abs(res.plan[-1, 1] - r.home_q[1]) > 1e-3  # it cannot hold the arm up with what is left

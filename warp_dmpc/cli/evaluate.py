@@ -18,11 +18,12 @@ def evaluate(
     checkpoint: Path = typer.Option(None, help="An f_hat checkpoint (dmpc train's fhat.ckpt) to start from [default: learn from zero]."),
     scenarios: str = typer.Option(None, help="Built-in scenarios or a scenario TOML file [default: a,b,c,d,e,f]."),
     robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: ur5e]."),
-    controllers: str = typer.Option(None, help="Controllers to compare [default: computed-torque,mpc,gradient-law,mppi,deep-mpc]; also adaptive, or names of --config's [controller.NAME] tables."),
+    controllers: str = typer.Option(None, help="Controllers to compare [default: computed-torque,adaptive,mpc,gradient-law,mppi,deep-mpc], or names of --config's [controller.NAME] tables."),
     trials: int = typer.Option(None, min=0, help="Randomised trials per scenario besides the nominal one [default: 0]."),
     max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
     seed: int = typer.Option(None, help="Seed of the trials' randomisation and the controllers [default: 0]."),
     value: bool = typer.Option(False, "--value", help="The deep MPC with the checkpoint's V_hat (vhat.ckpt beside it), at its training horizon."),
+    constants: bool = typer.Option(None, "--constants/--no-constants", help="With --checkpoint: the cascades plan in the tube (rho, w_bar) dmpc train stored in it, and the deep MPC without it is a row [default: on]."),
     config: Path = typer.Option(None, help="An evaluate config TOML: top-level keys as the options above (which override it); [controller.NAME] tables set any controller's parameters."),
     sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
     video: str = typer.Option(None, help="Render this scenario's nominal episode (the last controller) to an MP4."),
@@ -40,7 +41,7 @@ def evaluate(
 
     cfg = from_dict(EvaluateConfig, load_toml(config), str(config)) if config else EvaluateConfig()
     overrides = {"robot": robot, "scenarios": scenarios, "controllers": controllers, "trials": trials,
-                 "max_duration": max_duration, "seed": seed, "value": value or None}
+                 "max_duration": max_duration, "seed": seed, "value": value or None, "constants": constants}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     factors = None
     if sweep is not None:

@@ -37,11 +37,12 @@ def train(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from warp_dmpc.control.adaptive import DynamicInversionConfig
-    from warp_dmpc.core.config import ConfigError
+    from warp_dmpc.core.config import ConfigError, multiple_of
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
+    from warp_dmpc.jobs.tube import closed_loop_deviations, dataset_scenarios
     from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
-    from warp_dmpc.planning.constants import constants_from_dataset
+    from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
     from warp_dmpc.robots import RobotModel
 
     if resume and overwrite:
@@ -57,8 +58,12 @@ def train(
 
         def estimate(net):
             try:
+                # the cascade's tube: the inner loop, from this f_hat, on the dataset's scenarios
+                hold = multiple_of("dt_mpc", dt_mpc, float(ds.attrs["dt_ctrl"]), "control step")
+                tube = closed_loop_deviations(dyn, dataset_scenarios(ds), hold, fhat=net,
+                                              inner=DynamicInversionConfig(network=cfg.network))
                 return constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
-                                              tighten_torque=tighten_torque)
+                                              tighten_torque=tighten_torque, tube=tube, quantile=TUBE_QUANTILE)
             except ConfigError as exc:  # reported, not fatal: f_hat is trained and kept
                 notes.append(f"constants not estimated: {exc}")
                 return None
@@ -118,27 +123,41 @@ def constants(
     holdout: float = typer.Option(0.25, help="Share of the episodes held out for w_bar."),
     quantile: float = typer.Option(1.0, help="w_bar is this quantile of the held-out one-stage errors (1: the max)."),
     tighten_torque: bool = typer.Option(True, help="Tighten the torque limits too (else the actuators saturate)."),
+    tube: bool = typer.Option(False, help="rho and w_bar of the cascade's tube (what `dmpc train` stores): the "
+                                          "adaptive inner loop's deviation from its reference on the dataset's "
+                                          "scenarios, not the nominal model's one-stage error."),
 ) -> None:
     """Estimate the robust MPC's rho, w_bar, c_j and alpha from a dataset (nominal model)."""
     quiet_warp()
     from warp_dmpc.control.adaptive import DynamicInversionConfig
+    from warp_dmpc.core.config import multiple_of
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
+    from warp_dmpc.jobs.tube import closed_loop_deviations, dataset_scenarios
     from warp_dmpc.planning.constants import constants_from_dataset
     from warp_dmpc.robots import RobotModel
 
     with open_dataset(dataset) as ds:
         model = RobotModel.from_mjcf(robot or ds.attrs.get("robot", ""))
+        dyn = ArmDynamics(model)
         inner = DynamicInversionConfig()
-        result = constants_from_dataset(ds, ArmDynamics(model), inner.lam, inner.gamma, dt_mpc, horizon,
-                                        holdout=holdout, quantile=quantile, tighten_torque=tighten_torque)
+        deviations = None
+        if tube:
+            hold = multiple_of("dt_mpc", dt_mpc, float(ds.attrs["dt_ctrl"]), "control step")
+            deviations = closed_loop_deviations(dyn, dataset_scenarios(ds), hold, inner=inner)
+        result = constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, holdout=holdout,
+                                        quantile=quantile, tighten_torque=tighten_torque, tube=deviations)
     path = result.save(out)
     table = Table(title=f"Robust MPC constants, {model.name}, dt_mpc = {dt_mpc} s, N = {horizon}")
     for h in ("constant", "value", "from"):
         table.add_column(h)
     proc = result.procedure
-    table.add_row("rho", f"{result.rho:.4f}", f"worst contraction over {proc['rho']['samples']} perturbed states")
-    table.add_row("w_bar", f"{result.w_bar:.4g}", f"quantile {quantile} of {proc['stages_held_out']} held-out stages")
+    table.add_row("rho", f"{result.rho:.4f}", proc["rho"]["source"] if tube else
+                  f"worst contraction over {proc['rho']['samples']} perturbed states")
+    table.add_row("w_bar", f"{result.w_bar:.4g}",
+                  f"quantile {quantile} of the inner loop's deviation from its reference at {proc['w_bar']['stages']} "
+                  "stages, / (1 + rho)" if tube else
+                  f"quantile {quantile} of the model's one-stage error over {proc['stages_held_out']} held-out stages")
     table.add_row("alpha", f"{result.alpha:.4g}", proc["alpha"]["limiting"])
     table.add_row("c_q", ", ".join(f"{c:.3g}" for c in result.c_q), "position limits' Lipschitz constant in P")
     table.add_row("c_qd", ", ".join(f"{c:.3g}" for c in result.c_qd), "speed limits'")

@@ -46,7 +46,13 @@ class CascadeConfig:
 
     planner: str = "sqp"  # SQP-RTI (a QP per Gauss-Newton step, planning/sqp.py); "ilqr" (constrained
     # iLQR on the same problem); "gradient" (Adam, the previous design) or "mppi"
-    cost: CostConfig = field(default_factory=CostConfig)
+    # The tube (rho, w_bar) the planner tightens by: nearly constant from stage 1 on (rho = 0.1), so
+    # a plan held at a constraint is a steady state of the receding horizon. A tightening that grows
+    # along the horizon (rho = 0.82, the inner loop's own contraction per stage) has each plan rise
+    # away from the constraint at every stage while its start stays put: the inner loop follows that
+    # phantom speed and settled 4.8 mm through scenario g's table (docs/results/constraints). w_bar =
+    # 0.05 keeps g's table and i's ranges (0.01 left 66 steps past i's range); a-f are unchanged
+    cost: CostConfig = field(default_factory=lambda: CostConfig(rho=0.1, w_bar=0.05))
     gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)  # sqp's and ilqr's settings
     # The plan is the inner loop's x_d: Adam's steps dither its accelerations by about the step
     # size, a ripple the inner loop cannot follow; 10x finer steps than the MPC alone takes tracked
@@ -58,10 +64,11 @@ class CascadeConfig:
     # nominal model, which the inner loop makes the plant follow (measured: the online-learned
     # f_hat is right only near the states it just saw; planning with it over 0.3 s tracked 2-8x
     # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
-    torque_budget: str = "learned"  # learned: the torque bounds of the plan shifted by the inner loop's
-    # compensation of its current f_hat (-M f_hat, held over the horizon), so the torque it will
-    # apply keeps the limits; nominal: the plan's own nominal torque kept within them (the inner
-    # loop then saturates where f_hat asks for more). With learned_plan, f_hat is in the plan's model
+    torque_budget: str = "nominal"  # nominal: the plan's own nominal torque kept within the limits (the
+    # inner loop saturates where its f_hat compensation asks for more); learned: the plan's torque
+    # bounds shifted by that compensation (-M f_hat, its mean over the last stage, held over the
+    # horizon), so the torque applied keeps them. Not the default: measured on scenario h (a torque
+    # budget the payload makes bind) the learned budget tracked worse (docs/results/constraints)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
     euler_velocities: bool = True  # the plan's speeds in the semi-implicit Euler model's own sense:
@@ -174,6 +181,7 @@ class CascadeController:
         self.stats = CascadeStats()
         self._plan: FollowedPlan | None = None  # the last good plan
         self._next_replan = 0
+        self._f_hat_sum, self._f_hat_steps = np.zeros(self.n), 0  # the inner loop's f_hat since the last replan
 
     def _stage_reference(self, k: int) -> np.ndarray:
         c = self.config
@@ -204,9 +212,11 @@ class CascadeController:
         # the states the planner's model may be expanded about: the last plan, shifted a stage
         self.planner.expand_about(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
                                   else self._plan.shifted())
-        if self._learned_budget:  # the torque the inner loop adds for f_hat, held over the horizon
+        if self._learned_budget and self._f_hat_steps:  # the torque the inner loop adds for f_hat, held over
+            # the horizon: its mean over the last stage (the sign law's estimate chatters step to step)
             mass = self.dyn.mass_matrix(start[None, : self.n])[0]
-            self.planner.set_torque_offset(-mass @ self.inner.f_hat)
+            self.planner.set_torque_offset(-mass @ (self._f_hat_sum / self._f_hat_steps))
+            self._f_hat_sum[:], self._f_hat_steps = 0.0, 0
         stages = self._stage_reference(k)
         result = self.planner.solve(start, stages)
         st.solve_seconds.append(time.perf_counter() - clock)
@@ -237,8 +247,12 @@ class CascadeController:
             self._replan(k, x)
         if self._plan is None:  # no plan yet (no finite measurement, or a failed first solve)
             r = self.reference
-            return self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
-        return self.inner.track(q, qd, *self._plan.desired(k))
+            out = self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
+        else:
+            out = self.inner.track(q, qd, *self._plan.desired(k))
+        self._f_hat_sum += self.inner.f_hat
+        self._f_hat_steps += 1
+        return out
 
     def summary(self) -> dict:
         return self.stats.summary()

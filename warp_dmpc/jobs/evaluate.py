@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -40,11 +41,17 @@ from warp_dmpc.sim.scenarios import Randomization, load_scenarios
 SUCCESS_MM = 10.0  # an episode succeeds when its final-window RMS stays below this (bounded error)
 
 
-def succeeded(metrics: dict) -> bool:
-    """Bounded error and no faulted step: a step that held a safe torque (a non-finite measurement,
-    network output or torque) is not control, whatever the error it left."""
-    return bool(np.isfinite(metrics["final_rms_mm"]) and metrics["final_rms_mm"] < SUCCESS_MM
-                and metrics.get("faults", 0) == 0)
+LIMIT_STEPS = ("position_violation_steps", "speed_violation_steps", "task_violation_steps")
+
+
+def succeeded(metrics: dict, constrained: bool = False) -> bool:
+    """Bounded error, no faulted step and no step past a limit: a step that held a safe torque (a
+    non-finite measurement, network output or torque) is not control, whatever the error it
+    left. The error is the final window's, or (`constrained`: a scenario whose reference crosses
+    its limits, which no controller may follow there) the RMS where no limit binds."""
+    error = metrics["free_rms_mm"] if constrained else metrics["final_rms_mm"]
+    return bool(np.isfinite(error) and error < SUCCESS_MM and metrics.get("faults", 0) == 0
+                and sum(metrics.get(k, 0) for k in LIMIT_STEPS) == 0)
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,8 @@ class EvaluateConfig:
     value: bool = False  # the deep MPC with the checkpoint's V_hat (vhat.ckpt beside it) as terminal
     # value, at the horizon V_hat was trained at. Off by default: measured on the UR5e (README), the
     # short horizon with V_hat tracked 2x worse and solved slower than N = 30 without it
+    constants: bool = True  # with a checkpoint, the cascades plan with the tube `dmpc train` stored in it
+    # (its rho and w_bar), and the report adds the deep MPC without tightening (w_bar = 0) as a row
     controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's
     # parameters changed, or a new named controller of a kind (control.registry.configure)
 
@@ -86,6 +95,7 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     terminal value, whose planner then runs at the horizon V_hat was trained at."""
     if config.value and checkpoint is None:
         raise ConfigError("--value: the deep MPC's V_hat comes from a checkpoint: give --checkpoint")
+    ck = None
     if checkpoint is None:
         net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
     else:
@@ -96,12 +106,30 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
             raise ConfigError(f"--value: no V_hat beside the checkpoint: {vhat} not found (dmpc train --value-rounds)")
         value = load_vhat(vhat, expect_robot=robot.name)[:2] if config.value else None
     every = configure(config.controller, network)
+    tube = _checkpoint_tube(ck) if checkpoint is not None and config.constants else None
+    if tube is not None:  # every cascade plans in the tube the checkpoint's data measured
+        every = {name: replace(c, cost=replace(c.cost, rho=tube[0], w_bar=tube[1])) if isinstance(c, CascadeConfig) else c
+                 for name, c in every.items()}
     if value is not None:
         deep = every["deep-mpc"]
         # V_hat's term serves the gradient planner, at the horizon V_hat was trained at
         every["deep-mpc"] = replace(deep, planner="gradient", solver=replace(deep.solver, horizon=value[1]))
     configs = {name: every[name] for name in config.names()}
+    if tube is not None and "deep-mpc" in configs:  # the ablation: the same plans untightened
+        configs[NO_TUBE] = replace(configs["deep-mpc"], cost=replace(configs["deep-mpc"].cost, w_bar=0.0))
     return net, configs, {"deep-mpc": value[0]} if value is not None and "deep-mpc" in configs else {}
+
+
+NO_TUBE = "deep-mpc, w_bar 0"
+
+
+def _checkpoint_tube(ck) -> tuple[float, float] | None:
+    """(rho, w_bar) of the tube `dmpc train` stored with f_hat, or None when it stored none (the
+    constants were not estimated, or with another procedure than the tube's)."""
+    c = ck.meta.get("constants")
+    if not c or (c.get("procedure", {}).get("w_bar", {}).get("source") != "the closed loop's deviation from its reference"):
+        return None
+    return float(c["rho"]), float(c["w_bar"])
 
 
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
@@ -135,7 +163,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 wall = time.perf_counter() - start
                 m = episode_metrics(robot, dyn, scenario, record)
                 row = {"scenario": s.name, "trial": trial, "controller": name, **m,
-                       "real_time_factor": s.duration / wall, "success": succeeded(m)}
+                       "real_time_factor": s.duration / wall, "success": succeeded(m, bool(s.constraints or s.joint_limits))}
                 stats = ctrl.summary()
                 if "replans" in stats:  # a planner's solve times
                     row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
@@ -151,9 +179,12 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     result = {"config": to_dict(config), "controllers": {name: to_dict(c) for name, c in configs.items()},
               "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
               "value_horizon": configs["deep-mpc"].horizon if "deep-mpc" in values else None,
+              "tube": ({"rho": configs["deep-mpc"].cost.rho, "w_bar": configs["deep-mpc"].cost.w_bar}
+                       if NO_TUBE in configs else None),
               "success_mm": SUCCESS_MM, "videos": videos, "training_figures": figures, "rows": rows}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=str))
-    keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "worst_recovery_s", "saturation",
+    keys = ["scenario", "trial", "controller", "rms_mm", "max_mm", "final_rms_mm", "free_rms_mm", "worst_recovery_s",
+            "saturation",
             "position_violation_steps", "speed_violation_steps", "worst_position_excess_rad", "worst_speed_excess_rad_s",
             "task_violation_steps", "worst_task_excess_m", "faults", "solve_p50_ms", "solve_p99_ms",
             "real_time_factor", "success"]
@@ -205,14 +236,22 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
              f"Scenarios {config.scenarios}, {config.trials} randomised trials each besides the nominal episode, "
              f"seed {config.seed}; f_hat {'from ' + result['checkpoint'] if result['checkpoint'] else 'learned online from zero'}"
              + (f"; the deep MPC with the checkpoint's V_hat as terminal value, horizon {result['value_horizon']}."
-                if result.get("value_horizon") else "; no V_hat."),
+                if result.get("value_horizon") else "; no V_hat.")
+             + (f" The cascades plan in the checkpoint's tube (rho {result['tube']['rho']:.3g}, w_bar "
+                f"{result['tube']['w_bar']:.3g}); `{NO_TUBE}` is the deep MPC without tightening." if result.get("tube")
+                else ""),
              "", "## Nominal episodes", "",
-             "| scenario | controller | RMS mm | max mm | final RMS mm | worst recovery s | saturation | steps past a limit "
-             "| worst excess rad, rad/s, mm | faulted steps | success | solve p50 ms | solve p99 ms | real-time factor |",
-             "|" + "---|" * 14]
+             "RMS where no limit binds: over the steps 0.3 s away from where the reference itself crosses a joint range, "
+             "speed limit or task-space constraint. Steps past a limit, and the worst excess: joint range (rad) / speed "
+             "(rad/s) / task-space constraint (mm), against the limits the controllers were given (the scenario's "
+             "work cell narrows the arm's).", "",
+             "| scenario | controller | RMS mm | max mm | final RMS mm | RMS where no limit binds mm | worst recovery s "
+             "| saturation | steps past a limit | worst excess | faulted steps | success | solve p50 ms | solve p99 ms "
+             "| real-time factor |", "|" + "---|" * 15]
     for r in (r for r in rows if r["trial"] == 0):
         lines.append(f"| {r['scenario']} | {r['controller']} | {fmt(r['rms_mm'])} | {fmt(r['max_mm'])} | "
-                     f"{fmt(r['final_rms_mm'])} | {fmt(r['worst_recovery_s'])} | {fmt(r['saturation'])} | "
+                     f"{fmt(r['final_rms_mm'])} | {fmt(r.get('free_rms_mm'))} | {fmt(r['worst_recovery_s'])} | "
+                     f"{fmt(r['saturation'])} | "
                      f"{_limit_steps(r)} | {_worst_excess(r)} | {r['faults']} | "
                      f"{'yes' if r['success'] else 'no'} | {fmt(r.get('solve_p50_ms'))} | "
                      f"{fmt(r.get('solve_p99_ms'))} | {fmt(r['real_time_factor'])} |")
@@ -222,7 +261,8 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
         lines += [f"![{name}]({name})" for name in result["training_figures"]] + [""]
     if config.trials:
         lines += ["## Robustness over the randomised trials", "",
-                  f"Success: final-window RMS below {SUCCESS_MM:g} mm and no faulted step.", "",
+                  f"Success: final-window RMS (where a scenario's reference crosses its limits: the RMS where none "
+                  f"binds) below {SUCCESS_MM:g} mm, no faulted step and no step past a limit.", "",
                   "| scenario | controller | success | final RMS mm, median | min | max |", "|---|---|---|---|---|---|"]
         for s in scenarios:
             for name in configs:
@@ -282,7 +322,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
                 finals[factor] = metrics["final_rms_mm"]
                 if on_done:
                     on_done(s.name, name, factor)
-                if not succeeded(metrics):
+                if not succeeded(metrics, bool(s.constraints or s.joint_limits)):
                     break
                 survived = factor
             rows.append({"scenario": s.name, "controller": name, "largest_factor_survived": survived,

@@ -361,15 +361,43 @@ def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, 
     return alpha, info
 
 
+TUBE_RHO = 0.1  # the cascade's tube: nearly constant from stage 1 on (control/cascade.py says why)
+TUBE_QUANTILE = 0.99  # of the closed loop's deviations: the tube covers all but the rarest stages
+
+
+def tube_w_bar(deviations, p_q: float, p_qd: float, p_x: float = 0.0, quantile: float = TUBE_QUANTILE
+               ) -> tuple[float, dict]:
+    """w_bar of the cascade's tube: the `quantile` of ||x - x_ref||_P over a closed loop's stages,
+    deviations [B, 2n] of the measured state from the reference the inner loop was following (in
+    the cascade that reference is the plan, and the tube is how far the inner loop lets the arm
+    stray from it). Divided by 1 + TUBE_RHO, so that the tube's radius (1 - rho^i)/(1 - rho) w_bar
+    reaches the quantile from stage 2 on."""
+    if not 0.0 < quantile <= 1.0:
+        raise ConfigError(f"w_bar.quantile: must be in (0, 1], got {quantile}")
+    if len(deviations) == 0:
+        raise ShapeError("deviations: no held-out stages")
+    d = p_norm(np.asarray(deviations, dtype=np.float64), _metric(p_q, p_qd, p_x))
+    w_bar = float(np.quantile(d, quantile)) / (1.0 + TUBE_RHO)
+    return w_bar, {"source": "the closed loop's deviation from its reference", "stages": int(len(d)),
+                   "quantile": quantile, "max": float(d.max()), "median": float(np.median(d))}
+
+
 def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_mpc: float, horizon: int,
                        states, predict, held_out, setpoints_q, quantile: float = 1.0, seed: int = 0,
-                       perturbation=(0.02, 0.1), tighten_torque: bool = True) -> RobustConstants:
+                       perturbation=(0.02, 0.1), tighten_torque: bool = True, tube=None) -> RobustConstants:
     """All four from data: rho from `states` (e.g. the dataset's), w_bar from held_out = (x, v, x_next)
     under `predict`, c_j at `states`, alpha around `setpoints_q`. The procedure records the tube's
-    radius w_bar / (1 - rho) next to the perturbations' P-size: rho is only measured out to the latter."""
+    radius w_bar / (1 - rho) next to the perturbations' P-size: rho is only measured out to the latter.
+    tube: deviations [B, 2n] of a closed loop from its reference: then rho = TUBE_RHO and w_bar
+    their quantile (`tube_w_bar`), the cascade's tube, in place of the model's one-stage error."""
     p_q, p_qd, p_x = metric_weights(lam)
-    rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed, p_x=p_x)
-    w_bar, w_info = estimate_w_bar(predict, *held_out, p_q, p_qd, quantile, p_x=p_x)
+    if tube is None:
+        rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed,
+                                     p_x=p_x)
+        w_bar, w_info = estimate_w_bar(predict, *held_out, p_q, p_qd, quantile, p_x=p_x)
+    else:
+        rho, rho_info = TUBE_RHO, {"source": "the cascade's tube design (TUBE_RHO)"}
+        w_bar, w_info = tube_w_bar(tube, p_q, p_qd, p_x, quantile)
     c_q, c_qd, c_tau = lipschitz_constants(dyn, lam, gamma, states, p_q, p_qd, p_x=p_x)
     if not tighten_torque:
         c_tau = np.zeros_like(c_tau)
@@ -395,7 +423,7 @@ def model_predictor(dyn: ArmDynamics, dt_mpc: float, net=None) -> Callable[[np.n
 
 def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, dt_mpc: float, horizon: int,
                            net=None, holdout: float = 0.25, quantile: float = 1.0, max_states: int = 256,
-                           seed: int = 0, tighten_torque: bool = True) -> RobustConstants:
+                           seed: int = 0, tighten_torque: bool = True, tube=None) -> RobustConstants:
     """The documented procedure on a trajectory dataset (`datasets.open_dataset`):
 
     1. its done episodes are cut into MPC stages (`stage_transitions` on the measured-free true
@@ -405,7 +433,8 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     2. rho and the c_j are measured at up to `max_states` states drawn from the other episodes;
     3. alpha is taken around setpoints at the reference's joint angles of every episode.
     `net`: the learned f_hat the MPC plans with (None: the nominal model, so w_bar bounds the
-    whole disturbance)."""
+    whole disturbance). `tube`: deviations [B, 2n] of the cascade's inner loop from what it
+    followed (jobs/tube.py): then rho and w_bar are its tube's (`tube_w_bar`, their `quantile`)."""
     robot = dyn.robot
     if dataset.attrs.get("robot") != robot.name:
         raise ConfigError(f"{dataset.url}: a dataset of {dataset.attrs.get('robot')!r}, not {robot.name!r}")
@@ -435,9 +464,9 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
         constants = estimate_constants(dyn, lam, gamma, dt_ctrl, dt_mpc, horizon, states,
                                        model_predictor(dyn, dt_mpc, net), held_out,
                                        np.concatenate(setpoints).astype(np.float64), quantile=quantile, seed=seed,
-                                       tighten_torque=tighten_torque)
+                                       tighten_torque=tighten_torque, tube=tube)
     except ConfigError as exc:
-        if "leave no terminal set" not in str(exc):
+        if "leave no terminal set" not in str(exc) or tube is not None:
             raise
         p_q, p_qd, p_x = metric_weights(lam)
         w_bar, _ = estimate_w_bar(model_predictor(dyn, dt_mpc, net), *held_out, p_q, p_qd, quantile, p_x=p_x)

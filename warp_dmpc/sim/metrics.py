@@ -75,10 +75,44 @@ def constraint_violations(robot: RobotModel, record: dict, dyn=None, constraints
     return out
 
 
+FREE_MARGIN_S = 0.3  # s kept away from where the reference crosses a limit: a planner leaves the
+# reference a horizon before it crosses and rejoins it after
+
+
+def reference_beyond_limits(robot: RobotModel, record: dict, dyn=None, constraints=()) -> np.ndarray:
+    """[T] bool: steps at which the reference itself is past a joint range, a speed limit or a
+    task-space constraint (`constraints`, with the Warp dynamics `dyn` for the kinematics)."""
+    q, qd = record["q_ref"], record["qd_ref"]
+    beyond = np.any((q > robot.joint_range[:, 1]) | (q < robot.joint_range[:, 0]), axis=1)
+    beyond |= np.any(np.abs(qd) > robot.velocity_limit, axis=1)
+    if constraints:
+        frames = [robot.point_on(c.link, c.point) for c in constraints]
+        points = dyn.link_points(q, [f[0] for f in frames], [f[1] for f in frames])
+        normals = np.array([c.unit_normal for c in constraints])
+        beyond |= np.any(np.array([c.offset for c in constraints]) - np.einsum("tck,ck->tc", points, normals) > 0, axis=1)
+    return beyond
+
+
+def free_rms_mm(record: dict, beyond: np.ndarray, margin_s: float = FREE_MARGIN_S) -> float:
+    """RMS flange error (mm) over the steps at least `margin_s` away from any step in `beyond`:
+    the tracking where no constraint binds (nan when there is none)."""
+    t = record["t"]
+    dt = t[1] - t[0] if len(t) > 1 else 1.0
+    reach = int(round(margin_s / dt))
+    near = np.convolve(beyond.astype(np.float64), np.ones(2 * reach + 1), mode="same") > 0 if beyond.any() else beyond
+    free = flange_error(record)[~near]
+    return float(np.sqrt(np.mean(free**2)) * 1e3) if len(free) else float("nan")
+
+
 def episode_metrics(robot: RobotModel, dyn, scenario, record: dict) -> dict:
     """Tracking (`tracking_metrics`) and limits (`constraint_violations`) of an episode of
     `scenario`, against the limits its controllers were given: the arm's own narrowed by the
-    scenario's joint limits, and its task-space constraints."""
+    scenario's joint limits, and its task-space constraints; `free_rms_mm`, the RMS where the
+    reference keeps every position, speed and task-space limit (`FREE_MARGIN_S` away from
+    where it does not; a torque budget is not judged there)."""
     limited = scenario.controlled_robot(robot)
-    return {**tracking_metrics(record, scenario.onsets, limited.torque_limit),
-            **constraint_violations(limited, record, dyn, scenario.constraints)}
+    out = {**tracking_metrics(record, scenario.onsets, limited.torque_limit),
+           **constraint_violations(limited, record, dyn, scenario.constraints)}
+    if "q_ref" in record:
+        out["free_rms_mm"] = free_rms_mm(record, reference_beyond_limits(limited, record, dyn, scenario.constraints))
+    return out
