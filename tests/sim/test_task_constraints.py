@@ -1,6 +1,6 @@
 """Task-space constraints in scenarios: stated in a scenario's TOML, refused in one line when wrong,
-counted by the metrics, and kept by the cascade's planner in the closed loop while the adaptive
-inversion alone, which only follows the reference, goes through them."""
+counted by the metrics, and kept by the cascade's planner in the closed loop (scenario g) while the
+adaptive inversion alone, which only follows the reference, goes through them."""
 
 from dataclasses import replace
 
@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import tomli_w
 
-from warp_dmpc.control.registry import build_controller, presets, with_constraints
+from warp_dmpc.control.registry import presets
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.core.constraints import TaskConstraint
 from warp_dmpc.core.errors import UnknownLinkError
-from warp_dmpc.sim.episode import EpisodeSpec, run_episode
-from warp_dmpc.sim.metrics import constraint_violations
-from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
+from warp_dmpc.sim.metrics import constraint_violations, episode_metrics
+from warp_dmpc.sim.paths import PREVIEW, joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios, scenarios_to_toml_data
 
 
@@ -55,20 +55,25 @@ def test_the_metrics_count_steps_beyond_a_half_space(robots, cpu_dynamics):
 
 
 @pytest.mark.slow
-def test_the_cascade_keeps_a_table_the_reference_dips_through(robots, cpu_dynamics):
-    """Scenario a's circle dips 5 cm through a table (under its 40 N push): the adaptive inversion
-    alone follows the reference 5 cm into it; the cascade's SQP planner keeps the flange on the
-    table to the inner loop's tracking error. Measured: 50.0 mm against 0.10 mm; bounds 40 and 1 mm."""
+def test_the_cascade_keeps_the_table_of_scenario_g(robots, cpu_dynamics):
+    """Scenario g (4 s: the circle's first pass through the table, under the 40 N push): the
+    adaptive inversion alone follows the reference 5 cm into the table; the cascade keeps the flange
+    above it at every step, and tracks as the inversion alone where the table does not bind. Its
+    tube's margin is what does it: untightened (w_bar = 0) the inner loop's error takes the arm
+    through the table's plane. Measured: 50.0 mm (535 steps); 0 steps; 0.098 mm where it does not bind (the inversion
+    alone: 0.098); untightened 216 steps, 0.10 mm."""
     r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
-    s = replace(load_scenarios("a", r)[0], duration=4.0)
-    ref = joint_reference(r, s.path, s.duration, r.timestep)
-    table = TaskConstraint(link="flange", normal=(0, 0, 1), offset=float(ref.flange_pos[:, 2].min() + 0.05))
-    s = replace(s, constraints=(table,))
-    excess = {}
-    for name in ("adaptive", "deep-mpc"):
-        cfg = with_constraints(presets()[name], s.constraints)
-        ctrl = build_controller(dyn, cfg, r.timestep, 0)
+    s = replace(load_scenarios("g", r)[0], duration=4.0)
+    ref = joint_reference(r, s.path, s.duration, r.timestep, preview=PREVIEW)
+    deep = presets()["deep-mpc"]
+    runs = {"adaptive": presets()["adaptive"], "deep-mpc": deep,
+            "untightened": replace(deep, cost=replace(deep.cost, w_bar=0.0))}
+    m = {}
+    for name, cfg in runs.items():
+        ctrl = scenario_controller(dyn, cfg, s, r.timestep, 0)
         record = run_episode(r, dyn, ref, EpisodeSpec(s, 0, r.timestep, cfg), controller=ctrl)
-        excess[name] = constraint_violations(r, record, dyn, s.constraints)["worst_task_excess_m"]
-    assert excess["adaptive"] >= 0.04
-    assert excess["deep-mpc"] <= 1e-3
+        m[name] = episode_metrics(r, dyn, s, record)
+    assert m["adaptive"]["worst_task_excess_m"] >= 0.04
+    assert m["deep-mpc"]["task_violation_steps"] == 0
+    assert m["deep-mpc"]["free_rms_mm"] <= 1.5 * m["adaptive"]["free_rms_mm"]
+    assert m["untightened"]["task_violation_steps"] > 0 and m["untightened"]["worst_task_excess_m"] < 1e-3
