@@ -140,3 +140,23 @@ def test_bad_cascade_configs(robots, cpu_dynamics):
     ctrl = CascadeController(dyn, CascadeConfig())
     with pytest.raises(ConfigError, match="call reset"):
         ctrl.step(0, np.zeros(2), np.zeros(2))
+
+
+@pytest.mark.slow
+def test_the_error_does_not_rise_at_the_episodes_end(robots, cpu_dynamics):
+    """Scenario b's figure-eight keeps its character to the end of a 4 s episode: the cascade's
+    error over its last 0.3 s (the planner's horizon) is no larger than over the 0.7 s before, with
+    the path sampled past the end (the planners' preview) and without it (a straight continuation
+    at the last speed). Measured: 0.84x with the preview and without."""
+    from warp_dmpc.sim.metrics import flange_error
+    from warp_dmpc.sim.paths import PREVIEW
+
+    r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+    s = replace(load_scenarios("b", r)[0], duration=4.0)
+    for preview in (PREVIEW, 0.0):
+        ref = joint_reference(r, s.path, s.duration, r.timestep, preview=preview)
+        cfg = CascadeConfig()
+        record = run_episode(r, dyn, ref, EpisodeSpec(s, 0, r.timestep, cfg))
+        e = flange_error(record)
+        assert len(e) == 4000
+        assert e[-300:].max() <= 1.0 * e[-1000:-300].max(), preview

@@ -1,7 +1,8 @@
 """Scenarios: a flange path, a duration, the disturbances and the uncertainty of one task.
 
 The six of METHOD section 9 are built in as `a` to `f` for every shipped robot (and any serial arm:
-links are chosen by their role along the chain); users add their own in TOML:
+links are chosen by their role along the chain), and three where the constraints bind as `g`
+(table), `h` (torque budget) and `i` (work-cell limits); users add their own in TOML:
 
     [[scenario]]
     name = "push"
@@ -9,6 +10,8 @@ links are chosen by their role along the chain); users add their own in TOML:
     path = { kind = "circle", plane = "xz", radius = 0.1, period = 3.0 }
     disturbances = [ { link = "forearm_link", profile = "step", force = [0, 0, -30], start = 2.0 } ]
     uncertainty = { payload_mass = 1.0 }
+    constraints = [ { link = "flange", normal = [0, 0, 1], offset = 0.3 } ]
+    joint_limits = [ { joint = "shoulder_pan_joint", lower = -0.5, upper = 0.5, speed = 1.0 } ]
 
 `Randomization` turns one scenario into many seeded episodes (magnitudes, onsets, payloads...).
 """
