@@ -1,8 +1,8 @@
 """MPPI's settings tuned with the budget the gradient planner's were: a grid over its noise,
 temperature and sample count, the cascade's adaptive inner loop under it, on the UR5e's scenarios
 a and d (5 s each, the onsets and the payload inside), scored by the larger final-window RMS of the
-two. Writes docs/results/mppi_tuning.json; the best setting becomes the `mppi` preset's
-(control/registry.py).
+two. Writes docs/results/mppi_tuning.json (the settings already in it are not run again); the best
+setting becomes the `mppi` preset's (control/registry.py).
 
     python scripts/tune_mppi.py [--out docs/results/mppi_tuning.json]
 """
@@ -24,7 +24,7 @@ from warp_dmpc.sim.metrics import episode_metrics
 from warp_dmpc.sim.paths import PREVIEW, joint_reference
 from warp_dmpc.sim.scenarios import load_scenarios
 
-NOISE = (0.2, 0.4, 1.0, 4.0)
+NOISE = (0.05, 0.1, 0.2, 0.4, 1.0, 4.0)
 TEMPERATURE = (0.03, 0.1, 0.3)
 SAMPLES = (64, 128)
 
@@ -35,8 +35,11 @@ def main(out: Path) -> None:
     scenarios = [replace(s, duration=5.0) for s in load_scenarios("a,d", robot)]
     refs = {s.name: joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW) for s in scenarios}
     base = presets()["mppi"]
-    rows = []
+    rows = json.loads(out.read_text())["rows"] if out.exists() else []
+    done = {(r["noise"], r["temperature"], r["samples"]) for r in rows}
     for noise, temperature, samples in itertools.product(NOISE, TEMPERATURE, SAMPLES):
+        if (noise, temperature, samples) in done:
+            continue
         cfg = replace(base, mppi=replace(base.mppi, noise=noise, temperature=temperature, samples=samples))
         row = {"noise": noise, "temperature": temperature, "samples": samples}
         start = time.perf_counter()
@@ -51,7 +54,7 @@ def main(out: Path) -> None:
     best = min(rows, key=lambda r: r["score_mm"])
     out.write_text(json.dumps({"robot": "ur5e", "scenarios": "a,d", "duration_s": 5.0, "preset": {
         "noise": base.mppi.noise, "temperature": base.mppi.temperature, "samples": base.mppi.samples},
-        "best": best, "rows": rows}, indent=2))
+        "best": best, "rows": sorted(rows, key=lambda r: (r["noise"], r["temperature"], r["samples"]))}, indent=2))
     print("best", best)
 
 

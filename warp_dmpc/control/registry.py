@@ -21,6 +21,7 @@ from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.nets.fhat import NetworkConfig
 from warp_dmpc.nets.update_laws import UpdateLawConfig
 from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.planning.mppi import MPPIConfig
 from warp_dmpc.planning.registry import TASK_CONSTRAINT_PLANNERS
 
 # Every controller config, as a TOML table's union: its `kind` key picks the member.
@@ -89,7 +90,9 @@ def presets(network: NetworkConfig | None = None) -> dict[str, ControllerConfig]
         "mpc": CascadeConfig(inner=replace(inner, adapt=False), solver=SolverConfig(), euler_velocities=False),
         "adaptive": inner,  # the paper's sign-law dynamic inversion alone, on the reference
         "gradient-law": replace(inner, update=UpdateLawConfig(law="gradient", rate=100.0)),
-        "mppi": CascadeConfig(planner="mppi", inner=inner, euler_velocities=False),
+        # MPPI's noise from a grid over noise, temperature and samples (scripts/tune_mppi.py,
+        # docs/results/mppi_tuning.json: UR5e a and d, final window 0.28 mm at noise 0.2 against 2.5 at 4)
+        "mppi": CascadeConfig(planner="mppi", inner=inner, euler_velocities=False, mppi=MPPIConfig(noise=0.2)),
         "deep-mpc": CascadeConfig(inner=inner),
     }
 
