@@ -52,6 +52,15 @@ def tracking_metrics(record: dict, onsets=(), torque_limit=None, threshold: floa
     }
 
 
+def half_space_excess(robot: RobotModel, dyn, q: np.ndarray, constraints) -> np.ndarray:
+    """[T, C] how far each constrained point lies beyond its half-space at the configurations q
+    [T, n] (m; negative inside), from the Warp forward kinematics of `dyn`."""
+    frames = [robot.point_on(c.link, c.point) for c in constraints]
+    points = dyn.link_points(q, [f[0] for f in frames], [f[1] for f in frames])  # [T, C, 3]
+    normals = np.array([c.unit_normal for c in constraints])
+    return np.array([c.offset for c in constraints]) - np.einsum("tck,ck->tc", points, normals)
+
+
 def constraint_violations(robot: RobotModel, record: dict, dyn=None, constraints=()) -> dict:
     """What the plant did outside the original limits: steps past a joint range or speed limit,
     and the largest excess of each; with task-space `constraints` (and the Warp dynamics `dyn`
@@ -66,10 +75,7 @@ def constraint_violations(robot: RobotModel, record: dict, dyn=None, constraints
            "worst_position_excess_rad": float(max(over_q.max(), 0.0)),
            "worst_speed_excess_rad_s": float(max(over_qd.max(), 0.0))}
     if constraints:
-        frames = [robot.point_on(c.link, c.point) for c in constraints]
-        points = dyn.link_points(q, [f[0] for f in frames], [f[1] for f in frames])  # [T, C, 3]
-        normals = np.array([c.unit_normal for c in constraints])
-        beyond = np.array([c.offset for c in constraints]) - np.einsum("tck,ck->tc", points, normals)
+        beyond = half_space_excess(robot, dyn, q, constraints)
         out.update(task_violation_steps=int(np.sum(np.any(beyond > 0, axis=1))),
                    worst_task_excess_m=float(max(beyond.max(), 0.0)))
     return out
@@ -86,10 +92,7 @@ def reference_beyond_limits(robot: RobotModel, record: dict, dyn=None, constrain
     beyond = np.any((q > robot.joint_range[:, 1]) | (q < robot.joint_range[:, 0]), axis=1)
     beyond |= np.any(np.abs(qd) > robot.velocity_limit, axis=1)
     if constraints:
-        frames = [robot.point_on(c.link, c.point) for c in constraints]
-        points = dyn.link_points(q, [f[0] for f in frames], [f[1] for f in frames])
-        normals = np.array([c.unit_normal for c in constraints])
-        beyond |= np.any(np.array([c.offset for c in constraints]) - np.einsum("tck,ck->tc", points, normals) > 0, axis=1)
+        beyond |= np.any(half_space_excess(robot, dyn, q, constraints) > 0, axis=1)
     return beyond
 
 
