@@ -76,6 +76,31 @@ def test_the_plan_starts_from_the_desired_state(robots, cpu_dynamics, scenario_a
     assert ctrl.stats.resets == 1
 
 
+def test_a_plan_that_overflows_is_a_fault_not_a_crash(robots, cpu_dynamics, scenario_a):
+    """A solve that raises on a non-finite plan (an overflowed warm start) is counted as a solver
+    fault; the inner loop goes on with the last good plan, and the next replan solves again."""
+    from warp_dmpc.core.errors import NonFiniteError
+
+    r, dyn = robots["planar2"], cpu_dynamics["planar2"]
+    _, ref = scenario_a
+    ctrl = CascadeController(dyn, CascadeConfig(), dt=r.timestep)
+    ctrl.reset(ref)
+    x = np.concatenate([ref.q[0], ref.qd[0]])
+    ctrl.step(0, x[:2], x[2:])
+    good = ctrl._plan
+    solve = ctrl.planner.solve
+
+    def overflow(x0, reference):
+        raise NonFiniteError("states: non-finite value nan at index [29, 0]")
+
+    ctrl.planner.solve = overflow
+    tau, _ = ctrl.step(10, x[:2], x[2:])
+    assert np.all(np.isfinite(tau)) and ctrl._plan is good and ctrl.stats.faults == 1
+    ctrl.planner.solve = solve
+    ctrl.step(20, x[:2], x[2:])
+    assert ctrl._plan is not good and ctrl.summary()["solver_faults"] == 1
+
+
 def test_plan_speeds_are_read_in_the_euler_models_sense(robots, cpu_dynamics):
     """Under q = a t^2 / 2 the semi-implicit Euler model's speeds are position differences, a (t - h/2):
     the stage reference gets those, and x_d's knot speeds, the means of the steps on either side,

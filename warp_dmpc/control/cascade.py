@@ -28,6 +28,7 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.plan_following import FollowedPlan, knot_velocities, reference_at, stage_reference
 from warp_dmpc.core.config import ConfigError, multiple_of
+from warp_dmpc.core.errors import NonFiniteError
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
@@ -218,9 +219,12 @@ class CascadeController:
             self.planner.set_torque_offset(-mass @ (self._f_hat_sum / self._f_hat_steps))
             self._f_hat_sum[:], self._f_hat_steps = 0.0, 0
         stages = self._stage_reference(k)
-        result = self.planner.solve(start, stages)
+        try:
+            result = self.planner.solve(start, stages)
+        except NonFiniteError:  # a plan that overflowed before the solver could flag it: a fault as any
+            result = None
         st.solve_seconds.append(time.perf_counter() - clock)
-        if result.fault or not np.all(np.isfinite(result.plan)):
+        if result is None or result.fault or not np.all(np.isfinite(result.plan)):
             st.faults += 1
             # restart the planner; the inner loop follows the last good plan meanwhile
             try:
