@@ -13,6 +13,7 @@ import warp as wp
 from mujoco import rollout as mj_rollout
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
+from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.plan_following import stage_reference
 from warp_dmpc.core.config import to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -299,11 +300,12 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
         probe = run(*mppi(64))
         samples = int(np.clip(round(64 * target / probe["p50_ms"] / 8) * 8, 8, 1024))
         rows.append({"planner": f"MPPI, same budget ({samples} samples)", "samples": samples, **run(*mppi(samples))})
+        tube = CascadeConfig().cost  # the Gauss-Newton planners as the cascade runs them, tightened by its tube
         for name, cls in (("sqp", SQPRTI), ("ilqr", ConstrainedILQR)):
             for model_label, model in (("nominal model", None), ("f_hat linearised", net)):
-                one = cls(dyn, CostConfig(), GaussNewtonConfig(horizon=horizon, iterations=1), net=model)
-                full = cls(dyn, CostConfig(), GaussNewtonConfig(horizon=horizon, iterations=50), net=model)
-                twin = cls(dyn, CostConfig(), GaussNewtonConfig(horizon=horizon, iterations=50), net=model)
+                one = cls(dyn, tube, GaussNewtonConfig(horizon=horizon, iterations=1), net=model)
+                full = cls(dyn, tube, GaussNewtonConfig(horizon=horizon, iterations=50), net=model)
+                twin = cls(dyn, tube, GaussNewtonConfig(horizon=horizon, iterations=50), net=model)
                 rows.append({"planner": f"{name}, one warm-started iteration, {model_label}", "iterations": 1,
                              **run(one, twin=twin)})
                 rows.append({"planner": f"{name}, converged (1e-6), {model_label}", "iterations": 50, **run(full)})
