@@ -19,7 +19,8 @@ setup: $(STAMP)
 # adaptive controller against the non-adaptive one, the full cascade (robust MPC + adaptive
 # inversion) against its baselines on scenario a, f_hat and V_hat trained offline on the dataset,
 # the evaluation of the deep MPC against its baselines on the six scenarios (3 s each, from the
-# trained f_hat), and the dynamics benchmark.
+# trained f_hat and in the tube dmpc train measured), the table scenario g with the deep MPC's
+# untightened ablation, and the dynamics benchmark.
 demo: setup
 	$(BIN)/dmpc robots
 	$(BIN)/dmpc check ur5e --json runs/demo/check_ur5e.json
@@ -30,6 +31,7 @@ demo: setup
 	$(BIN)/dmpc experiment mpc --scenarios a --max-duration 3 --out runs/demo/mpc
 	$(BIN)/dmpc train runs/demo/dataset.zarr --out runs/demo/train --epochs 20 --overwrite
 	$(BIN)/dmpc evaluate --checkpoint runs/demo/train/fhat.ckpt --max-duration 3 --out runs/demo/evaluate
+	$(BIN)/dmpc evaluate --checkpoint runs/demo/train/fhat.ckpt --scenarios g --max-duration 4 --controllers adaptive,deep-mpc --out runs/demo/evaluate_table
 	$(BIN)/dmpc bench dynamics --json runs/demo/bench_dynamics.json
 
 test: setup
