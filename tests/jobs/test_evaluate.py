@@ -46,10 +46,16 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     seen = []
     original = ev.scenario_controller
     monkeypatch.setattr(ev, "scenario_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
-    evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05), tmp_path, path)
+    result = evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05),
+                      tmp_path, path)
     inner = seen[0].inner
     # it started from the trained weights (and adapted from there: the fallback is the trained f_hat)
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), inner._initial_params))
+    # the ablation row without the prior: the same deep MPC, its f_hat learned from zero
+    assert [r["controller"] for r in result["rows"]][-1] == ev.NO_PRIOR
+    fresh = seen[-1].inner
+    assert not all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), fresh._initial_params))
+    assert ev.NO_PRIOR in (tmp_path / "report.md").read_text()
     # the training figures next to the checkpoint come into the run directory and its report
     for name in ("fig3_validation_mae.png", "fig4_training_loss.png"):
         assert (tmp_path / name).exists() and f"]({name})" in (tmp_path / "report.md").read_text()

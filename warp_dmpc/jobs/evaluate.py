@@ -117,10 +117,13 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     configs = {name: every[name] for name in config.names()}
     if tube is not None and "deep-mpc" in configs:  # the ablation: the same plans untightened
         configs[NO_TUBE] = replace(configs["deep-mpc"], cost=replace(configs["deep-mpc"].cost, w_bar=0.0))
+    if checkpoint is not None and "deep-mpc" in configs:  # the ablation: the same, learning from zero
+        configs[NO_PRIOR] = configs["deep-mpc"]
     return net, configs, {"deep-mpc": value[0]} if value is not None and "deep-mpc" in configs else {}
 
 
 NO_TUBE = "deep-mpc, w_bar 0"
+NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not from the checkpoint's f_hat
 
 
 def _checkpoint_tube(ck) -> tuple[float, float] | None:
@@ -157,7 +160,8 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
             scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
             for name, cfg in configs.items():
-                ctrl = scenario_controller(dyn, cfg, scenario, robot.timestep, seed, fhat=net, value_term=values.get(name))
+                ctrl = scenario_controller(dyn, cfg, scenario, robot.timestep, seed, fhat=None if name == NO_PRIOR else net,
+                                           value_term=values.get(name))
                 start = time.perf_counter()
                 record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
                 wall = time.perf_counter() - start
@@ -239,7 +243,8 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                 if result.get("value_horizon") else "; no V_hat.")
              + (f" The cascades plan in the checkpoint's tube (rho {result['tube']['rho']:.3g}, w_bar "
                 f"{result['tube']['w_bar']:.3g}); `{NO_TUBE}` is the deep MPC without tightening." if result.get("tube")
-                else ""),
+                else "")
+             + (f" `{NO_PRIOR}` is the deep MPC learning f_hat online from zero." if NO_PRIOR in configs else ""),
              "", "## Nominal episodes", "",
              "RMS where no limit binds: over the steps 0.3 s away from where the reference itself crosses a joint range, "
              "speed limit or task-space constraint. Steps past a limit, and the worst excess: joint range (rad) / speed "
@@ -312,7 +317,8 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = scenario_controller(dyn, cfg, s, robot.timestep, config.seed, fhat=net, value_term=values.get(name))
+                ctrl = scenario_controller(dyn, cfg, s, robot.timestep, config.seed, fhat=None if name == NO_PRIOR else net,
+                                           value_term=values.get(name))
                 scaled = scale_disturbances(s, factor)
                 try:
                     record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)
