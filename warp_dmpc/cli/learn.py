@@ -37,10 +37,10 @@ def train(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from warp_dmpc.control.adaptive import DynamicInversionConfig
-    from warp_dmpc.core.config import ConfigError, multiple_of
+    from warp_dmpc.core.config import ConfigError
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
-    from warp_dmpc.jobs.tube import closed_loop_deviations, dataset_scenarios
+    from warp_dmpc.jobs.tube import dataset_tube
     from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
     from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
     from warp_dmpc.robots import RobotModel
@@ -59,9 +59,7 @@ def train(
         def estimate(net):
             try:
                 # the cascade's tube: the inner loop, from this f_hat, on the dataset's scenarios
-                hold = multiple_of("dt_mpc", dt_mpc, float(ds.attrs["dt_ctrl"]), "control step")
-                tube = closed_loop_deviations(dyn, dataset_scenarios(ds), hold, fhat=net,
-                                              inner=DynamicInversionConfig(network=cfg.network))
+                tube = dataset_tube(ds, dyn, dt_mpc, fhat=net, inner=DynamicInversionConfig(network=cfg.network))
                 return constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
                                               tighten_torque=tighten_torque, tube=tube, quantile=TUBE_QUANTILE)
             except ConfigError as exc:  # reported, not fatal: f_hat is trained and kept
@@ -130,10 +128,9 @@ def constants(
     """Estimate the robust MPC's rho, w_bar, c_j and alpha from a dataset (nominal model)."""
     quiet_warp()
     from warp_dmpc.control.adaptive import DynamicInversionConfig
-    from warp_dmpc.core.config import multiple_of
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
-    from warp_dmpc.jobs.tube import closed_loop_deviations, dataset_scenarios
+    from warp_dmpc.jobs.tube import dataset_tube
     from warp_dmpc.planning.constants import constants_from_dataset
     from warp_dmpc.robots import RobotModel
 
@@ -141,10 +138,7 @@ def constants(
         model = RobotModel.from_mjcf(robot or ds.attrs.get("robot", ""))
         dyn = ArmDynamics(model)
         inner = DynamicInversionConfig()
-        deviations = None
-        if tube:
-            hold = multiple_of("dt_mpc", dt_mpc, float(ds.attrs["dt_ctrl"]), "control step")
-            deviations = closed_loop_deviations(dyn, dataset_scenarios(ds), hold, inner=inner)
+        deviations = dataset_tube(ds, dyn, dt_mpc, inner=inner) if tube else None
         result = constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, holdout=holdout,
                                         quantile=quantile, tighten_torque=tighten_torque, tube=deviations)
     path = result.save(out)

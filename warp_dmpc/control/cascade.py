@@ -254,8 +254,9 @@ class CascadeController:
             out = self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
         else:
             out = self.inner.track(q, qd, *self._plan.desired(k))
-        self._f_hat_sum += self.inner.f_hat
-        self._f_hat_steps += 1
+        if self._learned_budget:
+            self._f_hat_sum += self.inner.f_hat
+            self._f_hat_steps += 1
         return out
 
     def summary(self) -> dict:

@@ -31,6 +31,7 @@ from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
 from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
+from warp_dmpc.planning.constants import TUBE_SOURCE
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics, flange_error
@@ -130,7 +131,7 @@ def _checkpoint_tube(ck) -> tuple[float, float] | None:
     """(rho, w_bar) of the tube `dmpc train` stored with f_hat, or None when it stored none (the
     constants were not estimated, or with another procedure than the tube's)."""
     c = ck.meta.get("constants")
-    if not c or (c.get("procedure", {}).get("w_bar", {}).get("source") != "the closed loop's deviation from its reference"):
+    if not c or c.get("procedure", {}).get("w_bar", {}).get("source") != TUBE_SOURCE:
         return None
     return float(c["rho"]), float(c["w_bar"])
 
@@ -167,7 +168,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 wall = time.perf_counter() - start
                 m = episode_metrics(robot, dyn, scenario, record)
                 row = {"scenario": s.name, "trial": trial, "controller": name, **m,
-                       "real_time_factor": s.duration / wall, "success": succeeded(m, bool(s.constraints or s.joint_limits))}
+                       "real_time_factor": s.duration / wall, "success": succeeded(m, s.constrained)}
                 stats = ctrl.summary()
                 if "replans" in stats:  # a planner's solve times
                     row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
@@ -328,7 +329,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
                 finals[factor] = metrics["final_rms_mm"]
                 if on_done:
                     on_done(s.name, name, factor)
-                if not succeeded(metrics, bool(s.constraints or s.joint_limits)):
+                if not succeeded(metrics, s.constrained):
                     break
                 survived = factor
             rows.append({"scenario": s.name, "controller": name, "largest_factor_survived": survived,

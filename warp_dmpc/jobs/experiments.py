@@ -48,7 +48,7 @@ def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f"
     controllers = {"nominal": replace(config, adapt=False), "adaptive": config}
     rows, curves = [], {}
     for s in chosen:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)  # (the inversion looks no step ahead)
         for label, ctrl in controllers.items():
             record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, ctrl))
             rows.append({"scenario": s.name, "controller": label, **episode_metrics(robot, dyn, s, record)})
@@ -89,7 +89,7 @@ def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: 
     dyn = ArmDynamics(robot)
     s = replace(one_scenario(scenario, robot), duration=duration)
     out = out_dir(out)  # only once the robot and the scenario are known good
-    ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
+    ref = joint_reference(robot, s.path, s.duration, robot.timestep)  # (the inversion looks no step ahead)
     network = NetworkConfig(hidden_layers=hidden_layers, width=width)
     laws = {f"gradient {rate:g}": UpdateLawConfig(law="gradient", rate=rate, bound=1e12) for rate in gradient_rates}
     laws["sign"] = UpdateLawConfig(law="sign")
@@ -165,7 +165,7 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
         robot = RobotModel.from_mjcf(name)
         dyn = ArmDynamics(robot)
         s = replace(one_scenario(scenario, robot), duration=duration)
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)  # (the inversion looks no step ahead)
         for label, config in (
             ("no adaptation", DynamicInversionConfig(adapt=False)),
             ("residual", DynamicInversionConfig()),

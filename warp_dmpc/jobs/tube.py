@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
-from warp_dmpc.core.config import ConfigError, from_dict
+from warp_dmpc.core.config import ConfigError, from_dict, multiple_of
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode
 from warp_dmpc.sim.paths import joint_reference
@@ -44,3 +44,10 @@ def closed_loop_deviations(dyn: ArmDynamics, scenarios, hold: int, fhat=None, in
         x = np.concatenate([record["q"], record["qd"]], axis=1)
         deviations.append((x - np.concatenate([record["q_ref"], record["qd_ref"]], axis=1))[::hold])
     return np.concatenate(deviations)
+
+
+def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=DynamicInversionConfig()) -> np.ndarray:
+    """`closed_loop_deviations` on a dataset's scenarios, every MPC stage of dt_mpc (a multiple of
+    the dataset's control step, else a ConfigError)."""
+    hold = multiple_of("dt_mpc", dt_mpc, float(dataset.attrs["dt_ctrl"]), "control step")
+    return closed_loop_deviations(dyn, dataset_scenarios(dataset), hold, fhat=fhat, inner=inner)

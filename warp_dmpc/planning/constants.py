@@ -363,6 +363,7 @@ def estimate_alpha(robot: RobotModel, dyn: ArmDynamics, setpoints_q, c_q, c_qd, 
 
 TUBE_RHO = 0.1  # the cascade's tube: nearly constant from stage 1 on (control/cascade.py says why)
 TUBE_QUANTILE = 0.99  # of the closed loop's deviations: the tube covers all but the rarest stages
+TUBE_SOURCE = "the closed loop's deviation from its reference"  # w_bar's procedure, as the checkpoint records it
 
 
 def tube_w_bar(deviations, p_q: float, p_qd: float, p_x: float = 0.0, quantile: float = TUBE_QUANTILE
@@ -378,7 +379,7 @@ def tube_w_bar(deviations, p_q: float, p_qd: float, p_x: float = 0.0, quantile: 
         raise ShapeError("deviations: no held-out stages")
     d = p_norm(np.asarray(deviations, dtype=np.float64), _metric(p_q, p_qd, p_x))
     w_bar = float(np.quantile(d, quantile)) / (1.0 + TUBE_RHO)
-    return w_bar, {"source": "the closed loop's deviation from its reference", "stages": int(len(d)),
+    return w_bar, {"source": TUBE_SOURCE, "stages": int(len(d)),
                    "quantile": quantile, "max": float(d.max()), "median": float(np.median(d))}
 
 

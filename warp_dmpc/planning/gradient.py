@@ -177,7 +177,7 @@ class GradientMPC:
         t = clock()
         # The controls that would follow the reference in the model: the whole first guess, and
         # the new last stage of every warm start (instead of repeating the stage before it).
-        feedforward = reference_feedforward(self.dyn, reference, self.solver.dt_mpc, self.net, self.limit)
+        feedforward = reference_feedforward(self.dyn, reference, self.solver.dt_mpc, self.net, -self.limit, self.limit)
         self._inertia[...] = joint_inertia(self.dyn, x0[: self.n])
         if self._fresh:
             self.v[...] = feedforward

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
 from warp_dmpc.core.errors import NonFiniteError
-from warp_dmpc.planning.base import SolveResult
+from warp_dmpc.planning.base import SolveResult, check_stage_steps
 from warp_dmpc.planning.cost import CostConfig, RolloutCost, setpoint_bounds
 from warp_dmpc.planning.prediction import ModelRollout, joint_inertia, reference_feedforward, steady_torque
 from warp_dmpc.robots.model import RobotModel
@@ -49,7 +49,7 @@ class MPPIConfig:
 
     def check_steps(self, robot: RobotModel, where: str = "mppi") -> None:
         """dt_mpc a multiple of the robot's plant step (one model step per stage)."""
-        multiple_of(f"{where}.dt_mpc", self.dt_mpc, robot.timestep, "plant step")
+        check_stage_steps(where, self.dt_mpc, robot)
 
 
 class MPPI:
@@ -146,7 +146,7 @@ class MPPI:
         self._ref[:] = reference
         self._setpoint(reference)
         # the gradient MPC's guess: the whole first plan, then each new last stage
-        feedforward = reference_feedforward(self.dyn, reference, self.config.dt_mpc, self.net, self.limit)
+        feedforward = reference_feedforward(self.dyn, reference, self.config.dt_mpc, self.net, -self.limit, self.limit)
         if self._fresh:
             self.v[...] = feedforward
             self._fresh = False

@@ -247,16 +247,15 @@ def torch_bridge_rollout(dyn: ArmDynamics, net: UncertaintyNet | None, x0: torch
     return torch.stack(states, dim=1)
 
 
-def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, limit: np.ndarray, upper=None) -> np.ndarray:
+def reference_feedforward(dyn, reference: np.ndarray, dt: float, net, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """[N, n]: the stage controls under which the model would follow the reference's stages
     reference [N+1, 2n] (its inverse dynamics, f_hat taken off the acceleration), clipped to
-    +-limit, or to [limit, upper] when `upper` is given."""
+    [lower, upper]."""
     n = dyn.n
     q, qd = reference[:-1, :n], reference[:-1, n:]
     qdd = (reference[1:, n:] - qd) / dt
     if net is not None:
         qdd = qdd - network_forward(net, reference[:-1])
-    lower, upper = (-limit, limit) if upper is None else (limit, upper)
     return np.clip(dyn.inverse_dynamics(q, qd, qdd), lower, upper)
 
 

@@ -100,6 +100,11 @@ class Scenario:
             robot.point_on(c.link)
         self.controlled_robot(robot)
 
+    @property
+    def constrained(self) -> bool:
+        """Whether the scenario states limits of its own (task-space constraints or joint limits)."""
+        return bool(self.constraints or self.joint_limits)
+
     def controlled_robot(self, robot: RobotModel) -> RobotModel:
         """The arm as the controllers see it: with the scenario's joint limits (the plant keeps its own)."""
         return robot.with_limits(self.joint_limits)
@@ -260,8 +265,8 @@ def _torque_budget_scenario(robot: RobotModel, eight: PathSpec, payload: float) 
     dyn = ArmDynamics(robot)
     after = ref.t >= pick
     tau = dyn.inverse_dynamics(ref.q[after], ref.qd[after], ref.qdd[after])
-    _, jac = dyn.link_points(ref.q[after], [robot.flange_link], [robot.flange_pos], jacobians=True)
-    tau = tau + payload * np.einsum("tkj,tk->tj", jac[:, 0], ref.flange_acc[after] - robot.gravity)
+    jac = dyn.kinematics(ref.q[after]).flange_jac[:, :3]  # [T, 3, n] translational
+    tau = tau + payload * np.einsum("tkj,tk->tj", jac, ref.flange_acc[after] - robot.gravity)
     need = np.abs(tau).max(axis=0)
     j = int(np.argmax(need / robot.torque_limit))
     budget = JointLimit(robot.joint_names[j], torque=float(0.85 * need[j]))
@@ -276,8 +281,8 @@ def _limits_scenario(robot: RobotModel, line: PathSpec, noise) -> Scenario:
     ref = joint_reference(robot, line, duration, robot.timestep)
     q0 = ref.q[0]
     reach_up, reach_down = ref.q.max(0) - q0, q0 - ref.q.min(0)
-    _, jac = ArmDynamics(robot).link_points(q0[None], [robot.flange_link], [robot.flange_pos], jacobians=True)
-    lever = np.linalg.norm(jac[0, 0], axis=0)  # m/rad: how far the flange moves per radian of each joint
+    jac = ArmDynamics(robot).kinematics(q0[None]).flange_jac[0, :3]
+    lever = np.linalg.norm(jac, axis=0)  # m/rad: how far the flange moves per radian of each joint
     j = int(np.argmax(np.maximum(reach_up, reach_down) * lever))  # the joint that moves the flange most
     excursion = max(reach_up[j], reach_down[j])
     if excursion < 0.02:
@@ -316,10 +321,7 @@ def load_scenarios(spec: str, robot: RobotModel) -> list[Scenario]:
         scenarios = [scenario_from_dict(t, f"{spec}: scenario[{i}]") for i, t in enumerate(tables)]
     else:
         names = [s.strip() for s in spec.split(",") if s.strip()]
-        for name in names:
-            if name not in SCENARIOS:
-                raise ConfigError(f"unknown scenario {name!r}: expected one of {', '.join(SCENARIOS)} or a .toml file")
-        builtin = builtin_scenarios(robot, names) if names else {}
+        builtin = builtin_scenarios(robot, names) if names else {}  # (unknown names refused there)
         scenarios = [builtin[name] for name in names]
     if not scenarios:
         raise ConfigError("no scenario given")
