@@ -10,7 +10,8 @@ import pytest
 
 from warp_dmpc.control.adaptive import DynamicInversionConfig
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
-from warp_dmpc.control.plan_following import FollowedPlan, knot_velocities, stage_reference
+from warp_dmpc.control.plan_following import (FollowedPlan, hermite, knot_velocities, midpoint_segments,
+                                               stage_reference)
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.datasets import open_dataset
 from warp_dmpc.jobs.generate import GenerateConfig, generate
@@ -118,13 +119,37 @@ def test_plan_speeds_are_read_in_the_euler_models_sense(robots, cpu_dynamics):
     np.testing.assert_allclose(knots, a * ts[:, None], rtol=1e-9)
     np.testing.assert_allclose(stage_reference(reference, k, ctrl.hold, N, h, euler=False)[:, 2:], a * ts[:, None],
                                rtol=1e-9)
-    # x_d between the knots: the Hermite segments reproduce the parabola (cubic in time: exact)
-    plan = FollowedPlan(k, np.concatenate([0.5 * a * ts[:, None] ** 2, stages[:, 2:]], 1), knots, r.timestep, h)
-    for j in (0, 3, 10, 57):
-        tj = t[k] + j * r.timestep
-        q_d, qd_d, qdd_d = plan.desired(k + j)
-        np.testing.assert_allclose(np.concatenate([q_d, qd_d, qdd_d]), np.concatenate([0.5 * a * tj**2, a * tj, a]),
-                                   rtol=1e-9, atol=1e-12)
+    # x_d between the knots: the Hermite segments and the midpoint segments (speed linear between
+    # the step means) both reproduce the parabola exactly
+    for euler in (False, True):
+        plan = FollowedPlan(k, np.concatenate([0.5 * a * ts[:, None] ** 2, stages[:, 2:]], 1), knots, r.timestep, h,
+                            euler=euler)
+        for j in (0, 3, 10, 15, 57):
+            tj = t[k] + j * r.timestep
+            q_d, qd_d, qdd_d = plan.desired(k + j)
+            np.testing.assert_allclose(np.concatenate([q_d, qd_d, qdd_d]), np.concatenate([0.5 * a * tj**2, a * tj, a]),
+                                       rtol=1e-9, atol=1e-12)
+
+
+def test_midpoint_segments_keep_the_plans_speed_through_a_one_stage_stop():
+    """A plan at the speed limit (1 rad/s) that stops in one stage, as a plan does at a joint range:
+    the cubic through its knots runs 1/6 past the limit, a third into the stage before the stop
+    (its speed 1 at both ends must average 1 with the stop's 0.5 knot speed after it); the midpoint segments stay within the step means, lag behind the knots
+    by at most h/8 (the stop's step change) and come to rest on the plan's last position."""
+    h, limit = 0.02, 1.0
+    means = np.array([limit] * 6 + [0.0] * 6)
+    knots = np.concatenate([[0.0], np.cumsum(means) * h])[:, None]
+    plan = np.concatenate([knots, np.concatenate([[limit], means])[:, None]], axis=1)
+    speeds = knot_velocities(plan, np.array([limit]), euler=True)
+    s = np.linspace(0.0, len(means) * h, 1201)
+    cubic = np.array([hermite(knots, speeds, h, x)[1][0] for x in s])
+    assert cubic.max() == pytest.approx(7 / 6 * limit, abs=1e-4)
+    path = np.array([np.concatenate(midpoint_segments(knots, speeds, h, x)) for x in s])
+    assert path[:, 1].max() <= limit + 1e-12 and path[:, 1].min() >= -1e-12
+    at_knots = np.array([midpoint_segments(knots, speeds, h, i * h)[0][0] for i in range(len(knots))])
+    lag = knots[:, 0] - at_knots
+    assert lag.min() >= -1e-12 and lag.max() == pytest.approx(h / 8, rel=1e-9)
+    assert path[-1, 0] == pytest.approx(knots[-1, 0], abs=1e-12) and path[:, 0].max() <= knots[-1, 0] + 1e-12
 
 
 @pytest.mark.slow

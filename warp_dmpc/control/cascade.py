@@ -240,7 +240,8 @@ class CascadeController:
         euler = self.config.euler_velocities
         self._plan = FollowedPlan(k, result.plan.copy(), knot_velocities(result.plan, speed, euler), self.dt,
                                   self.config.dt_mpc, reference=r, reference_states=stages,
-                                  reference_velocity=knot_velocities(stages, reference_at(r, k)[1], euler))
+                                  reference_velocity=knot_velocities(stages, reference_at(r, k)[1], euler),
+                                  euler=euler)
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""

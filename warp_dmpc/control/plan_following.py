@@ -4,7 +4,11 @@ analytic motions (tests/control/test_cascade.py).
 
 The plan's speeds may be read in the semi-implicit Euler model's own sense (`euler`): the model
 steps q_{i+1} = q_i + h qd_{i+1}, so qd_{i+1} is the mean speed over step i. The stage reference
-then carries position differences, and x_d's knot speeds are the means of the steps on either side.
+then carries position differences, x_d's knot speeds are the means of the steps on either side,
+and x_d's speed runs linearly between the step means, at the middle of each step
+(`midpoint_segments`). A smooth path that met every knot position would have to overshoot them: a
+cubic through a plan that stops in one stage from the speed limit runs 1/6 past the limit (on the
+UR5e's scenario i, 0.13 rad/s past the work cell's speed limit; docs/results/constraints).
 """
 
 from __future__ import annotations
@@ -76,6 +80,34 @@ def hermite(knots: np.ndarray, knot_velocity: np.ndarray, h: float, s: float):
     return q, qd, qdd
 
 
+def midpoint_segments(knots: np.ndarray, knot_velocity: np.ndarray, h: float, s: float):
+    """(q, qd, qdd) at time s of the path whose speed runs linearly from knot_velocity[0] to the
+    mean of step 0 at its middle, then linearly between the means of the steps (m_i = (q_{i+1} -
+    q_i) / h) at their middles, and on to knot_velocity[-1] at the end; past the end, the end.
+
+    Its speed never leaves the range of the start speed and the step means, so it keeps the speed
+    limits the plan keeps. It meets each knot position up to h/8 (m_{i-1} - 2 m_i + m_{i+1}) summed
+    since the start (a lag behind a plan that brakes, none at a steady speed); a motion of constant
+    acceleration it reproduces exactly."""
+    steps = len(knots) - 1
+    s = min(max(s, 0.0), steps * h)
+    i = min(int(np.floor(s / h + 1e-9)), steps - 1)
+    u = s - i * h
+    means = (knots[1:] - knots[:-1]) / h  # [N, n]
+    start = knot_velocity[: i + 1]  # each step's speed at its start; the end speed of step j is start[j + 1]
+    ends = knot_velocity[1: i + 2]
+    # the path's lead over each knot: what each step's two ramps cover beyond h m_j
+    lead = (0.25 * h * (start[:i] + ends[:i]) - 0.5 * h * means[:i]).sum(axis=0)
+    v0, m, v1 = knot_velocity[i], means[i], knot_velocity[i + 1]
+    half = 0.5 * h
+    if u <= half:
+        q = knots[i] + lead + v0 * u + (m - v0) * u * u / h
+        return q, v0 + (m - v0) * (u / half), (m - v0) / half
+    w = u - half
+    q = knots[i] + lead + 0.25 * h * (v0 + m) + m * w + (v1 - m) * w * w / h
+    return q, m + (v1 - m) * (w / half), (v1 - m) / half
+
+
 @dataclass(frozen=True)
 class FollowedPlan:
     """A plan made at control step `start_step`: its states [N+1, 2n] at the stage times and x_d's
@@ -95,17 +127,20 @@ class FollowedPlan:
     reference: JointReference | None = None
     reference_states: np.ndarray | None = None
     reference_velocity: np.ndarray | None = None
+    euler: bool = False  # the plan's speeds in the Euler sense: x_d along `midpoint_segments`, else Hermite cubics
 
     def desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_d, qd_d, qdd_d) at control step k: the cubic Hermite segment of stage i, which meets
-        the plan's positions and knot speeds at both of its ends (or those of its deviation from
-        the reference), so x_d is continuous across stages and replans, and an on-time replan's
-        start is the plan's own next state. Past the plan's end it holds the last state (deviation)."""
+        """(q_d, qd_d, qdd_d) at control step k along the plan's segments (or those of its deviation
+        from the reference): Hermite cubics that meet the plan's positions and knot speeds, or
+        (`euler`) `midpoint_segments`. Either way x_d is continuous across stages and replans, and
+        an on-time replan's start is the plan's own next state. Past the plan's end it holds the
+        last state (deviation)."""
         n = self.states.shape[1] // 2
         s = (k - self.start_step) * self.dt
+        segments = midpoint_segments if self.euler else hermite
         if self.reference is None:
-            return hermite(self.states[:, :n], self.knot_velocity, self.dt_mpc, s)
-        dq, dqd, dqdd = hermite(self.states[:, :n] - self.reference_states[:, :n],
+            return segments(self.states[:, :n], self.knot_velocity, self.dt_mpc, s)
+        dq, dqd, dqdd = segments(self.states[:, :n] - self.reference_states[:, :n],
                                 self.knot_velocity - self.reference_velocity, self.dt_mpc, s)
         q, qd, qdd = reference_at(self.reference, k)
         return q + dq, qd + dqd, qdd + dqdd
