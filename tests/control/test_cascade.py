@@ -10,8 +10,7 @@ import pytest
 
 from warp_dmpc.control.adaptive import DynamicInversionConfig
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
-from warp_dmpc.control.plan_following import (FollowedPlan, hermite, knot_velocities, midpoint_segments,
-                                               stage_reference)
+from warp_dmpc.control.plan_following import FollowedPlan, hermite, knot_velocities, midpoint_segments, stage_reference
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.datasets import open_dataset
 from warp_dmpc.jobs.generate import GenerateConfig, generate
