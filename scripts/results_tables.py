@@ -83,19 +83,27 @@ def sweep_table(path: Path = DOCS / "sweep" / "sweep.json") -> str:
     return "\n".join(lines)
 
 
+LIMIT_STEPS = ("position_violation_steps", "speed_violation_steps", "task_violation_steps")
+
+
 def constraints_table(robot: str = "ur5e") -> str:
     """The constraint scenarios' nominal episodes: steps past a limit and the worst excess, the
-    tracking where no limit binds, saturation and success."""
+    tracking where no limit binds, saturation and success; and over every episode (the nominal one
+    and the randomised trials), how many kept every limit and how many succeeded."""
     rows = json.loads((DOCS / "constraints" / robot / "metrics.json").read_text())["rows"]
     lines = ["| scenario | controller | steps past a limit (range / speed / task) | worst excess (rad / rad/s / mm) "
-             "| RMS where no limit binds, mm | saturation | success |", "|" + " --- |" * 7]
+             "| RMS where no limit binds, mm | saturation | success | episodes within every limit | episodes succeeded |",
+             "|" + " --- |" * 9]
     for r in (r for r in rows if r["trial"] == 0):
         task = "task_violation_steps" in r
         steps = [r["position_violation_steps"], r["speed_violation_steps"]] + ([r["task_violation_steps"]] if task else [])
         excess = [fmt(r["worst_position_excess_rad"]), fmt(r["worst_speed_excess_rad_s"])] + (
             [fmt(1e3 * r["worst_task_excess_m"])] if task else [])
+        every = [e for e in rows if e["scenario"] == r["scenario"] and e["controller"] == r["controller"]]
+        within = sum(sum(e.get(k, 0) for k in LIMIT_STEPS) == 0 for e in every)
         lines.append(f"| {r['scenario']} | {r['controller']} | {' / '.join(map(str, steps))} | {' / '.join(excess)} | "
-                     f"{fmt(r['free_rms_mm'])} | {fmt(r['saturation'])} | {'yes' if r['success'] else 'no'} |")
+                     f"{fmt(r['free_rms_mm'])} | {fmt(r['saturation'])} | {'yes' if r['success'] else 'no'} | "
+                     f"{within} / {len(every)} | {sum(bool(e['success']) for e in every)} / {len(every)} |")
     return "\n".join(lines)
 
 

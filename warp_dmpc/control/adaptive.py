@@ -10,6 +10,8 @@ weights move by an update law: the sign of the gradient (the paper's), the plain
 Controller (residual mode):  u = M(q) (qdd_d - Lambda (qd - qd_d) - Gamma s - f_hat) + h(q, qd)
 with s = (qd - qd_d) + Lambda (q - q_d): with f_hat = f_check the error obeys s' = -Gamma s.
 In `full` mode the network estimates the whole drift: u = M(q) (qdd_d - ... - f_hat).
+Where u would pass a torque limit, the compensated f_hat moves towards its low-passed value as far as
+the limit asks (`compensation_filter`), so the limit clips the estimate's chatter, not its mean.
 """
 
 from __future__ import annotations
@@ -49,12 +51,20 @@ class DynamicInversionConfig:
     lam: float = 20.0  # 1/s, Lambda in s = e_dot + Lambda e
     gamma: float = 20.0  # 1/s, Gamma in s' = -Gamma s
     adapt: bool = True  # False: the same controller with f_hat frozen at zero (nominal computed torque)
+    compensation_filter: float = 0.02  # s, a first-order low-pass of f_hat (L1 adaptive control's filter,
+    # Hovakimyan and Cao 2010), used only where the torque would pass a limit: the compensation moves from
+    # f_hat towards it as far as the limit asks. The sign law's estimate chatters step to step (+-10 rad/s^2
+    # after scenario h's 5 kg pick, +-40 N m on the shoulder), and clipped, that chatter becomes a torque
+    # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
+    # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
+    # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
     network: NetworkConfig = field(default_factory=NetworkConfig)
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     update: UpdateLawConfig = field(default_factory=UpdateLawConfig)
 
     def validate(self, where: str = "controller") -> None:
         check_positive(where, lam=self.lam, gamma=self.gamma)
+        check_non_negative(where, compensation_filter=self.compensation_filter)
         self.network.validate(f"{where}.network")
         self.observer.validate(f"{where}.observer")
         self.update.validate(f"{where}.update")
@@ -116,6 +126,7 @@ class AdaptiveDynamicInversion:
         self._have_forward = False  # the MLP holds the forward pass of x_prev, for the update
         self.last_safe_tau: np.ndarray | None = None  # None: hold gravity compensation
         self.f_hat = np.zeros(self.n)  # the last step's estimate of what the model misses (rad/s^2)
+        self.compensation: np.ndarray | None = None  # the (filtered) f_hat the last torque compensated
         self.saturated_steps = 0
         self.steps = 0
         self.updates = 0
@@ -188,11 +199,17 @@ class AdaptiveDynamicInversion:
             fault = "non-finite network output: weights reset"
             self.faults += 1
         self.f_hat = f_hat
+        if self.compensation is None or c.compensation_filter == 0.0:
+            self.compensation = f_hat.copy()
+        else:
+            self.compensation += self.dt / (c.compensation_filter + self.dt) * (f_hat - self.compensation)
         err, derr = q - q_ref, qd - qd_ref
         s = derr + c.lam * err
-        qdd_cmd = qdd_ref - c.lam * derr - c.gamma * s - f_hat
+        feedback = qdd_ref - c.lam * derr - c.gamma * s
         mass = self._mass_matrix(q) if c.network.mode == "full" else None
-        tau = self._torque(q, qd, qdd_cmd, mass)
+        tau = self._torque(q, qd, feedback - f_hat, mass)
+        if c.compensation_filter > 0.0 and np.any(np.abs(tau) > self.limit):
+            tau = self._towards_filtered(q, tau, f_hat, mass)
         if not np.all(np.isfinite(tau)):
             return self._hold("non-finite torque", q_ref)
         tau_sat = np.clip(tau, -self.limit, self.limit)
@@ -208,6 +225,22 @@ class AdaptiveDynamicInversion:
         self.x_hat = obs["x_hat_next"].copy()
         self.last_safe_tau = tau_sat
         return tau_sat, StepInfo(saturated=saturated, fault=fault, observer_error=e, loss=loss, f_hat=f_hat)
+
+    def _towards_filtered(self, q, tau, f_hat, mass) -> np.ndarray:
+        """The torque with its compensation moved from f_hat towards the filtered estimate only as far as
+        it takes to keep every joint within its limit (all the way where even that does not): the
+        compensation's chatter is what the limit clips, not its mean."""
+        mass = self._mass_matrix(q) if mass is None else mass
+        slope = -mass @ (self.compensation - f_hat)  # d tau / d lambda along f = f_hat + lambda (f_bar - f_hat)
+        lo, hi = 0.0, 1.0
+        for t, d, limit in zip(tau, slope, self.limit):
+            if d > 0:  # t + lambda d within [-limit, limit]
+                lo, hi = max(lo, (-limit - t) / d), min(hi, (limit - t) / d)
+            elif d < 0:
+                lo, hi = max(lo, (limit - t) / d), min(hi, (-limit - t) / d)
+            elif abs(t) > limit:
+                lo = 1.0
+        return tau + (lo if lo <= hi else 1.0) * slope
 
     def _forward(self, x: np.ndarray) -> np.ndarray:
         if self.learning == "numpy":

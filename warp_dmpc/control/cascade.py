@@ -256,7 +256,7 @@ class CascadeController:
         else:
             out = self.inner.track(q, qd, *self._plan.desired(k))
         if self._learned_budget:
-            self._f_hat_sum += self.inner.f_hat
+            self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1
         return out
 
