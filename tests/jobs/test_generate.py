@@ -355,6 +355,37 @@ def test_generate_refuses_an_existing_dataset_and_keeps_it(tmp_path):
     assert result.exit_code == 2 and "config" in result.output
 
 
+def test_an_interrupted_overwrite_keeps_the_old_dataset_and_resume_finishes_it(tmp_path):
+    """--overwrite builds the new dataset beside the old one and swaps it in at the end: stopped
+    after one of its episodes, the old dataset is whole and untouched; --resume then finishes the
+    new one and swaps it in, bit for bit an uninterrupted run's, leaving nothing hidden behind."""
+    old = GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.2, seed=1)
+    new = replace(old, seed=2)
+    out = tmp_path / "d.zarr"
+    generate(old, out)
+    before, _ = _arrays(out)
+
+    def stop(index):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate(new, out, overwrite=True, on_done=stop)
+    kept, status = _arrays(out)
+    assert np.all(status == DONE)
+    for name in before:
+        np.testing.assert_array_equal(kept[name], before[name], err_msg=name)
+    with open_dataset(out) as ds:
+        assert ds.attrs["config"]["generate"]["seed"] == 1
+    assert generate(new, out, resume=True)["ran"] == 1  # the interrupted overwrite's other episode
+    generate(new, tmp_path / "clean.zarr")
+    after, status = _arrays(out)
+    clean, _ = _arrays(tmp_path / "clean.zarr")
+    assert np.all(status == DONE)
+    for name in clean:
+        np.testing.assert_array_equal(after[name], clean[name], err_msg=name)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clean.zarr", "d.zarr"]
+
+
 @pytest.mark.slow
 def test_generate_with_the_adaptive_controller(tmp_path):
     out = tmp_path / "adaptive.zarr"

@@ -27,7 +27,7 @@ def generate(
     workers: int = typer.Option(1, min=1, help="Processes running episodes."),
     ray_address: str = typer.Option(None, help="Run the episodes on this Ray cluster ('local' starts one)."),
     resume: bool = typer.Option(False, help="Continue an interrupted run of the same config."),
-    overwrite: bool = typer.Option(False, help="Replace an existing dataset."),
+    overwrite: bool = typer.Option(False, help="Replace an existing dataset (built beside it, swapped in when whole)."),
 ) -> None:
     """Run seeded disturbed episodes of the scenarios and write them to a zarr dataset."""
     quiet_warp()
@@ -92,8 +92,9 @@ def generate(
                           on_start=on_start, on_done=on_done)
         except KeyboardInterrupt:
             progress.stop()
-            typer.echo(f"interrupted after {done['n']} of {done['total']} episodes; rerun the same command with --resume",
-                       err=True)
+            how = ("rerun it with --resume instead of --overwrite (the old dataset is kept until the new one is whole)"
+                   if overwrite else "rerun the same command with --resume")
+            typer.echo(f"interrupted after {done['n']} of {done['total']} episodes; {how}", err=True)
             raise typer.Exit(130) from None
         finally:
             signal.signal(signal.SIGINT, previous)

@@ -136,23 +136,36 @@ def atomic_folder(path: str | os.PathLike, suffix: str = "writing", replace: boo
     for stale in _siblings(path, suffix):
         _remove(stale)
     tmp = parent / f".{path.name}.{_token()}.{suffix}"
-    old: Path | None = None
     try:
         tmp.mkdir()
         yield tmp
-        _fsync_tree(tmp)
-        if replace and (path.exists() or path.is_symlink()):
-            old = parent / f".{path.name}.{_token()}.{OLD}"
-            os.rename(path, old)
-        try:
+        if replace:
+            replace_folder(tmp, path)
+        else:
+            _fsync_tree(tmp)
             os.rename(tmp, path)
-        except BaseException:
-            if old is not None:
-                os.rename(old, path)  # if this fails too, `old` stays for `recover`
-                old = None
-            raise
+            fsync_path(parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def replace_folder(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Rename the finished folder `src` to `dst`, flushed to disk first. An existing `dst` is
+    moved aside to `.{name}.{token}.old`, put back if the rename fails, and removed only once `src`
+    is in place (`recover` puts it back after a kill between the two renames). Raises OSError."""
+    src, dst = Path(src), Path(dst)
+    parent = dst.absolute().parent
+    _fsync_tree(src)
+    old: Path | None = None
+    if dst.exists() or dst.is_symlink():
+        old = parent / f".{dst.name}.{_token()}.{OLD}"
+        os.rename(dst, old)
+    try:
+        os.rename(src, dst)
+    except BaseException:
+        if old is not None:
+            os.rename(old, dst)  # if this fails too, `old` stays for `recover`
         raise
     try:
         fsync_path(parent)
@@ -161,4 +174,4 @@ def atomic_folder(path: str | os.PathLike, suffix: str = "writing", replace: boo
             _remove(old)
 
 
-__all__ = ["atomic_folder", "fsync_path", "one_line", "recover"]
+__all__ = ["atomic_folder", "fsync_path", "one_line", "recover", "replace_folder"]

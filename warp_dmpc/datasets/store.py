@@ -240,6 +240,22 @@ def _is_dataset_dir(path: Path) -> bool:
         return False
 
 
+def check_replaceable(path: str | os.PathLike, overwrite: bool) -> bool:
+    """Whether a new dataset at `path` replaces something there (an empty folder, or with
+    `overwrite` a warp-dmpc dataset). Raises DatasetExistsError for anything else: an existing
+    dataset without `overwrite`, or a file or folder that is not a warp-dmpc dataset."""
+    path = Path(path)
+    if not (path.exists() or path.is_symlink()):
+        return False
+    if path.is_dir() and not any(path.iterdir()):
+        return True
+    if not path.is_dir() or not _is_dataset_dir(path):
+        raise DatasetExistsError(f"{path} already exists and is not a warp-dmpc dataset; refusing to replace it")
+    if not overwrite:
+        raise DatasetExistsError(f"{path} already exists; resume it or overwrite it")
+    return True
+
+
 class DatasetWriter:
     """Writes the episodes of one dataset folder, possibly from several processes at once.
 
@@ -346,17 +362,7 @@ class DatasetWriter:
         except (TypeError, ValueError) as e:
             raise DatasetError(f"attrs are not JSON-able: {e}") from None
 
-        # Refuse before building anything.
-        replace_existing = False
-        if path.exists() or path.is_symlink():
-            empty_dir = path.is_dir() and not any(path.iterdir())
-            if not empty_dir:
-                if not path.is_dir() or not _is_dataset_dir(path):
-                    raise DatasetExistsError(f"{path} already exists and is not a warp-dmpc "
-                                             "dataset; refusing to replace it")  # fmt: skip
-                if not overwrite:
-                    raise DatasetExistsError(f"{path} already exists; resume it or overwrite it")
-            replace_existing = True
+        replace_existing = check_replaceable(path, overwrite)  # refuse before building anything
         parent = path.absolute().parent
         if not parent.is_dir():
             raise DatasetError(f"cannot create dataset {path}: folder {parent} does not exist")
@@ -980,6 +986,7 @@ def unpack(zip_path: str | os.PathLike, directory: str | os.PathLike, *,
 __all__ = [
     "DatasetWriter",
     "TrajectoryDataset",
+    "check_replaceable",
     "open_dataset",
     "validate_dataset",
     "pack",

@@ -25,10 +25,12 @@ import warp as wp
 
 from warp_dmpc.control.computed_torque import ComputedTorqueConfig
 from warp_dmpc.control.registry import ControllerConfig
+from warp_dmpc.core import atomic
 from warp_dmpc.core.config import ConfigError, check_positive, join_key, to_dict
 from warp_dmpc.core.errors import DmpcError
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.datasets import FAILED, DatasetWriter, config_sha256
+from warp_dmpc.datasets.store import check_replaceable
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.episode import EpisodeSpec, episode_fields, run_episode
@@ -124,6 +126,11 @@ def plan(config: GenerateConfig) -> Plan:
             episode_scenario.append(si)
             episode_seed.append(int(np.random.SeedSequence([config.seed, key, e]).generate_state(1, np.uint64)[0] >> 1))
     return Plan(config, robot, scenarios, references, episode_scenario, episode_seed)
+
+
+def staging_path(out: Path) -> Path:
+    """Where `generate --overwrite` builds the new dataset until it replaces the one at `out`."""
+    return out.parent / f".{out.name}.overwrite"
 
 
 def open_writer(p: Plan, out: Path, resume: bool, overwrite: bool) -> DatasetWriter:
@@ -240,7 +247,11 @@ def generate(
     on_start: Callable[[int, int], None] | None = None,
     on_done: Callable[[int], None] | None = None,
 ) -> dict:
-    """Plan, create (or resume) the dataset at `out`, run the pending episodes. Returns a summary."""
+    """Plan, create (or resume) the dataset at `out`, run the pending episodes. Returns a summary.
+
+    `overwrite` builds the new dataset beside the old one (`staging_path(out)`) and swaps it in
+    once every episode has run, so an interrupted overwrite leaves the old dataset whole;
+    `resume` then finishes the interrupted overwrite (and swaps it in)."""
     if workers < 1:
         raise ConfigError(f"workers: must be at least 1, got {workers}")
     out = Path(out)
@@ -249,15 +260,25 @@ def generate(
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DmpcError(f"cannot create {out.parent}: {exc.strerror or exc}") from None
-    writer = open_writer(p, out, resume, overwrite)
+    atomic.recover(out)  # a kill between the swap's two renames left the old dataset aside
+    staging = staging_path(out)
+    # an interrupted overwrite to finish, or a dataset to replace (refused here unless it is one)
+    swap = (resume and staging.is_dir()) or (overwrite and check_replaceable(out, True) and any(out.iterdir()))
+    target = staging if swap else out
+    writer = open_writer(p, target, resume, overwrite)
     pending = writer.pending_episodes()
     if on_start:
         on_start(p.n_episodes, len(pending))
     start = time.perf_counter()
-    run_pending(p, writer, out, workers, ray_address, on_done)
+    run_pending(p, writer, target, workers, ray_address, on_done)
     seconds = time.perf_counter() - start
     steps = sum(p.episode_length(i) for i in pending)
     failed = {i: writer.failure(i) for i in pending if writer.status()[i] == FAILED}
+    if swap:
+        try:
+            atomic.replace_folder(staging, out)
+        except OSError as exc:
+            raise DmpcError(f"cannot replace {out} by the new dataset {staging}: {atomic.one_line(exc)}") from None
     return {"episodes": p.n_episodes, "ran": len(pending), "seconds": seconds, "steps": steps, "failed": failed,
             "episodes_per_s": len(pending) / seconds if seconds > 0 else float("nan"),
             "steps_per_s": steps / seconds if seconds > 0 else float("nan")}
