@@ -5,6 +5,7 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -383,7 +384,62 @@ def test_an_interrupted_overwrite_keeps_the_old_dataset_and_resume_finishes_it(t
     assert np.all(status == DONE)
     for name in clean:
         np.testing.assert_array_equal(after[name], clean[name], err_msg=name)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["clean.zarr", "d.zarr"]
+    # no staging folder or old dataset left (only the writer locks, which stay by design)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")) == ["clean.zarr", "d.zarr"]
+
+
+def _children(pid: int) -> list[int]:
+    """The pids whose parent is `pid` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+def test_workers_die_with_a_killed_generate_and_a_second_writer_is_refused(tmp_path):
+    """SIGKILL of `generate --workers 2`: its workers die with it (none writes on), and while it
+    ran, a resume of the same dataset beside it was refused in one line (exit 2)."""
+    out = tmp_path / "d.zarr"
+    args = ["--out", str(out), "--robot", "planar2", "--scenarios", "a", "--episodes", "8", "--max-duration", "4",
+            "--workers", "2"]
+    proc = subprocess.Popen(_cli(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline, workers = time.time() + 120, []
+    while time.time() < deadline and proc.poll() is None and not (out / "zarr.json").exists():
+        time.sleep(0.05)
+    while time.time() < deadline and proc.poll() is None and len(workers) < 2:
+        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")]
+        time.sleep(0.05)
+    assert proc.poll() is None and len(workers) == 2, "the run ended before its workers were seen"
+    beside = subprocess.run(_cli(*args[:-2], "--resume"), capture_output=True, text=True)
+    assert beside.returncode == 2 and "is being written by another dmpc generate" in beside.stderr
+    assert len(beside.stderr.strip().splitlines()) == 1
+    proc.kill()
+    proc.wait(30)
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers)
+    with open_dataset(out) as ds:
+        done = int((ds.status == DONE).sum())
+    time.sleep(1.0)
+    with open_dataset(out) as ds:
+        assert int((ds.status == DONE).sum()) == done < 8  # nothing wrote on after the kill
+    summary = generate(GenerateConfig(robot="planar2", scenarios="a", episodes=8, max_duration=4.0), out, resume=True)
+    assert summary["ran"] == 8 - done
 
 
 @pytest.mark.slow

@@ -9,8 +9,13 @@ worker processes write their episodes into the same store concurrently.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import fcntl
 import multiprocessing as mp
 import os
+import signal
+import sys
 import time
 import zlib
 from collections.abc import Callable
@@ -183,8 +188,19 @@ def _run_and_write(p: Plan, dyn: ArmDynamics, writer: DatasetWriter, index: int)
     writer.write_episode(index, {k: v.astype(np.float32) for k, v in record.items()})
 
 
+def _die_with_parent(parent: int) -> None:
+    """A worker's initializer: the kernel kills it when the generate that started it dies (Linux's
+    PR_SET_PDEATHSIG), so a killed run leaves no worker writing on."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(1)
+
+
 def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers: int, on_done) -> None:
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(run_shard, config, out, s) for s in shards]
         try:
             for future in as_completed(futures):
@@ -260,6 +276,31 @@ def generate(
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DmpcError(f"cannot create {out.parent}: {exc.strerror or exc}") from None
+    with writer_lock(out):
+        return _generate(p, out, workers, ray_address, resume, overwrite, on_start, on_done)
+
+
+@contextlib.contextmanager
+def writer_lock(out: Path):
+    """Hold `out`'s writer lock (an exclusive flock on the hidden `.NAME.lock` beside it) while a
+    generate writes it or its replacement: a second generate of the same dataset (a resume beside a
+    run still going) is refused in one line. The kernel releases the lock when its holder dies."""
+    path = out.parent / f".{out.name}.lock"
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise DmpcError(f"cannot lock {out}: {atomic.one_line(exc)}") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DmpcError(f"{out} is being written by another dmpc generate; wait for it or stop it first") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _generate(p: Plan, out: Path, workers, ray_address, resume, overwrite, on_start, on_done) -> dict:
     atomic.recover(out)  # a kill between the swap's two renames left the old dataset aside
     staging = staging_path(out)
     # an interrupted overwrite to finish, or a dataset to replace (refused here unless it is one)
