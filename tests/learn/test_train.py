@@ -402,6 +402,35 @@ def test_dmpc_train_end_to_end_and_its_bad_input(dataset_w, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_dataset_names_its_robot_by_the_mjcf_it_carries(tmp_path):
+    """A dataset made from a user's MJCF trains after the file is gone (the robot is the MJCF the
+    dataset carries); a robot name edited to a path never opens that path, and text that does not
+    match its hash is refused: each a one-line error, exit 2."""
+    import zarr
+
+    from warp_dmpc.robots import MODELS_DIR
+
+    arm = tmp_path / "my_arm.xml"
+    shutil.copy(MODELS_DIR / "planar2.xml", arm)
+    data = tmp_path / "mine.zarr"
+    generate(GenerateConfig(robot=str(arm), scenarios="a", episodes=2, max_duration=0.3), data)
+    arm.unlink()
+    proc = _train_cli(str(data), "--out", str(tmp_path / "run"), "--epochs", "1", "--no-constants", "--value-rounds", "0")
+    assert proc.returncode == 0, proc.stderr
+    assert load_checkpoint(tmp_path / "run" / "fhat.ckpt").meta["robot"] == "my_arm"
+    group = zarr.open_group(str(data), mode="r+")
+    for robot, mjcf, message in (("/etc/hostname", None, "is not a plain name"),
+                                 ("my_arm", "<mujoco/>", "does not match its hash")):
+        group.attrs["robot"] = robot
+        if mjcf is not None:
+            group.attrs["mjcf"] = mjcf
+        proc = _train_cli(str(data), "--out", str(tmp_path / "x"), "--epochs", "1", "--no-constants",
+                          "--value-rounds", "0")
+        lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+        assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], proc.stderr
+
+
+@pytest.mark.slow
 def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
     """Algorithm 1 in `dmpc train`: 1 round then resumed to 2 equals 2 rounds straight, every
     tensor (networks, Adam, replay buffer, metrics) bitwise."""

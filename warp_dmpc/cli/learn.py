@@ -31,6 +31,8 @@ def train(
     value_horizon: int = typer.Option(10, min=1, help="The MPC's stages N while V_hat learns."),
     resume: bool = typer.Option(False, help="Continue an interrupted run of the same config and dataset."),
     overwrite: bool = typer.Option(False, help="Start over, replacing the checkpoints in --out."),
+    robot: str = typer.Option(None, help="The dataset's robot as a shipped name or MJCF path, for an MJCF whose "
+                                         "meshes or includes the dataset does not carry [default: the MJCF it carries]."),
 ) -> None:
     """f_hat offline on a dataset's transitions (Fig. 3 and 4), the MPC's constants with it, then V_hat (Algorithm 1)."""
     quiet_warp()
@@ -41,9 +43,8 @@ def train(
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.jobs.tube import dataset_tube
-    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
+    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, dataset_robot, train_fhat, train_value
     from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
-    from warp_dmpc.robots import RobotModel
 
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
@@ -51,8 +52,7 @@ def train(
                           **({} if rate is None else {"rate": rate}))
     cfg.validate()
     with open_dataset(dataset) as ds:
-        robot = RobotModel.from_mjcf(ds.attrs.get("robot", ""))
-        dyn = ArmDynamics(robot)
+        dyn = ArmDynamics(dataset_robot(ds, robot))
         inner = DynamicInversionConfig()
         notes: list[str] = []
 
@@ -115,7 +115,7 @@ def _report_interrupt(out: Path):
 def constants(
     dataset: str = typer.Argument(..., help="A dataset (directory, .zarr.zip or URL) of the robot."),
     out: Path = typer.Option(Path("runs/constants.json"), "--out", "-o", help="JSON file to write."),
-    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: the dataset's]."),
+    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: the MJCF the dataset carries]."),
     dt_mpc: float = typer.Option(0.01, help="The MPC's stage, s."),
     horizon: int = typer.Option(30, min=1, help="Stages N."),
     holdout: float = typer.Option(0.25, help="Share of the episodes held out for w_bar."),
@@ -131,11 +131,11 @@ def constants(
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.jobs.tube import dataset_tube
+    from warp_dmpc.learn.train import dataset_robot
     from warp_dmpc.planning.constants import constants_from_dataset
-    from warp_dmpc.robots import RobotModel
 
     with open_dataset(dataset) as ds:
-        model = RobotModel.from_mjcf(robot or ds.attrs.get("robot", ""))
+        model = dataset_robot(ds, robot)
         dyn = ArmDynamics(model)
         inner = DynamicInversionConfig()
         deviations = dataset_tube(ds, dyn, dt_mpc, inner=inner) if tube else None

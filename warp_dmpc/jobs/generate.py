@@ -102,7 +102,7 @@ class Plan:
         """Root attributes of the dataset (the writer adds schema, versions and hashes)."""
         return {
             "robot": self.robot.name,
-            "mjcf": self.robot.mjcf_path.read_text(),
+            "mjcf": self.robot.mjcf_path.read_bytes().decode("utf-8"),  # its bytes: the hash is the file's
             "dt_sim": self.robot.timestep,
             "dt_ctrl": self.config.dt_ctrl,
             "config": {  # what resuming must match: the MJCF's content too, not only its path

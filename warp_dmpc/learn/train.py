@@ -51,6 +51,7 @@ from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
 from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+from warp_dmpc.robots.model import RobotModel
 
 FHAT_CHECKPOINT = "fhat.ckpt"
 METRICS_CSV = "metrics_fhat.csv"
@@ -132,6 +133,18 @@ def _xy(dataset, dyn, episodes, config: FHatTrainConfig) -> tuple[np.ndarray, np
     t = dataset.transitions(episodes)
     x = t.x.numpy().astype(np.float64)[:: config.stride]
     return x, fhat_targets(dyn, x, t.disturbance.numpy()[:: config.stride], config.network.mode)
+
+
+def dataset_robot(dataset, robot: str | os.PathLike | None = None) -> RobotModel:
+    """The robot a dataset was made with: by the MJCF text it carries (`RobotModel.from_carried_mjcf`;
+    a robot name in it never opens a file here), or `robot` (a shipped name or an MJCF path) where
+    given, for an MJCF whose meshes or includes the dataset does not carry."""
+    if robot is not None:
+        return RobotModel.from_mjcf(robot)
+    a = dataset.attrs
+    if not isinstance(a.get("robot"), str) or not isinstance(a.get("mjcf"), str):
+        raise ConfigError(f"{dataset.url}: names no robot with its MJCF (attributes robot, mjcf)")
+    return RobotModel.from_carried_mjcf(a["robot"], a["mjcf"], a.get("mjcf_sha256"), where=str(dataset.url))
 
 
 def _check_dataset_robot(dataset, dyn: ArmDynamics) -> None:

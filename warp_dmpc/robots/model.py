@@ -18,7 +18,11 @@ accepts (meshes, defaults, includes) loads the same way. Conventions:
 
 from __future__ import annotations
 
+import atexit
 import hashlib
+import re
+import shutil
+import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -62,6 +66,18 @@ def resolve_mjcf(name_or_path: str | Path) -> Path:
     raise UnknownRobotError(
         f"unknown robot {text!r}: expected one of {', '.join(SHIPPED_ROBOTS)} or a path to an MJCF file"
     )
+
+
+_CARRIED: list[Path] = []
+
+
+def _carried_folder() -> Path:
+    """This process's private folder of MJCF files carried by datasets, removed at exit."""
+    if not _CARRIED:
+        folder = Path(tempfile.mkdtemp(prefix="warp-dmpc-mjcf-"))
+        atexit.register(shutil.rmtree, folder, True)
+        _CARRIED.append(folder)
+    return _CARRIED[0]
 
 
 def load_mjmodel(name_or_path: str | Path) -> mujoco.MjModel:
@@ -203,6 +219,33 @@ class RobotModel:
         model = load_mjmodel(path)
         name = path.stem if str(name_or_path) not in SHIPPED_ROBOTS else str(name_or_path)
         return cls.from_mjmodel(model, name=name, path=path, flange_site=flange_site)
+
+    @classmethod
+    def from_carried_mjcf(cls, name: str, xml: str, sha256: str | None = None, where: str = "dataset",
+                          flange_site: str = FLANGE_SITE) -> "RobotModel":
+        """The robot a dataset or checkpoint names by the MJCF text it carries (`xml`, of hash
+        `sha256`), never by a path on the reader's machine: a shipped robot whose file is that
+        text, else that text written to a private folder of this process and read from there.
+        Raises ModelFormatError for text that does not match its hash, a name that is not a plain
+        file name, or an MJCF that needs files it does not carry (its meshes, its includes)."""
+        data = xml.encode("utf-8") if isinstance(xml, str) else None
+        if data is None:
+            raise ModelFormatError(f"{where}: its MJCF is not text")
+        digest = hashlib.sha256(data).hexdigest()
+        if sha256 is not None and digest != sha256:
+            raise ModelFormatError(f"{where}: its MJCF does not match its hash ({digest[:12]}, recorded {str(sha256)[:12]})")
+        if name in SHIPPED_ROBOTS and hashlib.sha256((MODELS_DIR / f"{name}.xml").read_bytes()).hexdigest() == digest:
+            return cls.from_mjcf(name, flange_site=flange_site)
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}", name):
+            raise ModelFormatError(f"{where}: its robot name {name!r} is not a plain name")
+        path = _carried_folder() / digest[:16] / f"{name}.xml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+        try:
+            return cls.from_mjcf(path, flange_site=flange_site)
+        except ModelFormatError as exc:
+            raise ModelFormatError(f"{where}: its MJCF of {name!r} does not load on its own (it may need files it "
+                                   f"does not carry; give the MJCF file with --robot): {exc}") from None
 
     @classmethod
     def from_mjmodel(
