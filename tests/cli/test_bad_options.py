@@ -76,3 +76,12 @@ def test_unbounded_randomisation_is_refused_before_any_episode(table, message, t
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
     assert not out.exists()
+
+
+def test_a_command_on_the_cpu_prints_no_warp_start_up_chatter():
+    """Warp's native library writes the CUDA driver's absence to stderr on a machine without a GPU,
+    and Warp its banner to stdout: neither reaches a command's output (a failure would still)."""
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "check", "planar2", "--samples", "4"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "CUDA" not in proc.stderr and "Warp" not in proc.stderr and "initialized" not in proc.stdout

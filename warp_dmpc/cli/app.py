@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -32,9 +33,20 @@ console = Console(width=None if sys.stdout.isatty() else 140)
 
 
 def quiet_warp() -> None:
+    """Warp without its start-up chatter: the banner, and the CUDA driver's absence, which its
+    native library writes to stderr on a machine without a GPU (every command runs on the CPU)."""
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            wp.init()  # initialised once: a failure still raises, with its message
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def handle_errors(fn):
