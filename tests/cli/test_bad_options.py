@@ -85,3 +85,25 @@ def test_a_command_on_the_cpu_prints_no_warp_start_up_chatter():
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "CUDA" not in proc.stderr and "Warp" not in proc.stderr and "initialized" not in proc.stdout
+
+
+def test_a_non_finite_actuator_range_is_refused_and_a_missing_torque_limit_is_said(tmp_path):
+    """A NaN ctrlrange was read as a NaN torque limit, and a model with no torque limits got
+    infinite ones silently: the first is one error line naming the actuator (exit 2), the second a
+    note of `dmpc check` naming the joints."""
+    import re
+
+    from warp_dmpc.robots import MODELS_DIR
+
+    text = (MODELS_DIR / "planar2.xml").read_text()
+    nan = tmp_path / "nan.xml"
+    nan.write_text(re.sub(r'ctrlrange="[^"]*"', 'ctrlrange="nan nan"', text, count=1))
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "check", str(nan)], capture_output=True, text=True)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and len(errors) == 1 and "ctrlrange of" in errors[0] and "not finite" in errors[0]
+    free = tmp_path / "free.xml"
+    free.write_text(re.sub(r"<actuator>.*?</actuator>", "", re.sub(r' actuatorfrcrange="[^"]*"', "", text), flags=re.S))
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "check", str(free), "--samples", "4"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "note: no torque limit on joint1, joint2" in " ".join(proc.stdout.split())

@@ -170,6 +170,10 @@ def compare_with_mujoco(robot: RobotModel, samples: int = 200, seed: int = 0, de
         notes.append(f"the model's integrator is {robot.integrator}; the Warp rollout and this check use Euler")
     if np.any(robot.frictionloss > 0):
         notes.append("the model has joint friction loss; MuJoCo treats it as a constraint, the Warp model leaves it out")
+    free = [name for name, limit in zip(robot.joint_names, robot.torque_limit) if not np.isfinite(limit)]
+    if free:
+        notes.append(f"no torque limit on {', '.join(free)} (no torque motor with a range, no actuatorfrcrange): "
+                     "the controllers and the MPC's torque bounds leave those joints unlimited")
     return CheckReport(robot.name, str(robot.mjcf_path), samples, err, dict(TOLERANCES), notes)
 
 

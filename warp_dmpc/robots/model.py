@@ -352,7 +352,7 @@ class RobotModel:
             spring_ref=model.qpos_spring[qadr].astype(np.float64),
             frictionloss=model.dof_frictionloss[dofs].astype(np.float64),
             joint_range=joint_range,
-            torque_limit=_torque_limits(model, joints),
+            torque_limit=_torque_limits(model, joints, path),
             velocity_limit=_velocity_limits(model, n, path),
             gravity=np.zeros(3) if disabled["GRAVITY"] else np.array(model.opt.gravity, dtype=np.float64),
             timestep=float(model.opt.timestep),
@@ -427,10 +427,20 @@ def _link_of_each_body(model: mujoco.MjModel, link_bodies: list[int], path: Path
     return link_of_body
 
 
-def _torque_limits(model: mujoco.MjModel, joints: list[int]) -> np.ndarray:
+def _torque_limits(model: mujoco.MjModel, joints: list[int], path: Path) -> np.ndarray:
     """Symmetric torque bound per joint: its actuatorfrcrange, else the sum over the torque motors
     on it (fixed gain, no bias) of forcerange or ctrlrange * gain times the gear; inf where none.
-    Servos (a bias term) say nothing about the torque a joint can take and are not counted."""
+    Servos (a bias term) say nothing about the torque a joint can take and are not counted.
+    A range or gain that is not finite is refused (ModelFormatError), never read as no limit."""
+    for name, values in (("actuatorfrcrange", model.jnt_actfrcrange[joints]), ("forcerange", model.actuator_forcerange),
+                         ("ctrlrange", model.actuator_ctrlrange), ("gear", model.actuator_gear[:, :1]),
+                         ("gainprm", model.actuator_gainprm[:, :1])):
+        bad = ~np.isfinite(np.asarray(values, dtype=np.float64))
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            owner = (_name(model, mujoco.mjtObj.mjOBJ_JOINT, joints[row]) if name == "actuatorfrcrange"
+                     else _name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, row))
+            raise ModelFormatError(f"{path}: {name} of {owner!r} is not finite: {np.asarray(values)[row].tolist()}")
     limits = np.full(len(joints), np.inf)
     for i, j in enumerate(joints):
         if model.jnt_actfrclimited[j]:
