@@ -21,6 +21,10 @@ def dataset(tmp_path_factory):
     (["evaluate", "--robot", "planar2", "--seed", "-3", "--out", "{out}"], "seed: must be >= 0, got -3"),
     (["evaluate", "--robot", "planar2", "--sweep", "1,nan", "--out", "{out}"], "--sweep: expected positive finite"),
     (["constants", "{dataset}", "--dt-mpc", "nan", "--out", "{out}"], "dt_mpc: expected a positive number of seconds"),
+    # sizes that cannot fit: refused with the estimate before any work, not a MemoryError after minutes
+    (["check", "planar2", "--samples", "1000000000"], "--samples: 1,000,000,000 samples need about"),
+    (["bench", "dynamics", "--robot", "planar2", "--horizon", "1000000000"], "--horizon: rollouts of 256 x"),
+    (["bench", "train", "--n", "100000"], "--n: 16,384 transitions of a 100,000-joint arm need about"),
 ])
 def test_bad_option_values_are_one_line(args, message, dataset, tmp_path):
     out = tmp_path / "out"

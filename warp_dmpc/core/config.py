@@ -52,6 +52,27 @@ def check_non_negative(where: str, **values) -> None:
 # ---- plain data <-> dataclasses ---------------------------------------------------------------
 
 
+def available_memory() -> int | None:
+    """Bytes of memory the kernel could give now (MemAvailable), or None where it does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_fits(where: str, nbytes: float, what: str) -> None:
+    """Refuse a size whose arrays (about `nbytes`, estimated by the caller) would take more than half of
+    the memory free now, before any work: one line with the estimate, not a MemoryError later."""
+    free = available_memory()
+    if free is not None and nbytes > 0.5 * free:
+        raise ConfigError(f"{where}: {what} need about {nbytes / 2**30:.3g} GiB of memory, more than half of the "
+                          f"{free / 2**30:.3g} GiB free")
+
+
 def multiple_of(where: str, value: float, step: float, step_name: str) -> int:
     """value / step when it is a whole number >= 1 (a stage of control steps, a control step of
     plant steps), else a ConfigError naming both."""

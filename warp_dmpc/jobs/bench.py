@@ -15,7 +15,7 @@ from mujoco import rollout as mj_rollout
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.plan_following import stage_reference
-from warp_dmpc.core.config import to_dict
+from warp_dmpc.core.config import check_fits, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.check import chain_indices, transition_mjmodel
 from warp_dmpc.jobs.generate import GenerateConfig, generate
@@ -60,6 +60,9 @@ def bench_dynamics(
     """
 
     robot = RobotModel.from_mjcf(robot_name)
+    n, links = robot.n, len(robot.link_names)  # per sample-step: the state, torque, wrenches and adjoints
+    check_fits("--horizon", 4 * 8 * max(batch_sizes) * (horizon + 1) * (3 * n + 6 * links),
+               f"rollouts of {max(batch_sizes):,} x {horizon:,} steps")
     dyn = ArmDynamics(robot, device)
     model = robot.mjmodel()
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
@@ -400,6 +403,8 @@ def bench_train(n: int = 6, batch_size: int = 256, transitions: int = 16384, epo
     epoch is a warm-up and not timed. threads: torch's intra-op threads for the run (default: as is)."""
     config = FHatTrainConfig(epochs=epochs, batch_size=batch_size, law=law, seed=seed, network=network)
     config.validate()
+    width = network.width  # the data (x, f and their copies) and the network's first and last layers, with Adam's moments
+    check_fits("--n", 8 * (4 * transitions * 3 * n + 4 * 3 * width * 3 * n), f"{transitions:,} transitions of a {n:,}-joint arm")
     rng = np.random.default_rng(seed)
     x = np.concatenate([rng.uniform(-np.pi, np.pi, (transitions, n)), rng.normal(0, 1, (transitions, n))], 1)
     f = np.sin(x[:, :n]) + 0.1 * x[:, n:]

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 import mujoco
 import numpy as np
 
+from warp_dmpc.core.config import check_fits
 from warp_dmpc.core.errors import DmpcError
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots.model import RobotModel
@@ -119,6 +120,8 @@ def compare_with_mujoco(robot: RobotModel, samples: int = 200, seed: int = 0, de
     """Every kernel against MuJoCo on `samples` random states; errors are maxima over samples."""
     if samples < 1 or seed < 0:
         raise DmpcError(f"check needs samples >= 1 and seed >= 0, got samples={samples}, seed={seed}")
+    n, links = robot.n, len(robot.link_names)  # per sample: states, torques, wrenches, M, kinematics, twice
+    check_fits("--samples", 2 * 8 * samples * (12 * n + n * n + 24 * links), f"{samples:,} samples")
     m = reference_mjmodel(robot)
     d = mujoco.MjData(m)
     n = robot.n
