@@ -465,3 +465,40 @@ def test_create_removes_the_temporary_folder_of_a_killed_create(tmp_path):
     w = DatasetWriter.create(tmp_path / "d.zarr", attrs=attrs(), fields=FIELDS, episode_lengths=LENGTHS,
                              scenarios=SCENARIOS, seeds=SEEDS)
     assert w.n_episodes == 3 and not stale.exists()
+
+
+def test_untrusted_folders_zips_and_servers_cannot_hang_or_exhaust_memory(tmp_path, monkeypatch):
+    """A chunk linked to /dev/zero (read until MemoryError), metadata too large to be a dataset's
+    (a zip bomb's zarr.json) and a server that accepts and never answers (aiohttp waits 300 s):
+    each is a one-line DatasetError, the last after the read timeout."""
+    import socket
+    import time
+
+    from warp_dmpc.datasets import store
+
+    make(tmp_path / "ds")
+    chunk = next(p for p in sorted((tmp_path / "ds" / "data").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    chunk.unlink()
+    chunk.symlink_to("/dev/zero")
+    with pytest.raises(DatasetError, match="is a symbolic link; refused") as e:
+        open_dataset(tmp_path / "ds")
+    one_line(e.value)
+    make(tmp_path / "ok")
+    pack(tmp_path / "ok", tmp_path / "ok.zarr.zip")
+    monkeypatch.setattr(store, "MAX_METADATA_BYTES", 256)  # the root zarr.json is larger than that
+    for url in (tmp_path / "ok", tmp_path / "ok.zarr.zip"):
+        with pytest.raises(DatasetError, match="bytes of metadata, more than 256; refused") as e:
+            open_dataset(url)
+        one_line(e.value)
+    monkeypatch.setattr(store, "HTTP_TIMEOUTS", {"sock_connect": 1.0, "sock_read": 1.0})
+    silent = socket.socket()
+    silent.bind(("127.0.0.1", 0))
+    silent.listen(8)  # accepts connections (the kernel does) and never answers
+    try:
+        start = time.perf_counter()
+        with pytest.raises(DatasetError) as e:
+            open_dataset(f"http://127.0.0.1:{silent.getsockname()[1]}/ds")
+        one_line(e.value)
+        assert time.perf_counter() - start < 20
+    finally:
+        silent.close()

@@ -140,7 +140,50 @@ def _check_zip_entries(zf: zipfile.ZipFile, where: str) -> None:
             raise DatasetError(f"{where}: zip entry {name!r} is a symbolic link; refused")
         if norm in seen:
             raise DatasetError(f"{where}: zip entry {name!r} appears twice; refused")
+        if norm.rsplit("/", 1)[-1] == "zarr.json" and info.file_size > MAX_METADATA_BYTES:
+            raise DatasetError(f"{where}: zip entry {name!r} holds {info.file_size:,} bytes of metadata, more than "
+                               f"{MAX_METADATA_BYTES:,}; refused")
         seen.add(norm)
+
+
+MAX_METADATA_BYTES = 64 << 20  # a zarr.json this large is no dataset's (theirs: the MJCF and config, ~0.1 MB)
+HTTP_TIMEOUTS = {"sock_connect": 10.0, "sock_read": 30.0}  # s: a server that stops answering is an error in
+# half a minute (aiohttp's default waits 300 s)
+
+
+def _check_folder_entries(root: Path, where: str) -> None:
+    """Refuse a dataset folder holding a symbolic link or anything but folders and plain files (a
+    chunk linked to /dev/zero is read until memory runs out), and metadata past MAX_METADATA_BYTES."""
+    for folder, dirs, files in os.walk(root):
+        for name in dirs + files:
+            entry = Path(folder) / name
+            mode = entry.lstat().st_mode
+            if stat.S_ISLNK(mode):
+                raise DatasetError(f"{where}: {entry.relative_to(root)} is a symbolic link; refused")
+            if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
+                raise DatasetError(f"{where}: {entry.relative_to(root)} is not a plain file; refused")
+            if name == "zarr.json" and entry.lstat().st_size > MAX_METADATA_BYTES:
+                raise DatasetError(f"{where}: {entry.relative_to(root)} holds {entry.lstat().st_size:,} bytes of "
+                                   f"metadata, more than {MAX_METADATA_BYTES:,}; refused")
+
+
+def _http_options(url: str, storage_options: dict | None, chained: bool = False) -> dict | None:
+    """fsspec's options for an http(s) URL with read timeouts (HTTP_TIMEOUTS) unless given; `chained`:
+    the URL is read through another filesystem (zip::), which takes them under the protocol's name."""
+    protocol = url.split("://", 1)[0]
+    if protocol not in ("http", "https"):
+        return storage_options
+    options = dict(storage_options or {})
+    layer = dict(options.get(protocol) or {}) if chained else options
+    client = dict(layer.get("client_kwargs") or {})
+    if "timeout" not in client:
+        import aiohttp
+
+        client["timeout"] = aiohttp.ClientTimeout(**HTTP_TIMEOUTS)
+    layer["client_kwargs"] = client
+    if chained:
+        options[protocol] = layer
+    return options
 
 
 # --------------------------------------------------------------------------------------------
@@ -168,6 +211,7 @@ def _open_store(url: str | os.PathLike, storage_options: dict | None) -> tuple[A
         if not path.exists():
             raise DatasetError(f"no dataset at {where}: no such file or folder")
         if path.is_dir():
+            _check_folder_entries(path, where)
             return LocalStore(path, read_only=True), where
         if not zipfile.is_zipfile(path):
             raise DatasetError(f"{where} is not a warp-dmpc dataset: a file that is not a zip")
@@ -185,13 +229,13 @@ def _open_store(url: str | os.PathLike, storage_options: dict | None) -> tuple[A
     try:
         if text.split("?")[0].rstrip("/").endswith(".zip") and "::" not in text:
             # A remote zip: fsspec's zip filesystem over the remote file, names checked first.
-            store = FsspecStore.from_url(f"zip::{text}", storage_options=storage_options,
+            store = FsspecStore.from_url(f"zip::{text}", storage_options=_http_options(text, storage_options, True),
                                          read_only=True)  # fmt: skip
             zf = getattr(getattr(store.fs, "sync_fs", store.fs), "zip", None)
             if isinstance(zf, zipfile.ZipFile):
                 _check_zip_entries(zf, where)
             return store, where
-        return FsspecStore.from_url(text, storage_options=storage_options, read_only=True), where
+        return FsspecStore.from_url(text, storage_options=_http_options(text, storage_options), read_only=True), where
     except DatasetError:
         raise
     except ImportError as e:
