@@ -410,6 +410,30 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
+def test_an_interrupt_with_workers_reports_the_episodes_the_dataset_holds(tmp_path):
+    """Ctrl-C of `generate --workers 2`: the running episodes finish and are written, and the message
+    counts what the dataset holds (it said "0 of 24" with 4 done)."""
+    out = tmp_path / "d.zarr"
+    proc = subprocess.Popen(_cli("--out", str(out), "--robot", "planar2", "--scenarios", "a", "--episodes", "12",
+                                 "--max-duration", "3", "--workers", "2"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline, done = time.time() + 120, 0
+    while time.time() < deadline and proc.poll() is None and done < 2:
+        try:
+            with open_dataset(out) as ds:
+                done = int((ds.status == DONE).sum())
+        except Exception:
+            pass
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    stderr = proc.communicate(timeout=120)[1]
+    with open_dataset(out) as ds:
+        held = int((ds.status == DONE).sum())
+    assert proc.returncode == 130 and 2 <= held < 12, stderr
+    assert f"interrupted after {held} of 12 episodes" in stderr
+
+
+@pytest.mark.slow
 def test_workers_die_with_a_killed_generate_and_a_second_writer_is_refused(tmp_path):
     """SIGKILL of `generate --workers 2`: its workers die with it (none writes on), and while it
     ran, a resume of the same dataset beside it was refused in one line (exit 2)."""

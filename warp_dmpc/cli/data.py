@@ -38,7 +38,7 @@ def generate(
     from warp_dmpc.control.computed_torque import ComputedTorqueConfig
     from warp_dmpc.control.registry import preset
     from warp_dmpc.core.config import from_dict, load_toml
-    from warp_dmpc.jobs.generate import EXPLORATION, GenerateConfig
+    from warp_dmpc.jobs.generate import EXPLORATION, GenerateConfig, episodes_written
     from warp_dmpc.jobs.generate import generate as run
 
     cfg = from_dict(GenerateConfig, load_toml(config), str(config)) if config else GenerateConfig()
@@ -94,7 +94,9 @@ def generate(
             progress.stop()
             how = ("rerun it with --resume instead of --overwrite (the old dataset is kept until the new one is whole)"
                    if overwrite else "rerun the same command with --resume")
-            typer.echo(f"interrupted after {done['n']} of {done['total']} episodes; {how}", err=True)
+            written = episodes_written(Path(out))  # the store's count: workers may finish episodes unreported
+            typer.echo(f"interrupted after {done['n'] if written is None else written} of {done['total']} episodes; "
+                       f"{how}", err=True)
             raise typer.Exit(130) from None
         finally:
             signal.signal(signal.SIGINT, previous)

@@ -138,6 +138,19 @@ def staging_path(out: Path) -> Path:
     return out.parent / f".{out.name}.overwrite"
 
 
+def episodes_written(out: Path) -> int | None:
+    """Episodes done in the dataset a generate of `out` writes (its overwrite's, while one is under
+    way), read from the store: what an interrupted run really left, whatever its workers reported."""
+    from warp_dmpc.datasets import DONE, open_dataset
+
+    target = staging_path(out) if staging_path(out).is_dir() else out
+    try:
+        with open_dataset(target) as ds:
+            return int((ds.status == DONE).sum())
+    except DmpcError:
+        return None
+
+
 def open_writer(p: Plan, out: Path, resume: bool, overwrite: bool) -> DatasetWriter:
     attrs = p.attrs()
     if resume and Path(out).exists():
