@@ -502,3 +502,22 @@ def test_untrusted_folders_zips_and_servers_cannot_hang_or_exhaust_memory(tmp_pa
         assert time.perf_counter() - start < 20
     finally:
         silent.close()
+
+
+@pytest.mark.parametrize("damage", [b"\x00" * 3, os.urandom(64)])  # truncated, corrupt
+def test_a_chunk_that_does_not_decode_is_a_dataset_error_not_a_crash(tmp_path, damage):
+    """blosc's RuntimeError on a corrupt or truncated chunk reached validate, train and pack as a
+    traceback: validate lists it as a problem, every read is one DatasetError line."""
+    make(tmp_path / "ds")
+    chunk = next(p for p in sorted((tmp_path / "ds" / "data" / "q").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(damage)
+    with open_dataset(tmp_path / "ds") as ds:
+        problems = ds.validate()
+        assert any(p.startswith("data/q: a chunk cannot be read") for p in problems), problems
+        with pytest.raises(DatasetError, match="data/q: a chunk cannot be read") as e:
+            ds.episode(0)
+        one_line(e.value)
+    with pytest.raises(DatasetError, match="a chunk cannot be read") as e:
+        pack(tmp_path / "ds", tmp_path / "ds.zarr.zip")
+    one_line(e.value)
+    assert not (tmp_path / "ds.zarr.zip").exists()

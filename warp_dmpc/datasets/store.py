@@ -592,6 +592,25 @@ def open_dataset(url: str | os.PathLike, *, storage_options: dict | None = None)
         raise
 
 
+class CheckedArray:
+    """A read-only zarr array whose reads fail as one DatasetError line: a chunk that does not
+    decode (corrupt, truncated, or not what its metadata says) is the data's fault, not a crash."""
+
+    def __init__(self, array: zarr.Array, where: str):
+        self._array, self._where = array, where
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._array, name)
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        try:
+            return self._array[key]
+        except DatasetError:
+            raise
+        except Exception as e:  # blosc's RuntimeError, a short chunk's ValueError, a remote read's errors
+            raise DatasetError(f"{self._where}: a chunk cannot be read (corrupt or truncated?): {one_line(e)}") from None
+
+
 class TrajectoryDataset:
     """A trajectory dataset opened for reading.
 
@@ -650,13 +669,14 @@ class TrajectoryDataset:
         return (f"TrajectoryDataset({self.url!r}, robot={self.attrs.get('robot')!r}, "
                 f"episodes={self.n_episodes}, steps={self.total_steps})")  # fmt: skip
 
-    def array(self, name: str) -> zarr.Array:
-        """The zarr array data/<name> (codecs and dtype checked)."""
+    def array(self, name: str) -> CheckedArray:
+        """The zarr array data/<name> (codecs and dtype checked), whose reads of a corrupt or
+        truncated chunk raise DatasetError."""
         if name not in self._arrays:
             arr = _safe_array(self._group, f"data/{name}", self.url)
             if arr is None:
                 raise DatasetError(f"{self.url}: field {name!r} is not in the dataset")
-            self._arrays[name] = arr
+            self._arrays[name] = CheckedArray(arr, f"{self.url}: data/{name}")
         return self._arrays[name]
 
     def _check_index(self, index: int) -> int:
@@ -876,7 +896,10 @@ class TrajectoryDataset:
                 continue
             if cl is not None and arr.chunks[0] != cl:
                 p.append(f"data/{name} is chunked by {arr.chunks[0]} steps, chunk_len is {cl}")
-            p += self._nonfinite(name, arr, done)
+            try:
+                p += self._nonfinite(name, arr, done)
+            except DatasetError as e:
+                p.append(str(e).replace(f"{self.url}: ", ""))
         return p
 
     def _nonfinite(self, name: str, arr: zarr.Array, done: np.ndarray) -> list[str]:
