@@ -32,6 +32,7 @@ def test_bad_option_values_are_one_line(args, message, dataset, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", *args], capture_output=True, text=True)
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
+    assert "episodes" not in proc.stdout + proc.stderr.replace(errors[0], "")  # no empty progress bar first
     assert "Traceback" not in proc.stderr and not out.exists()
 
 

@@ -60,12 +60,15 @@ def generate(
     import time
 
     done = {"n": 0, "total": 0, "ran": 0, "start": time.perf_counter()}
-    with Progress(*columns, console=console, transient=False) as progress:
-        task = progress.add_task("generate", total=None, rate="")
+    progress = Progress(*columns, console=console, transient=False)  # shown once the run is planned and opened:
+    task = progress.add_task("generate", total=None, rate="")  # a refused input prints no empty bar
+    try:
 
         def on_start(total: int, pending: int) -> None:
             done.update(total=total, n=total - pending, start=time.perf_counter())
             progress.update(task, total=total, completed=done["n"])
+            progress.start()
+            done["shown"] = True
 
         def on_done(index: int) -> None:
             done["n"] += 1
@@ -91,7 +94,8 @@ def generate(
             summary = run(cfg, out, workers=workers, resume=resume, overwrite=overwrite, ray_address=ray_address,
                           on_start=on_start, on_done=on_done)
         except KeyboardInterrupt:
-            progress.stop()
+            if done.get("shown"):
+                progress.stop()
             how = ("rerun it with --resume instead of --overwrite (the old dataset is kept until the new one is whole)"
                    if overwrite else "rerun the same command with --resume")
             written = episodes_written(Path(out))  # the store's count: workers may finish episodes unreported
@@ -100,6 +104,9 @@ def generate(
             raise typer.Exit(130) from None
         finally:
             signal.signal(signal.SIGINT, previous)
+    finally:
+        if done.get("shown"):
+            progress.stop()
     console.print(
         f"{out}: {summary['episodes']} episodes ({summary['ran']} run now) in {summary['seconds']:.1f} s, "
         f"{summary['episodes_per_s']:.2f} episodes/s, {summary['steps_per_s']:,.0f} steps/s"
