@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from warp_dmpc.core.config import ConfigError, dumps_toml, from_dict
-from warp_dmpc.datasets import open_dataset
+from warp_dmpc.datasets import DatasetError, open_dataset
 from warp_dmpc.jobs.bench import bench_train
 from warp_dmpc.jobs.generate import GenerateConfig, generate
 from warp_dmpc.learn import checkpoint as ck
@@ -510,3 +510,24 @@ def test_the_tube_comes_from_the_inner_loops_closed_loop(dataset_w, dyn):
     # the quantile's bounds, in one line
     with pytest.raises(ConfigError, match=r"w_bar.quantile: must be in \(0, 1\]"):
         tube_w_bar(deviations, *metric[:2], quantile=0.0)
+
+
+def test_training_refuses_what_validate_rejects(tmp_path, dyn):
+    """One reader, one set of checks: a status code validate rejects (and the first of its
+    problems) refuses f_hat's training, the constants and V_hat's, before any work."""
+    import zarr
+
+    from warp_dmpc.learn.train import ValueTrainConfig, train_value
+
+    path = tmp_path / "d.zarr"
+    generate(GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.2), path)
+    zarr.open_group(str(path), mode="r+")["meta/status"][1] = 7
+    with open_dataset(path) as ds:
+        assert any("unknown codes [7]" in p for p in ds.validate())
+        for run in (lambda: train_fhat(ds, dyn, FHatTrainConfig(epochs=1, network=SMALL), tmp_path / "f"),
+                    lambda: constants_from_dataset(ds, dyn, 20.0, 20.0, 0.01, 10),
+                    lambda: train_value(ds, dyn, ValueTrainConfig(rounds=1), out_dir=tmp_path / "v")):
+            with pytest.raises(DatasetError) as e:
+                run()
+            _one_line(e, "not a valid dataset", "unknown codes [7]")
+    assert not (tmp_path / "f").exists() and not (tmp_path / "v").exists()

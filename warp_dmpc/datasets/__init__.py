@@ -23,9 +23,18 @@ from warp_dmpc.datasets.schema import (
     transition_fields,
 )
 from warp_dmpc.datasets.splits import split_episodes
-from warp_dmpc.datasets.store import DatasetWriter, TrajectoryDataset, open_dataset, pack, unpack, validate_dataset
+from warp_dmpc.datasets.store import (
+    DatasetWriter,
+    TrajectoryDataset,
+    check_dataset_robot,
+    open_dataset,
+    pack,
+    unpack,
+    validate_dataset,
+)
 
 __all__ = [
+    "check_dataset_robot",
     "DONE",
     "FAILED",
     "FIELDS",

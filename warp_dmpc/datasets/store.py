@@ -41,6 +41,7 @@ import zarr
 from zarr.storage import LocalStore, ZipStore
 
 from warp_dmpc.core.atomic import atomic_folder, one_line
+from warp_dmpc.core.config import ConfigError
 from warp_dmpc.datasets.schema import (
     DONE,
     FAILED,
@@ -282,6 +283,26 @@ def _is_dataset_dir(path: Path) -> bool:
         return meta.get("attributes", {}).get("schema") == SCHEMA_NAME
     except (OSError, ValueError, AttributeError):
         return False
+
+
+def check_dataset_robot(dataset: TrajectoryDataset, robot: Any) -> None:
+    """What every command that learns from a dataset checks before any work: the checks of
+    `dmpc dataset validate` (on the done episodes), then that it is of `robot` (a RobotModel: its
+    name, joint count and MJCF hash), so a dataset validate rejects is refused by all of them."""
+    problems = dataset.validate(incomplete_ok=True)
+    if problems:
+        more = f" (and {len(problems) - 1} more: dmpc dataset validate lists them)" if len(problems) > 1 else ""
+        raise DatasetError(f"{dataset.url}: not a valid dataset: {problems[0]}{more}")
+    a = dataset.attrs
+    if a.get("robot") != robot.name:
+        raise ConfigError(f"{dataset.url}: a dataset of robot {a.get('robot')!r}, not {robot.name!r}")
+    if dataset.fields.get("q") != (robot.n,):
+        raise ConfigError(f"{dataset.url}: its q has shape {list(dataset.fields.get('q', ()))} per step, "
+                           f"{robot.name!r} has {robot.n} joints")
+    sha = (a.get("config") or {}).get("mjcf_sha256") if isinstance(a.get("config"), dict) else None
+    if sha is not None and sha != robot.mjcf_sha256:
+        raise ConfigError(f"{dataset.url}: made with another MJCF of {robot.name!r} ({sha[:12]}, this model "
+                           f"{robot.mjcf_sha256[:12]}): its tau_mismatch is relative to that model")
 
 
 def check_replaceable(path: str | os.PathLike, overwrite: bool) -> bool:
@@ -805,13 +826,14 @@ class TrajectoryDataset:
             "package_versions": self.attrs.get("package_versions"),
         }
 
-    def validate(self) -> list[str]:
+    def validate(self, incomplete_ok: bool = False) -> list[str]:
         """Every problem found, one line each; an empty list means valid.
 
         Checks: schema name and a known version; required attributes and fields; each field's
         shape [total_steps, *per_step] and dtype; episode_ends strictly increasing, on chunk
-        boundaries and ending at total_steps; metadata lengths agree; every episode done; all
-        data finite (read chunk by chunk; a chunk never written reads as NaN); the MJCF and
+        boundaries and ending at total_steps; metadata lengths agree; every episode done (unless
+        `incomplete_ok`: what reads only the done episodes, such as training); all data finite
+        in done episodes (read chunk by chunk; a chunk never written reads as NaN); the MJCF and
         config hashes.
         """
         p: list[str] = []
@@ -864,7 +886,7 @@ class TrajectoryDataset:
         status = self.status
         for code, label in ((PENDING, "pending"), (FAILED, "failed")):
             bad = [int(i) for i in np.nonzero(status == code)[0]]
-            if bad:
+            if bad and not incomplete_ok:
                 more = f" and {len(bad) - 10} more" if len(bad) > 10 else ""
                 p.append(f"{len(bad)} episode(s) {label}: {bad[:10]}{more}")
         unknown = sorted({int(s) for s in status} - set(STATUS_NAMES))
@@ -1053,6 +1075,7 @@ def unpack(zip_path: str | os.PathLike, directory: str | os.PathLike, *,
 __all__ = [
     "DatasetWriter",
     "TrajectoryDataset",
+    "check_dataset_robot",
     "check_replaceable",
     "open_dataset",
     "validate_dataset",

@@ -42,7 +42,7 @@ from matplotlib.figure import Figure  # figures without pyplot: no backend, no g
 
 from warp_dmpc.core.atomic import atomic_write_text, one_line
 from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict
-from warp_dmpc.datasets import open_dataset
+from warp_dmpc.datasets import check_dataset_robot, open_dataset
 from warp_dmpc.datasets.splits import split_episodes
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.learn import checkpoint as ck
@@ -148,13 +148,7 @@ def dataset_robot(dataset, robot: str | os.PathLike | None = None) -> RobotModel
 
 
 def _check_dataset_robot(dataset, dyn: ArmDynamics) -> None:
-    a = dataset.attrs
-    if a.get("robot") != dyn.robot.name:
-        raise ConfigError(f"{dataset.url}: a dataset of robot {a.get('robot')!r}, not {dyn.robot.name!r}")
-    sha = (a.get("config") or {}).get("mjcf_sha256") if isinstance(a.get("config"), dict) else None
-    if sha is not None and sha != dyn.robot.mjcf_sha256:
-        raise ConfigError(f"{dataset.url}: made with another MJCF of {dyn.robot.name!r} ({sha[:12]}, this model "
-                          f"{dyn.robot.mjcf_sha256[:12]}): its tau_mismatch is relative to that model")
+    check_dataset_robot(dataset, dyn.robot)
 
 
 # ---- the training loop --------------------------------------------------------------------------

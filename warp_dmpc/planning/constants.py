@@ -25,6 +25,7 @@ import numpy as np
 from warp_dmpc.core.atomic import atomic_write_text
 from warp_dmpc.core.config import ConfigError, check_positive, multiple_of
 from warp_dmpc.core.errors import ShapeError
+from warp_dmpc.datasets import check_dataset_robot
 from warp_dmpc.datasets.splits import split_episodes
 from warp_dmpc.dynamics.arm import ArmDynamics, as_float64
 from warp_dmpc.planning.cost import p_norm, tube_radius
@@ -437,8 +438,7 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     whole disturbance). `tube`: deviations [B, 2n] of the cascade's inner loop from what it
     followed (jobs/tube.py): then rho and w_bar are its tube's (`tube_w_bar`, their `quantile`)."""
     robot = dyn.robot
-    if dataset.attrs.get("robot") != robot.name:
-        raise ConfigError(f"{dataset.url}: a dataset of {dataset.attrs.get('robot')!r}, not {robot.name!r}")
+    check_dataset_robot(dataset, robot)
     dt_ctrl = float(dataset.attrs["dt_ctrl"])
     hold = multiple_of("dt_mpc", dt_mpc, dt_ctrl, "control step")
     episodes = dataset.done_episodes()
