@@ -25,6 +25,8 @@ def dataset(tmp_path_factory):
     (["check", "planar2", "--samples", "1000000000"], "--samples: 1,000,000,000 samples need about"),
     (["bench", "dynamics", "--robot", "planar2", "--horizon", "1000000000"], "--horizon: rollouts of 256 x"),
     (["bench", "train", "--n", "100000"], "--n: 16,384 transitions of a 100,000-joint arm need about"),
+    # an address no Ray cluster answers at: refused in seconds (Ray waits minutes), no empty dataset left
+    (["generate", "--robot", "planar2", "--ray-address", "127.0.0.1:1", "--out", "{out}"], "no Ray cluster answers there"),
 ])
 def test_bad_option_values_are_one_line(args, message, dataset, tmp_path):
     out = tmp_path / "out"
@@ -33,6 +35,7 @@ def test_bad_option_values_are_one_line(args, message, dataset, tmp_path):
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and len(errors) == 1 and message in errors[0], proc.stderr
     assert "episodes" not in proc.stdout + proc.stderr.replace(errors[0], "")  # no empty progress bar first
+    assert not out.exists()
     assert "Traceback" not in proc.stderr and not out.exists()
 
 

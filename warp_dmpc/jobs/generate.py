@@ -15,6 +15,7 @@ import fcntl
 import multiprocessing as mp
 import os
 import signal
+import socket
 import sys
 import time
 import zlib
@@ -226,13 +227,30 @@ def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers:
             raise
 
 
-def _run_shards_on_ray(config, out: str, shards: list[list[int]], address: str, on_done) -> None:
+RAY_CONNECT_TIMEOUT = 5.0  # s: an address nothing answers at is refused this fast (Ray's own wait is minutes)
+
+
+def connect_ray(address: str) -> None:
+    """Join the Ray cluster at `address` ('local' starts one here), before anything is written: an
+    address nothing answers at is one line, and no empty dataset is left behind."""
     try:
         import ray
     except ImportError:
         raise ConfigError("--ray-address needs Ray: pip install 'warp-dmpc[ray]'") from None
+    if address != "local" and address != "auto":
+        host, _, port = address.removeprefix("ray://").rpartition(":")
+        try:
+            socket.create_connection((host or "127.0.0.1", int(port)), timeout=RAY_CONNECT_TIMEOUT).close()
+        except (OSError, ValueError) as exc:
+            raise DmpcError(f"--ray-address {address}: no Ray cluster answers there ({atomic.one_line(exc)})") from None
     ray.init(address=None if address == "local" else address, ignore_reinit_error=True, include_dashboard=False,
              log_to_driver=False, logging_level="ERROR")
+
+
+def _run_shards_on_ray(config, out: str, shards: list[list[int]], address: str, on_done) -> None:
+    import ray
+
+    connect_ray(address)  # (already joined by generate: ray.init returns at once)
     remote = ray.remote(run_shard)
     refs = [remote.remote(config, out, s) for s in shards]
     while refs:
@@ -289,6 +307,8 @@ def generate(
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DmpcError(f"cannot create {out.parent}: {exc.strerror or exc}") from None
+    if ray_address:
+        connect_ray(ray_address)
     with writer_lock(out):
         return _generate(p, out, workers, ray_address, resume, overwrite, on_start, on_done)
 
