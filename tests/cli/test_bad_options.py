@@ -115,3 +115,24 @@ def test_a_non_finite_actuator_range_is_refused_and_a_missing_torque_limit_is_sa
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "note: no torque limit on joint1, joint2" in " ".join(proc.stdout.split())
+
+
+def test_validate_finds_a_robot_whose_joints_are_not_the_datas(dataset, tmp_path):
+    """A dataset claiming the UR5e (its MJCF and hash, consistent) over a 2-joint arm's data passed
+    validate: the robot is built from the MJCF it carries and its joint count checked."""
+    import hashlib
+    import shutil
+
+    import zarr
+
+    from warp_dmpc.robots import MODELS_DIR
+
+    copy = tmp_path / "d.zarr"
+    shutil.copytree(dataset, copy)
+    text = (MODELS_DIR / "ur5e.xml").read_text()
+    attrs = zarr.open_group(str(copy), mode="r+").attrs
+    attrs.update(robot="ur5e", mjcf=text, mjcf_sha256=hashlib.sha256(text.encode()).hexdigest())
+    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "dataset", "validate", str(copy)],
+                          capture_output=True, text=True)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 1 and errors == ["error: robot 'ur5e' (the MJCF it carries) has 6 joints, its q [2] per step"]

@@ -141,11 +141,21 @@ def dataset_info(
 @dataset_app.command("validate")
 @handle_errors
 def dataset_validate(url: str = typer.Argument(..., help="Dataset directory, .zarr.zip file or URL.")) -> None:
-    """Check schema version, shapes, episode ends, finiteness and the MJCF hash; exit 1 on a problem."""
+    """Check schema version, shapes, episode ends, finiteness, the MJCF hash and that the MJCF it carries
+    is the robot its data are of; exit 1 on a problem."""
+    quiet_warp()
     from warp_dmpc.datasets import open_dataset
+    from warp_dmpc.learn.train import dataset_robot
 
     with open_dataset(url) as ds:
         problems = ds.validate()
+        try:
+            robot = dataset_robot(ds)
+            if ds.fields.get("q") != (robot.n,):
+                problems.append(f"robot {robot.name!r} (the MJCF it carries) has {robot.n} joints, its q "
+                                f"{list(ds.fields.get('q', ()))} per step")
+        except DmpcError as e:
+            problems.append(f"its robot: {e}")
     if problems:
         for problem in problems:
             typer.echo(f"error: {problem}", err=True)
