@@ -166,3 +166,26 @@ def test_a_reused_run_directory_keeps_no_stale_outputs(tmp_path):
     evaluate(EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque", max_duration=0.05), out)
     assert not any((out / name).exists() for name in stale)
     assert (out / "notes.txt").read_text() == "old" and (out / "metrics.json").exists()
+
+
+def test_wilson_interval_of_a_success_rate():
+    """Wilson's 95 % score interval against its closed form at three known points (and never
+    outside [0, 1], never empty at 0 or n successes)."""
+    from warp_dmpc.jobs.evaluate import success_interval
+
+    for k, n, expected in ((0, 10, (0.0, 0.2775)), (10, 10, (0.7225, 1.0)), (5, 10, (0.2366, 0.7634)),
+                           (99, 100, (0.9455, 0.9982))):
+        np.testing.assert_allclose(success_interval(k, n), expected, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_evaluate_with_workers_gives_the_rows_of_a_serial_run(tmp_path):
+    """Episodes are functions of their seeds: two worker processes give the rows of one process
+    (the timings aside), in the same order, and the report has the success intervals."""
+    cfg = EvaluateConfig(robot="planar2", scenarios="a", controllers="adaptive,deep-mpc", trials=1, max_duration=0.3)
+    serial = evaluate(cfg, tmp_path / "one")
+    parallel = evaluate(cfg, tmp_path / "two", workers=2)
+    timing = ("real_time_factor", "solve_p50_ms", "solve_p99_ms")
+    assert [{k: v for k, v in r.items() if k not in timing} for r in serial["rows"]] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in parallel["rows"]]
+    assert "| all | deep-mpc | 2/2 | 34.2-100.0 % |" in (tmp_path / "two" / "report.md").read_text()

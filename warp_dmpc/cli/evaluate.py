@@ -28,6 +28,7 @@ def evaluate(
     sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
     video: str = typer.Option(None, help="Render this scenario's nominal episode (the last controller) to an MP4."),
     out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
+    workers: int = typer.Option(1, min=1, help="Processes running the episodes (the same rows for any number; the timings share the machine)."),
 ) -> None:
     """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
     if video is not None:
@@ -52,7 +53,7 @@ def evaluate(
         if not factors or not all(math.isfinite(f) and f > 0 for f in factors):
             raise DmpcError(f"--sweep: expected positive finite factors, got {sweep!r}")
     result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"),
-                 video=video)
+                 video=video, workers=workers)
     console.print((out / "report.md").read_text())
     for path in result["videos"]:
         console.print(f"video {path}")

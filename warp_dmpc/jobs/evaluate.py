@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import csv
 import json
+import multiprocessing as mp
+import os
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,6 +31,7 @@ from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.jobs.generate import die_with_parent
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
 from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
@@ -136,49 +140,114 @@ def _checkpoint_tube(ck) -> tuple[float, float] | None:
     return float(c["rho"]), float(c["w_bar"])
 
 
+@dataclass
+class _Context:
+    """What every episode of an evaluation is built from, once per process."""
+
+    robot: RobotModel
+    dyn: ArmDynamics
+    net: Any
+    configs: dict
+    values: dict
+    scenarios: list
+    references: dict = field(default_factory=dict)  # scenario name -> its joint reference
+
+    def reference(self, s):
+        if s.name not in self.references:
+            self.references[s.name] = joint_reference(self.robot, s.path, s.duration, self.robot.timestep,
+                                                      preview=PREVIEW)
+        return self.references[s.name]
+
+
+_CONTEXTS: dict = {}  # per process: (config, checkpoint) -> _Context
+
+
+def _context(config: EvaluateConfig, checkpoint, fresh: bool = False) -> _Context:
+    """The evaluation's context in this process, built once (`fresh`: built again, as each run of
+    `evaluate` does in its own process: a checkpoint rewritten at the same path is read anew)."""
+    key = (json.dumps(to_dict(config), sort_keys=True, default=str), None if checkpoint is None else str(checkpoint))
+    if fresh or key not in _CONTEXTS:
+        robot = RobotModel.from_mjcf(config.robot)
+        net, configs, values = _controllers(config, robot, checkpoint)
+        scenarios = [replace(s, duration=min(s.duration, config.max_duration))
+                     for s in load_scenarios(config.scenarios, robot)]
+        _CONTEXTS[key] = _Context(robot, ArmDynamics(robot), net, configs, values, scenarios)
+    return _CONTEXTS[key]
+
+
+def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: str, keep_record: bool = False):
+    """One episode of the evaluation (scenario `index`, trial, controller `name`): (its row, its
+    error curve for a nominal episode or None, its record when `keep_record`). A function of its
+    arguments alone, so any process gives the same row."""
+    c = _context(config, checkpoint)
+    s = c.scenarios[index]
+    seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
+    scenario = s if trial == 0 else Randomization().apply(s, np.random.default_rng(seed))
+    cfg = c.configs[name]
+    ctrl = scenario_controller(c.dyn, cfg, scenario, c.robot.timestep, seed, fhat=None if name == NO_PRIOR else c.net,
+                               value_term=c.values.get(name))
+    start = time.perf_counter()
+    record = run_episode(c.robot, c.dyn, c.reference(s), EpisodeSpec(scenario, seed, c.robot.timestep, cfg),
+                         controller=ctrl)
+    wall = time.perf_counter() - start
+    m = episode_metrics(c.robot, c.dyn, scenario, record)
+    row = {"scenario": s.name, "trial": trial, "controller": name, **m,
+           "real_time_factor": s.duration / wall, "success": succeeded(m, s.constrained)}
+    stats = ctrl.summary()
+    if "replans" in stats:  # a planner's solve times
+        row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
+    curve = (record["t"], flange_error(record)) if trial == 0 else None
+    return row, curve, record if keep_record else None
+
+
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
-             video: str | None = None) -> dict:
+             video: str | None = None, workers: int = 1) -> dict:
     """Run every (scenario, trial, controller) episode; write metrics.json, metrics.csv,
     tracking_error.png (the nominal episodes: the paper's Fig. 2) and report.md into `out`.
     video: a scenario name: its nominal episode under the last controller (the deep MPC by
-    default) is rendered to `out/video_<scenario>_<controller>.mp4` (warp_dmpc.jobs.video)."""
+    default) is rendered to `out/video_<scenario>_<controller>.mp4` (warp_dmpc.jobs.video).
+    workers: processes running the episodes (each episode is a function of its seed: the rows are
+    the same for any number; only the timings differ, the workers sharing the machine)."""
     config.validate()
-    robot = RobotModel.from_mjcf(config.robot)
-    dyn = ArmDynamics(robot)
-    net, configs, values = _controllers(config, robot, checkpoint)
-    scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    if workers < 1:
+        raise ConfigError(f"workers: must be at least 1, got {workers}")
+    c = _context(config, checkpoint, fresh=True)  # every check of the robot, checkpoint and scenarios, here
+    robot, configs, scenarios = c.robot, c.configs, c.scenarios
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
                           f"{', '.join(s.name for s in scenarios)}")
     out = out_dir(out)  # only once the robot, checkpoint, scenarios and video are known good
     _remove_stale_outputs(out, checkpoint)
-    randomization = Randomization()
-    videos = []
-    rows, curves = [], {}
-    for s in scenarios:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
-        for trial in range(config.trials + 1):
-            seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
-            scenario = s if trial == 0 else randomization.apply(s, np.random.default_rng(seed))
-            for name, cfg in configs.items():
-                ctrl = scenario_controller(dyn, cfg, scenario, robot.timestep, seed, fhat=None if name == NO_PRIOR else net,
-                                           value_term=values.get(name))
-                start = time.perf_counter()
-                record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, seed, robot.timestep, cfg), controller=ctrl)
-                wall = time.perf_counter() - start
-                m = episode_metrics(robot, dyn, scenario, record)
-                row = {"scenario": s.name, "trial": trial, "controller": name, **m,
-                       "real_time_factor": s.duration / wall, "success": succeeded(m, s.constrained)}
-                stats = ctrl.summary()
-                if "replans" in stats:  # a planner's solve times
-                    row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
-                rows.append(row)
-                if trial == 0:
-                    curves[(s.name, name)] = (record["t"], flange_error(record))
-                    if s.name == video and name == list(configs)[-1]:
-                        videos.append(str(render_episode(robot, record, out / f"video_{s.name}_{name}.mp4")))
-                if on_done:
-                    on_done(s.name, trial, name)
+    last = list(configs)[-1]
+    tasks = [(i, trial, name, scenarios[i].name == video and trial == 0 and name == last)
+             for i in range(len(scenarios)) for trial in range(config.trials + 1) for name in configs]
+    results: list = [None] * len(tasks)
+    if workers == 1:
+        for k, task in enumerate(tasks):
+            results[k] = _run_task(config, checkpoint, *task)
+            if on_done:
+                on_done(scenarios[task[0]].name, task[1], task[2])
+    else:
+        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
+                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+            futures = {pool.submit(_run_task, config, checkpoint, *task): k for k, task in enumerate(tasks)}
+            try:
+                for future in as_completed(futures):
+                    k = futures[future]
+                    results[k] = future.result()
+                    if on_done:
+                        on_done(scenarios[tasks[k][0]].name, tasks[k][1], tasks[k][2])
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    rows, curves, videos = [], {}, []
+    for (i, trial, name, keep), (row, curve, record) in zip(tasks, results):
+        rows.append(row)
+        if curve is not None:
+            curves[(scenarios[i].name, name)] = curve
+        if keep:
+            videos.append(str(render_episode(robot, record, out / f"video_{scenarios[i].name}_{name}.mp4")))
+    values = c.values
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
     figures = _copy_training_figures(checkpoint, out)
     result = {"config": to_dict(config), "controllers": {name: to_dict(c) for name, c in configs.items()},
@@ -268,15 +337,30 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
     if config.trials:
         lines += ["## Robustness over the randomised trials", "",
                   f"Success: final-window RMS (where a scenario's reference crosses its limits: the RMS where none "
-                  f"binds) below {SUCCESS_MM:g} mm, no faulted step and no step past a limit.", "",
-                  "| scenario | controller | success | final RMS mm, median | min | max |", "|---|---|---|---|---|---|"]
-        for s in scenarios:
+                  f"binds) below {SUCCESS_MM:g} mm, no faulted step and no step past a limit. The interval is "
+                  f"Wilson's 95 % score interval of the success rate.", "",
+                  "| scenario | controller | success | 95 % interval | final RMS mm, median | min | max |",
+                  "|---|---|---|---|---|---|---|"]
+        for s in [*scenarios, None]:
             for name in configs:
-                rs = [r for r in rows if r["scenario"] == s.name and r["controller"] == name]
+                rs = [r for r in rows if (s is None or r["scenario"] == s.name) and r["controller"] == name]
                 f = np.array([r["final_rms_mm"] for r in rs])
-                lines.append(f"| {s.name} | {name} | {sum(r['success'] for r in rs)}/{len(rs)} | {np.median(f):.3g} | "
-                             f"{f.min():.3g} | {f.max():.3g} |")
+                k = sum(bool(r["success"]) for r in rs)
+                lo, hi = success_interval(k, len(rs))
+                lines.append(f"| {'all' if s is None else s.name} | {name} | {k}/{len(rs)} | {100 * lo:.1f}-{100 * hi:.1f} % "
+                             f"| {np.median(f):.3g} | {f.min():.3g} | {f.max():.3g} |")
     return "\n".join(lines) + "\n"
+
+
+def success_interval(successes: int, episodes: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson's score interval (95 % for the default z) of a success rate of `successes` in
+    `episodes`: unlike the normal approximation it stays within [0, 1] and is not empty at 0 or all."""
+    if episodes <= 0:
+        return 0.0, 1.0
+    p = successes / episodes
+    centre = (p + z * z / (2 * episodes)) / (1 + z * z / episodes)
+    half = z / (1 + z * z / episodes) * np.sqrt(p * (1 - p) / episodes + z * z / (4 * episodes * episodes))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
 def _limit_steps(row: dict) -> str:

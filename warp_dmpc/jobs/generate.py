@@ -202,7 +202,7 @@ def _run_and_write(p: Plan, dyn: ArmDynamics, writer: DatasetWriter, index: int)
     writer.write_episode(index, {k: v.astype(np.float32) for k, v in record.items()})
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """A worker's initializer: the kernel kills it when the generate that started it dies (Linux's
     PR_SET_PDEATHSIG), so a killed run leaves no worker writing on."""
     if sys.platform.startswith("linux"):
@@ -213,7 +213,7 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers: int, on_done) -> None:
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_die_with_parent,
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
                              initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(run_shard, config, out, s) for s in shards]
         try:
