@@ -107,8 +107,28 @@ def constraints_table(robot: str = "ur5e") -> str:
     return "\n".join(lines)
 
 
+def montecarlo_table(name: str = "montecarlo") -> str:
+    """Per controller over every episode of a run (nominal and randomised): successes, Wilson's 95 %
+    interval of the success rate, and the final-window RMS's median, 99th percentile and maximum."""
+    import numpy as np
+
+    from warp_dmpc.jobs.evaluate import success_interval
+
+    data = json.loads((DOCS / name / "metrics.json").read_text())
+    rows = data["rows"]
+    lines = ["| controller | episodes succeeded | 95 % interval | final RMS mm, median | p99 | max |", "|" + " --- |" * 6]
+    for controller in dict.fromkeys(r["controller"] for r in rows):
+        rs = [r for r in rows if r["controller"] == controller]
+        k = sum(bool(r["success"]) for r in rs)
+        lo, hi = success_interval(k, len(rs))
+        f = np.array([r["final_rms_mm"] for r in rs])
+        lines.append(f"| {controller} | {k} / {len(rs)} | {100 * lo:.1f}-{100 * hi:.1f} % | {fmt(float(np.median(f)))} | "
+                     f"{fmt(float(np.percentile(f, 99)))} | {fmt(float(f.max()))} |")
+    return "\n".join(lines)
+
+
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
-          "constraints": constraints_table}
+          "constraints": constraints_table, "montecarlo": montecarlo_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n<!-- end results -->)", re.S)
 
 
