@@ -107,6 +107,21 @@ def constraints_table(robot: str = "ur5e") -> str:
     return "\n".join(lines)
 
 
+def gradients_table(path: Path = DOCS / "gradients" / "gradients.json") -> str:
+    """`dmpc experiment gradients`: per-layer median gradient norms, the largest, and the tracking."""
+    rows = json.loads(path.read_text())["rows"]
+
+    def g(v: float) -> str:
+        return "0" if v == 0 else f"{v:.1e}"
+
+    lines = ["| law | median gradient norm, layer 1 ... output | largest gradient norm | final-window RMS mm | max mm |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['law']} | {' '.join(g(v) for v in r['median_grad_norm_per_layer'])} | {g(r['max_grad_norm'])} "
+                     f"| {r['final_rms_mm']:.3f} | {r['max_mm']:.2f} |")
+    return "\n".join(lines)
+
+
 def montecarlo_table(name: str = "montecarlo") -> str:
     """Per controller over every episode of a run (nominal and randomised): successes, Wilson's 95 %
     interval of the success rate, and the final-window RMS's median, 99th percentile and maximum."""
@@ -128,7 +143,7 @@ def montecarlo_table(name: str = "montecarlo") -> str:
 
 
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
-          "constraints": constraints_table, "montecarlo": montecarlo_table}
+          "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n<!-- end results -->)", re.S)
 
 

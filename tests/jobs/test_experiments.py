@@ -80,9 +80,10 @@ def test_sign_law_learns_where_the_plain_gradient_vanishes_or_explodes(tmp_path)
     - the plain gradient at rate 1e-2: the per-layer gradient norms spread over nearly three decades,
       the first layer's median 1.6e-3 (1.2e-3, 2.5e-3) of the output layer's; it learns next to
       nothing: final-window RMS 11.94 mm (11.95, 11.90), against 12.47 mm without adaptation;
-    - at rates 1e4 and 1e6: the hidden layers' gradients vanish (medians exactly 0: tanh saturated),
-      the output layer's explode (median 1.9e9, largest 2.2e9 to 3.5e21); the arm is thrown off,
-      1180-1356 mm;
+    - at rates 1e4 and 1e6: the first hidden layers' gradients vanish (medians exactly 0: tanh
+      saturated), the last layers' explode (the output's median 1.9e9 at 1e4; at 1e6 the last
+      hidden layer's 3.1e20 and the output's 2.2e8; largest 2.2e9 to 4.1e21); the arm is thrown
+      off, 727-1190 mm;
     - the sign law, from the same weights: 0.0185 mm (0.0189, 0.0193), at most 1.51 mm (1.48, 1.56),
       its largest gradient norm 4.9e-3 (4.8e-3, 4.9e-3).
     The plain gradient does work in a window of rates: at 1e2, 0.0159 mm (0.0159, 0.0160), as the
@@ -102,7 +103,7 @@ def test_sign_law_learns_where_the_plain_gradient_vanishes_or_explodes(tmp_path)
     # exploding at the large rates: hidden layers dead, the output layer's gradient huge, the arm lost
     for law in ("gradient 10000", "gradient 1e+06"):
         norms = np.array(rows[law]["median_grad_norm_per_layer"])
-        assert norms[-1] > 1e8 and np.all(norms[:-1] <= 1e-12 * norms[-1]), (law, norms)
+        assert norms[-1] > 1e8 and np.all(norms[:-2] == 0.0), (law, norms)
         assert rows[law]["max_grad_norm"] > 1e9 and rows[law]["final_rms_mm"] > 500.0, law
     # the sign law tracks from the same weights, at its default rate (none tuned to the gradients)
     assert sign["final_rms_mm"] < 0.03 and sign["max_mm"] < 2.5, sign

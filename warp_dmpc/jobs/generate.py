@@ -35,7 +35,7 @@ from warp_dmpc.core import atomic
 from warp_dmpc.core.config import ConfigError, check_positive, join_key, to_dict
 from warp_dmpc.core.errors import DmpcError
 from warp_dmpc.core.reference import JointReference
-from warp_dmpc.datasets import FAILED, DatasetWriter, config_sha256
+from warp_dmpc.datasets import DONE, FAILED, DatasetWriter, config_sha256, open_dataset
 from warp_dmpc.datasets.store import check_replaceable
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.robots.model import RobotModel
@@ -142,8 +142,6 @@ def staging_path(out: Path) -> Path:
 def episodes_written(out: Path) -> int | None:
     """Episodes done in the dataset a generate of `out` writes (its overwrite's, while one is under
     way), read from the store: what an interrupted run really left, whatever its workers reported."""
-    from warp_dmpc.datasets import DONE, open_dataset
-
     target = staging_path(out) if staging_path(out).is_dir() else out
     try:
         with open_dataset(target) as ds:
