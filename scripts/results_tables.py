@@ -131,13 +131,16 @@ def montecarlo_table(name: str = "montecarlo") -> str:
 
     data = json.loads((DOCS / name / "metrics.json").read_text())
     rows = data["rows"]
-    lines = ["| controller | episodes succeeded | 95 % interval | final RMS mm, median | p99 | max |", "|" + " --- |" * 6]
+    lines = ["| controller | episodes succeeded | 95 % interval | final RMS under 1 mm | 95 % interval "
+             "| final RMS mm, median | p99 | max |", "|" + " --- |" * 8]
     for controller in dict.fromkeys(r["controller"] for r in rows):
         rs = [r for r in rows if r["controller"] == controller]
-        k = sum(bool(r["success"]) for r in rs)
-        lo, hi = success_interval(k, len(rs))
         f = np.array([r["final_rms_mm"] for r in rs])
-        lines.append(f"| {controller} | {k} / {len(rs)} | {100 * lo:.1f}-{100 * hi:.1f} % | {fmt(float(np.median(f)))} | "
+        cells = []
+        for k in (sum(bool(r["success"]) for r in rs), int(np.sum(f < 1.0))):
+            lo, hi = success_interval(k, len(rs))
+            cells += [f"{k} / {len(rs)}", f"{100 * lo:.1f}-{100 * hi:.1f} %"]
+        lines.append(f"| {controller} | {' | '.join(cells)} | {fmt(float(np.median(f)))} | "
                      f"{fmt(float(np.percentile(f, 99)))} | {fmt(float(f.max()))} |")
     return "\n".join(lines)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import warp as wp
 
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, configure
@@ -200,6 +201,13 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
     return row, curve, record if keep_record else None
 
 
+def _worker_start(parent: int, log_level: int) -> None:
+    """A worker's initializer: it dies with its parent, and Warp logs there as in the parent (the CLI
+    quiets its module-load lines)."""
+    die_with_parent(parent)
+    wp.config.log_level = log_level
+
+
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
              video: str | None = None, workers: int = 1) -> dict:
     """Run every (scenario, trial, controller) episode; write metrics.json, metrics.csv,
@@ -229,7 +237,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
                 on_done(scenarios[task[0]].name, task[1], task[2])
     else:
         with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
-                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+                                 initializer=_worker_start, initargs=(os.getpid(), wp.config.log_level)) as pool:
             futures = {pool.submit(_run_task, config, checkpoint, *task): k for k, task in enumerate(tasks)}
             try:
                 for future in as_completed(futures):
