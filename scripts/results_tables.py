@@ -147,7 +147,7 @@ def montecarlo_table(name: str = "montecarlo") -> str:
 
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
           "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table}
-MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n<!-- end results -->)", re.S)
+MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
 
 def table_lines(which: str, args) -> str:
@@ -164,7 +164,8 @@ def readme_tables(text: str):
 
 def write_readme(path: Path = DOCS.parent.parent / "README.md") -> None:
     text = path.read_text()
-    path.write_text(MARKER.sub(lambda m: m.group(1) + table_lines(m.group(2), m.group(3).split()) + m.group(5), text))
+    path.write_text(MARKER.sub(lambda m: m.group(1) + table_lines(m.group(2), m.group(3).split()) + "\n<!-- end results -->",
+                               text))
 
 
 if __name__ == "__main__":
