@@ -145,7 +145,7 @@ def dataset_validate(url: str = typer.Argument(..., help="Dataset directory, .za
     is the robot its data are of; exit 1 on a problem."""
     quiet_warp()
     from warp_dmpc.datasets import open_dataset
-    from warp_dmpc.learn.train import dataset_robot
+    from warp_dmpc.robots import dataset_robot
 
     with open_dataset(url) as ds:
         problems = ds.validate()

@@ -43,8 +43,9 @@ def train(
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.jobs.tube import dataset_tube
-    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, dataset_robot, train_fhat, train_value
+    from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
     from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
+    from warp_dmpc.robots import dataset_robot
 
     if resume and overwrite:
         raise DmpcError("--resume and --overwrite exclude each other")
@@ -131,8 +132,8 @@ def constants(
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.jobs.tube import dataset_tube
-    from warp_dmpc.learn.train import dataset_robot
     from warp_dmpc.planning.constants import constants_from_dataset
+    from warp_dmpc.robots import dataset_robot
 
     with open_dataset(dataset) as ds:
         model = dataset_robot(ds, robot)

@@ -158,13 +158,13 @@ def _check_folder_entries(root: Path, where: str) -> None:
     for folder, dirs, files in os.walk(root):
         for name in dirs + files:
             entry = Path(folder) / name
-            mode = entry.lstat().st_mode
-            if stat.S_ISLNK(mode):
+            st = entry.lstat()
+            if stat.S_ISLNK(st.st_mode):
                 raise DatasetError(f"{where}: {entry.relative_to(root)} is a symbolic link; refused")
-            if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
+            if not (stat.S_ISDIR(st.st_mode) or stat.S_ISREG(st.st_mode)):
                 raise DatasetError(f"{where}: {entry.relative_to(root)} is not a plain file; refused")
-            if name == "zarr.json" and entry.lstat().st_size > MAX_METADATA_BYTES:
-                raise DatasetError(f"{where}: {entry.relative_to(root)} holds {entry.lstat().st_size:,} bytes of "
+            if name == "zarr.json" and st.st_size > MAX_METADATA_BYTES:
+                raise DatasetError(f"{where}: {entry.relative_to(root)} holds {st.st_size:,} bytes of "
                                    f"metadata, more than {MAX_METADATA_BYTES:,}; refused")
 
 
@@ -626,8 +626,6 @@ class CheckedArray:
     def __getitem__(self, key: Any) -> np.ndarray:
         try:
             return self._array[key]
-        except DatasetError:
-            raise
         except Exception as e:  # blosc's RuntimeError, a short chunk's ValueError, a remote read's errors
             raise DatasetError(f"{self._where}: a chunk cannot be read (corrupt or truncated?): {one_line(e)}") from None
 

@@ -220,7 +220,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     if workers < 1:
         raise ConfigError(f"workers: must be at least 1, got {workers}")
     c = _context(config, checkpoint, fresh=True)  # every check of the robot, checkpoint and scenarios, here
-    robot, configs, scenarios = c.robot, c.configs, c.scenarios
+    robot, configs, values, scenarios = c.robot, c.configs, c.values, c.scenarios
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
                           f"{', '.join(s.name for s in scenarios)}")
@@ -255,10 +255,9 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             curves[(scenarios[i].name, name)] = curve
         if keep:
             videos.append(str(render_episode(robot, record, out / f"video_{scenarios[i].name}_{name}.mp4")))
-    values = c.values
     plot_tracking_errors(out / "tracking_error.png", scenarios, curves, [(name, "-") for name in configs])
     figures = _copy_training_figures(checkpoint, out)
-    result = {"config": to_dict(config), "controllers": {name: to_dict(c) for name, c in configs.items()},
+    result = {"config": to_dict(config), "controllers": {name: to_dict(cfg) for name, cfg in configs.items()},
               "robot": robot.name, "checkpoint": None if checkpoint is None else str(checkpoint),
               "value_horizon": configs["deep-mpc"].horizon if "deep-mpc" in values else None,
               "tube": ({"rho": configs["deep-mpc"].cost.rho, "w_bar": configs["deep-mpc"].cost.w_bar}
@@ -398,15 +397,12 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     factor in turn (nominal episodes), until the episode fails (final-window RMS above
     SUCCESS_MM, or the plant diverges); writes sweep.json and sweep.md into `out`."""
     config.validate()
-    robot = RobotModel.from_mjcf(config.robot)
-    dyn = ArmDynamics(robot)
-
-    net, configs, values = _controllers(config, robot, checkpoint)
-    scenarios = [replace(s, duration=min(s.duration, config.max_duration)) for s in load_scenarios(config.scenarios, robot)]
+    c = _context(config, checkpoint, fresh=True)
+    robot, dyn, net, configs, values, scenarios = c.robot, c.dyn, c.net, c.configs, c.values, c.scenarios
     out = out_dir(out)
     rows = []
     for s in scenarios:
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep, preview=PREVIEW)
+        ref = c.reference(s)
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):

@@ -248,7 +248,8 @@ def connect_ray(address: str) -> None:
 def _run_shards_on_ray(config, out: str, shards: list[list[int]], address: str, on_done) -> None:
     import ray
 
-    connect_ray(address)  # (already joined by generate: ray.init returns at once)
+    if not ray.is_initialized():  # generate joined it before writing anything; run_pending alone has not
+        connect_ray(address)
     remote = ray.remote(run_shard)
     refs = [remote.remote(config, out, s) for s in shards]
     while refs:

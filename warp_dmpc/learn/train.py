@@ -51,7 +51,6 @@ from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
 from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
-from warp_dmpc.robots.model import RobotModel
 
 FHAT_CHECKPOINT = "fhat.ckpt"
 METRICS_CSV = "metrics_fhat.csv"
@@ -133,22 +132,6 @@ def _xy(dataset, dyn, episodes, config: FHatTrainConfig) -> tuple[np.ndarray, np
     t = dataset.transitions(episodes)
     x = t.x.numpy().astype(np.float64)[:: config.stride]
     return x, fhat_targets(dyn, x, t.disturbance.numpy()[:: config.stride], config.network.mode)
-
-
-def dataset_robot(dataset, robot: str | os.PathLike | None = None) -> RobotModel:
-    """The robot a dataset was made with: by the MJCF text it carries (`RobotModel.from_carried_mjcf`;
-    a robot name in it never opens a file here), or `robot` (a shipped name or an MJCF path) where
-    given, for an MJCF whose meshes or includes the dataset does not carry."""
-    if robot is not None:
-        return RobotModel.from_mjcf(robot)
-    a = dataset.attrs
-    if not isinstance(a.get("robot"), str) or not isinstance(a.get("mjcf"), str):
-        raise ConfigError(f"{dataset.url}: names no robot with its MJCF (attributes robot, mjcf)")
-    return RobotModel.from_carried_mjcf(a["robot"], a["mjcf"], a.get("mjcf_sha256"), where=str(dataset.url))
-
-
-def _check_dataset_robot(dataset, dyn: ArmDynamics) -> None:
-    check_dataset_robot(dataset, dyn.robot)
 
 
 # ---- the training loop --------------------------------------------------------------------------
@@ -324,7 +307,7 @@ def train_fhat(dataset, dyn: ArmDynamics, config: FHatTrainConfig = FHatTrainCon
 
 
 def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, constants_fn) -> FHatResult:
-    _check_dataset_robot(ds, dyn)
+    check_dataset_robot(ds, dyn.robot)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -485,7 +468,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        _check_dataset_robot(ds, dyn)
+        check_dataset_robot(ds, dyn.robot)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         path, where = out_dir / VALUE_CHECKPOINT, str(out_dir / VALUE_CHECKPOINT)

@@ -1,5 +1,13 @@
 """Robot models shipped with the package and the serial-chain reader."""
 
-from warp_dmpc.robots.model import FLANGE_SITE, MODELS_DIR, SHIPPED_ROBOTS, RobotModel, load_mjmodel, resolve_mjcf
+from warp_dmpc.robots.model import (
+    FLANGE_SITE,
+    MODELS_DIR,
+    SHIPPED_ROBOTS,
+    RobotModel,
+    dataset_robot,
+    load_mjmodel,
+    resolve_mjcf,
+)
 
-__all__ = ["FLANGE_SITE", "MODELS_DIR", "SHIPPED_ROBOTS", "RobotModel", "load_mjmodel", "resolve_mjcf"]
+__all__ = ["FLANGE_SITE", "MODELS_DIR", "SHIPPED_ROBOTS", "RobotModel", "dataset_robot", "load_mjmodel", "resolve_mjcf"]

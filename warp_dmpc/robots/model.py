@@ -29,6 +29,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from warp_dmpc.core.config import ConfigError
 from warp_dmpc.core.errors import ModelFormatError, UnknownLinkError, UnknownRobotError
 
 MODELS_DIR = Path(__file__).parent / "models"
@@ -78,6 +79,19 @@ def _carried_folder() -> Path:
         atexit.register(shutil.rmtree, folder, True)
         _CARRIED.append(folder)
     return _CARRIED[0]
+
+
+def dataset_robot(dataset, robot: str | Path | None = None) -> "RobotModel":
+    """The robot a dataset (anything with `attrs` and `url`) was made with: by the MJCF text it
+    carries (`RobotModel.from_carried_mjcf`; a robot name in it never opens a file here), or `robot`
+    (a shipped name or an MJCF path) where given, for an MJCF whose meshes or includes the dataset
+    does not carry."""
+    if robot is not None:
+        return RobotModel.from_mjcf(robot)
+    a = dataset.attrs
+    if not isinstance(a.get("robot"), str) or not isinstance(a.get("mjcf"), str):
+        raise ConfigError(f"{dataset.url}: names no robot with its MJCF (attributes robot, mjcf)")
+    return RobotModel.from_carried_mjcf(a["robot"], a["mjcf"], a.get("mjcf_sha256"), where=str(dataset.url))
 
 
 def load_mjmodel(name_or_path: str | Path) -> mujoco.MjModel:
