@@ -435,22 +435,25 @@ def test_an_interrupt_with_workers_reports_the_episodes_the_dataset_holds(tmp_pa
 
 @pytest.mark.slow
 def test_workers_die_with_a_killed_generate_and_a_second_writer_is_refused(tmp_path):
-    """SIGKILL of `generate --workers 2`: its workers die with it (none writes on), and while it
-    ran, a resume of the same dataset beside it was refused in one line (exit 2)."""
-    out = tmp_path / "d.zarr"
-    args = ["--out", str(out), "--robot", "planar2", "--scenarios", "a", "--episodes", "8", "--max-duration", "4",
-            "--workers", "2"]
-    proc = subprocess.Popen(_cli(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline, workers = time.time() + 120, []
-    while time.time() < deadline and proc.poll() is None and not (out / "zarr.json").exists():
-        time.sleep(0.05)
-    while time.time() < deadline and proc.poll() is None and len(workers) < 2:
+    """SIGKILL of `generate --workers 2` once its workers have written an episode: they die with it
+    (none writes on); a generate of the dataset while its writer lock is held (as a run still going
+    holds it) is refused in one line (exit 2); then a resume finishes it."""
+    from warp_dmpc.jobs.generate import writer_lock
+
+    out, episodes = tmp_path / "d.zarr", 12
+    args = ["--out", str(out), "--robot", "planar2", "--scenarios", "a", "--episodes", str(episodes),
+            "--max-duration", "4"]
+    proc = subprocess.Popen(_cli(*args, "--workers", "2"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline, workers, done = time.time() + 120, [], 0
+    while time.time() < deadline and proc.poll() is None and (len(workers) < 2 or done < 1):
         workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")]
+        try:
+            with open_dataset(out) as ds:
+                done = int((ds.status == DONE).sum())
+        except Exception:
+            pass
         time.sleep(0.05)
-    assert proc.poll() is None and len(workers) == 2, "the run ended before its workers were seen"
-    beside = subprocess.run(_cli(*args[:-2], "--resume"), capture_output=True, text=True)
-    assert beside.returncode == 2 and "is being written by another dmpc generate" in beside.stderr
-    assert len(beside.stderr.strip().splitlines()) == 1
+    assert proc.poll() is None and len(workers) == 2 and done >= 1, "the run ended before its workers ran"
     proc.kill()
     proc.wait(30)
     deadline = time.time() + 10
@@ -461,9 +464,14 @@ def test_workers_die_with_a_killed_generate_and_a_second_writer_is_refused(tmp_p
         done = int((ds.status == DONE).sum())
     time.sleep(1.0)
     with open_dataset(out) as ds:
-        assert int((ds.status == DONE).sum()) == done < 8  # nothing wrote on after the kill
-    summary = generate(GenerateConfig(robot="planar2", scenarios="a", episodes=8, max_duration=4.0), out, resume=True)
-    assert summary["ran"] == 8 - done
+        assert int((ds.status == DONE).sum()) == done < episodes  # nothing wrote on after the kill
+    with writer_lock(out):
+        beside = subprocess.run(_cli(*args, "--resume"), capture_output=True, text=True)
+    assert beside.returncode == 2 and "is being written by another dmpc generate" in beside.stderr
+    assert len(beside.stderr.strip().splitlines()) == 1
+    summary = generate(GenerateConfig(robot="planar2", scenarios="a", episodes=episodes, max_duration=4.0), out,
+                       resume=True)
+    assert summary["ran"] == episodes - done
 
 
 @pytest.mark.slow
