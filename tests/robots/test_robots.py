@@ -121,8 +121,24 @@ def test_unsupported_models_are_refused_by_name(tmp_path, kwargs, message):
 def test_missing_flange_site_is_refused(tmp_path):
     path = tmp_path / "arm.xml"
     path.write_text(CHAIN.format(j1='axis="0 0 1"', extra="", tail="").replace('<site name="flange"', '<site name="tcp"'))
-    with pytest.raises(ModelFormatError, match="no site named 'flange'"):
+    with pytest.raises(ModelFormatError, match=r"no site or body named 'flange' .*sites tcp; links and bodies"):
         RobotModel.from_mjcf(path)
+    assert RobotModel.from_mjcf(path, flange="tcp").flange_site == "tcp"
+
+
+def test_a_body_named_as_the_flange_gets_a_site_at_its_origin():
+    """`--flange wrist_3_link` on the UR5e: the flange is that link's frame (a site added to a copy of
+    the MJCF, named apart from the model's own `flange` site); the dynamics are the shipped model's."""
+    shipped, body = RobotModel.from_mjcf("ur5e"), RobotModel.from_mjcf("ur5e", flange="wrist_3_link")
+    assert body.flange_frame == "wrist_3_link" and body.flange_site == "flange_1"
+    assert body.link_names[body.flange_link] == "wrist_3_link" and body.source_path == MODELS_DIR / "ur5e.xml"
+    np.testing.assert_array_equal(body.flange_pos, 0.0)
+    np.testing.assert_array_equal(body.flange_quat, [1, 0, 0, 0])
+    for name in ("tree_pos", "tree_quat", "joint_axis", "mass", "com", "inertia", "torque_limit", "home_q"):
+        np.testing.assert_array_equal(getattr(body, name), getattr(shipped, name), err_msg=name)
+    assert body.point_on("wrist_3_link")[0] == body.flange_link
+    with pytest.raises(ModelFormatError, match=r"no site or body named 'gripper'.*sites flange; links and bodies base"):
+        RobotModel.from_mjcf("ur5e", flange="gripper")
 
 
 def test_foreign_mjcf_with_meshes_matches_mujoco(tmp_path):

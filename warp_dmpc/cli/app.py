@@ -8,6 +8,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
@@ -30,6 +31,31 @@ dataset_app = typer.Typer(help="Inspect, validate and pack datasets (directories
                           no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
 console = Console(width=None if sys.stdout.isatty() else 140)
+
+
+FLANGE_HELP = ("The frame the controller tracks: a site or body of the MJCF (default: its site named flange), a link "
+               "of the URDF (default: the child link of its last revolute joint).")
+PACKAGE_PATH_HELP = (f"Folders holding a URDF's packages (package://NAME/...), separated by {os.pathsep!r}; "
+                     "ROS_PACKAGE_PATH is searched after them.")
+
+
+Flange = Annotated[Optional[str], typer.Option("--flange", help=FLANGE_HELP)]
+PackagePath = Annotated[Optional[str], typer.Option("--package-path", help=PACKAGE_PATH_HELP)]
+
+
+def print_robot_notes(robot) -> None:
+    """What reading the robot's model changed or chose (a URDF's frozen joints, its home pose)."""
+    for note in robot.notes:
+        console.print(f"note: {note}")
+
+
+def load_robot(robot: str, flange: str | None = None, package_path: str | None = None):
+    """The robot a command names (shipped name, MJCF or URDF path), its reading's notes printed."""
+    from warp_dmpc.robots import RobotModel
+
+    model = RobotModel.from_mjcf(robot, flange=flange, package_path=package_path or "")
+    print_robot_notes(model)
+    return model
 
 
 def quiet_warp() -> None:

@@ -8,13 +8,15 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import bench_app, console, handle_errors, quiet_warp, write_json
+from warp_dmpc.cli.app import Flange, PackagePath, bench_app, console, handle_errors, load_robot, quiet_warp, write_json
 
 
 @bench_app.command("dynamics")
 @handle_errors
 def bench_dynamics_cmd(
-    robot: str = typer.Option("ur5e", help="Robot to benchmark."),
+    robot: str = typer.Option("ur5e", help="Robot to benchmark: a shipped name, an MJCF or a URDF."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     horizon: int = typer.Option(30, min=1, help="Steps per rollout."),
     repeats: int = typer.Option(20, min=1, help="Timed repetitions (the median is reported)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
@@ -23,7 +25,7 @@ def bench_dynamics_cmd(
     quiet_warp()
     from warp_dmpc.jobs.bench import bench_dynamics
 
-    rows = bench_dynamics(robot, horizon=horizon, repeats=repeats)
+    rows = bench_dynamics(load_robot(robot, flange, package_path), horizon=horizon, repeats=repeats)
     cores = os.cpu_count() or 1
     table = Table(title=f"Rollout of {horizon} steps, {robot}: sample-steps per second (median of {repeats})")
     headers = ["K", "Warp fwd", "Warp fwd+bwd", "fwd+bwd ms", "MuJoCo 1 thread", f"MuJoCo {cores} threads",
@@ -49,7 +51,9 @@ def bench_dynamics_cmd(
 @bench_app.command("generate")
 @handle_errors
 def bench_generate_cmd(
-    robot: str = typer.Option("ur5e", help="Robot to simulate."),
+    robot: str = typer.Option("ur5e", help="Robot to simulate: a shipped name, an MJCF or a URDF."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     episodes: int = typer.Option(16, min=4, help="Episodes per run (scenario a, cut to --max-duration)."),
     max_duration: float = typer.Option(4.0, help="Seconds per episode."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
@@ -58,8 +62,9 @@ def bench_generate_cmd(
     quiet_warp()
     from warp_dmpc.jobs.bench import bench_generate, bench_plant_step
 
-    step = bench_plant_step(robot)
-    rows = bench_generate(robot, episodes=episodes, max_duration=max_duration)
+    step = bench_plant_step(load_robot(robot, flange, package_path))
+    rows = bench_generate(robot, episodes=episodes, max_duration=max_duration, flange=flange or "",
+                          package_path=package_path or "")
     table = Table(title=f"dmpc generate, {robot}, scenario a, {episodes} episodes of {max_duration} s")
     for h in ("workers", "wall s", "start-up s", "steady episodes/s", "steady steps/s", "speed-up"):
         table.add_column(h, justify="right")
@@ -78,7 +83,9 @@ def bench_generate_cmd(
 @bench_app.command("control")
 @handle_errors
 def bench_control_cmd(
-    robot: str = typer.Option("ur5e", help="Robot to control."),
+    robot: str = typer.Option("ur5e", help="Robot to control: a shipped name, an MJCF or a URDF."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     steps: int = typer.Option(6000, min=100, help="Control steps of scenario a to time (its force starts at 2 s)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
@@ -86,7 +93,7 @@ def bench_control_cmd(
     quiet_warp()
     from warp_dmpc.jobs.bench import bench_control
 
-    rows = bench_control(robot, steps)
+    rows = bench_control(load_robot(robot, flange, package_path), steps)
     table = Table(title=f"Adaptive dynamic inversion step, {robot}, scenario a, one core")
     for h in ("network pass", "steps", "p50 us", "p99 us", "max us", "p99 / torch", "update steps",
               "p50 us (updates)", "p99 us (updates)"):
@@ -130,7 +137,9 @@ def bench_train_cmd(
 @bench_app.command("mpc")
 @handle_errors
 def bench_mpc_cmd(
-    robot: str = typer.Option("ur5e", help="Robot to plan for."),
+    robot: str = typer.Option("ur5e", help="Robot to plan for: a shipped name, an MJCF or a URDF."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     horizon: int = typer.Option(30, min=1, help="Stages N."),
     iterations: int = typer.Option(10, min=1, help="Gradient steps per replan."),
     replans: int = typer.Option(1000, min=10, help="Replans to time (p99 needs many: the machine adds outliers)."),
@@ -141,7 +150,7 @@ def bench_mpc_cmd(
     quiet_warp()
     from warp_dmpc.jobs.bench import bench_mpc
 
-    result = bench_mpc(robot, horizon, iterations, replans)
+    result = bench_mpc(load_robot(robot, flange, package_path), horizon, iterations, replans)
     table = Table(title=f"MPC replan along scenario a, {robot}, N = {horizon}, dt_mpc = {result['dt_mpc']} s, one core")
     phases = ("rollout", "linearise", "qp", "backward", "forward", "update", "expand", "cost", "adjoint")
     shown = [p for p in phases if any(p in r["phases_ms"] for r in result["rows"])]

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import app, console, dataset_app, handle_errors, quiet_warp, write_json
+from warp_dmpc.cli.app import Flange, PackagePath, app, console, dataset_app, handle_errors, quiet_warp, write_json
 from warp_dmpc.core.errors import DmpcError
 
 
@@ -16,7 +16,9 @@ from warp_dmpc.core.errors import DmpcError
 @handle_errors
 def generate(
     out: Path = typer.Option(Path("runs/data/dataset.zarr"), "--out", "-o", help="Dataset directory to write."),
-    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: ur5e]."),
+    robot: str = typer.Option(None, help="Shipped robot name, MJCF or URDF path [default: ur5e]."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     scenarios: str = typer.Option(None, help="Built-in scenarios 'a,b,...' or a scenario TOML file [default: a,b,c,d,e,f]."),
     episodes: int = typer.Option(None, help="Episodes per scenario [default: 4]."),
     seed: int = typer.Option(None, help="Seed of every random choice [default: 0]."),
@@ -42,7 +44,8 @@ def generate(
     from warp_dmpc.jobs.generate import generate as run
 
     cfg = from_dict(GenerateConfig, load_toml(config), str(config)) if config else GenerateConfig()
-    overrides = {"robot": robot, "scenarios": scenarios, "episodes": episodes, "seed": seed, "max_duration": max_duration}
+    overrides = {"robot": robot, "flange": flange, "package_path": package_path, "scenarios": scenarios,
+                 "episodes": episodes, "seed": seed, "max_duration": max_duration}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     if controller is not None:
         chosen = preset(controller)

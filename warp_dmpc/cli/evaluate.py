@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from warp_dmpc.cli.app import app, console, handle_errors, quiet_warp
+from warp_dmpc.cli.app import Flange, PackagePath, app, console, handle_errors, quiet_warp
 from warp_dmpc.core.errors import DmpcError
 
 
@@ -17,7 +17,9 @@ from warp_dmpc.core.errors import DmpcError
 def evaluate(
     checkpoint: Path = typer.Option(None, help="An f_hat checkpoint (dmpc train's fhat.ckpt) to start from [default: learn from zero]."),
     scenarios: str = typer.Option(None, help="Built-in scenarios or a scenario TOML file [default: a,b,c,d,e,f]."),
-    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: ur5e]."),
+    robot: str = typer.Option(None, help="Shipped robot name, MJCF or URDF path [default: ur5e]."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     controllers: str = typer.Option(None, help="Controllers to compare [default: computed-torque,adaptive,mpc,gradient-law,mppi,deep-mpc], or names of --config's [controller.NAME] tables."),
     trials: int = typer.Option(None, min=0, help="Randomised trials per scenario besides the nominal one [default: 0]."),
     max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
@@ -41,7 +43,7 @@ def evaluate(
     from warp_dmpc.jobs.evaluate import evaluate as run
 
     cfg = from_dict(EvaluateConfig, load_toml(config), str(config)) if config else EvaluateConfig()
-    overrides = {"robot": robot, "scenarios": scenarios, "controllers": controllers, "trials": trials,
+    overrides = {"robot": robot, "flange": flange, "package_path": package_path, "scenarios": scenarios, "controllers": controllers, "trials": trials,
                  "max_duration": max_duration, "seed": seed, "value": value or None, "constants": constants}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     factors = None

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import app, console, handle_errors, quiet_warp
+from warp_dmpc.cli.app import PackagePath, app, console, handle_errors, quiet_warp
 from warp_dmpc.core.errors import DmpcError
 
 
@@ -31,8 +31,9 @@ def train(
     value_horizon: int = typer.Option(10, min=1, help="The MPC's stages N while V_hat learns."),
     resume: bool = typer.Option(False, help="Continue an interrupted run of the same config and dataset."),
     overwrite: bool = typer.Option(False, help="Start over, replacing the checkpoints in --out."),
-    robot: str = typer.Option(None, help="The dataset's robot as a shipped name or MJCF path, for an MJCF whose "
+    robot: str = typer.Option(None, help="The dataset's robot as a shipped name, MJCF or URDF path, for a model whose "
                                          "meshes or includes the dataset does not carry [default: the MJCF it carries]."),
+    package_path: PackagePath = None,
 ) -> None:
     """f_hat offline on a dataset's transitions (Fig. 3 and 4), the MPC's constants with it, then V_hat (Algorithm 1)."""
     quiet_warp()
@@ -53,7 +54,7 @@ def train(
                           **({} if rate is None else {"rate": rate}))
     cfg.validate()
     with open_dataset(dataset) as ds:
-        dyn = ArmDynamics(dataset_robot(ds, robot))
+        dyn = ArmDynamics(dataset_robot(ds, robot, package_path or ""))
         inner = DynamicInversionConfig()
         notes: list[str] = []
 
@@ -116,7 +117,8 @@ def _report_interrupt(out: Path):
 def constants(
     dataset: str = typer.Argument(..., help="A dataset (directory, .zarr.zip or URL) of the robot."),
     out: Path = typer.Option(Path("runs/constants.json"), "--out", "-o", help="JSON file to write."),
-    robot: str = typer.Option(None, help="Shipped robot name or MJCF path [default: the MJCF the dataset carries]."),
+    robot: str = typer.Option(None, help="Shipped robot name, MJCF or URDF path [default: the MJCF the dataset carries]."),
+    package_path: PackagePath = None,
     dt_mpc: float = typer.Option(0.01, help="The MPC's stage, s."),
     horizon: int = typer.Option(30, min=1, help="Stages N."),
     holdout: float = typer.Option(0.25, help="Share of the episodes held out for w_bar."),
@@ -136,7 +138,7 @@ def constants(
     from warp_dmpc.robots import dataset_robot
 
     with open_dataset(dataset) as ds:
-        model = dataset_robot(ds, robot)
+        model = dataset_robot(ds, robot, package_path or "")
         dyn = ArmDynamics(model)
         inner = DynamicInversionConfig()
         deviations = dataset_tube(ds, dyn, dt_mpc, inner=inner) if tube else None

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from warp_dmpc.cli.app import app, console, handle_errors, quiet_warp, write_json
+from warp_dmpc.cli.app import Flange, PackagePath, app, console, handle_errors, load_robot, quiet_warp, write_json
 
 
 def _fmt_limit(values) -> str:
@@ -41,18 +41,20 @@ def robots() -> None:
 @app.command()
 @handle_errors
 def check(
-    robot: str = typer.Argument(..., help="A shipped robot name or the path of a serial-arm MJCF file."),
+    robot: str = typer.Argument(..., help="A shipped robot name or the path of a serial-arm MJCF or URDF file."),
     samples: int = typer.Option(200, min=1, help="Random states, torques and wrenches to compare."),
     seed: int = typer.Option(0, min=0, help="Seed of the random states."),
-    site: str = typer.Option("flange", help="The site the controller tracks (the flange)."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
     json_path: Path = typer.Option(None, "--json", help="Also write the report as JSON to this file."),
 ) -> None:
     """Compare the Warp dynamics with MuJoCo; exit 1 when an error exceeds its tolerance."""
     quiet_warp()
     from warp_dmpc.jobs.check import compare_with_mujoco
-    from warp_dmpc.robots import RobotModel
-
-    report = compare_with_mujoco(RobotModel.from_mjcf(robot, flange_site=site), samples=samples, seed=seed)
+    model = load_robot(robot, flange, package_path)
+    console.print(f"{model.name}: {model.n} joints, flange {model.flange_frame} (site {model.flange_site!r} on link "
+                  f"{model.link_names[model.flange_link]})")
+    report = compare_with_mujoco(model, samples=samples, seed=seed)
     table = Table(title=f"Warp vs MuJoCo: {report.robot}, {samples} random states")
     for column in ("quantity", "max error", "tolerance", ""):
         table.add_column(column)

@@ -29,7 +29,7 @@ from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.planning.prediction import ModelRollout, StageLinearisation, torch_bridge_rollout
 from warp_dmpc.planning.sqp import SQPRTI
-from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.robots.model import RobotModel, as_robot
 from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.paths import joint_reference
 from warp_dmpc.sim.plant import Plant
@@ -50,7 +50,7 @@ def _median_time(fn, repeats: int, device: str = "cpu") -> float:
 
 
 def bench_dynamics(
-    robot_name: str = "ur5e", batch_sizes=(1, 16, 256), horizon: int = 30, repeats: int = 20, device: str = "cpu"
+    robot: "str | RobotModel" = "ur5e", batch_sizes=(1, 16, 256), horizon: int = 30, repeats: int = 20, device: str = "cpu"
 ) -> list[dict]:
     """Warp rollout (forward, forward + backward) against `mujoco.rollout` on the same K x T steps.
 
@@ -59,7 +59,7 @@ def bench_dynamics(
     sample-steps per second.
     """
 
-    robot = RobotModel.from_mjcf(robot_name)
+    robot = as_robot(robot)
     n, links = robot.n, len(robot.link_names)  # per sample-step: the state, torque, wrenches and adjoints
     check_fits("--horizon", 4 * 8 * max(batch_sizes) * (horizon + 1) * (3 * n + 6 * links),
                f"rollouts of {max(batch_sizes):,} x {horizon:,} steps")
@@ -115,11 +115,11 @@ def bench_dynamics(
     return rows
 
 
-def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
+def bench_plant_step(robot: "str | RobotModel" = "ur5e", steps: int = 4000) -> dict:
     """The plant's control step (scenario a's disturbance, payload, noise) against a bare Python
     loop of mj_step that sets the same torques and wrenches, in this process."""
 
-    robot = RobotModel.from_mjcf(robot_name)
+    robot = as_robot(robot)
     disturbance = (WrenchDisturbance(robot.link_names[min(2, robot.n - 1)], "step", force=(0.0, 0.0, -40.0)),)
     plant = Plant(robot, Uncertainty(payload_mass=1.0, q_noise_std=1e-4), disturbance)
     tau = np.zeros(robot.n)
@@ -153,15 +153,16 @@ def bench_plant_step(robot_name: str = "ur5e", steps: int = 4000) -> dict:
     return {"plant_step_us": t_plant * 1e6, "bare_mj_step_us": t_bare * 1e6, "plant_overhead": t_plant / t_bare}
 
 
-def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int = 16, max_duration: float = 4.0,
-                   worker_counts=(1, 2)) -> list[dict]:
+def bench_generate(robot: str = "ur5e", scenarios: str = "a", episodes: int = 16, max_duration: float = 4.0,
+                   worker_counts=(1, 2), flange: str = "", package_path: str = "") -> list[dict]:
     """Throughput of `generate` with 1 and 2 workers on fresh datasets in a temporary folder.
 
     Reported per run: the wall time (worker start-up, imports and planning included) and the
     steady rate, counted from the moment the first `workers` episodes have finished (by then
     every worker is running), which is what a long generation job sees."""
 
-    config = GenerateConfig(robot=robot_name, scenarios=scenarios, episodes=episodes, max_duration=max_duration)
+    config = GenerateConfig(robot=robot, flange=flange, package_path=package_path, scenarios=scenarios,
+                            episodes=episodes, max_duration=max_duration)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for workers in worker_counts:
@@ -182,7 +183,7 @@ def bench_generate(robot_name: str = "ur5e", scenarios: str = "a", episodes: int
     return rows
 
 
-def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
+def bench_control(robot: "str | RobotModel" = "ur5e", steps: int = 6000) -> list[dict]:
     """Latency of one adaptive control step (observer, f_hat update, torque) on one core, in the
     closed loop of scenario a (the plant's step is not timed), against the same step with the
     network's forward, backward and update through torch autograd. Steps inside the dead zone
@@ -191,7 +192,7 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        robot = RobotModel.from_mjcf(robot_name)
+        robot = as_robot(robot)
         dyn = ArmDynamics(robot)
         scenario = builtin_scenarios(robot)["a"]
         ref = joint_reference(robot, scenario.path, min(scenario.duration, steps * robot.timestep), robot.timestep)
@@ -224,7 +225,7 @@ def bench_control(robot_name: str = "ur5e", steps: int = 6000) -> list[dict]:
     return rows
 
 
-def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10, replans: int = 1000) -> dict:
+def bench_mpc(robot: "str | RobotModel" = "ur5e", horizon: int = 30, iterations: int = 10, replans: int = 1000) -> dict:
     """Replan latency of the MPC planners, one core, along scenario a's reference at 100 Hz, each
     replan from the previous plan's first stage; broken into its phases. The Gauss-Newton planners
     (sqp, ilqr) with one warm-started iteration (measured against a converged twin solving from the
@@ -237,7 +238,7 @@ def bench_mpc(robot_name: str = "ur5e", horizon: int = 30, iterations: int = 10,
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        robot = RobotModel.from_mjcf(robot_name)
+        robot = as_robot(robot)
         dyn, n = ArmDynamics(robot), robot.n
         net = UncertaintyNet(n, NetworkConfig(), seed=0)
         with torch.no_grad():

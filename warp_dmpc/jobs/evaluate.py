@@ -35,6 +35,7 @@ from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.generate import die_with_parent
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
+from warp_dmpc.learn.checkpoint import checkpoint_flange
 from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
 from warp_dmpc.planning.constants import TUBE_SOURCE
 from warp_dmpc.robots.model import RobotModel
@@ -62,7 +63,10 @@ def succeeded(metrics: dict, constrained: bool = False) -> bool:
 
 @dataclass(frozen=True)
 class EvaluateConfig:
-    robot: str = "ur5e"  # a shipped robot or an MJCF path
+    robot: str = "ur5e"  # a shipped robot, an MJCF or a URDF path
+    flange: str = ""  # the tracked frame: a site or body of the MJCF, a link of the URDF ("": the checkpoint's,
+    # else the model's default)
+    package_path: str = ""  # folders holding a URDF's packages (os.pathsep-separated)
     scenarios: str = "a,b,c,d,e,f"  # built-in names or a scenario TOML file
     controllers: str = ",".join(EVALUATED)
     trials: int = 0  # randomised trials per scenario besides its nominal episode
@@ -105,12 +109,12 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     if checkpoint is None:
         net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
     else:
-        net, ck = load_fhat(checkpoint, expect_robot=robot.name)
+        net, ck = load_fhat(checkpoint, expect_robot=robot.name, expect_flange=robot.flange_frame)
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
         vhat = Path(checkpoint).parent / VALUE_CHECKPOINT
         if config.value and not vhat.exists():
             raise ConfigError(f"--value: no V_hat beside the checkpoint: {vhat} not found (dmpc train --value-rounds)")
-        value = load_vhat(vhat, expect_robot=robot.name)[:2] if config.value else None
+        value = load_vhat(vhat, expect_robot=robot.name, expect_flange=robot.flange_frame)[:2] if config.value else None
     every = configure(config.controller, network)
     tube = _checkpoint_tube(ck) if checkpoint is not None and config.constants else None
     if tube is not None:  # every cascade plans in the tube the checkpoint's data measured
@@ -168,7 +172,8 @@ def _context(config: EvaluateConfig, checkpoint, fresh: bool = False) -> _Contex
     `evaluate` does in its own process: a checkpoint rewritten at the same path is read anew)."""
     key = (json.dumps(to_dict(config), sort_keys=True, default=str), None if checkpoint is None else str(checkpoint))
     if fresh or key not in _CONTEXTS:
-        robot = RobotModel.from_mjcf(config.robot)
+        robot = RobotModel.from_mjcf(config.robot, flange=config.flange or checkpoint_flange(checkpoint),
+                                     package_path=config.package_path)
         net, configs, values = _controllers(config, robot, checkpoint)
         scenarios = [replace(s, duration=min(s.duration, config.max_duration))
                      for s in load_scenarios(config.scenarios, robot)]

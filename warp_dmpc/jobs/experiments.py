@@ -20,7 +20,7 @@ from warp_dmpc.nets.update_laws import UpdateLawConfig
 from warp_dmpc.nets.value import ValueConfig
 from warp_dmpc.planning.cost import CostConfig
 from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
-from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.robots.model import RobotModel, as_robot
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics, flange_error, tracking_metrics
 from warp_dmpc.sim.paths import PREVIEW, joint_reference
@@ -36,13 +36,13 @@ def one_scenario(spec: str, robot: RobotModel):
     return chosen[0]
 
 
-def adaptive_vs_nominal(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
+def adaptive_vs_nominal(robot: "str | RobotModel" = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/adaptive",
                         config: DynamicInversionConfig = DynamicInversionConfig(), seed: int = 0,
                         on_done=None) -> dict:
     """Each scenario under the adaptive dynamic inversion and under the same controller without
     adaptation (nominal computed torque): tracking metrics, a table and Fig. 2-style plots."""
     out = out_dir(out)
-    robot = RobotModel.from_mjcf(robot_name)
+    robot = as_robot(robot)
     dyn = ArmDynamics(robot)
     chosen = load_scenarios(scenarios, robot)
     controllers = {"nominal": replace(config, adapt=False), "adaptive": config}
@@ -79,13 +79,13 @@ def _markdown(rows: list[dict]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def gradient_flow(robot_name: str = "ur5e", scenario: str = "a", hidden_layers: int = 6, width: int = 32,
+def gradient_flow(robot: "str | RobotModel" = "ur5e", scenario: str = "a", hidden_layers: int = 6, width: int = 32,
                   out="runs/gradients", duration: float = 4.0, seed: int = 0,
                   gradient_rates=(1e-2, 1e2, 1e4, 1e6)) -> dict:
     """The vanishing/exploding-gradient claim: one deep f_hat (same initial weights, same plant)
     trained online with the plain gradient law at several rates and with the sign law; per-layer
     gradient norms over time and the tracking error, plotted and tabulated."""
-    robot = RobotModel.from_mjcf(robot_name)
+    robot = as_robot(robot)
     dyn = ArmDynamics(robot)
     s = replace(one_scenario(scenario, robot), duration=duration)
     out = out_dir(out)  # only once the robot and the scenario are known good
@@ -181,14 +181,14 @@ def full_mode(robots=("planar2", "ur5e"), scenario: str = "a", out="runs/full_mo
     return {"scenario": scenario, "rows": rows}
 
 
-def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/mpc", seed: int = 0,
+def mpc_comparison(robot: "str | RobotModel" = "ur5e", scenarios: str = "a,b,c,d,e,f", out="runs/mpc", seed: int = 0,
                    max_duration: float = float("inf"), controllers: dict | None = None, on_done=None) -> dict:
     """The cascade (robust MPC + self-adaptive dynamic inversion) against the same cascade planning
     with the Adam solver (the previous design), the robust MPC without adaptation, MPPI on the same
     kernels and inner loop, the cascade planning with f_hat, and the adaptive inversion alone on the
     reference: tracking, recovery, saturation, limits, solve times."""
     out = out_dir(out)
-    robot = RobotModel.from_mjcf(robot_name)
+    robot = as_robot(robot)
     dyn = ArmDynamics(robot)
     chosen = [replace(s, duration=min(s.duration, max_duration)) for s in load_scenarios(scenarios, robot)]
     if controllers is None:
@@ -234,7 +234,7 @@ def mpc_comparison(robot_name: str = "ur5e", scenarios: str = "a,b,c,d,e,f", out
     return result
 
 
-def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/value", rounds: int = 4,
+def value_ablations(robot: "str | RobotModel" = "planar2", scenario: str = "a", out="runs/value", rounds: int = 4,
                     fit_steps: int = 200, seed: int = 0, variants: dict | None = None, on_done=None) -> dict:
     """The paper's value-function claims, measured (METHOD section 8): the horizon N in
     {5, 10, 20, 40} with and without V_hat; terminal-only vs running plus terminal value;
@@ -242,7 +242,7 @@ def value_ablations(robot_name: str = "planar2", scenario: str = "a", out="runs/
     `rounds` rounds (collect plans, fit, evaluate, then record online episodes) on the nominal
     model along the scenario's reference, from perturbed start states; the evaluation starts are
     held out. The measure is the mean joint error over the evaluation episodes (rad)."""
-    robot = RobotModel.from_mjcf(robot_name)
+    robot = as_robot(robot)
     dyn = ArmDynamics(robot)
     s = one_scenario(scenario, robot)
     out = out_dir(out)  # only once the robot and the scenario are known good

@@ -49,7 +49,9 @@ EXPLORATION = 0.02  # the behaviour controller's torque noise, a fraction of the
 
 @dataclass(frozen=True)
 class GenerateConfig:
-    robot: str = "ur5e"  # a shipped robot or an MJCF path
+    robot: str = "ur5e"  # a shipped robot, an MJCF or a URDF path
+    flange: str = ""  # the tracked frame: a site or body of the MJCF, a link of the URDF ("": its default)
+    package_path: str = ""  # folders holding a URDF's packages (os.pathsep-separated)
     scenarios: str = "a,b,c,d,e,f"  # built-in names or a TOML file
     episodes: int = 4  # per scenario; episode 0 of each scenario is the nominal (unrandomised) one
     seed: int = 0
@@ -104,6 +106,8 @@ class Plan:
         return {
             "robot": self.robot.name,
             "mjcf": self.robot.mjcf_path.read_bytes().decode("utf-8"),  # its bytes: the hash is the file's
+            "flange": self.robot.flange_frame,  # the tracked frame in the model the user gave
+            "flange_site": self.robot.flange_site,  # its site in the MJCF carried here
             "dt_sim": self.robot.timestep,
             "dt_ctrl": self.config.dt_ctrl,
             "config": {  # what resuming must match: the MJCF's content too, not only its path
@@ -118,7 +122,7 @@ class Plan:
 def plan(config: GenerateConfig) -> Plan:
     """Resolve robot, scenarios and joint references; raises on bad input before anything runs."""
     config.validate()
-    robot = RobotModel.from_mjcf(config.robot)
+    robot = RobotModel.from_mjcf(config.robot, flange=config.flange or None, package_path=config.package_path)
     substeps = config.dt_ctrl / robot.timestep
     if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
         raise ConfigError(f"dt_ctrl: {config.dt_ctrl} s is not a positive multiple of the plant step {robot.timestep} s")

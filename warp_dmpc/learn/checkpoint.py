@@ -33,6 +33,7 @@ from warp_dmpc.core.atomic import atomic_folder, one_line
 from warp_dmpc.core.errors import DmpcError
 from warp_dmpc.datasets.schema import canonical_json
 from warp_dmpc.datasets.store import package_versions
+from warp_dmpc.robots.model import FLANGE_SITE as DEFAULT_FLANGE  # what checkpoints before the flange was stored had
 
 SCHEMA_NAME = "warp-dmpc/checkpoint"
 SCHEMA_VERSION = 1
@@ -196,8 +197,18 @@ def read_meta(path: str | os.PathLike, expect_schema: int = SCHEMA_VERSION) -> d
     return meta
 
 
+def checkpoint_flange(path: str | os.PathLike | None) -> str | None:
+    """The flange (site or body of the robot's MJCF) a checkpoint was trained for; None without a checkpoint."""
+    if path is None:
+        return None
+    flange = read_meta(Path(path).expanduser(), SCHEMA_VERSION).get("flange", DEFAULT_FLANGE)
+    if not isinstance(flange, str) or not flange:
+        raise CheckpointError(f"{path}: its flange {flange!r} is not a name")
+    return flange
+
+
 def load_checkpoint(path: str | os.PathLike, expect_robot: str | None = None, expect_schema: int = SCHEMA_VERSION,
-                    expect_kind: str | None = None) -> Checkpoint:
+                    expect_kind: str | None = None, expect_flange: str | None = None) -> Checkpoint:
     """Read and check a checkpoint. Raises CheckpointError (one line, naming the path) for a
     missing folder, a missing or corrupt meta.json or weights.pt, another schema (version), kind
     or robot, weights that do not match meta.json's hash or manifest, non-finite values in a
@@ -210,6 +221,9 @@ def load_checkpoint(path: str | os.PathLike, expect_robot: str | None = None, ex
         raise CheckpointError(f"{where}: a {meta.get('kind')!r} checkpoint, expected {expect_kind!r}")
     if expect_robot is not None and meta.get("robot") != expect_robot:
         raise CheckpointError(f"{where}: a checkpoint of robot {meta.get('robot')!r}, not {expect_robot!r}")
+    if expect_flange is not None and meta.get("flange", DEFAULT_FLANGE) != expect_flange:
+        raise CheckpointError(f"{where}: trained for flange {meta.get('flange', DEFAULT_FLANGE)!r}, not {expect_flange!r} "
+                              "(leave --flange out to use the checkpoint's)")
     weights = path / WEIGHTS
     if not weights.is_file():
         raise CheckpointError(f"{where}: {WEIGHTS} is missing")

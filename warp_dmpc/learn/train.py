@@ -347,6 +347,7 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
         tensors["metrics/val_mae"] = torch.tensor(val_mae, dtype=torch.float64)
         meta = {
             "kind": "fhat", "robot": dyn.robot.name, "n": dyn.n, "mjcf_sha256": dyn.robot.mjcf_sha256,
+            "flange": dyn.robot.flange_frame,
             "dataset": {"url": str(ds.url), "sha256": data_sha, "train_episodes": train_eps, "val_episodes": val_eps},
             "config": {"fhat": to_dict(config)},
             "target": f"M(q)^-1 {'tau_mismatch' if config.network.mode == 'residual' else '(tau_mismatch - h)'}"
@@ -389,9 +390,10 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
                       seen / trainer.seconds if trainer.seconds > 0 else float("nan"), constants)
 
 
-def load_fhat(path: str | os.PathLike, expect_robot: str | None = None) -> tuple[UncertaintyNet, ck.Checkpoint]:
+def load_fhat(path: str | os.PathLike, expect_robot: str | None = None,
+              expect_flange: str | None = None) -> tuple[UncertaintyNet, ck.Checkpoint]:
     """The trained network of an f_hat checkpoint (and the checkpoint), checked as `load_checkpoint`."""
-    c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="fhat")
+    c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="fhat", expect_flange=expect_flange)
     try:
         config = from_dict(FHatTrainConfig, (c.meta.get("config") or {}).get("fhat"), "fhat")
         net = UncertaintyNet(int(c.meta["n"]), config.network, config.seed)
@@ -507,6 +509,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
             tensors["metrics/eval_error"] = torch.tensor(errors, dtype=torch.float64)
             ck.save_checkpoint(path, tensors, {
                 "kind": "vhat", "robot": dyn.robot.name, "n": dyn.n, "mjcf_sha256": dyn.robot.mjcf_sha256,
+                "flange": dyn.robot.flange_frame,
                 "dataset": {"url": str(ds.url), "sha256": data_sha, "train_episodes": train_eps, "val_episodes": val_eps},
                 "config": configs, "constants": None,
                 "progress": {"round": done, "rounds": config.rounds, "complete": done == config.rounds,
@@ -576,11 +579,11 @@ def _restore_learner(learner, c, where: str) -> None:
         raise ck.CheckpointError(f"{where}: not a V_hat checkpoint of this shape ({one_line(exc)})") from None
 
 
-def load_vhat(path: str | os.PathLike, expect_robot: str | None = None):
+def load_vhat(path: str | os.PathLike, expect_robot: str | None = None, expect_flange: str | None = None):
     """(the trained V_hat as the MPC's value term, the horizon it was trained at, the checkpoint)
     of a vhat checkpoint, checked as `load_checkpoint`."""
 
-    c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="vhat")
+    c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="vhat", expect_flange=expect_flange)
     try:
         configs = c.meta.get("config") or {}
         value = from_dict(ValueConfig, configs.get("value"), "value")

@@ -5,9 +5,10 @@ from warp_dmpc.robots.model import (
     MODELS_DIR,
     SHIPPED_ROBOTS,
     RobotModel,
+    as_robot,
     dataset_robot,
     load_mjmodel,
     resolve_mjcf,
 )
 
-__all__ = ["FLANGE_SITE", "MODELS_DIR", "SHIPPED_ROBOTS", "RobotModel", "dataset_robot", "load_mjmodel", "resolve_mjcf"]
+__all__ = ["FLANGE_SITE", "MODELS_DIR", "SHIPPED_ROBOTS", "RobotModel", "as_robot", "dataset_robot", "load_mjmodel", "resolve_mjcf"]

@@ -23,6 +23,7 @@ import hashlib
 import re
 import shutil
 import tempfile
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -31,6 +32,7 @@ import numpy as np
 
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.core.errors import ModelFormatError, UnknownLinkError, UnknownRobotError
+from warp_dmpc.robots.urdf import import_urdf, site_name
 
 MODELS_DIR = Path(__file__).parent / "models"
 SHIPPED_ROBOTS = ("ur5e", "panda", "planar2")
@@ -53,20 +55,26 @@ _JOINT_TYPE_NAMES = {
 
 
 def resolve_mjcf(name_or_path: str | Path) -> Path:
-    """The MJCF file of a shipped robot name, or an existing path. Raises UnknownRobotError."""
+    """The model file (MJCF, or URDF by its suffix) of a shipped robot name, or an existing path.
+    Raises UnknownRobotError."""
     text = str(name_or_path)
     if text in SHIPPED_ROBOTS:
         return MODELS_DIR / f"{text}.xml"
     path = Path(text).expanduser()
-    if text and (path.suffix.lower() == ".xml" or path.exists()):
+    if text and (path.suffix.lower() in (".xml", ".urdf") or path.exists()):
+        kind = "URDF" if is_urdf(path) else "MJCF"
         if path.is_dir():
-            raise UnknownRobotError(f"{path} is a directory, not an MJCF file")
+            raise UnknownRobotError(f"{path} is a directory, not an {kind} file")
         if not path.is_file():
-            raise UnknownRobotError(f"MJCF file not found: {path}")
+            raise UnknownRobotError(f"{kind} file not found: {path}")
         return path.resolve()
     raise UnknownRobotError(
-        f"unknown robot {text!r}: expected one of {', '.join(SHIPPED_ROBOTS)} or a path to an MJCF file"
+        f"unknown robot {text!r}: expected one of {', '.join(SHIPPED_ROBOTS)} or a path to an MJCF or URDF file"
     )
+
+
+def is_urdf(path: str | Path) -> bool:
+    return Path(path).suffix.lower() == ".urdf"
 
 
 _CARRIED: list[Path] = []
@@ -81,28 +89,84 @@ def _carried_folder() -> Path:
     return _CARRIED[0]
 
 
-def dataset_robot(dataset, robot: str | Path | None = None) -> "RobotModel":
+def as_robot(robot: "str | Path | RobotModel") -> "RobotModel":
+    """A RobotModel as it is, or the shipped name or model file it names (its default flange)."""
+    return robot if isinstance(robot, RobotModel) else RobotModel.from_mjcf(robot)
+
+
+def dataset_robot(dataset, robot: str | Path | None = None, package_path: str = "") -> "RobotModel":
     """The robot a dataset (anything with `attrs` and `url`) was made with: by the MJCF text it
-    carries (`RobotModel.from_carried_mjcf`; a robot name in it never opens a file here), or `robot`
-    (a shipped name or an MJCF path) where given, for an MJCF whose meshes or includes the dataset
-    does not carry."""
-    if robot is not None:
-        return RobotModel.from_mjcf(robot)
+    carries and its flange (`RobotModel.from_carried_mjcf`; a robot name in it never opens a file
+    here), or `robot` (a shipped name, an MJCF or a URDF path) where given, for a model whose
+    meshes or includes the dataset does not carry."""
     a = dataset.attrs
+    frame, site = a.get("flange", FLANGE_SITE), a.get("flange_site", a.get("flange", FLANGE_SITE))
+    if not (isinstance(frame, str) and frame and isinstance(site, str) and site):
+        raise ConfigError(f"{dataset.url}: its flange attributes are not names: {frame!r}, {site!r}")
+    if robot is not None:
+        return RobotModel.from_mjcf(robot, flange=frame, package_path=package_path)
     if not isinstance(a.get("robot"), str) or not isinstance(a.get("mjcf"), str):
         raise ConfigError(f"{dataset.url}: names no robot with its MJCF (attributes robot, mjcf)")
-    return RobotModel.from_carried_mjcf(a["robot"], a["mjcf"], a.get("mjcf_sha256"), where=str(dataset.url))
+    carried = RobotModel.from_carried_mjcf(a["robot"], a["mjcf"], a.get("mjcf_sha256"), where=str(dataset.url),
+                                           flange=site)
+    return replace(carried, flange_frame=frame)
 
 
 def load_mjmodel(name_or_path: str | Path) -> mujoco.MjModel:
     """Compile the MJCF of a robot name or path with MuJoCo. Raises ModelFormatError."""
     path = resolve_mjcf(name_or_path)
+    if is_urdf(path):
+        raise ModelFormatError(f"{path}: a URDF; read it with RobotModel.from_mjcf, which writes its MJCF")
     try:
         return mujoco.MjModel.from_xml_path(str(path))
     except Exception as exc:  # mujoco raises ValueError with a multi-line message: keep it on one line
         lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
         reason = "; ".join(lines[:2]) if lines else type(exc).__name__
         raise ModelFormatError(f"MuJoCo cannot load {path}: {reason}") from exc
+
+
+def _write_private(name: str, xml: str) -> Path:
+    """`xml` as NAME.xml in this process's private folder (one subfolder per content)."""
+    data = xml.encode("utf-8")
+    path = _carried_folder() / hashlib.sha256(data).hexdigest()[:16] / f"{name}.xml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.exists():
+        path.write_bytes(data)
+    return path
+
+
+def standalone_xml(mjcf_path) -> str:
+    """The MJCF at `mjcf_path` as an XML string that compiles from a string anywhere: asset
+    folders (meshdir, texturedir, assetdir) and included files made absolute. pytorch-kinematics
+    compiles from a string, which has no folder to resolve relative paths against. The XML text
+    is otherwise kept as written (MjSpec.to_xml would round its numbers)."""
+
+    path = Path(mjcf_path).resolve()
+    root = ET.fromstring(path.read_text())
+    compilers = root.findall("compiler") or [ET.SubElement(root, "compiler")]
+    for compiler in compilers:
+        if "assetdir" not in compiler.attrib:  # assetdir stands for both folders
+            compiler.attrib.setdefault("meshdir", "")
+            compiler.attrib.setdefault("texturedir", "")
+        for attr in ("meshdir", "texturedir", "assetdir"):
+            if attr in compiler.attrib:
+                folder = Path(compiler.get(attr))
+                compiler.set(attr, str(folder if folder.is_absolute() else (path.parent / folder).resolve()))
+    for include in root.iter("include"):
+        file = Path(include.get("file", ""))
+        if not file.is_absolute():
+            include.set("file", str((path.parent / file).resolve()))
+    return ET.tostring(root, encoding="unicode")
+
+
+def _with_site_on_body(path: Path, body: str, site: str) -> str:
+    """The MJCF at `path`, made to compile from anywhere, with a site named `site` at `body`'s origin."""
+    root = ET.fromstring(standalone_xml(path))
+    element = next((e for e in root.iter("body") if e.get("name") == body), None)
+    if element is None:
+        raise ModelFormatError(f"{path}: body {body!r} is in an included file: add <site name={body!r}/> to it")
+    element.insert(0, ET.Element("site", name=site, size="0.01", rgba="1 0 0 1"))
+    return ET.tostring(root, encoding="unicode")
 
 
 def quat_to_mat(quat_wxyz: np.ndarray) -> np.ndarray:
@@ -160,6 +224,12 @@ class RobotModel:
     home_q: np.ndarray  # [n]
     body_to_link: dict[str, tuple[int, np.ndarray]] = field(default_factory=dict)
     """MuJoCo body name -> (link index or -1 for the fixed base, its centre of mass in that link's frame)."""
+    flange_frame: str = ""
+    """The tracked frame's name in the model the user gave: a URDF link, an MJCF site or body ("": `flange_site`)."""
+    source_path: Path | None = None
+    """The file the user named where it is not `mjcf_path` (a URDF, or an MJCF given a site for its flange)."""
+    notes: tuple[str, ...] = ()
+    """What reading the model changed or chose (frozen joints, undrawn meshes, the home pose)."""
 
     @property
     def n(self) -> int:
@@ -184,7 +254,7 @@ class RobotModel:
         """(link index, the point in that link's frame) of a point given in the frame of a link or
         of the flange site `name`. An unknown name is refused naming the choices."""
         point = np.asarray(point, dtype=np.float64)
-        if name == self.flange_site:
+        if name in (self.flange_site, self.flange_frame):
             return self.flange_link, self.flange_pos + self.flange_rot @ point
         return self.link_index(name), point
 
@@ -223,20 +293,38 @@ class RobotModel:
         return load_mjmodel(self.mjcf_path)
 
     @classmethod
-    def from_mjcf(cls, name_or_path: str | Path, flange_site: str = FLANGE_SITE) -> "RobotModel":
-        """Read a shipped robot by name (`ur5e`, `panda`, `planar2`) or any MJCF path.
+    def from_mjcf(cls, name_or_path: str | Path, flange: str | None = None, package_path: str = "") -> "RobotModel":
+        """Read a shipped robot by name (`ur5e`, `panda`, `planar2`), any MJCF path, or a URDF path
+        (`robots.urdf.import_urdf`; `package://` paths resolved through `package_path`).
+
+        `flange` names the frame the controller tracks: a site, or a body (a link or a body welded
+        to one; a site is added at its origin), of the MJCF [default: the site `flange`]; a link of
+        the URDF [default: the child link of its last revolute joint].
 
         Raises UnknownRobotError for a name that is not a robot, ModelFormatError for a file
         MuJoCo rejects or one that is not a fixed-base serial chain of hinge joints.
         """
         path = resolve_mjcf(name_or_path)
-        model = load_mjmodel(path)
         name = path.stem if str(name_or_path) not in SHIPPED_ROBOTS else str(name_or_path)
-        return cls.from_mjmodel(model, name=name, path=path, flange_site=flange_site)
+        if is_urdf(path):
+            imported = import_urdf(path, flange, package_path)
+            written = _write_private(name, imported.mjcf)
+            robot = cls.from_mjmodel(load_mjmodel(written), name=name, path=written, flange_site=imported.site)
+            return replace(robot, flange_frame=imported.flange, source_path=path, notes=imported.notes)
+        flange = flange or FLANGE_SITE
+        model = load_mjmodel(path)
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, flange) < 0 and \
+                mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, flange) > 0:
+            site = site_name([model.body(b).name for b in range(model.nbody)] + [model.site(s).name for s in range(model.nsite)])
+            written = _write_private(name, _with_site_on_body(path, flange, site))
+            robot = cls.from_mjmodel(load_mjmodel(written), name=name, path=written, flange_site=site)
+            return replace(robot, flange_frame=flange, source_path=path,
+                           notes=(f"flange: site {site!r} added at body {flange!r}'s origin",))
+        return cls.from_mjmodel(model, name=name, path=path, flange_site=flange)
 
     @classmethod
     def from_carried_mjcf(cls, name: str, xml: str, sha256: str | None = None, where: str = "dataset",
-                          flange_site: str = FLANGE_SITE) -> "RobotModel":
+                          flange: str = FLANGE_SITE) -> "RobotModel":
         """The robot a dataset or checkpoint names by the MJCF text it carries (`xml`, of hash
         `sha256`), never by a path on the reader's machine: a shipped robot whose file is that
         text, else that text written to a private folder of this process and read from there.
@@ -249,14 +337,12 @@ class RobotModel:
         if sha256 is not None and digest != sha256:
             raise ModelFormatError(f"{where}: its MJCF does not match its hash ({digest[:12]}, recorded {str(sha256)[:12]})")
         if name in SHIPPED_ROBOTS and hashlib.sha256((MODELS_DIR / f"{name}.xml").read_bytes()).hexdigest() == digest:
-            return cls.from_mjcf(name, flange_site=flange_site)
+            return cls.from_mjcf(name, flange=flange)
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}", name):
             raise ModelFormatError(f"{where}: its robot name {name!r} is not a plain name")
-        path = _carried_folder() / digest[:16] / f"{name}.xml"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        path = _write_private(name, xml)
         try:
-            return cls.from_mjcf(path, flange_site=flange_site)
+            return cls.from_mjcf(path, flange=flange)
         except ModelFormatError as exc:
             raise ModelFormatError(f"{where}: its MJCF of {name!r} does not load on its own (it may need files it "
                                    f"does not carry; give the MJCF file with --robot): {exc}") from None
@@ -325,7 +411,10 @@ class RobotModel:
 
         site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, flange_site)
         if site_id < 0:
-            raise ModelFormatError(f"{path}: no site named {flange_site!r} (the flange the controller tracks)")
+            sites = [_name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)]
+            bodies = [_name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, model.nbody)]
+            raise ModelFormatError(f"{path}: no site or body named {flange_site!r} (the flange the controller tracks): "
+                                   f"sites {', '.join(sites) or 'none'}; links and bodies {', '.join(bodies)}")
         site_body = int(model.site_bodyid[site_id])
         flange_link = link_of_body[site_body] if site_body > 0 else -1
         if flange_link < 0:
@@ -376,6 +465,7 @@ class RobotModel:
             flange_pos=flange_pos,
             flange_quat=flange_quat,
             flange_site=flange_site,
+            flange_frame=flange_site,
             home_q=home_q,
             body_to_link=body_to_link,
         )

@@ -36,8 +36,6 @@ Other facts and limits of pk's MJCF support:
 from __future__ import annotations
 
 import functools
-import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -46,6 +44,8 @@ import pytorch_kinematics.mjcf as pk_mjcf
 import torch
 from pytorch_kinematics.frame import Frame, Joint, Link
 from pytorch_kinematics.transforms import Transform3d
+
+from warp_dmpc.robots.model import standalone_xml  # noqa: F401  (callers read it from here)
 
 _UPSTREAM_JOINT_TYPE_MAP = pk_mjcf.JOINT_TYPE_MAP  # captured before any patch
 _PROBE_XML = """<mujoco><worldbody><body name="b"><joint name="j" pos="0.1 0 0"/>
@@ -130,30 +130,6 @@ def build_chain(mjcf_xml: str, end_frame: str | None = None, dtype=torch.float64
     if end_frame is not None:
         chain = pk.SerialChain(chain, end_frame, dtype=dtype).to(dtype=dtype, device="cpu")
     return chain
-
-
-def standalone_xml(mjcf_path) -> str:
-    """The MJCF at `mjcf_path` as an XML string that compiles from a string anywhere: asset
-    folders (meshdir, texturedir, assetdir) and included files made absolute. pytorch-kinematics
-    compiles from a string, which has no folder to resolve relative paths against. The XML text
-    is otherwise kept as written (MjSpec.to_xml would round its numbers)."""
-
-    path = Path(mjcf_path).resolve()
-    root = ET.fromstring(path.read_text())
-    compilers = root.findall("compiler") or [ET.SubElement(root, "compiler")]
-    for compiler in compilers:
-        if "assetdir" not in compiler.attrib:  # assetdir stands for both folders
-            compiler.attrib.setdefault("meshdir", "")
-            compiler.attrib.setdefault("texturedir", "")
-        for attr in ("meshdir", "texturedir", "assetdir"):
-            if attr in compiler.attrib:
-                folder = Path(compiler.get(attr))
-                compiler.set(attr, str(folder if folder.is_absolute() else (path.parent / folder).resolve()))
-    for include in root.iter("include"):
-        file = Path(include.get("file", ""))
-        if not file.is_absolute():
-            include.set("file", str((path.parent / file).resolve()))
-    return ET.tostring(root, encoding="unicode")
 
 
 @functools.lru_cache(maxsize=32)
