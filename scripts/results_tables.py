@@ -6,6 +6,8 @@
                                                          # "evaluate": final-window RMS of the nominal episodes
     python scripts/results_tables.py sweep               # docs/results/sweep/sweep.json (dmpc evaluate --sweep)
     python scripts/results_tables.py constraints ROBOT   # docs/results/constraints/ROBOT/metrics.json (g, h, i)
+    python scripts/results_tables.py tune NAME           # docs/results/tune/NAME/tune.json (dmpc tune): before/after
+    python scripts/results_tables.py check NAME          # docs/results/NAME/check.json (dmpc check --json)
 
 The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
 against this script's output by tests/test_readme.py; `--write` rewrites them in README.md.
@@ -145,8 +147,26 @@ def montecarlo_table(name: str = "montecarlo") -> str:
     return "\n".join(lines)
 
 
+def tune_table(name: str = "panda") -> str:
+    """The before/after table of `dmpc tune` (jobs.tune.report) from its committed tune.json."""
+    from warp_dmpc.jobs.tune import report
+
+    data = json.loads((DOCS / "tune" / name / "tune.json").read_text())
+    return report(data, data["controller"], f"{data['controller']}-tuned")
+
+
+def check_table(name: str) -> str:
+    """`dmpc check`'s largest errors against MuJoCo and their tolerances."""
+    data = json.loads((DOCS / name / "check.json").read_text())
+    lines = ["| quantity | max error | tolerance |", "| --- | --- | --- |"]
+    for key, value in data["errors"].items():
+        lines.append(f"| {key} | {value:.2e} | {data['tolerances'][key]:.0e} |")
+    return "\n".join(lines)
+
+
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
-          "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table}
+          "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
+          "tune": tune_table, "check": check_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
 

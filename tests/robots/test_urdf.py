@@ -229,7 +229,7 @@ def test_a_branch_loads_with_the_flange_named_and_the_other_side_frozen(tmp_path
         RobotModel.from_mjcf(path, flange="tool")
 
 
-def test_cli_check_on_the_urdf_and_its_bad_input():
+def test_cli_check_on_the_urdf_and_its_bad_input(tmp_path):
     """`dmpc check` on the UR5's URDF passes; a missing package and an unknown flange are one line, exit 2."""
     env = {**os.environ, "ROS_PACKAGE_PATH": ""}
     dmpc = [sys.executable, "-m", "warp_dmpc.cli"]
@@ -241,6 +241,15 @@ def test_cli_check_on_the_urdf_and_its_bad_input():
                          timeout=600)
     assert bad.returncode == 2 and "no link named 'gripper'" in bad.stderr and "tool0" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+    moved = tmp_path / "ur5_robot.urdf"  # out of its package: package://example-robot-data resolves nowhere
+    moved.write_text(UR5.read_text())
+    lost = subprocess.run([*dmpc, "check", str(moved), "--package-path", str(tmp_path)], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert lost.returncode == 2 and len(lost.stderr.strip().splitlines()) == 1
+    assert "package 'example-robot-data'" in lost.stderr and "--package-path" in lost.stderr
+    found = subprocess.run([*dmpc, "check", str(moved), "--package-path", str(SHARE.parent), "--samples", "5"],
+                           capture_output=True, text=True, env=env, timeout=600)
+    assert found.returncode == 0, found.stderr
 
 
 def _dmpc(*args, env=None):

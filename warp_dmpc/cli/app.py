@@ -59,20 +59,10 @@ def load_robot(robot: str, flange: str | None = None, package_path: str | None =
 
 
 def quiet_warp() -> None:
-    """Warp without its start-up chatter: the banner, and the CUDA driver's absence, which its
-    native library writes to stderr on a machine without a GPU (every command runs on the CPU)."""
-    import warp as wp
+    """Warp without its start-up chatter (core.warp_init)."""
+    from warp_dmpc.core.warp_init import init_warp_quietly
 
-    wp.config.log_level = wp.LOG_WARNING
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
-            wp.init()  # initialised once: a failure still raises, with its message
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+    init_warp_quietly()
 
 
 def handle_errors(fn):

@@ -65,3 +65,49 @@ def evaluate(
         console.print((out / "sweep.md").read_text())
     slowest = min(r["real_time_factor"] for r in result["rows"])
     console.print(f"run directory {out}; slowest episode ran {slowest:.2f}x real time")
+
+
+@app.command()
+@handle_errors
+def tune(
+    robot: str = typer.Option("ur5e", help="Shipped robot name, MJCF or URDF path."),
+    flange: Flange = None,
+    package_path: PackagePath = None,
+    scenarios: str = typer.Option("a,b,c,d,e,f", help="Built-in scenarios or a scenario TOML file."),
+    controller: str = typer.Option("deep-mpc", help="The preset whose gains are tuned (deep-mpc, adaptive, ...)."),
+    budget: int = typer.Option(30, min=1, help="Trials of the search."),
+    episodes: int = typer.Option(1, min=1, help="Randomised episodes per scenario in each trial (as many held out)."),
+    max_duration: float = typer.Option(6.0, help="Cut every scenario to at most this many seconds."),
+    seed: int = typer.Option(0, min=0, help="Seed of the search and of its episodes."),
+    workers: int = typer.Option(1, min=1, help="Processes running each trial's episodes."),
+    resume: bool = typer.Option(False, help="Continue the interrupted search in --out."),
+    overwrite: bool = typer.Option(False, help="Start the search in --out over."),
+    out: Path = typer.Option(Path("runs/tune"), "--out", "-o", help="Folder for study.db, tuned.toml, tune.json, tune.md."),
+) -> None:
+    """Tune a controller's gains to an arm (Optuna's TPE on randomised episodes): tuned.toml for
+    `dmpc evaluate --config`, and a before/after table on held-out episodes."""
+    quiet_warp()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from warp_dmpc.jobs.tune import TuneConfig
+    from warp_dmpc.jobs.tune import tune as run
+
+    if resume and overwrite:
+        raise DmpcError("--resume and --overwrite exclude each other")
+    cfg = TuneConfig(robot=robot, flange=flange or "", package_path=package_path or "", scenarios=scenarios,
+                     controller=controller, budget=budget, episodes=episodes, max_duration=max_duration, seed=seed)
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[best]}"),
+               TimeElapsedColumn()]
+    with Progress(*columns, console=console, transient=False) as progress:
+        search = progress.add_task("trials", total=budget, best="")
+        held = progress.add_task("held-out episodes", total=None, best="", visible=False)
+
+        def on_trial(done, total, best):
+            progress.update(search, completed=done, best=f"best {best:.3f} (mean log10 mm)")
+
+        def on_episode(done, total):
+            progress.update(held, completed=done, total=total, visible=True)
+
+        run(cfg, out, workers=workers, resume=resume, overwrite=overwrite, on_trial=on_trial, on_episode=on_episode)
+    console.print((out / "tune.md").read_text())
+    console.print(f"tuned gains: dmpc evaluate --config {out / 'tuned.toml'}")

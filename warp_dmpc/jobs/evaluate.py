@@ -31,6 +31,7 @@ import warp as wp
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
+from warp_dmpc.core.warp_init import init_warp_quietly
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.generate import die_with_parent
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
@@ -155,16 +156,17 @@ class _Context:
     configs: dict
     values: dict
     scenarios: list
-    references: dict = field(default_factory=dict)  # scenario name -> its joint reference
 
     def reference(self, s):
-        if s.name not in self.references:
-            self.references[s.name] = joint_reference(self.robot, s.path, s.duration, self.robot.timestep,
-                                                      preview=PREVIEW)
-        return self.references[s.name]
+        key = (self.robot.mjcf_sha256, self.robot.flange_site, s.name, s.duration, repr(s.path))
+        if key not in _REFERENCES:  # shared by the contexts of one robot (dmpc tune builds one per trial)
+            _REFERENCES[key] = joint_reference(self.robot, s.path, s.duration, self.robot.timestep, preview=PREVIEW)
+        return _REFERENCES[key]
 
 
-_CONTEXTS: dict = {}  # per process: (config, checkpoint) -> _Context
+_CONTEXTS: dict = {}  # per process: (config, checkpoint) -> _Context, the last few
+_REFERENCES: dict = {}  # per process: (robot, scenario) -> its joint reference
+CONTEXTS_KEPT = 8
 
 
 def _context(config: EvaluateConfig, checkpoint, fresh: bool = False) -> _Context:
@@ -177,6 +179,8 @@ def _context(config: EvaluateConfig, checkpoint, fresh: bool = False) -> _Contex
         net, configs, values = _controllers(config, robot, checkpoint)
         scenarios = [replace(s, duration=min(s.duration, config.max_duration))
                      for s in load_scenarios(config.scenarios, robot)]
+        while len(_CONTEXTS) >= CONTEXTS_KEPT:
+            _CONTEXTS.pop(next(iter(_CONTEXTS)))
         _CONTEXTS[key] = _Context(robot, ArmDynamics(robot), net, configs, values, scenarios)
     return _CONTEXTS[key]
 
@@ -210,7 +214,51 @@ def _worker_start(parent: int, log_level: int) -> None:
     """A worker's initializer: it dies with its parent, and Warp logs there as in the parent (the CLI
     quiets its module-load lines)."""
     die_with_parent(parent)
-    wp.config.log_level = log_level
+    init_warp_quietly(log_level)
+
+
+class EpisodePool:
+    """Runs evaluation episodes (`_run_task`'s (scenario index, trial, controller, keep record)
+    tasks) in this process (workers = 1) or in spawned worker processes kept for the pool's life,
+    which die with their parent. The results are in the tasks' order, the same for any workers."""
+
+    def __init__(self, workers: int = 1):
+        if workers < 1:
+            raise ConfigError(f"workers: must be at least 1, got {workers}")
+        self.workers = workers
+        self._pool = None
+
+    def __enter__(self) -> "EpisodePool":
+        if self.workers > 1:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_worker_start, initargs=(os.getpid(), wp.config.log_level))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=exc[0] is None, cancel_futures=exc[0] is not None)
+
+    def run(self, config: "EvaluateConfig", checkpoint, tasks: list, on_done=None) -> list:
+        """The (row, curve, record) of every task; on_done(task) as each finishes."""
+        results: list = [None] * len(tasks)
+        if self._pool is None:
+            for k, task in enumerate(tasks):
+                results[k] = _run_task(config, checkpoint, *task)
+                if on_done:
+                    on_done(task)
+            return results
+        futures = {self._pool.submit(_run_task, config, checkpoint, *task): k for k, task in enumerate(tasks)}
+        try:
+            for future in as_completed(futures):
+                k = futures[future]
+                results[k] = future.result()
+                if on_done:
+                    on_done(tasks[k])
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+        return results
 
 
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
@@ -234,25 +282,9 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     last = list(configs)[-1]
     tasks = [(i, trial, name, scenarios[i].name == video and trial == 0 and name == last)
              for i in range(len(scenarios)) for trial in range(config.trials + 1) for name in configs]
-    results: list = [None] * len(tasks)
-    if workers == 1:
-        for k, task in enumerate(tasks):
-            results[k] = _run_task(config, checkpoint, *task)
-            if on_done:
-                on_done(scenarios[task[0]].name, task[1], task[2])
-    else:
-        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_start, initargs=(os.getpid(), wp.config.log_level)) as pool:
-            futures = {pool.submit(_run_task, config, checkpoint, *task): k for k, task in enumerate(tasks)}
-            try:
-                for future in as_completed(futures):
-                    k = futures[future]
-                    results[k] = future.result()
-                    if on_done:
-                        on_done(scenarios[tasks[k][0]].name, tasks[k][1], tasks[k][2])
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
+    with EpisodePool(min(workers, len(tasks))) as pool:
+        results = pool.run(config, checkpoint, tasks, None if on_done is None else
+                           lambda task: on_done(scenarios[task[0]].name, task[1], task[2]))
     rows, curves, videos = [], {}, []
     for (i, trial, name, keep), (row, curve, record) in zip(tasks, results):
         rows.append(row)
