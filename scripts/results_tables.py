@@ -8,6 +8,7 @@
     python scripts/results_tables.py constraints ROBOT   # docs/results/constraints/ROBOT/metrics.json (g, h, i)
     python scripts/results_tables.py tune NAME           # docs/results/tune/NAME/tune.json (dmpc tune): before/after
     python scripts/results_tables.py check NAME          # docs/results/NAME/check.json (dmpc check --json)
+    python scripts/results_tables.py control [concurrent] # docs/results/bench_control.json (dmpc bench control --json)
 
 The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
 against this script's output by tests/test_readme.py; `--write` rewrites them in README.md.
@@ -164,9 +165,29 @@ def check_table(name: str) -> str:
     return "\n".join(lines)
 
 
+def control_table(which: str = "step") -> str:
+    """`dmpc bench control`: the adaptive step against torch autograd, or (`concurrent`) the step at a
+    1 ms period beside the replanning planner."""
+    data = json.loads((DOCS / "bench_control.json").read_text())
+    if which == "concurrent":
+        lines = ["| planner | p50 us | p99 us | max us | p99 vs alone | steps over 1 ms | replans | late replans |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for r in data["concurrent"]:
+            lines.append(f"| {r['mode']} | {r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['max_us']:.0f} | "
+                         f"{r['p99_vs_alone']:.2f}x | {r['overruns']} | {r['replans']} | {r['late_replans']} |")
+        return "\n".join(lines)
+    lines = ["| network pass | p50 us | p99 us | p99 vs torch | p50 us, update steps | p99 us, update steps |",
+             "|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        label = "numpy on torch's weights" if r["learning"] == "numpy" else "torch autograd (baseline)"
+        lines.append(f"| {label} | {r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['p99_vs_torch']:.2f}x | "
+                     f"{r['update_p50_us']:.0f} | {r['update_p99_us']:.0f} |")
+    return "\n".join(lines)
+
+
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
           "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
-          "tune": tune_table, "check": check_table}
+          "tune": tune_table, "check": check_table, "control": control_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
 

@@ -189,3 +189,24 @@ def test_evaluate_with_workers_gives_the_rows_of_a_serial_run(tmp_path):
     assert [{k: v for k, v in r.items() if k not in timing} for r in serial["rows"]] == \
         [{k: v for k, v in r.items() if k not in timing} for r in parallel["rows"]]
     assert "| all | deep-mpc | 2/2 | 34.2-100.0 % |" in (tmp_path / "two" / "report.md").read_text()
+
+
+def test_an_episode_that_diverges_is_a_failed_row_not_a_crash(tmp_path, monkeypatch):
+    """MuJoCo diverging under a controller (a tuning trial's stiff gains can) fails that episode:
+    infinite errors, a fault, no success, and the rest of the run's rows and its report."""
+    import warp_dmpc.jobs.evaluate as ev
+    from warp_dmpc.sim.plant import PlantDivergedError
+
+    real = ev.run_episode
+
+    def diverging(robot, dyn, reference, spec, controller=None):
+        if spec.scenario.name == "b":
+            raise PlantDivergedError("MuJoCo diverged")
+        return real(robot, dyn, reference, spec, controller=controller)
+
+    monkeypatch.setattr(ev, "run_episode", diverging)
+    cfg = EvaluateConfig(robot="planar2", scenarios="a,b", controllers="adaptive", max_duration=0.2)
+    rows = {r["scenario"]: r for r in evaluate(cfg, tmp_path / "run")["rows"]}
+    assert rows["a"]["success"] and np.isfinite(rows["a"]["final_rms_mm"])
+    assert not rows["b"]["success"] and rows["b"]["faults"] == 1 and rows["b"]["final_rms_mm"] == np.inf
+    assert (tmp_path / "run" / "report.md").exists() and (tmp_path / "run" / "tracking_error.png").exists()

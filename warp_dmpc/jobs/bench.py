@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
+import sys
 import tempfile
+import threading
 import time
 
 import mujoco
@@ -28,6 +31,7 @@ from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
 from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPI, MPPIConfig
 from warp_dmpc.planning.prediction import ModelRollout, StageLinearisation, torch_bridge_rollout
+from warp_dmpc.planning.registry import build_planner
 from warp_dmpc.planning.sqp import SQPRTI
 from warp_dmpc.robots.model import RobotModel, as_robot
 from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
@@ -222,6 +226,109 @@ def bench_control(robot: "str | RobotModel" = "ur5e", steps: int = 6000) -> list
         torch.set_num_threads(threads)
     for row in rows:
         row["p99_vs_torch"] = row["p99_us"] / rows[-1]["p99_us"]
+    return rows
+
+
+def _planner_replans(robot: RobotModel, stage_refs: list, stop, period: float, counts: dict) -> None:
+    """Replan along `stage_refs` every `period` seconds of wall time (the cascade's SQP planner at its
+    defaults, on its own ArmDynamics) until `stop` is set; counts["replans"] and ["late"] (a solve
+    that overran its period) are updated. Runs in a thread or in a process of its own."""
+    config = CascadeConfig()
+    planner = build_planner(config.planner, ArmDynamics(robot), config.cost, config.planner_settings,
+                            dt_ctrl=robot.timestep)
+    x = stage_refs[0][0].copy()
+    planner.reset(x[: robot.n])
+    tick = time.perf_counter()
+    k = 0
+    while not stop.is_set():
+        res = planner.solve(x, stage_refs[k % len(stage_refs)])
+        x = res.state if np.all(np.isfinite(res.state)) else stage_refs[(k + 1) % len(stage_refs)][0].copy()
+        k += 1
+        counts["replans"] = k
+        tick += period
+        wait = tick - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        else:
+            counts["late"] = counts.get("late", 0) + 1
+            tick = time.perf_counter()
+
+
+def _planner_process(robot_name: str, flange: str, stage_refs: list, stop, period: float, counts) -> None:
+    torch.set_num_threads(1)
+    _planner_replans(RobotModel.from_mjcf(robot_name, flange=flange), stage_refs, stop, period, counts)
+
+
+def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 6000, period: float = 0.001,
+                             replan_period: float = 0.01) -> list[dict]:
+    """The adaptive inner step's latency at a paced control period (1 ms) along scenario a, alone
+    and while the cascade's planner replans concurrently every 10 ms: in a thread of this process
+    (Python's GIL: at its default switch interval of 5 ms, and at 0.1 ms), and in a process of its
+    own (no shared GIL). The question the real-time runtime's design rests on (issue 16): which
+    keeps the inner loop's p99 within 1.2x of the step alone. Each row: p50, p99, max in us, the
+    periods the step overran, the planner's replans and its late ones."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    robot = as_robot(robot)
+    dyn = ArmDynamics(robot)
+    scenario = builtin_scenarios(robot)["a"]
+    duration = min(scenario.duration, steps * robot.timestep)
+    ref = joint_reference(robot, scenario.path, duration, robot.timestep)
+    hold = int(round(replan_period / robot.timestep))
+    stage_refs = [stage_reference(ref, k, hold, CascadeConfig().horizon, replan_period, euler=True)
+                  for k in range(0, max(1, len(ref.t) - 31 * hold), hold)]
+    switch = sys.getswitchinterval()
+    rows = []
+    try:
+        for mode in ("alone", "thread", "thread, switch 0.1 ms", "process"):
+            counts: dict = {}
+            worker = None
+            if mode == "process":
+                ctx = mp.get_context("spawn")
+                stop, counts = ctx.Event(), ctx.Manager().dict()
+                source = str(robot.source_path or robot.mjcf_path)
+                worker = ctx.Process(target=_planner_process, daemon=True,
+                                     args=(source, robot.flange_frame, stage_refs, stop, replan_period, counts))
+            elif mode != "alone":
+                stop = threading.Event()
+                worker = threading.Thread(target=_planner_replans, daemon=True,
+                                          args=(robot, stage_refs, stop, replan_period, counts))
+                if "0.1 ms" in mode:
+                    sys.setswitchinterval(1e-4)
+            if worker is not None:
+                worker.start()
+                time.sleep(3.0 if mode == "process" else 0.5)  # its imports and first solves
+            ctrl = AdaptiveDynamicInversion(dyn)
+            plant = Plant(robot, scenario.uncertainty, scenario.disturbances)
+            plant.reset(ref.q[0], ref.qd[0])
+            plant.schedule(len(ref.t))
+            latency = np.zeros(len(ref.t))
+            tick = time.perf_counter()
+            replans_before = counts.get("replans", 0)
+            for k in range(len(ref.t)):
+                q, qd = plant.measure()
+                start = time.perf_counter()
+                tau, _ = ctrl.track(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
+                latency[k] = time.perf_counter() - start
+                plant.step(tau)
+                tick += period
+                while time.perf_counter() < tick:  # the control period: wait for its start
+                    pass
+            replans = counts.get("replans", 0) - replans_before
+            late = counts.get("late", 0)
+            if worker is not None:
+                stop.set()
+                worker.join(timeout=10)
+            sys.setswitchinterval(switch)
+            us = latency[10:] * 1e6
+            rows.append({"mode": mode, "steps": len(us), "p50_us": float(np.percentile(us, 50)),
+                         "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
+                         "overruns": int(np.sum(us > period * 1e6)), "replans": int(replans), "late_replans": int(late)})
+    finally:
+        torch.set_num_threads(threads)
+        sys.setswitchinterval(switch)
+    for row in rows:
+        row["p99_vs_alone"] = row["p99_us"] / rows[0]["p99_us"]
     return rows
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -197,8 +198,17 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
     ctrl = scenario_controller(c.dyn, cfg, scenario, c.robot.timestep, seed, fhat=None if name == NO_PRIOR else c.net,
                                value_term=c.values.get(name))
     start = time.perf_counter()
-    record = run_episode(c.robot, c.dyn, c.reference(s), EpisodeSpec(scenario, seed, c.robot.timestep, cfg),
-                         controller=ctrl)
+    try:
+        record = run_episode(c.robot, c.dyn, c.reference(s), EpisodeSpec(scenario, seed, c.robot.timestep, cfg),
+                             controller=ctrl)
+    except PlantDivergedError:  # MuJoCo diverged under this controller: a failed episode, not a crash of the run
+        m = {**dict.fromkeys(("rms_mm", "max_mm", "final_rms_mm", "free_rms_mm", "worst_recovery_s"), math.inf),
+             **dict.fromkeys(("position_violation_steps", "speed_violation_steps"), 0),
+             **dict.fromkeys(("worst_position_excess_rad", "worst_speed_excess_rad_s", "saturation"), math.nan),
+             "recovery_s": [], "faults": 1, "diverged": True}
+        row = {"scenario": s.name, "trial": trial, "controller": name, **m,
+               "real_time_factor": s.duration / (time.perf_counter() - start), "success": False}
+        return row, None, None
     wall = time.perf_counter() - start
     m = episode_metrics(c.robot, c.dyn, scenario, record)
     row = {"scenario": s.name, "trial": trial, "controller": name, **m,

@@ -33,6 +33,8 @@ def plot_tracking_errors(path: Path, scenarios, curves: dict, lines) -> None:
     fig, axes = plt.subplots(rows, cols, figsize=(4.7 * cols, 3.3 * rows), squeeze=False)
     for ax, s in zip(axes.flat, scenarios):
         for label, style in lines:
+            if (s.name, label) not in curves:  # an episode that diverged has no curve
+                continue
             t, e = curves[(s.name, label)]
             ax.semilogy(t, np.maximum(e * 1e3, 1e-4), style, lw=0.9, label=label)
         for onset in s.onsets:

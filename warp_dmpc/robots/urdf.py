@@ -363,6 +363,7 @@ def _mjcf(path: Path, robot: ET.Element, links: dict, joints: list[_Joint], root
             body(c, depth + 1)
         lines.append(f"{pad}</body>")
 
+    lines.extend(f"    {geom}" for geom in _geometry(links[root], path, package_path, notes, meshes))  # the base
     for j in below.get(root, []):
         body(j, 2)
     moving = [j for j in chain if j.type != "fixed"]
