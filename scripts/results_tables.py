@@ -8,7 +8,8 @@
     python scripts/results_tables.py constraints ROBOT   # docs/results/constraints/ROBOT/metrics.json (g, h, i)
     python scripts/results_tables.py tune NAME           # docs/results/tune/NAME/tune.json (dmpc tune): before/after
     python scripts/results_tables.py check NAME          # docs/results/NAME/check.json (dmpc check --json)
-    python scripts/results_tables.py control [concurrent] # docs/results/bench_control.json (dmpc bench control --json)
+    python scripts/results_tables.py control [concurrent [NAME]]  # docs/results/NAME (dmpc bench control --json),
+                                                         # default bench_control.json
 
 The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
 against this script's output by tests/test_readme.py; `--write` rewrites them in README.md.
@@ -165,10 +166,10 @@ def check_table(name: str) -> str:
     return "\n".join(lines)
 
 
-def control_table(which: str = "step") -> str:
-    """`dmpc bench control`: the adaptive step against torch autograd, or (`concurrent`) the step at a
-    1 ms period beside the replanning planner."""
-    data = json.loads((DOCS / "bench_control.json").read_text())
+def control_table(which: str = "step", name: str = "bench_control.json") -> str:
+    """`dmpc bench control --json DOCS/NAME`: the adaptive step against torch autograd, or
+    (`concurrent`) the step at a 1 ms period beside the replanning planner."""
+    data = json.loads((DOCS / name).read_text())
     if which == "concurrent":
         lines = ["| planner | p50 us | p99 us | max us | p99 vs alone | steps over 1 ms | replans | late replans |",
                  "|---|---|---|---|---|---|---|---|"]

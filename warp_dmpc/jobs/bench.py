@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import warp as wp
 from mujoco import rollout as mj_rollout
+from threadpoolctl import threadpool_limits
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
 from warp_dmpc.control.cascade import CascadeConfig
@@ -256,7 +257,8 @@ def _planner_replans(robot: RobotModel, stage_refs: list, stop, period: float, c
 
 def _planner_process(robot_name: str, flange: str, stage_refs: list, stop, period: float, counts) -> None:
     torch.set_num_threads(1)
-    _planner_replans(RobotModel.from_mjcf(robot_name, flange=flange), stage_refs, stop, period, counts)
+    with threadpool_limits(limits=1):  # one core: numpy's BLAS would otherwise take the inner loop's too
+        _planner_replans(RobotModel.from_mjcf(robot_name, flange=flange), stage_refs, stop, period, counts)
 
 
 def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 6000, period: float = 0.001,
@@ -265,8 +267,10 @@ def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 60
     and while the cascade's planner replans concurrently every 10 ms: in a thread of this process
     (Python's GIL: at its default switch interval of 5 ms, and at 0.1 ms), and in a process of its
     own (no shared GIL). The question the real-time runtime's design rests on (issue 16): which
-    keeps the inner loop's p99 within 1.2x of the step alone. Each row: p50, p99, max in us, the
-    periods the step overran, the planner's replans and its late ones."""
+    keeps the inner loop's p99 within 1.2x of the step alone. Every BLAS runs on one thread (one
+    core each: measured, numpy's default of a thread per core let the planner's BLAS take the inner
+    loop's core, 7.6x at p99). Each row: p50, p99, max in us, the periods the step overran, the
+    planner's replans and its late ones."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     robot = as_robot(robot)
@@ -279,6 +283,7 @@ def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 60
                   for k in range(0, max(1, len(ref.t) - 31 * hold), hold)]
     switch = sys.getswitchinterval()
     rows = []
+    blas = threadpool_limits(limits=1)
     try:
         for mode in ("alone", "thread", "thread, switch 0.1 ms", "process"):
             counts: dict = {}
@@ -297,14 +302,16 @@ def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 60
                     sys.setswitchinterval(1e-4)
             if worker is not None:
                 worker.start()
-                time.sleep(3.0 if mode == "process" else 0.5)  # its imports and first solves
+                ready = time.perf_counter() + 120.0
+                while counts.get("replans", 0) < 5 and time.perf_counter() < ready:  # its imports, first solves
+                    time.sleep(0.05)
             ctrl = AdaptiveDynamicInversion(dyn)
             plant = Plant(robot, scenario.uncertainty, scenario.disturbances)
             plant.reset(ref.q[0], ref.qd[0])
             plant.schedule(len(ref.t))
             latency = np.zeros(len(ref.t))
             tick = time.perf_counter()
-            replans_before = counts.get("replans", 0)
+            replans_before, late_before = counts.get("replans", 0), counts.get("late", 0)
             for k in range(len(ref.t)):
                 q, qd = plant.measure()
                 start = time.perf_counter()
@@ -315,7 +322,7 @@ def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 60
                 while time.perf_counter() < tick:  # the control period: wait for its start
                     pass
             replans = counts.get("replans", 0) - replans_before
-            late = counts.get("late", 0)
+            late = counts.get("late", 0) - late_before
             if worker is not None:
                 stop.set()
                 worker.join(timeout=10)
@@ -325,6 +332,7 @@ def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 60
                          "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
                          "overruns": int(np.sum(us > period * 1e6)), "replans": int(replans), "late_replans": int(late)})
     finally:
+        blas.restore_original_limits()
         torch.set_num_threads(threads)
         sys.setswitchinterval(switch)
     for row in rows:
