@@ -28,6 +28,7 @@ ALLOWED = {
 # Function-level imports allowed, by module: (imported module prefix, why).
 INNER_IMPORTS_ALLOWED = {
     "warp_dmpc.jobs.generate": {"ray"},  # the optional `ray` extra
+    "warp_dmpc.jobs.evaluate": {"ray"},
     "warp_dmpc.jobs.video": {"mujoco", "imageio_ffmpeg"},  # MUJOCO_GL first; the optional `video` extra
     "warp_dmpc.datasets.store": {"zarr.storage", "warp_dmpc.datasets.transitions", "aiohttp"},  # fsspec, torch, aiohttp
     # only on use (an http(s) URL's timeouts)

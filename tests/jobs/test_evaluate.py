@@ -180,8 +180,8 @@ def test_wilson_interval_of_a_success_rate():
 
 @pytest.mark.slow
 def test_evaluate_with_workers_gives_the_rows_of_a_serial_run(tmp_path):
-    """Episodes are functions of their seeds: two worker processes give the rows of one process
-    (the timings aside), in the same order, and the report has the success intervals."""
+    """Episodes are functions of their seeds: two worker processes, and Ray tasks, give the rows of
+    one process (the timings aside), in the same order, and the report has the success intervals."""
     cfg = EvaluateConfig(robot="planar2", scenarios="a", controllers="adaptive,deep-mpc", trials=1, max_duration=0.3)
     serial = evaluate(cfg, tmp_path / "one")
     parallel = evaluate(cfg, tmp_path / "two", workers=2)
@@ -189,6 +189,10 @@ def test_evaluate_with_workers_gives_the_rows_of_a_serial_run(tmp_path):
     assert [{k: v for k, v in r.items() if k not in timing} for r in serial["rows"]] == \
         [{k: v for k, v in r.items() if k not in timing} for r in parallel["rows"]]
     assert "| all | deep-mpc | 2/2 | 34.2-100.0 % |" in (tmp_path / "two" / "report.md").read_text()
+    pytest.importorskip("ray")
+    on_ray = evaluate(cfg, tmp_path / "ray", ray_address="local")  # the same rows as Ray tasks
+    assert [{k: v for k, v in r.items() if k not in timing} for r in serial["rows"]] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in on_ray["rows"]]
 
 
 def test_an_episode_that_diverges_is_a_failed_row_not_a_crash(tmp_path, monkeypatch):

@@ -31,6 +31,7 @@ def evaluate(
     video: str = typer.Option(None, help="Render this scenario's nominal episode (the last controller) to an MP4."),
     out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
     workers: int = typer.Option(1, min=1, help="Processes running the episodes (the same rows for any number; the timings share the machine)."),
+    ray_address: str = typer.Option(None, help="Run the episodes on this Ray cluster ('local' starts one): the same rows."),
 ) -> None:
     """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
     if video is not None:
@@ -55,7 +56,7 @@ def evaluate(
         if not factors or not all(math.isfinite(f) and f > 0 for f in factors):
             raise DmpcError(f"--sweep: expected positive finite factors, got {sweep!r}")
     result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"),
-                 video=video, workers=workers)
+                 video=video, workers=workers, ray_address=ray_address)
     console.print((out / "report.md").read_text())
     for path in result["videos"]:
         console.print(f"video {path}")
@@ -80,6 +81,7 @@ def tune(
     max_duration: float = typer.Option(6.0, help="Cut every scenario to at most this many seconds."),
     seed: int = typer.Option(0, min=0, help="Seed of the search and of its episodes."),
     workers: int = typer.Option(1, min=1, help="Processes running each trial's episodes."),
+    ray_address: str = typer.Option(None, help="Run the episodes on this Ray cluster ('local' starts one)."),
     resume: bool = typer.Option(False, help="Continue the interrupted search in --out."),
     overwrite: bool = typer.Option(False, help="Start the search in --out over."),
     out: Path = typer.Option(Path("runs/tune"), "--out", "-o", help="Folder for study.db, tuned.toml, tune.json, tune.md."),
@@ -108,6 +110,7 @@ def tune(
         def on_episode(done, total):
             progress.update(held, completed=done, total=total, visible=True)
 
-        run(cfg, out, workers=workers, resume=resume, overwrite=overwrite, on_trial=on_trial, on_episode=on_episode)
+        run(cfg, out, workers=workers, resume=resume, overwrite=overwrite, on_trial=on_trial, on_episode=on_episode,
+            ray_address=ray_address)
     console.print((out / "tune.md").read_text())
     console.print(f"tuned gains: dmpc evaluate --config {out / 'tuned.toml'}")

@@ -34,7 +34,7 @@ from warp_dmpc.control.registry import EVALUATED, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.core.warp_init import init_warp_quietly
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.jobs.generate import die_with_parent
+from warp_dmpc.jobs.generate import connect_ray, die_with_parent
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
 from warp_dmpc.learn.checkpoint import checkpoint_flange
@@ -170,7 +170,7 @@ _REFERENCES: dict = {}  # per process: (robot, scenario) -> its joint reference
 CONTEXTS_KEPT = 8
 
 
-def _context(config: EvaluateConfig, checkpoint, fresh: bool = False) -> _Context:
+def evaluation_context(config: EvaluateConfig, checkpoint, fresh: bool = False) -> _Context:
     """The evaluation's context in this process, built once (`fresh`: built again, as each run of
     `evaluate` does in its own process: a checkpoint rewritten at the same path is read anew)."""
     key = (json.dumps(to_dict(config), sort_keys=True, default=str), None if checkpoint is None else str(checkpoint))
@@ -190,7 +190,7 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
     """One episode of the evaluation (scenario `index`, trial, controller `name`): (its row, its
     error curve for a nominal episode or None, its record when `keep_record`). A function of its
     arguments alone, so any process gives the same row."""
-    c = _context(config, checkpoint)
+    c = evaluation_context(config, checkpoint)
     s = c.scenarios[index]
     seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
     scenario = s if trial == 0 else Randomization().apply(s, np.random.default_rng(seed))
@@ -229,17 +229,20 @@ def _worker_start(parent: int, log_level: int) -> None:
 
 class EpisodePool:
     """Runs evaluation episodes (`_run_task`'s (scenario index, trial, controller, keep record)
-    tasks) in this process (workers = 1) or in spawned worker processes kept for the pool's life,
-    which die with their parent. The results are in the tasks' order, the same for any workers."""
+    tasks) in this process (workers = 1), in spawned worker processes kept for the pool's life,
+    which die with their parent, or as tasks on a Ray cluster (`ray_address`; 'local' starts one).
+    The results are in the tasks' order, the same for any of them."""
 
-    def __init__(self, workers: int = 1):
+    def __init__(self, workers: int = 1, ray_address: str | None = None):
         if workers < 1:
             raise ConfigError(f"workers: must be at least 1, got {workers}")
-        self.workers = workers
+        self.workers, self.ray_address = workers, ray_address
         self._pool = None
 
     def __enter__(self) -> "EpisodePool":
-        if self.workers > 1:
+        if self.ray_address:
+            connect_ray(self.ray_address)
+        elif self.workers > 1:
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                              initializer=_worker_start, initargs=(os.getpid(), wp.config.log_level))
         return self
@@ -251,6 +254,8 @@ class EpisodePool:
     def run(self, config: "EvaluateConfig", checkpoint, tasks: list, on_done=None) -> list:
         """The (row, curve, record) of every task; on_done(task) as each finishes."""
         results: list = [None] * len(tasks)
+        if self.ray_address:
+            return self._run_on_ray(config, checkpoint, tasks, on_done, results)
         if self._pool is None:
             for k, task in enumerate(tasks):
                 results[k] = _run_task(config, checkpoint, *task)
@@ -270,9 +275,30 @@ class EpisodePool:
             raise
         return results
 
+    @staticmethod
+    def _run_on_ray(config, checkpoint, tasks, on_done, results) -> list:
+        import ray
+
+        remote = ray.remote(_run_task)
+        refs = {remote.remote(config, None if checkpoint is None else str(checkpoint), *task): k
+                for k, task in enumerate(tasks)}
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                k = refs[ready[0]]
+                results[k] = ray.get(ready[0])
+                if on_done:
+                    on_done(tasks[k])
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref)
+            raise
+        return results
+
 
 def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", checkpoint=None, on_done=None,
-             video: str | None = None, workers: int = 1) -> dict:
+             video: str | None = None, workers: int = 1, ray_address: str | None = None) -> dict:
     """Run every (scenario, trial, controller) episode; write metrics.json, metrics.csv,
     tracking_error.png (the nominal episodes: the paper's Fig. 2) and report.md into `out`.
     video: a scenario name: its nominal episode under the last controller (the deep MPC by
@@ -282,7 +308,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     config.validate()
     if workers < 1:
         raise ConfigError(f"workers: must be at least 1, got {workers}")
-    c = _context(config, checkpoint, fresh=True)  # every check of the robot, checkpoint and scenarios, here
+    c = evaluation_context(config, checkpoint, fresh=True)  # every check of the robot, checkpoint and scenarios, here
     robot, configs, values, scenarios = c.robot, c.configs, c.values, c.scenarios
     if video is not None and video not in [s.name for s in scenarios]:
         raise ConfigError(f"--video: scenario {video!r} is not evaluated; expected one of "
@@ -292,7 +318,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     last = list(configs)[-1]
     tasks = [(i, trial, name, scenarios[i].name == video and trial == 0 and name == last)
              for i in range(len(scenarios)) for trial in range(config.trials + 1) for name in configs]
-    with EpisodePool(min(workers, len(tasks))) as pool:
+    with EpisodePool(min(workers, len(tasks)), ray_address) as pool:
         results = pool.run(config, checkpoint, tasks, None if on_done is None else
                            lambda task: on_done(scenarios[task[0]].name, task[1], task[2]))
     rows, curves, videos = [], {}, []
@@ -444,7 +470,7 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
     factor in turn (nominal episodes), until the episode fails (final-window RMS above
     SUCCESS_MM, or the plant diverges); writes sweep.json and sweep.md into `out`."""
     config.validate()
-    c = _context(config, checkpoint, fresh=True)
+    c = evaluation_context(config, checkpoint, fresh=True)
     robot, dyn, net, configs, values, scenarios = c.robot, c.dyn, c.net, c.configs, c.values, c.scenarios
     out = out_dir(out)
     rows = []

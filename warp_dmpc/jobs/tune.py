@@ -23,17 +23,21 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import optuna
+import tomli_w
 
 from warp_dmpc.control.registry import configure
 from warp_dmpc.core.atomic import atomic_write_text
 from warp_dmpc.core.config import ConfigError, to_dict
-from warp_dmpc.jobs.evaluate import LIMIT_STEPS, EpisodePool, EvaluateConfig, _context
+from warp_dmpc.jobs.evaluate import LIMIT_STEPS, EpisodePool, EvaluateConfig, evaluation_context
 from warp_dmpc.jobs.reporting import out_dir
 
 FAIL_MM = 1000.0  # the score of an episode that faulted, passed a limit or diverged
 FLOOR_MM = 1e-4  # errors below this count as this (numerical floor)
 STUDY = "study.db"
 HELD_OUT_SEED = 1_000_003  # added to the seed for the before/after episodes
+STARTUP_TRIALS = 9  # random trials before TPE models the scores; not a share of the budget, so that a
+# search resumed with a larger budget proposes what one started with it does
 
 
 @dataclass(frozen=True)
@@ -120,8 +124,6 @@ def _tasks(scenarios: int, name: str, trials) -> list:
 
 
 def _study(config: TuneConfig, out: Path, resume: bool, overwrite: bool):
-    import optuna
-
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     path = out / STUDY
     if path.exists() and not (resume or overwrite):
@@ -143,32 +145,28 @@ def _study(config: TuneConfig, out: Path, resume: bool, overwrite: bool):
 
 
 def _distributions(space) -> dict:
-    import optuna
-
     return {".".join(p.path): (optuna.distributions.CategoricalDistribution(p.choices) if p.choices else
                                optuna.distributions.FloatDistribution(p.low, p.high, log=p.log)) for p in space}
 
 
 def tune(config: TuneConfig, out="runs/tune", workers: int = 1, resume: bool = False, overwrite: bool = False,
-         on_trial=None, on_episode=None) -> dict:
+         on_trial=None, on_episode=None, ray_address: str | None = None) -> dict:
     """Search, write tuned.toml, tune.json and tune.md into `out`; the result as a dict.
     on_trial(done, budget, best score); on_episode(done, total) as each held-out episode finishes."""
-    import optuna
-
     config.validate()
     name = config.controller
     space = SPACES[configure(None)[name].kind]
     search = config.evaluation(config.seed, name)
-    n = len(_context(search, None, fresh=True).scenarios)  # every check of the robot and scenarios, first
+    n = len(evaluation_context(search, None, fresh=True).scenarios)  # every check of the robot and scenarios, first
     out = out_dir(out)
     study = _study(config, out, resume, overwrite)
     distributions = _distributions(space)
     complete = optuna.trial.TrialState.COMPLETE
-    with EpisodePool(workers) as pool:
+    with EpisodePool(workers, ray_address) as pool:
         done = len(study.get_trials(deepcopy=False, states=(complete,)))
         while done < config.budget:
             seed = int(np.random.SeedSequence([config.seed, done]).generate_state(1)[0])
-            study.sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=min(10, config.budget // 3 + 1))
+            study.sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=STARTUP_TRIALS)
             trial = study.ask(distributions)
             table = {name: nested(trial.params)}
             cfg = replace(search, controller=table)
@@ -208,8 +206,6 @@ def tune(config: TuneConfig, out="runs/tune", workers: int = 1, resume: bool = F
 
 def tuned_toml(config: TuneConfig, name: str, table: dict, score: float) -> str:
     """A config of `dmpc evaluate --config` with the tuned gains in [controller.NAME]."""
-    import tomli_w
-
     doc = {"robot": config.robot, **({"flange": config.flange} if config.flange else {}),
            **({"package_path": config.package_path} if config.package_path else {}),
            "scenarios": config.scenarios, "controllers": f"adaptive,{name}", "controller": {name: table}}
