@@ -81,3 +81,26 @@ def test_skipped_periods_are_counted_and_bad_stamps_refused(setup):
             ctrl.step(t, ref.q[3], ref.qd[3])
     with pytest.raises(ConfigError, match="dt"):
         TimedController(ctrl.controller, dt=0.0)
+
+
+@pytest.mark.parametrize("period", [0.001, 0.002])
+def test_the_deep_mpc_runs_at_a_1_and_a_2_ms_control_period_on_a_1_ms_plant(setup, period):
+    """libfranka's 1 ms and a UR e-series' 2 ms: the plant steps at its 1 ms through each period,
+    the MPC replans every dt_mpc = 10 ms (5 periods at 2 ms), and the arm follows the reference."""
+    robot, dyn, scenario, _ = setup
+    ref = joint_reference(robot, scenario.path, scenario.duration, period)
+    plant = Plant(robot, scenario.uncertainty, scenario.disturbances, dt_ctrl=period)
+    plant.reset(ref.q[0], ref.qd[0])
+    plant.schedule(ref.steps)
+    cascade = build_controller(dyn, preset("deep-mpc"), dt=period)
+    ctrl = TimedController(cascade, dt=period)
+    ctrl.reset(ref, t0=0.0)
+    for k in range(ref.steps):
+        plant.step(ctrl.step(k * period, *plant.measure()))
+    assert cascade.hold == round(0.01 / period) and cascade.summary()["replans"] == ref.steps // cascade.hold
+    assert np.abs(plant.q - ref.q[ref.steps - 1]).max() < 1e-3
+    with pytest.raises(ConfigError, match="multiple"):  # a dt_mpc that is no whole number of periods
+        build_controller(dyn, replace(preset("deep-mpc"), gauss_newton=replace(preset("deep-mpc").gauss_newton,
+                                                                             dt_mpc=0.005)), dt=0.002)
+    with pytest.raises(ConfigError, match="multiple of the plant step"):
+        Plant(robot, dt_ctrl=0.0015)
