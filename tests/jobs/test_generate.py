@@ -401,6 +401,14 @@ def _children(pid: int) -> list[int]:
     return found
 
 
+def _cmdline(pid: int) -> str:
+    """A process's command line; "" for one that ended since it was listed."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+    except OSError:
+        return ""
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -446,7 +454,7 @@ def test_workers_die_with_a_killed_generate_and_a_second_writer_is_refused(tmp_p
     proc = subprocess.Popen(_cli(*args, "--workers", "2"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline, workers, done = time.time() + 120, [], 0
     while time.time() < deadline and proc.poll() is None and (len(workers) < 2 or done < 1):
-        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")]
+        workers = [c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)]
         try:
             with open_dataset(out) as ds:
                 done = int((ds.status == DONE).sum())
