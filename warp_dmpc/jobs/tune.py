@@ -87,9 +87,9 @@ class TuneConfig:
             raise ConfigError(f"max_duration: must be a positive number of seconds, got {self.max_duration}")
         if self.seed < 0:
             raise ConfigError(f"seed: must be >= 0, got {self.seed}")
-        kind = configure(None).get(self.controller)
-        if kind is None or kind.kind not in SPACES:
-            tunable = [name for name, c in configure(None).items() if c.kind in SPACES]
+        presets = configure(None)
+        if self.controller not in presets or presets[self.controller].kind not in SPACES:
+            tunable = [name for name, c in presets.items() if c.kind in SPACES]
             raise ConfigError(f"controller: {self.controller!r} is not a tunable preset; expected one of "
                               f"{', '.join(tunable)}")
 
@@ -155,7 +155,8 @@ def tune(config: TuneConfig, out="runs/tune", workers: int = 1, resume: bool = F
     on_trial(done, budget, best score); on_episode(done, total) as each held-out episode finishes."""
     config.validate()
     name = config.controller
-    space = SPACES[configure(None)[name].kind]
+    kind = configure(None)[name].kind
+    space = SPACES[kind]
     search = config.evaluation(config.seed, name)
     n = len(evaluation_context(search, None, fresh=True).scenarios)  # every check of the robot and scenarios, first
     out = out_dir(out)
@@ -182,7 +183,7 @@ def tune(config: TuneConfig, out="runs/tune", workers: int = 1, resume: bool = F
         table = {name: nested(best.params)}
         tuned = f"{name}-tuned"
         held = config.evaluation(config.seed + HELD_OUT_SEED, f"adaptive,{name},{tuned}",
-                                 {tuned: {"kind": configure(None)[name].kind, **table[name]}})
+                                 {tuned: {"kind": kind, **table[name]}})
         held.validate()
         tasks = [t for c in ("adaptive", name, tuned) for t in _tasks(n, c, range(config.episodes + 1))]
         finished = []
