@@ -107,6 +107,7 @@ class AdaptiveDynamicInversion:
         self._point = PointEvaluation(dyn.model, 1, dyn.n, dyn.device)
         self._px, self._pqdd, self._ptau = (a.numpy()[0, 0] for a in (self._point.x, self._point.qdd, self._point.tau))
         self._mass = self._point.mass_matrix.numpy()[0]
+        self._point.warm_up()  # (a robot loop's first period would load the kernels otherwise)
         arrays = {name: wp.zeros((1, size), dtype=wp.float64) for name, size in
                   (("x", 2 * n), ("x_hat", 2 * n), ("qdd", n), ("f_hat", n), ("x_hat_next", 2 * n))}
         gain = wp.array(np.concatenate([np.full(n, o.gain_q), np.full(n, o.gain_qd)]), dtype=wp.float64)

@@ -26,16 +26,16 @@ import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from warp_dmpc.control.base import StepInfo, check_reference_step
-from warp_dmpc.control.plan_following import FollowedPlan, knot_velocities, reference_at, stage_reference
+from warp_dmpc.control.plan_following import FollowedPlan
+from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
 from warp_dmpc.core.config import ConfigError, multiple_of
-from warp_dmpc.core.errors import NonFiniteError
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
 from warp_dmpc.planning.ilqr import GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPIConfig
-from warp_dmpc.planning.registry import PLANNERS, build_planner
+from warp_dmpc.planning.registry import PLANNERS, TORQUE_BOUND_PLANNERS, build_planner
 
 
 @dataclass(frozen=True)
@@ -163,85 +163,89 @@ class CascadeController:
         self.dyn, self.config, self.n = dyn, config, robot.n
         self.inner = AdaptiveDynamicInversion(dyn, config.inner, dt=self.dt, seed=seed, fhat=fhat)
         net = self.inner.net if (config.learned_plan and config.inner.adapt) else None
-        self.planner = build_planner(config.planner, dyn, config.cost, config.planner_settings, net=net, dt_ctrl=self.dt,
-                                     value_term=value_term)
+        self.worker = self._start_planner(dyn, net, value_term)
         self.reference: JointReference | None = None
         self.stats = CascadeStats()
         # only a plan without f_hat in its model, on a planner with hard torque bounds, and an inner loop that learns
         self._learned_budget = (config.torque_budget == "learned" and net is None and config.inner.adapt
-                                and hasattr(self.planner, "set_torque_offset"))
+                                and config.planner in TORQUE_BOUND_PLANNERS)
+
+    def _start_planner(self, dyn: ArmDynamics, net, value_term):
+        """What answers the plan requests: here a worker called within `step` (simulated time)."""
+        c = self.config
+        self.planner = build_planner(c.planner, dyn, c.cost, c.planner_settings, net=net, dt_ctrl=self.dt,
+                                     value_term=value_term)
+        return PlannerWorker(self.planner, c, self.dt)
 
     def reset(self, reference: JointReference) -> None:
         """A new episode along `reference` (at the control step): planner and observer restart,
         the network keeps what it learned."""
         self.reference = check_reference_step(reference, self.dt)
-        self.planner.reset(reference.q[0])
-        if self._learned_budget:
-            self.planner.set_torque_offset(np.zeros(self.n))
+        self.worker.reset(reference)
         self.inner.reset()
         self.stats = CascadeStats()
         self._plan: FollowedPlan | None = None  # the last good plan
         self._next_replan = 0
         self._f_hat_sum, self._f_hat_steps = np.zeros(self.n), 0  # the inner loop's f_hat since the last replan
 
-    def _stage_reference(self, k: int) -> np.ndarray:
-        c = self.config
-        return stage_reference(self.reference, k, self.hold, c.horizon, c.dt_mpc, c.euler_velocities)
-
     def _tube_distance(self, d: np.ndarray) -> float:
         return float(p_norm(d, terminal_metric(self.config.cost)))
 
-    def _replan(self, k: int, x: np.ndarray) -> None:
-        clock = time.perf_counter()
+    def _request(self, k: int, x: np.ndarray, ahead: int = 0) -> PlanRequest:
+        """What the planner is asked at control step k from the measurement x: a plan that starts
+        `ahead` steps later (a planner in its own process plans for the step its plan will be
+        needed at, from the followed plan's state there) or, when x has left the tube or there is
+        no plan to follow yet, one from x itself at step k."""
         st = self.stats
-        self._next_replan = k + self.hold  # whatever happens, the next try is a stage later
-        start = x
+        start, step = x, k
         r = self.reference
         accel = r.qdd[min(k, len(r.t) - 1)]
         if self._plan is not None and self.config.replan_from == "desired":
-            q_d, qd_d, qdd_d = self._plan.desired(k)
-            z = np.concatenate([q_d, qd_d])  # on time: the plan's own next state
-            distance = self._tube_distance(x - z)
+            distance = self._tube_distance(x - np.concatenate(self._desired(k)[:2]))
             st.tube.append(distance)
             if distance <= self.config.reset_radius:
-                start, accel = z, qdd_d
+                q_d, qd_d, qdd_d = self._desired(k + ahead)
+                start, accel, step = np.concatenate([q_d, qd_d]), qdd_d, k + ahead  # the plan's own state there
             else:
                 st.resets += 1
         speed = start[self.n:].copy()  # x_d's knot 0: the start's own (instantaneous) speed
         if self.config.euler_velocities:  # the model's speed at the start: the mean over the step before
             start = np.concatenate([start[: self.n], speed - 0.5 * self.config.dt_mpc * accel])
-        # the states the planner's model may be expanded about: the last plan, shifted a stage
-        self.planner.expand_about(np.tile(start, (self.config.horizon + 1, 1)) if self._plan is None
-                                  else self._plan.shifted())
+        offset = None
         if self._learned_budget and self._f_hat_steps:  # the torque the inner loop adds for f_hat, held over
             # the horizon: its mean over the last stage (the sign law's estimate chatters step to step)
             mass = self.dyn.mass_matrix(start[None, : self.n])[0]
-            self.planner.set_torque_offset(-mass @ (self._f_hat_sum / self._f_hat_steps))
+            offset = -mass @ (self._f_hat_sum / self._f_hat_steps)
             self._f_hat_sum[:], self._f_hat_steps = 0.0, 0
-        stages = self._stage_reference(k)
-        try:
-            result = self.planner.solve(start, stages)
-        except NonFiniteError:  # a plan that overflowed before the solver could flag it: a fault as any
-            result = None
-        st.solve_seconds.append(time.perf_counter() - clock)
-        if result is None or result.fault or not np.all(np.isfinite(result.plan)):
+        return PlanRequest(step, start, speed, offset)
+
+    def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, qd_d, qdd_d) the inner loop is to follow at step k."""
+        return self._plan.desired(k)
+
+    def _accept(self, reply: PlanReply) -> bool:
+        """Follow the plan of `reply` from its start step on, or (a fault) keep the last good plan."""
+        st = self.stats
+        if reply.plan is None:
             st.faults += 1
-            # restart the planner; the inner loop follows the last good plan meanwhile
-            try:
-                self.planner.reset(self.reference.q[min(k, len(self.reference.t) - 1)])
-            except ConfigError:  # a reference beyond a constraint: the planner restarted itself on the fault
-                pass
-            return
-        st.violation.append(result.violation)
-        st.terminal_violation.append(result.terminal_violation)
-        st.cost.append(result.cost)
-        st.iterations.append(result.iterations)
-        st.stationarity.append(result.stationarity)
-        euler = self.config.euler_velocities
-        self._plan = FollowedPlan(k, result.plan.copy(), knot_velocities(result.plan, speed, euler), self.dt,
-                                  self.config.dt_mpc, reference=r, reference_states=stages,
-                                  reference_velocity=knot_velocities(stages, reference_at(r, k)[1], euler),
-                                  euler=euler)
+            return False
+        st.violation.append(reply.violation)
+        st.terminal_violation.append(reply.terminal_violation)
+        st.cost.append(reply.cost)
+        st.iterations.append(reply.iterations)
+        st.stationarity.append(reply.stationarity)
+        self._plan = FollowedPlan(reply.step, reply.plan, reply.knot_velocity, self.dt, self.config.dt_mpc,
+                                  reference=self.reference, reference_states=reply.stages,
+                                  reference_velocity=reply.reference_velocity, euler=self.config.euler_velocities)
+        return True
+
+    def _replan(self, k: int, x: np.ndarray) -> None:
+        clock = time.perf_counter()
+        self._next_replan = k + self.hold  # whatever happens, the next try is a stage later
+        request = self._request(k, x)
+        reply = self.worker.solve(request)
+        self.stats.solve_seconds.append(time.perf_counter() - clock)
+        self._accept(reply)
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
         """The torque of control step k from the measurement (q, qd)."""
@@ -254,7 +258,7 @@ class CascadeController:
             r = self.reference
             out = self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
         else:
-            out = self.inner.track(q, qd, *self._plan.desired(k))
+            out = self.inner.track(q, qd, *self._desired(k))
         if self._learned_budget:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1

@@ -89,23 +89,34 @@ def midpoint_segments(knots: np.ndarray, knot_velocity: np.ndarray, h: float, s:
     limits the plan keeps. It meets each knot position up to h/8 (m_{i-1} - 2 m_i + m_{i+1}) summed
     since the start (a lag behind a plan that brakes, none at a steady speed); a motion of constant
     acceleration it reproduces exactly."""
-    steps = len(knots) - 1
-    s = min(max(s, 0.0), steps * h)
-    i = min(int(np.floor(s / h + 1e-9)), steps - 1)
-    u = s - i * h
-    means = (knots[1:] - knots[:-1]) / h  # [N, n]
-    start = knot_velocity[: i + 1]  # each step's speed at its start; the end speed of step j is start[j + 1]
-    ends = knot_velocity[1: i + 2]
-    # the path's lead over each knot: what each step's two ramps cover beyond h m_j
-    lead = (0.25 * h * (start[:i] + ends[:i]) - 0.5 * h * means[:i]).sum(axis=0)
-    v0, m, v1 = knot_velocity[i], means[i], knot_velocity[i + 1]
-    half = 0.5 * h
-    if u <= half:
-        q = knots[i] + lead + v0 * u + (m - v0) * u * u / h
-        return q, v0 + (m - v0) * (u / half), (m - v0) / half
-    w = u - half
-    q = knots[i] + lead + 0.25 * h * (v0 + m) + m * w + (v1 - m) * w * w / h
-    return q, m + (v1 - m) * (w / half), (v1 - m) / half
+    return MidpointPath(knots, knot_velocity, h).at(s)
+
+
+class MidpointPath:
+    """`midpoint_segments` through fixed knots, its step means and leads computed once: each
+    `at(s)` costs a few vector operations (the inner loop evaluates its x_d every control step)."""
+
+    def __init__(self, knots: np.ndarray, knot_velocity: np.ndarray, h: float):
+        self.knots, self.knot_velocity, self.h = knots, knot_velocity, h
+        self.means = (knots[1:] - knots[:-1]) / h  # [N, n]
+        # the path's lead over knot i: what the two ramps of each step before it cover beyond h m_j
+        per_step = 0.25 * h * (knot_velocity[:-1] + knot_velocity[1:]) - 0.5 * h * self.means
+        self.leads = np.concatenate([np.zeros((1, knots.shape[1])), np.cumsum(per_step, axis=0)])
+
+    def at(self, s: float):
+        h = self.h
+        steps = len(self.knots) - 1
+        s = min(max(s, 0.0), steps * h)
+        i = min(int(np.floor(s / h + 1e-9)), steps - 1)
+        u = s - i * h
+        v0, m, v1 = self.knot_velocity[i], self.means[i], self.knot_velocity[i + 1]
+        base = self.knots[i] + self.leads[i]
+        half = 0.5 * h
+        if u <= half:
+            return base + v0 * u + (m - v0) * u * u / h, v0 + (m - v0) * (u / half), (m - v0) / half
+        w = u - half
+        return (base + 0.25 * h * (v0 + m) + m * w + (v1 - m) * w * w / h, m + (v1 - m) * (w / half),
+                (v1 - m) / half)
 
 
 @dataclass(frozen=True)
@@ -129,23 +140,65 @@ class FollowedPlan:
     reference_velocity: np.ndarray | None = None
     euler: bool = False  # the plan's speeds in the Euler sense: x_d along `midpoint_segments`, else Hermite cubics
 
+    def __post_init__(self):
+        n = self.states.shape[1] // 2
+        knots, speeds = self.states[:, :n], self.knot_velocity
+        if self.reference is not None:  # the plan's deviation from the reference
+            knots, speeds = knots - self.reference_states[:, :n], speeds - self.reference_velocity
+        object.__setattr__(self, "_segments", (knots, speeds))
+        object.__setattr__(self, "_path", MidpointPath(knots, speeds, self.dt_mpc) if self.euler else None)
+
     def desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) at control step k along the plan's segments (or those of its deviation
         from the reference): Hermite cubics that meet the plan's positions and knot speeds, or
         (`euler`) `midpoint_segments`. Either way x_d is continuous across stages and replans, and
         an on-time replan's start is the plan's own next state. Past the plan's end it holds the
         last state (deviation)."""
-        n = self.states.shape[1] // 2
         s = (k - self.start_step) * self.dt
-        segments = midpoint_segments if self.euler else hermite
+        d = self._path.at(s) if self.euler else hermite(*self._segments, self.dt_mpc, s)
         if self.reference is None:
-            return segments(self.states[:, :n], self.knot_velocity, self.dt_mpc, s)
-        dq, dqd, dqdd = segments(self.states[:, :n] - self.reference_states[:, :n],
-                                self.knot_velocity - self.reference_velocity, self.dt_mpc, s)
+            return d
         q, qd, qdd = reference_at(self.reference, k)
-        return q + dq, qd + dqd, qdd + dqdd
+        return q + d[0], qd + d[1], qdd + d[2]
 
-    def shifted(self) -> np.ndarray:
-        """[N+1, 2n] the plan's states a stage on (the last one repeated): where the next solve's
-        model may be expanded."""
-        return np.vstack([self.states[1:], self.states[-1:]])
+    @property
+    def end_step(self) -> int:
+        """The last control step the plan reaches (its last stage)."""
+        return self.start_step + int(round((len(self.states) - 1) * self.dt_mpc / self.dt))
+
+
+@dataclass(frozen=True)
+class Braking:
+    """x_d of a controlled stop begun at control step `start_step` from (q0, qd0): each joint
+    decelerates uniformly to rest (at `deceleration` [n] rad/s^2, each joint's own), then holds
+    there. The real-time runtime's fallback once no plan is left to follow (control/realtime.py)."""
+
+    start_step: int
+    q0: np.ndarray
+    qd0: np.ndarray
+    deceleration: np.ndarray
+    dt: float
+
+    @classmethod
+    def within(cls, start_step: int, q0, qd0, deceleration: float, joint_range: np.ndarray, dt: float) -> "Braking":
+        """A stop at `deceleration`, or harder on a joint whose range ends sooner than its stopping
+        distance, so that every joint comes to rest inside its range."""
+        q0, qd0 = np.asarray(q0, dtype=np.float64), np.asarray(qd0, dtype=np.float64)
+        room = np.where(qd0 > 0, joint_range[:, 1] - q0, q0 - joint_range[:, 0])
+        room = np.maximum(room, 1e-3)  # already at (or past) the edge: stop within a milliradian
+        decel = np.maximum(deceleration, qd0**2 / (2 * room))
+        return cls(start_step, q0.copy(), qd0.copy(), decel, dt)
+
+    @property
+    def rest(self) -> np.ndarray:
+        """[n] where each joint comes to rest."""
+        return self.q0 + np.sign(self.qd0) * self.qd0**2 / (2 * self.deceleration)
+
+    def desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, qd_d, qdd_d) at control step k (before the start: the start)."""
+        t = max(k - self.start_step, 0) * self.dt
+        stop_time = np.abs(self.qd0) / self.deceleration
+        tc = np.minimum(t, stop_time)
+        a = -np.sign(self.qd0) * self.deceleration
+        braking = t < stop_time
+        return self.q0 + self.qd0 * tc + 0.5 * a * tc**2, np.where(braking, self.qd0 + a * tc, 0.0), np.where(braking, a, 0.0)

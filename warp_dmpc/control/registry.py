@@ -16,6 +16,7 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import Controller
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
 from warp_dmpc.control.computed_torque import ComputedTorque, ComputedTorqueConfig
+from warp_dmpc.control.realtime import AsyncCascadeController
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.nets.fhat import NetworkConfig
@@ -33,18 +34,20 @@ class Kind:
     """How a config of one kind becomes a controller."""
 
     config: type
-    build: Callable[..., Controller]  # (dyn, config, dt, seed, fhat, value_term) -> Controller
+    build: Callable[..., Controller]  # (dyn, config, dt, seed, fhat, value_term, asynchronous) -> Controller
 
 
-def _computed_torque(dyn, config, dt, seed, fhat, value_term) -> Controller:
+def _computed_torque(dyn, config, dt, seed, fhat, value_term, asynchronous) -> Controller:
     return ComputedTorque(dyn, config, dt=dt, seed=seed)  # no learned model to start from
 
 
-def _adaptive(dyn, config, dt, seed, fhat, value_term) -> Controller:
+def _adaptive(dyn, config, dt, seed, fhat, value_term, asynchronous) -> Controller:
     return AdaptiveDynamicInversion(dyn, config, dt=dt, seed=seed, fhat=fhat)
 
 
-def _cascade(dyn, config, dt, seed, fhat, value_term) -> Controller:
+def _cascade(dyn, config, dt, seed, fhat, value_term, asynchronous) -> Controller:
+    if asynchronous:
+        return AsyncCascadeController(dyn, config, dt=dt, seed=seed, value_term=value_term, fhat=fhat)
     return CascadeController(dyn, config, dt=dt, seed=seed, value_term=value_term, fhat=fhat)
 
 
@@ -56,14 +59,15 @@ KINDS: dict[str, Kind] = {
 
 
 def build_controller(dyn: ArmDynamics, config: ControllerConfig, dt: float, seed: int = 0, fhat=None,
-                     value_term=None) -> Controller:
+                     value_term=None, asynchronous: bool = False) -> Controller:
     """The controller a config describes, seeded. fhat: a trained f_hat every adaptive network
     starts from (and falls back to) instead of zero; value_term: a trained V_hat for a cascade's
-    gradient planner."""
+    gradient planner; asynchronous: a cascade's planner in a process of its own (the real-time
+    runtime, control/realtime.py; call the controller's close() when done)."""
     kind = getattr(config, "kind", None)
     if kind not in KINDS:
         raise ConfigError(f"controller: unknown kind {kind!r}; expected one of {', '.join(KINDS)}")
-    return KINDS[kind].build(dyn, config, dt, seed, fhat, value_term)
+    return KINDS[kind].build(dyn, config, dt, seed, fhat, value_term, asynchronous)
 
 
 def with_constraints(config: ControllerConfig, constraints) -> ControllerConfig:

@@ -2,18 +2,20 @@
 control period, as a torque-controlled driver delivers its measurements (libfranka at 1 ms, a UR
 e-series through RTDE at 2 ms).
 
-    ctrl = TimedController(build_controller(dyn, config, dt=0.001), dt=0.001)
+    ctrl = TimedController(build_controller(dyn, config, dt=0.001, asynchronous=True), dt=0.001)
     ctrl.reset(reference, t0=driver.time())
     while running:
         t, q, qd = driver.read()
         driver.write(ctrl.step(t, q, qd))
+        ctrl.after_step()  # the planner's hand-over, in the period's slack (optional)
 
 A time stamp is mapped to the nearest control step k = round((t - t0) / dt) of the reference; a
 stamp within `tolerance` periods of it is taken as that step (a driver's clock jitters). A step
 that skips periods is counted in `missed` (the controller then goes on from the step it is given),
 a stamp that is not later than the last one, or far from any step, is refused. Past the
-reference's end the last point is held. The controller inside still replans within its step:
-today the inner loop waits for the planner every tenth period (README: the real-time runtime).
+reference's end the last point is held. With `asynchronous=True` a cascade's planner runs in a
+process of its own and no step waits for it (control/realtime.py); without, every tenth step
+replans within the step.
 """
 
 from __future__ import annotations
@@ -67,3 +69,10 @@ class TimedController:
             self.held += 1
         tau, _ = self.controller.step(min(k, self.last), q, qd)
         return tau
+
+    def after_step(self) -> None:
+        """The work of the last step its torque did not wait for (a real-time cascade's plan
+        hand-over); call it once the torque is written. Nothing for other controllers."""
+        after = getattr(self.controller, "after_step", None)
+        if after is not None:
+            after()

@@ -36,3 +36,19 @@ class JointReference:
     def steps(self) -> int:
         """The episode's length in control steps (the preview excluded)."""
         return len(self.t) if self.episode_steps is None else self.episode_steps
+
+    def paused(self, at: int, steps: int) -> "JointReference":
+        """This reference with the task paused at sample `at` for `steps` samples (the point held at
+        rest), the rest of it coming that much later; the episode's length unchanged. What a
+        controller follows after a hold (control/realtime.py)."""
+        at = min(max(at, 0), len(self.t) - 1)
+
+        def held(a, zero=False):
+            still = np.zeros_like(a[at: at + 1]) if zero else a[at: at + 1]
+            return np.concatenate([a[:at], np.repeat(still, steps, axis=0), a[at:]])
+
+        dt = self.t[1] - self.t[0] if len(self.t) > 1 else 0.0
+        rot = self.flange_rot if self.flange_rot.ndim == 2 else held(self.flange_rot)
+        return JointReference(self.t[0] + dt * np.arange(len(self.t) + steps), held(self.q), held(self.qd, True),
+                              held(self.qdd, True), held(self.flange_pos), rot, held(self.flange_vel, True),
+                              held(self.flange_acc, True), self.task, self.stats, self.episode_steps)

@@ -165,6 +165,14 @@ class PointEvaluation:
             self._recorded[name] = wp.launch(kernel, dim or self.K, inputs, device=self.device, record_cmd=True)
         self._recorded[name].launch()
 
+    def warm_up(self) -> None:
+        """Load and record every launch now (at q = 0): the first launch of a module hashes and loads
+        it, about 10 ms on the CPU, which a control loop's first period must not pay."""
+        self.launch_kinematics()
+        self.launch_mass_matrix()
+        self.launch_inverse_dynamics()
+        self.launch_forward_dynamics()
+
     def launch_forward_dynamics(self) -> None:
         self._launch("fd", kern.forward_dynamics_kernel, [self.model, self.x, self.tau, self.wrench, self.ws, self.qdd])
 

@@ -32,9 +32,10 @@ import warp as wp
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
+from warp_dmpc.core.processes import die_with_parent
 from warp_dmpc.core.warp_init import init_warp_quietly
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.jobs.generate import connect_ray, die_with_parent
+from warp_dmpc.jobs.generate import connect_ray
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
 from warp_dmpc.learn.checkpoint import checkpoint_flange

@@ -10,13 +10,10 @@ worker processes write their episodes into the same store concurrently.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import fcntl
 import multiprocessing as mp
 import os
-import signal
 import socket
-import sys
 import time
 import zlib
 from collections.abc import Callable
@@ -34,6 +31,7 @@ from warp_dmpc.control.registry import ControllerConfig
 from warp_dmpc.core import atomic
 from warp_dmpc.core.config import ConfigError, check_positive, join_key, to_dict
 from warp_dmpc.core.errors import DmpcError
+from warp_dmpc.core.processes import die_with_parent
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.datasets import DONE, FAILED, DatasetWriter, config_sha256, open_dataset
 from warp_dmpc.datasets.store import check_replaceable
@@ -202,16 +200,6 @@ def _run_and_write(p: Plan, dyn: ArmDynamics, writer: DatasetWriter, index: int)
         writer.mark_failed(index, str(exc))
         return
     writer.write_episode(index, {k: v.astype(np.float32) for k, v in record.items()})
-
-
-def die_with_parent(parent: int) -> None:
-    """A worker's initializer: the kernel kills it when the generate that started it dies (Linux's
-    PR_SET_PDEATHSIG), so a killed run leaves no worker writing on."""
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() != parent:  # the parent died before the line above
-        os._exit(1)
 
 
 def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers: int, on_done) -> None:

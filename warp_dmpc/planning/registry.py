@@ -37,6 +37,7 @@ def _mppi(dyn, cost: CostConfig, settings: MPPIConfig, net, dt_ctrl, value_term)
 
 
 TASK_CONSTRAINT_PLANNERS = ("sqp", "ilqr")  # the planners that keep task-space constraints
+TORQUE_BOUND_PLANNERS = ("sqp", "ilqr")  # hard torque bounds, which an offset (set_torque_offset) shifts
 
 # name -> (the type of its settings, builder(dyn, cost, settings, net, dt_ctrl, value_term))
 PLANNERS: dict[str, tuple[type, Callable[..., Planner]]] = {

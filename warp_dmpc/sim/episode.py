@@ -1,7 +1,8 @@
 """The closed loop: a controller on the plant over a scenario, recorded step by step.
 
-generate, train and evaluate all run episodes through `run_episode`. This is the only module where
-the plant and a controller meet.
+generate, train and evaluate all run episodes through `run_episode` (simulated time); sim/realtime.py
+runs the same loop paced by the wall clock. These are the only two modules where the plant and a
+controller meet.
 """
 
 from __future__ import annotations
@@ -85,6 +86,15 @@ def run_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, 
         rec["tau"][k] = tau
         rec["tau_applied"][k], rec["qdd"][k] = plant.step(tau)
 
+    return finish_record(rec, robot, dyn, reference, wrench)
+
+
+def finish_record(rec: dict[str, np.ndarray], robot: RobotModel, dyn: ArmDynamics, reference: JointReference,
+                  wrench: np.ndarray) -> dict[str, np.ndarray]:
+    """An episode's record completed from what its loop recorded (q, qd, the measurements, tau,
+    tau_applied, qdd, fault, payload_mass) and the wrenches per control step [T, n, 6]: the
+    reference, the saturation, and what the nominal model says of the motion."""
+    steps, n = len(rec["q"]), robot.n
     rec["saturated"][:] = np.any(np.abs(rec["tau"]) >= robot.torque_limit - 1e-9, axis=1)
     rec["t"][:] = reference.t[:steps]
     rec["wrench"][:] = wrench

@@ -1,0 +1,225 @@
+"""The real-time runtime: the cascade's planner in a process of its own, on the wall clock.
+
+The UR5e on scenario a at its 1 ms control period (and at 2 ms), the plant advancing with real
+time (sim/realtime.py): tracking against the simulated-time run, and what the inner loop does when
+plans come late (a 200 ms stall), run out (a stall past the plan's horizon), or never come again
+(a crashed or a silent planner). Deadline counts are bounded loosely (the CI machine is shared);
+the committed runs give the figures (docs/results/realtime).
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from warp_dmpc.control.planner_worker import PlanReply, PlanRequest
+from warp_dmpc.control.realtime import AsyncCascadeController, RuntimeConfig
+from warp_dmpc.control.registry import preset
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.robots import RobotModel
+from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
+from warp_dmpc.sim.metrics import episode_metrics
+from warp_dmpc.sim.paths import PREVIEW, joint_reference
+from warp_dmpc.sim.plant import Plant
+from warp_dmpc.sim.realtime import RealtimeConfig, run_realtime_episode
+from warp_dmpc.sim.scenarios import load_scenarios
+
+DURATION = 2.0
+
+
+@pytest.fixture(scope="module")
+def arm():
+    robot = RobotModel.from_mjcf("ur5e")
+    scenario = replace(load_scenarios("a", robot)[0], duration=DURATION)
+    ref = joint_reference(robot, scenario.path, DURATION, robot.timestep, preview=PREVIEW)
+    return robot, ArmDynamics(robot), scenario, ref
+
+
+@pytest.fixture(scope="module")
+def runtime(arm):
+    """One deep MPC with its planner process, reset for each episode (the process is kept)."""
+    robot, dyn, scenario, _ = arm
+    with AsyncCascadeController(dyn, preset("deep-mpc"), robot.timestep) as ctrl:
+        yield ctrl
+
+
+@pytest.fixture(scope="module")
+def simulated(arm):
+    """The same episode in simulated time (the planner within the step): the tracking to match."""
+    robot, dyn, scenario, ref = arm
+    record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, 0, robot.timestep, preset("deep-mpc")))
+    return episode_metrics(robot, dyn, scenario, record)
+
+
+def _spec(arm, name="deep-mpc", dt=None):
+    robot, _, scenario, _ = arm
+    return EpisodeSpec(scenario, 0, robot.timestep if dt is None else dt, preset(name))
+
+
+def test_requests_and_replies_cross_the_pipe_as_they_were():
+    n, horizon = 6, 30
+    rng = np.random.default_rng(0)
+    request = PlanRequest(40, rng.normal(size=2 * n), rng.normal(size=n), rng.normal(size=n), stall=0.2)
+    episode, back = PlanRequest.unpack(request.pack(7), n)
+    assert episode == 7 and back.step == 40 and back.stall == 0.2
+    for field in ("start", "speed", "torque_offset"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(request, field))
+    assert PlanRequest.unpack(replace(request, torque_offset=None).pack(7), n)[1].torque_offset is None
+    arrays = [rng.normal(size=shape) for shape in ((horizon + 1, 2 * n), (horizon + 1, n)) * 2]
+    reply = PlanReply(50, *arrays, violation=-0.5, terminal_violation=0.1, cost=3.0, iterations=1,
+                      stationarity=1e-3, seconds=0.004)
+    episode, back = PlanReply.unpack(reply.pack(7), n, horizon)
+    assert episode == 7 and back.step == 50 and back.iterations == 1 and back.seconds == 0.004
+    for field in ("plan", "knot_velocity", "stages", "reference_velocity"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(reply, field))
+    fault = PlanReply.unpack(PlanReply(50, None, seconds=0.01).pack(7), n, horizon)[1]
+    assert fault.plan is None and fault.seconds == 0.01
+
+
+def test_on_the_wall_clock_the_inner_loop_tracks_as_in_simulated_time(arm, runtime, simulated):
+    robot, dyn, scenario, ref = arm
+    record, deadlines = run_realtime_episode(robot, dyn, ref, _spec(arm), controller=runtime)
+    m, stats = episode_metrics(robot, dyn, scenario, record), runtime.summary()
+    assert m["final_rms_mm"] < 1.2 * simulated["final_rms_mm"] + 0.01  # (mm: within 1.2x, or 10 um)
+    assert m["rms_mm"] < 1.2 * simulated["rms_mm"] + 0.01
+    assert deadlines["missed_deadlines"] <= 0.02 * deadlines["periods"]
+    assert stats["replans"] >= 0.9 * DURATION / 0.01 and stats["holds"] == 0 and stats["safe_stop"] == ""
+    assert stats["plan_latency_p50_ms"] < 10.0  # a plan comes within the stage it was asked a stage ahead for
+
+
+def test_a_200_ms_planner_stall_keeps_the_arm_in_its_tube(arm, runtime, simulated):
+    """The inner loop follows the previous plan (0.3 s long) through the stall: no hold, no tube
+    reset, no limit crossed, the tracking as without the stall."""
+    robot, dyn, scenario, ref = arm
+    record, _ = run_realtime_episode(robot, dyn, ref, _spec(arm), RealtimeConfig(stall_at=0.5, stall=0.2),
+                                     controller=runtime)
+    m, stats = episode_metrics(robot, dyn, scenario, record), runtime.summary()
+    assert stats["previous_plan_steps"] >= 150 and stats["late_plans"] >= 1  # the stall was seen
+    assert stats["plan_latency_max_ms"] >= 200.0
+    assert stats["holds"] == 0 and stats["tube_resets"] == 0 and stats["safe_stop"] == ""
+    assert m["position_violation_steps"] == 0 and m["speed_violation_steps"] == 0
+    assert m["rms_mm"] < 1.5 * simulated["rms_mm"] + 0.01
+
+
+def test_a_stall_past_the_plans_horizon_holds_then_the_planner_takes_over_again(arm, runtime):
+    robot, dyn, scenario, ref = arm
+    record, _ = run_realtime_episode(robot, dyn, ref, _spec(arm), RealtimeConfig(stall_at=0.4, stall=0.6),
+                                     controller=runtime)
+    stats = runtime.summary()
+    assert stats["holds"] >= 1 and 0 < stats["hold_steps"] < 600 and stats["safe_stop"] == ""
+    assert stats["replans"] >= 0.5 * DURATION / 0.01  # plans again after the stall
+    m = episode_metrics(robot, dyn, scenario, record)
+    assert m["position_violation_steps"] == 0 and m["speed_violation_steps"] == 0
+    assert np.all(np.abs(record["tau"]) <= robot.torque_limit + 1e-9)
+
+
+def _simulated_loop(robot, scenario, ref, ctrl, steps, on_step=None):
+    """A plain (unpaced) loop of ctrl on the plant: (q, qd) at its end and the torques."""
+    plant = Plant(robot, scenario.uncertainty, scenario.disturbances, robot.timestep)
+    plant.reset(ref.q[0], ref.qd[0])
+    plant.schedule(steps)
+    ctrl.reset(ref)
+    torques = []
+    for k in range(steps):
+        if on_step is not None:
+            on_step(k)
+        tau, _ = ctrl.step(k, *plant.measure())
+        ctrl.after_step()
+        torques.append(tau)
+        plant.step(tau)
+    return plant.q, plant.qd, np.array(torques)
+
+
+def test_a_crashed_planner_brings_the_arm_to_a_safe_stop_inside_its_ranges(arm):
+    robot, dyn, scenario, ref = arm
+    with AsyncCascadeController(dyn, preset("deep-mpc"), robot.timestep) as ctrl:
+        q, qd, torques = _simulated_loop(robot, scenario, ref, ctrl, 1800,
+                                         on_step=lambda k: ctrl.kill_planner() if k == 300 else None)
+        stats = ctrl.summary()
+    assert stats["safe_stop"] == "the planner process ended" and stats["stop_steps"] >= 1400
+    assert np.abs(qd).max() < 0.01  # at rest (rad/s)
+    assert np.all(q > robot.joint_range[:, 0]) and np.all(q < robot.joint_range[:, 1])
+    assert np.all(np.abs(torques) <= robot.torque_limit + 1e-9)
+
+
+def test_a_planner_that_never_answers_is_given_up_on_at_its_timeout(arm):
+    robot, dyn, scenario, ref = arm
+    runtime = RuntimeConfig(planner_timeout=0.2)
+    with AsyncCascadeController(dyn, preset("deep-mpc"), robot.timestep, runtime=runtime) as ctrl:
+        record, _ = run_realtime_episode(robot, dyn, ref, _spec(arm), RealtimeConfig(stall_at=0.3, stall=3.0),
+                                         controller=ctrl)
+        stats = ctrl.summary()
+        ctrl.worker.kill()  # (not to wait for its sleep at close)
+    assert stats["safe_stop"] == "no plan within 0.2 s"
+    stopped = record["t"] > 1.5  # a second after the stop began, the arm has come to rest
+    assert np.abs(record["qd"][stopped]).max() < 0.01
+
+
+def test_the_wall_clock_loop_is_the_simulated_loop_until_a_deadline_is_missed(arm):
+    """The adaptive inversion alone (no planner): period by period the wall-clock record is the
+    simulated-time record, up to the first period whose torque came late (if any came late)."""
+    robot, dyn, scenario, ref = arm
+    spec = _spec(arm, "adaptive")
+    simulated = run_episode(robot, dyn, ref, spec)
+    seeds = np.random.SeedSequence(spec.seed).spawn(2)
+    ctrl = scenario_controller(dyn, spec.controller, scenario, robot.timestep, int(seeds[1].generate_state(1)[0]))
+    record, deadlines = run_realtime_episode(robot, dyn, ref, spec, controller=ctrl)
+    assert deadlines["missed_deadlines"] <= 0.05 * deadlines["periods"]
+    first = deadlines["missed_steps"][0] if deadlines["missed_steps"] else len(record["tau"])
+    assert first >= 100
+    for field in ("q", "qd", "q_meas", "tau"):  # the late torque itself is the same; it acts a period later
+        np.testing.assert_array_equal(record[field][: first + 1], simulated[field][: first + 1])
+    np.testing.assert_array_equal(record["tau_applied"][:first], simulated["tau_applied"][:first])
+
+
+def test_actuator_latency_delays_each_torque_by_its_plant_steps(arm):
+    robot, dyn, scenario, ref = arm
+    spec = _spec(arm, "adaptive")
+    scenario = replace(scenario, duration=0.5)
+    spec = replace(spec, scenario=scenario)
+    short = joint_reference(robot, scenario.path, 0.5, robot.timestep, preview=PREVIEW)
+    record, deadlines = run_realtime_episode(robot, dyn, short, spec, RealtimeConfig(actuator_latency=0.002))
+    u = scenario.uncertainty
+    expected = np.clip(record["tau"][:-2] * (1 + u.actuator_gain_error) + u.torque_offset, -robot.torque_limit,
+                       robot.torque_limit)
+    on_time = np.ones(len(expected), dtype=bool)  # (a period whose torque came late applied the one before)
+    on_time[[k for k in deadlines["missed_steps"] if k < len(expected)]] = False
+    assert on_time.sum() >= 0.9 * len(expected)
+    np.testing.assert_allclose(record["tau_applied"][2:][on_time], expected[on_time], rtol=1e-12, atol=1e-12)
+
+
+def test_a_2_ms_control_period_on_the_1_ms_plant(arm):
+    robot, dyn, scenario, ref = arm
+    scenario = replace(scenario, duration=1.0)
+    slow = joint_reference(robot, scenario.path, 1.0, 0.002, preview=PREVIEW)
+    spec = replace(_spec(arm, dt=0.002), scenario=scenario)
+    simulated = episode_metrics(robot, dyn, scenario, run_episode(robot, dyn, slow, spec))
+    record, deadlines = run_realtime_episode(robot, dyn, slow, spec)
+    m = episode_metrics(robot, dyn, scenario, record)
+    assert deadlines["periods"] == 500 and deadlines["period_ms"] == 2.0
+    assert deadlines["missed_deadlines"] <= 0.02 * deadlines["periods"]
+    assert m["rms_mm"] < 1.2 * simulated["rms_mm"] + 0.01
+
+
+@pytest.mark.parametrize("timing, message", [
+    (RealtimeConfig(jitter=-0.001), "jitter: must be >= 0"),
+    (RealtimeConfig(actuator_latency=0.3), "not shorter than the plan"),
+    (RealtimeConfig(sensor_latency=0.0005), "not a multiple of the plant step"),
+    (RealtimeConfig(jitter=0.001), "not less than the control period"),
+    (RealtimeConfig(servo_delay=float("nan")), "servo_delay: must be >= 0"),
+])
+def test_timing_that_cannot_be_run_is_refused(timing, message):
+    with pytest.raises(ConfigError, match=message):
+        timing.validate(0.001, 0.001, plan_length=0.3)
+
+
+def test_a_control_period_that_is_no_multiple_of_the_plant_step_is_refused():
+    with pytest.raises(ConfigError, match="control period: 0.0015 s is not a multiple of the plant step"):
+        RealtimeConfig().validate(0.0015, 0.001)
+
+
+def test_the_planner_process_cannot_share_the_inner_loops_network(arm):
+    robot, dyn, _, _ = arm
+    with pytest.raises(ConfigError, match="learned_plan"):
+        AsyncCascadeController(dyn, replace(preset("deep-mpc"), learned_plan=True), robot.timestep)
