@@ -25,6 +25,16 @@ def dataset(tmp_path_factory):
     (["check", "planar2", "--samples", "1000000000"], "--samples: 1,000,000,000 samples need about"),
     (["bench", "dynamics", "--robot", "planar2", "--horizon", "1000000000"], "--horizon: rollouts of 256 x"),
     (["bench", "train", "--n", "100000"], "--n: 16,384 transitions of a 100,000-joint arm need about"),
+    # the wall-clock loop's timing (issue 16)
+    (["evaluate", "--robot", "planar2", "--realtime", "--jitter", "-0.001", "--out", "{out}"], "timing.jitter: must be >= 0"),
+    (["evaluate", "--robot", "planar2", "--realtime", "--actuator-latency", "0.5", "--out", "{out}"],
+     "timing.actuator_latency: 0.5 s is not shorter than the plan (0.3 s)"),
+    (["evaluate", "--robot", "planar2", "--period", "0.0015", "--out", "{out}"], "period: 0.0015 s is not a multiple of the plant step"),
+    (["evaluate", "--robot", "planar2", "--period", "0.003", "--out", "{out}"], "dt_mpc: 0.01 s is not a multiple of the control period"),
+    (["evaluate", "--robot", "planar2", "--jitter", "0.0002", "--out", "{out}"], "act on the wall clock: give --realtime"),
+    (["evaluate", "--robot", "planar2", "--realtime", "--stall", "3", "--out", "{out}"], "--stall: expected AT:SECONDS"),
+    (["evaluate", "--robot", "planar2", "--realtime", "--workers", "2", "--out", "{out}"], "--realtime runs one episode at a time"),
+    (["evaluate", "--robot", "planar2", "--realtime", "--sweep", "1,2", "--out", "{out}"], "--sweep runs in simulated time"),
     # an address no Ray cluster answers at: refused in seconds (Ray waits minutes), no empty dataset left
     (["generate", "--robot", "planar2", "--ray-address", "127.0.0.1:1", "--out", "{out}"], "no Ray cluster answers there"),
 ])

@@ -223,3 +223,19 @@ def test_the_planner_process_cannot_share_the_inner_loops_network(arm):
     robot, dyn, _, _ = arm
     with pytest.raises(ConfigError, match="learned_plan"):
         AsyncCascadeController(dyn, replace(preset("deep-mpc"), learned_plan=True), robot.timestep)
+
+
+def test_evaluate_realtime_reports_the_deadlines_beside_the_tracking(tmp_path):
+    from warp_dmpc.jobs.evaluate import EvaluateConfig, evaluate
+
+    config = EvaluateConfig(robot="planar2", scenarios="a", controllers="adaptive,deep-mpc", max_duration=0.6,
+                            realtime=True, period=0.002, timing=RealtimeConfig(actuator_latency=0.002))
+    result = evaluate(config, tmp_path / "rt")
+    rows = {r["controller"]: r for r in result["rows"]}
+    assert rows["deep-mpc"]["periods"] == 300 and rows["deep-mpc"]["period_ms"] == 2.0
+    assert rows["deep-mpc"]["actuator_latency_ms"] == 2.0 and rows["deep-mpc"]["safe_stop"] == ""
+    assert rows["deep-mpc"]["missed_deadlines"] <= 6 and rows["deep-mpc"]["success"]
+    assert "late_plans" not in rows["adaptive"] and rows["adaptive"]["periods"] == 300
+    report = (tmp_path / "rt" / "report.md").read_text()
+    assert "## Deadlines (wall clock)" in report and "actuator latency 2 ms" in report
+    assert "missed_deadlines" in (tmp_path / "rt" / "metrics.csv").read_text().splitlines()[0]

@@ -32,6 +32,13 @@ def evaluate(
     out: Path = typer.Option(Path("runs/evaluate"), "--out", "-o", help="Run directory for metrics, figures, report.md."),
     workers: int = typer.Option(1, min=1, help="Processes running the episodes (the same rows for any number; the timings share the machine)."),
     ray_address: str = typer.Option(None, help="Run the episodes on this Ray cluster ('local' starts one): the same rows."),
+    period: float = typer.Option(None, help="The control period in seconds, a multiple of the plant step [default: the plant step]."),
+    realtime: bool = typer.Option(None, "--realtime/--simulated-time", help="The closed loop on the wall clock, each planner in a process of its own; the report adds the deadlines [default: simulated time]."),
+    sensor_latency: float = typer.Option(None, help="With --realtime: the measurement's age in seconds (whole plant steps)."),
+    actuator_latency: float = typer.Option(None, help="With --realtime: seconds from a torque's return to the motors (whole plant steps)."),
+    jitter: float = typer.Option(None, help="With --realtime: each period's wake-up late by up to this many seconds."),
+    servo_delay: float = typer.Option(None, help="With --realtime: the actuators' first-order time constant in seconds."),
+    stall: str = typer.Option(None, help="With --realtime: a planner stall AT:SECONDS, e.g. 3:0.2 (200 ms from t = 3 s)."),
 ) -> None:
     """Online adaptation on the CPU over the scenarios against the baselines: metrics, Fig. 2, report."""
     if video is not None:
@@ -47,6 +54,11 @@ def evaluate(
     overrides = {"robot": robot, "flange": flange, "package_path": package_path, "scenarios": scenarios, "controllers": controllers, "trials": trials,
                  "max_duration": max_duration, "seed": seed, "value": value or None, "constants": constants}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    timing = {"sensor_latency": sensor_latency, "actuator_latency": actuator_latency, "jitter": jitter,
+              "servo_delay": servo_delay, **_stall(stall)}
+    cfg = replace(cfg, period=cfg.period if period is None else period,
+                  realtime=cfg.realtime if realtime is None else realtime,
+                  timing=replace(cfg.timing, **{k: v for k, v in timing.items() if v is not None}))
     factors = None
     if sweep is not None:
         try:
@@ -55,6 +67,8 @@ def evaluate(
             raise DmpcError(f"--sweep: expected comma-separated numbers, got {sweep!r}") from None
         if not factors or not all(math.isfinite(f) and f > 0 for f in factors):
             raise DmpcError(f"--sweep: expected positive finite factors, got {sweep!r}")
+        if cfg.realtime:
+            raise DmpcError("--sweep runs in simulated time: run it without --realtime")
     result = run(cfg, out, checkpoint, on_done=lambda s, t, c: console.print(f"scenario {s} trial {t}: {c} done"),
                  video=video, workers=workers, ray_address=ray_address)
     console.print((out / "report.md").read_text())
@@ -66,6 +80,17 @@ def evaluate(
         console.print((out / "sweep.md").read_text())
     slowest = min(r["real_time_factor"] for r in result["rows"])
     console.print(f"run directory {out}; slowest episode ran {slowest:.2f}x real time")
+
+
+def _stall(text: str | None) -> dict:
+    """--stall AT:SECONDS as the timing's stall_at and stall."""
+    if text is None:
+        return {}
+    try:
+        at, seconds = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise DmpcError(f"--stall: expected AT:SECONDS (e.g. 3:0.2), got {text!r}") from None
+    return {"stall_at": at, "stall": seconds}
 
 
 @app.command()

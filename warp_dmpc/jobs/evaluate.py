@@ -31,7 +31,7 @@ import warp as wp
 
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, configure
-from warp_dmpc.core.config import ConfigError, from_dict, join_key, to_dict
+from warp_dmpc.core.config import ConfigError, from_dict, join_key, multiple_of, to_dict
 from warp_dmpc.core.processes import die_with_parent
 from warp_dmpc.core.warp_init import init_warp_quietly
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -46,6 +46,7 @@ from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics, flange_error
 from warp_dmpc.sim.paths import PREVIEW, joint_reference
 from warp_dmpc.sim.plant import PlantDivergedError
+from warp_dmpc.sim.realtime import RealtimeConfig, run_realtime_episode
 from warp_dmpc.sim.scenarios import Randomization, load_scenarios
 
 SUCCESS_MM = 10.0  # an episode succeeds when its final-window RMS stays below this (bounded error)
@@ -82,6 +83,11 @@ class EvaluateConfig:
     # (its rho and w_bar), and the report adds the deep MPC without tightening (w_bar = 0) as a row
     controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's
     # parameters changed, or a new named controller of a kind (control.registry.configure)
+    period: float = 0.0  # s, the control period (a multiple of the plant step; 0: the plant step)
+    realtime: bool = False  # the closed loop on the wall clock, the cascades' planners in processes of their
+    # own (sim/realtime.py); the report adds each episode's deadlines. Off: simulated time (experiments)
+    timing: RealtimeConfig = field(default_factory=RealtimeConfig)  # [timing]: the wall-clock loop's
+    # injected latencies, jitter, servo lag and planner stall (with realtime)
 
     def validate(self, where: str = "") -> None:
         """`where`: the config's name in errors (none: the command's own options)."""
@@ -91,6 +97,11 @@ class EvaluateConfig:
             raise ConfigError(f"{join_key(where, 'max_duration')}: must be positive, got {self.max_duration}")
         if self.seed < 0:
             raise ConfigError(f"{join_key(where, 'seed')}: must be >= 0, got {self.seed}")
+        if not (math.isfinite(self.period) and self.period >= 0):
+            raise ConfigError(f"{join_key(where, 'period')}: must be >= 0 s (0: the plant step), got {self.period}")
+        if not self.realtime and self.timing != RealtimeConfig():
+            raise ConfigError(f"{join_key(where, 'timing')}: latencies, jitter and stalls act on the wall clock: "
+                              "give --realtime")
         known = configure(self.controller, where=join_key(where, "controller"))
         unknown = [c for c in self.names() if c not in known]
         if unknown or not self.names():
@@ -136,6 +147,9 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
 
 
 NO_TUBE = "deep-mpc, w_bar 0"
+# what the real-time runtime answered over an episode (control/realtime.py), in a --realtime row
+RUNTIME_KEYS = ("plan_latency_p50_ms", "plan_latency_p99_ms", "plan_latency_max_ms", "late_plans", "expired_plans",
+                "previous_plan_steps", "holds", "hold_steps", "paused_steps", "stop_steps", "safe_stop")
 NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not from the checkpoint's f_hat
 
 
@@ -159,10 +173,12 @@ class _Context:
     values: dict
     scenarios: list
 
+    period: float
+
     def reference(self, s):
-        key = (self.robot.mjcf_sha256, self.robot.flange_site, s.name, s.duration, repr(s.path))
+        key = (self.robot.mjcf_sha256, self.robot.flange_site, s.name, s.duration, repr(s.path), self.period)
         if key not in _REFERENCES:  # shared by the contexts of one robot (dmpc tune builds one per trial)
-            _REFERENCES[key] = joint_reference(self.robot, s.path, s.duration, self.robot.timestep, preview=PREVIEW)
+            _REFERENCES[key] = joint_reference(self.robot, s.path, s.duration, self.period, preview=PREVIEW)
         return _REFERENCES[key]
 
 
@@ -183,7 +199,15 @@ def evaluation_context(config: EvaluateConfig, checkpoint, fresh: bool = False) 
                      for s in load_scenarios(config.scenarios, robot)]
         while len(_CONTEXTS) >= CONTEXTS_KEPT:
             _CONTEXTS.pop(next(iter(_CONTEXTS)))
-        _CONTEXTS[key] = _Context(robot, ArmDynamics(robot), net, configs, values, scenarios)
+        period = config.period or robot.timestep
+        multiple_of("period", period, robot.timestep, "plant step")
+        for name, cfg in configs.items():
+            if isinstance(cfg, CascadeConfig):
+                multiple_of(f"controller.{name}.dt_mpc", cfg.dt_mpc, period, "control period")
+        if config.realtime:
+            plans = [cfg.horizon * cfg.dt_mpc for cfg in configs.values() if isinstance(cfg, CascadeConfig)]
+            config.timing.validate(period, robot.timestep, min(plans) if plans else None, "timing")
+        _CONTEXTS[key] = _Context(robot, ArmDynamics(robot), net, configs, values, scenarios, period)
     return _CONTEXTS[key]
 
 
@@ -196,12 +220,16 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
     seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
     scenario = s if trial == 0 else Randomization().apply(s, np.random.default_rng(seed))
     cfg = c.configs[name]
-    ctrl = scenario_controller(c.dyn, cfg, scenario, c.robot.timestep, seed, fhat=None if name == NO_PRIOR else c.net,
-                               value_term=c.values.get(name))
+    ctrl = scenario_controller(c.dyn, cfg, scenario, c.period, seed, fhat=None if name == NO_PRIOR else c.net,
+                               value_term=c.values.get(name), asynchronous=config.realtime)
     start = time.perf_counter()
+    spec = EpisodeSpec(scenario, seed, c.period, cfg)
+    deadlines = {}
     try:
-        record = run_episode(c.robot, c.dyn, c.reference(s), EpisodeSpec(scenario, seed, c.robot.timestep, cfg),
-                             controller=ctrl)
+        if config.realtime:
+            record, deadlines = run_realtime_episode(c.robot, c.dyn, c.reference(s), spec, config.timing, ctrl)
+        else:
+            record = run_episode(c.robot, c.dyn, c.reference(s), spec, controller=ctrl)
     except PlantDivergedError:  # MuJoCo diverged under this controller: a failed episode, not a crash of the run
         m = {**dict.fromkeys(("rms_mm", "max_mm", "final_rms_mm", "free_rms_mm", "worst_recovery_s"), math.inf),
              **dict.fromkeys(("position_violation_steps", "speed_violation_steps"), 0),
@@ -210,6 +238,9 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
         row = {"scenario": s.name, "trial": trial, "controller": name, **m,
                "real_time_factor": s.duration / (time.perf_counter() - start), "success": False}
         return row, None, None
+    finally:
+        if hasattr(ctrl, "close"):  # a planner process
+            ctrl.close()
     wall = time.perf_counter() - start
     m = episode_metrics(c.robot, c.dyn, scenario, record)
     row = {"scenario": s.name, "trial": trial, "controller": name, **m,
@@ -217,6 +248,9 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
     stats = ctrl.summary()
     if "replans" in stats:  # a planner's solve times
         row.update(solve_p50_ms=stats.get("solve_p50_ms"), solve_p99_ms=stats.get("solve_p99_ms"))
+    if deadlines:  # the wall clock's: every period's, and what the runtime answered
+        row.update({k: v for k, v in deadlines.items() if k != "missed_steps"})
+        row.update({k: stats[k] for k in RUNTIME_KEYS if k in stats})
     curve = (record["t"], flange_error(record)) if trial == 0 else None
     return row, curve, record if keep_record else None
 
@@ -309,6 +343,9 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
     config.validate()
     if workers < 1:
         raise ConfigError(f"workers: must be at least 1, got {workers}")
+    if config.realtime and (workers > 1 or ray_address):
+        raise ConfigError("--realtime runs one episode at a time on this machine (the wall clock is the episode's, "
+                          "the second core the planner's): no --workers or --ray-address")
     c = evaluation_context(config, checkpoint, fresh=True)  # every check of the robot, checkpoint and scenarios, here
     robot, configs, values, scenarios = c.robot, c.configs, c.values, c.scenarios
     if video is not None and video not in [s.name for s in scenarios]:
@@ -342,7 +379,7 @@ def evaluate(config: EvaluateConfig = EvaluateConfig(), out="runs/evaluate", che
             "saturation",
             "position_violation_steps", "speed_violation_steps", "worst_position_excess_rad", "worst_speed_excess_rad_s",
             "task_violation_steps", "worst_task_excess_m", "faults", "solve_p50_ms", "solve_p99_ms",
-            "real_time_factor", "success"]
+            "real_time_factor", "success"] + (list(DEADLINE_KEYS + RUNTIME_KEYS) if config.realtime else [])
     with open(out / "metrics.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
@@ -412,6 +449,8 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                      f"{'yes' if r['success'] else 'no'} | {fmt(r.get('solve_p50_ms'))} | "
                      f"{fmt(r.get('solve_p99_ms'))} | {fmt(r['real_time_factor'])} |")
     lines += ["", "![flange tracking error](tracking_error.png)", ""]
+    if config.realtime:
+        lines += _deadline_report(rows, config)
     if result["training_figures"]:
         lines += ["## Training (from the checkpoint's folder)", ""]
         lines += [f"![{name}]({name})" for name in result["training_figures"]] + [""]
@@ -431,6 +470,41 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                 lines.append(f"| {'all' if s is None else s.name} | {name} | {k}/{len(rs)} | {100 * lo:.1f}-{100 * hi:.1f} % "
                              f"| {np.median(f):.3g} | {f.min():.3g} | {f.max():.3g} |")
     return "\n".join(lines) + "\n"
+
+
+DEADLINE_KEYS = ("period_ms", "periods", "missed_deadlines", "step_p50_us", "step_p99_us", "step_max_us",
+                 "after_step_p99_us", "simulator_late_periods")
+
+
+def _deadline_report(rows: list, config: EvaluateConfig) -> list[str]:
+    """The --realtime section: each nominal episode's deadlines and what the runtime answered."""
+    t = config.timing
+    lines = ["## Deadlines (wall clock)", "",
+             f"Control period {rows[0].get('period_ms', 0):g} ms; injected: sensor latency {1e3 * t.sensor_latency:g} ms, "
+             f"actuator latency {1e3 * t.actuator_latency:g} ms, jitter up to {1e3 * t.jitter:g} ms, servo lag "
+             f"{1e3 * t.servo_delay:g} ms" + (f", a planner stall of {1e3 * t.stall:g} ms at {t.stall_at:g} s" if t.stall
+                                               else "") + ". "
+             "A missed deadline: a torque not out by its period's end (the plant went on with the last one). The "
+             "step: measurement to torque; after-step: the plan hand-over done after the torque is out. Late plans "
+             "came after the step they start at (the previous plan went on meanwhile); a hold brakes to rest "
+             "when a plan runs out, pausing the task (paused steps); a safe stop is latched.", "",
+             "| scenario | controller | missed / periods | step p50 us | step p99 us | step max us | after-step p99 us "
+             "| plan latency p50 / p99 / max ms | late plans | steps on the previous plan | holds (steps) | paused steps "
+             "| safe stop |", "|" + "---|" * 13]
+
+    def ms(r, key):
+        v = r.get(key)
+        return "" if v is None else f"{v:.3g}"
+
+    for r in (r for r in rows if r["trial"] == 0):
+        plans = "holds" in r
+        lines.append(f"| {r['scenario']} | {r['controller']} | {r.get('missed_deadlines', '')} / {r.get('periods', '')} | "
+                     f"{ms(r, 'step_p50_us')} | {ms(r, 'step_p99_us')} | {ms(r, 'step_max_us')} | "
+                     f"{ms(r, 'after_step_p99_us')} | "
+                     + (f"{ms(r, 'plan_latency_p50_ms')} / {ms(r, 'plan_latency_p99_ms')} / {ms(r, 'plan_latency_max_ms')} | "
+                        f"{r['late_plans']} | {r['previous_plan_steps']} | {r['holds']} ({r['hold_steps']}) | "
+                        f"{r['paused_steps']} | {r['safe_stop'] or 'none'} |" if plans else "| | | | | |"))
+    return lines + [""]
 
 
 def success_interval(successes: int, episodes: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -480,11 +554,11 @@ def disturbance_sweep(config: EvaluateConfig = EvaluateConfig(), out="runs/evalu
         for name, cfg in configs.items():
             survived, finals = 0.0, {}
             for factor in sorted(factors):
-                ctrl = scenario_controller(dyn, cfg, s, robot.timestep, config.seed, fhat=None if name == NO_PRIOR else net,
+                ctrl = scenario_controller(dyn, cfg, s, c.period, config.seed, fhat=None if name == NO_PRIOR else net,
                                            value_term=values.get(name))
                 scaled = scale_disturbances(s, factor)
                 try:
-                    record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, robot.timestep, cfg), controller=ctrl)
+                    record = run_episode(robot, dyn, ref, EpisodeSpec(scaled, config.seed, c.period, cfg), controller=ctrl)
                     metrics = episode_metrics(robot, dyn, scaled, record)
                 except PlantDivergedError:
                     metrics = {"final_rms_mm": float("inf")}
