@@ -10,6 +10,8 @@
     python scripts/results_tables.py check NAME          # docs/results/NAME/check.json (dmpc check --json)
     python scripts/results_tables.py control [concurrent [NAME]]  # docs/results/NAME (dmpc bench control --json),
                                                          # default bench_control.json
+    python scripts/results_tables.py realtime            # docs/results/realtime/*/metrics.json (dmpc evaluate
+                                                         # --realtime): deadlines and tracking vs simulated time
 
 The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
 against this script's output by tests/test_readme.py; `--write` rewrites them in README.md.
@@ -171,11 +173,12 @@ def control_table(which: str = "step", name: str = "bench_control.json") -> str:
     (`concurrent`) the step at a 1 ms period beside the replanning planner."""
     data = json.loads((DOCS / name).read_text())
     if which == "concurrent":
-        lines = ["| planner | p50 us | p99 us | max us | p99 vs alone | steps over 1 ms | replans | late replans |",
-                 "|---|---|---|---|---|---|---|---|"]
+        lines = ["| planner | p50 us | p99 us | max us | p99 vs alone | after-step p99 us | periods over 1 ms | replans "
+                 "| late replans |", "|---|---|---|---|---|---|---|---|---|"]
         for r in data["concurrent"]:
+            after = f"{r['after_step_p99_us']:.0f}" if "after_step_p99_us" in r else ""
             lines.append(f"| {r['mode']} | {r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['max_us']:.0f} | "
-                         f"{r['p99_vs_alone']:.2f}x | {r['overruns']} | {r['replans']} | {r['late_replans']} |")
+                         f"{r['p99_vs_alone']:.2f}x | {after} | {r['overruns']} | {r['replans']} | {r['late_replans']} |")
         return "\n".join(lines)
     lines = ["| network pass | p50 us | p99 us | p99 vs torch | p50 us, update steps | p99 us, update steps |",
              "|---|---|---|---|---|---|"]
@@ -186,9 +189,49 @@ def control_table(which: str = "step", name: str = "bench_control.json") -> str:
     return "\n".join(lines)
 
 
+# (run folder, what it injects, the simulated-time run its tracking is compared with)
+REALTIME_RUNS = (("realtime_1ms", "none", "sim_1ms"), ("realtime_2ms", "none", "sim_2ms"),
+                 ("realtime_stall", "planner stall 200 ms at 3 s", "sim_1ms"),
+                 ("realtime_latency", "actuator latency 2 ms", "sim_1ms"))
+
+
+def realtime_table() -> str:
+    """`dmpc evaluate --realtime` on the UR5e's six scenarios (docs/results/realtime): per run and
+    controller, the deadlines over all six episodes and the tracking against the same episodes in
+    simulated time (the worst ratio of the six)."""
+    lines = ["| run | injected | controller | missed deadlines / periods | step p99 us, worst | late plans | steps on "
+             "the previous plan | holds | safe stops | steps past a limit | tube max | final RMS mm, worst "
+             "| final RMS / simulated time, worst | RMS / simulated time, worst |", "|" + "---|" * 14]
+    for run, injected, baseline in REALTIME_RUNS:
+        rows = json.loads((DOCS / "realtime" / run / "metrics.json").read_text())["rows"]
+        sim = {(r["scenario"], r["controller"]): r
+               for r in json.loads((DOCS / "realtime" / baseline / "metrics.json").read_text())["rows"]}
+        for (scenario, controller), r in list(sim.items()):  # a controller told the latency: against its own
+            sim[(scenario, controller + "-known-delay")] = r
+        period = rows[0]["period_ms"]
+        for controller in dict.fromkeys(r["controller"] for r in rows):
+            rs = [r for r in rows if r["controller"] == controller and r["trial"] == 0]
+            missed, periods = sum(r["missed_deadlines"] for r in rs), sum(r["periods"] for r in rs)
+            planned = "late_plans" in rs[0]
+
+            def total(key):
+                return str(sum(r[key] for r in rs)) if planned else ""
+
+            limits = sum(r.get(k, 0) for r in rs for k in LIMIT_STEPS)
+            ratio = max(r["final_rms_mm"] / sim[(r["scenario"], controller)]["final_rms_mm"] for r in rs)
+            ratio_rms = max(r["rms_mm"] / sim[(r["scenario"], controller)]["rms_mm"] for r in rs)
+            tube = fmt(max(r["tube_max"] for r in rs)) if planned else ""
+            lines.append(f"| {period:g} ms | {injected} | {controller} | {missed} / {periods} | "
+                         f"{max(r['step_p99_us'] for r in rs):.0f} | {total('late_plans')} | "
+                         f"{total('previous_plan_steps')} | {total('holds')} | "
+                         f"{sum(bool(r['safe_stop']) for r in rs) if planned else ''} | {limits} | {tube} | "
+                         f"{fmt(max(r['final_rms_mm'] for r in rs))} | {ratio:.2f}x | {ratio_rms:.2f}x |")
+    return "\n".join(lines)
+
+
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
           "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
-          "tune": tune_table, "check": check_table, "control": control_table}
+          "tune": tune_table, "check": check_table, "control": control_table, "realtime": realtime_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
 

@@ -12,11 +12,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
+from warp_dmpc.control.cascade import CascadeController
 from warp_dmpc.control.planner_worker import PlanReply, PlanRequest
 from warp_dmpc.control.realtime import AsyncCascadeController, RuntimeConfig
 from warp_dmpc.control.registry import preset
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.jobs.evaluate import EvaluateConfig, evaluate
 from warp_dmpc.robots import RobotModel
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
@@ -226,8 +229,6 @@ def test_the_planner_process_cannot_share_the_inner_loops_network(arm):
 
 
 def test_evaluate_realtime_reports_the_deadlines_beside_the_tracking(tmp_path):
-    from warp_dmpc.jobs.evaluate import EvaluateConfig, evaluate
-
     config = EvaluateConfig(robot="planar2", scenarios="a", controllers="adaptive,deep-mpc", max_duration=0.6,
                             realtime=True, period=0.002, timing=RealtimeConfig(actuator_latency=0.002))
     result = evaluate(config, tmp_path / "rt")
@@ -239,3 +240,36 @@ def test_evaluate_realtime_reports_the_deadlines_beside_the_tracking(tmp_path):
     report = (tmp_path / "rt" / "report.md").read_text()
     assert "## Deadlines (wall clock)" in report and "actuator latency 2 ms" in report
     assert "missed_deadlines" in (tmp_path / "rt" / "metrics.csv").read_text().splitlines()[0]
+
+
+def test_a_plan_after_a_tube_reset_starts_where_the_inner_loop_will_have_brought_the_arm(arm):
+    """The error dynamics of the inversion, e'' = -(lam + gamma) e' - lam gamma e, against their
+    closed form for lam = gamma (a double root): e(t) = (e0 + (e0' + lam e0) t) exp(-lam t)."""
+    robot, dyn, _, _ = arm
+    ctrl = CascadeController(dyn, preset("deep-mpc"), robot.timestep)
+    lam = ctrl.config.inner.lam
+    assert ctrl.config.inner.gamma == lam
+    e0, e0_dot, t = np.array([0.1, -0.02]), np.array([-1.0, 0.5]), 0.01
+    e, e_dot, e_ddot = ctrl._error_after(e0, e0_dot, t)
+    decay = np.exp(-lam * t)
+    c = e0_dot + lam * e0
+    np.testing.assert_allclose(e, (e0 + c * t) * decay, rtol=1e-12)
+    np.testing.assert_allclose(e_dot, (c - lam * (e0 + c * t)) * decay, rtol=1e-12)
+    np.testing.assert_allclose(e_ddot, -2 * lam * e_dot - lam**2 * e, rtol=1e-12)
+
+
+def test_an_observer_told_the_actuator_latency_tracks_through_it(arm):
+    """2 ms from torque to motor: the observer that integrates the torque returned now learns the
+    mismatch as model error and the inversion alone diverges (docs/results/realtime); told the
+    latency, it integrates the torque acting now and tracks as without it."""
+    robot, dyn, scenario, _ = arm
+    scenario = replace(scenario, duration=1.0)
+    ref = joint_reference(robot, scenario.path, 1.0, robot.timestep, preview=PREVIEW)
+    told = replace(preset("adaptive"), actuator_delay=0.002)
+    record, _ = run_realtime_episode(robot, dyn, ref, EpisodeSpec(scenario, 0, robot.timestep, told),
+                                     RealtimeConfig(actuator_latency=0.002))
+    simulated = run_episode(robot, dyn, ref, EpisodeSpec(scenario, 0, robot.timestep, preset("adaptive")))
+    told_rms = episode_metrics(robot, dyn, scenario, record)["rms_mm"]
+    assert told_rms < 2.0 * episode_metrics(robot, dyn, scenario, simulated)["rms_mm"] + 0.01
+    with pytest.raises(ConfigError, match="actuator_delay: 0.0015 s is not a multiple of the control step"):
+        AdaptiveDynamicInversion(dyn, replace(told, actuator_delay=0.0015), dt=robot.timestep)

@@ -88,7 +88,7 @@ def bench_control_cmd(
     package_path: PackagePath = None,
     steps: int = typer.Option(6000, min=100, help="Control steps of scenario a to time (its force starts at 2 s)."),
     concurrent: bool = typer.Option(True, help="Also the step at a 1 ms period beside a replanning planner "
-                                    "(in a thread, in a process)."),
+                                    "(in a thread; the real-time runtime's, in a process)."),
     json_path: Path = typer.Option(None, "--json", help="Also write the figures as JSON to this file."),
 ) -> None:
     """p50 and p99 latency of the adaptive control step on one core, vs the same step in plain torch."""
@@ -110,11 +110,13 @@ def bench_control_cmd(
     concurrent = bench_control_concurrent(model, min(steps, 6000)) if concurrent else []
     if concurrent:
         table = Table(title=f"The inner step at a 1 ms period while the planner replans every 10 ms, {robot}")
-        for h in ("planner", "p50 us", "p99 us", "max us", "p99 / alone", "overran 1 ms", "replans", "late replans"):
+        for h in ("planner", "p50 us", "p99 us", "max us", "p99 / alone", "after-step p99 us", "overran 1 ms",
+                  "replans", "late replans"):
             table.add_column(h, justify="right")
         for r in concurrent:
             table.add_row(r["mode"], f"{r['p50_us']:.0f}", f"{r['p99_us']:.0f}", f"{r['max_us']:.0f}",
-                          f"{r['p99_vs_alone']:.2f}x", str(r["overruns"]), str(r["replans"]), str(r["late_replans"]))
+                          f"{r['p99_vs_alone']:.2f}x", f"{r['after_step_p99_us']:.0f}", str(r["overruns"]),
+                          str(r["replans"]), str(r["late_replans"]))
         console.print(table)
     if json_path is not None:
         write_json(json_path, {"benchmark": "control", "robot": robot, "rows": rows, "concurrent": concurrent})

@@ -16,6 +16,7 @@ the limit asks (`compensation_filter`), so the limit clips the estimate's chatte
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -25,7 +26,7 @@ import warp as wp
 
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.observer_kernels import observer_step_kernel
-from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
 from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
@@ -58,13 +59,17 @@ class DynamicInversionConfig:
     # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
     # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
     # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
+    actuator_delay: float = 0.0  # s, the known time from a torque's return to the motors applying it (a
+    # whole number of control steps): the observer integrates the torque acting now, the one returned this
+    # long ago. Measured on the wall clock (docs/results/realtime): with 2 ms of actuator latency and the
+    # observer unaware of it, the sign law learned the mismatch and the inversion alone diverged on a, d, f
     network: NetworkConfig = field(default_factory=NetworkConfig)
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     update: UpdateLawConfig = field(default_factory=UpdateLawConfig)
 
     def validate(self, where: str = "controller") -> None:
         check_positive(where, lam=self.lam, gamma=self.gamma)
-        check_non_negative(where, compensation_filter=self.compensation_filter)
+        check_non_negative(where, compensation_filter=self.compensation_filter, actuator_delay=self.actuator_delay)
         self.network.validate(f"{where}.network")
         self.observer.validate(f"{where}.observer")
         self.update.validate(f"{where}.update")
@@ -90,6 +95,8 @@ class AdaptiveDynamicInversion:
             raise ConfigError(f"the controllers run on the CPU device, got dynamics on {dyn.device!r}")
         self.dyn, self.config, self.n = dyn, config, dyn.n
         self.dt = dyn.robot.timestep if dt is None else dt
+        self.delay = 0 if config.actuator_delay == 0 else multiple_of("controller.actuator_delay", config.actuator_delay,
+                                                                      self.dt, "control step")
         n = self.n
         self.net = UncertaintyNet(n, config.network, seed)
         if fhat is not None:
@@ -129,6 +136,7 @@ class AdaptiveDynamicInversion:
         self.f_hat = np.zeros(self.n)  # the last step's estimate of what the model misses (rad/s^2)
         self.compensation: np.ndarray | None = None  # the (filtered) f_hat the last torque compensated
         self.saturated_steps = 0
+        self._in_flight: deque = deque(maxlen=self.delay + 1)  # the torques returned, the oldest acting now
         self.steps = 0
         self.updates = 0
         self.faults = 0
@@ -220,7 +228,8 @@ class AdaptiveDynamicInversion:
         obs = self._obs
         obs["x"][:] = x
         obs["x_hat"][:] = x if self.x_hat is None else self.x_hat
-        obs["qdd"][:] = self._model_acceleration(q, qd, tau_sat, mass)
+        self._in_flight.append(tau_sat)
+        obs["qdd"][:] = self._model_acceleration(q, qd, self._in_flight[0], mass)
         obs["f_hat"][:] = f_hat
         self._observer.launch()
         self.x_hat = obs["x_hat_next"].copy()

@@ -201,13 +201,19 @@ class CascadeController:
         r = self.reference
         accel = r.qdd[min(k, len(r.t) - 1)]
         if self._plan is not None and self.config.replan_from == "desired":
-            distance = self._tube_distance(x - np.concatenate(self._desired(k)[:2]))
+            here = self._desired(k)
+            distance = self._tube_distance(x - np.concatenate(here[:2]))
             st.tube.append(distance)
+            q_d, qd_d, qdd_d = self._desired(k + ahead) if ahead else here
             if distance <= self.config.reset_radius:
-                q_d, qd_d, qdd_d = self._desired(k + ahead)
                 start, accel, step = np.concatenate([q_d, qd_d]), qdd_d, k + ahead  # the plan's own state there
             else:
                 st.resets += 1
+                if ahead:  # from where the inner loop will have brought the arm by the plan's step: a plan
+                    # from x itself would come `ahead` steps stale, and each one pulled x_d away from the
+                    # arm again (measured: a run of resets, 40-60 % saturation, on the wall clock)
+                    e, e_dot, e_ddot = self._error_after(x[: self.n] - here[0], x[self.n:] - here[1], ahead * self.dt)
+                    start, accel, step = np.concatenate([q_d + e, qd_d + e_dot]), qdd_d + e_ddot, k + ahead
         speed = start[self.n:].copy()  # x_d's knot 0: the start's own (instantaneous) speed
         if self.config.euler_velocities:  # the model's speed at the start: the mean over the step before
             start = np.concatenate([start[: self.n], speed - 0.5 * self.config.dt_mpc * accel])
@@ -222,6 +228,22 @@ class CascadeController:
     def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) the inner loop is to follow at step k."""
         return self._plan.desired(k)
+
+    def _error_after(self, e: np.ndarray, e_dot: np.ndarray, t: float):
+        """The tracking error (e, e_dot, e_ddot) t seconds on under the inner loop's own error dynamics,
+        e_ddot = -(lam + gamma) e_dot - lam gamma e (its f_hat compensating the model error)."""
+        lam, gamma = self.config.inner.lam, self.config.inner.gamma
+        a = np.array([[0.0, 1.0], [-lam * gamma, -(lam + gamma)]])
+        m = 10  # exp(a t) by scaling and squaring a Taylor series (a 2 x 2 matrix)
+        h = a * (t / 2**m)
+        phi, term = np.eye(2), np.eye(2)
+        for i in range(1, 12):
+            term = term @ h / i
+            phi = phi + term
+        for _ in range(m):
+            phi = phi @ phi
+        e1, e1_dot = phi[0, 0] * e + phi[0, 1] * e_dot, phi[1, 0] * e + phi[1, 1] * e_dot
+        return e1, e1_dot, -(lam + gamma) * e1_dot - lam * gamma * e1
 
     def _accept(self, reply: PlanReply) -> bool:
         """Follow the plan of `reply` from its start step on, or (a fault) keep the last good plan."""

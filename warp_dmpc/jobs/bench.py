@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
 import tempfile
@@ -19,6 +18,7 @@ from threadpoolctl import threadpool_limits
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.plan_following import stage_reference
+from warp_dmpc.control.realtime import AsyncCascadeController
 from warp_dmpc.core.config import check_fits, to_dict
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.check import chain_indices, transition_mjmodel
@@ -36,7 +36,7 @@ from warp_dmpc.planning.registry import build_planner
 from warp_dmpc.planning.sqp import SQPRTI
 from warp_dmpc.robots.model import RobotModel, as_robot
 from warp_dmpc.sim.disturbances import Uncertainty, WrenchDisturbance
-from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.paths import PREVIEW, joint_reference
 from warp_dmpc.sim.plant import Plant
 from warp_dmpc.sim.scenarios import builtin_scenarios
 
@@ -255,74 +255,73 @@ def _planner_replans(robot: RobotModel, stage_refs: list, stop, period: float, c
             tick = time.perf_counter()
 
 
-def _planner_process(robot_name: str, flange: str, stage_refs: list, stop, period: float, counts) -> None:
-    torch.set_num_threads(1)
-    with threadpool_limits(limits=1):  # one core: numpy's BLAS would otherwise take the inner loop's too
-        _planner_replans(RobotModel.from_mjcf(robot_name, flange=flange), stage_refs, stop, period, counts)
-
-
 def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 6000, period: float = 0.001,
                              replan_period: float = 0.01) -> list[dict]:
-    """The adaptive inner step's latency at a paced control period (1 ms) along scenario a, alone
-    and while the cascade's planner replans concurrently every 10 ms: in a thread of this process
-    (Python's GIL: at its default switch interval of 5 ms, and at 0.1 ms), and in a process of its
-    own (no shared GIL). The question the real-time runtime's design rests on (issue 16): which
-    keeps the inner loop's p99 within 1.2x of the step alone. Every BLAS runs on one thread (one
-    core each: measured, numpy's default of a thread per core let the planner's BLAS take the inner
-    loop's core, 7.6x at p99). Each row: p50, p99, max in us, the periods the step overran, the
-    planner's replans and its late ones."""
+    """The inner step's latency at a paced control period (1 ms) along scenario a: the adaptive
+    inversion alone, then beside the cascade's planner replanning every 10 ms in a thread of this
+    process (Python's GIL: at its default switch interval of 5 ms, and at 0.1 ms), and the deep MPC
+    of the real-time runtime (control/realtime.py: its planner in a process of its own), whose step
+    is the plan's x_d plus the same inversion, the plan hand-over timed apart (after the torque).
+    The question the runtime's design rested on (issue 16): which keeps the inner loop's p99
+    within 1.2x of the step alone. Every BLAS runs on one thread (measured: numpy's default of a
+    thread per core let the planner's BLAS take the inner loop's core, 7.6x at p99). Each row: p50,
+    p99, max in us, the periods the step overran, the planner's replans and its late ones."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     robot = as_robot(robot)
     dyn = ArmDynamics(robot)
     scenario = builtin_scenarios(robot)["a"]
     duration = min(scenario.duration, steps * robot.timestep)
-    ref = joint_reference(robot, scenario.path, duration, robot.timestep)
+    ref = joint_reference(robot, scenario.path, duration, robot.timestep, preview=PREVIEW)
     hold = int(round(replan_period / robot.timestep))
     stage_refs = [stage_reference(ref, k, hold, CascadeConfig().horizon, replan_period, euler=True)
-                  for k in range(0, max(1, len(ref.t) - 31 * hold), hold)]
+                  for k in range(0, max(1, ref.steps - 31 * hold), hold)]
     switch = sys.getswitchinterval()
     rows = []
     blas = threadpool_limits(limits=1)
     try:
-        for mode in ("alone", "thread", "thread, switch 0.1 ms", "process"):
+        for mode in ("alone", "thread", "thread, switch 0.1 ms", "runtime: planner process"):
             counts: dict = {}
             worker = None
-            if mode == "process":
-                ctx = mp.get_context("spawn")
-                stop, counts = ctx.Event(), ctx.Manager().dict()
-                source = str(robot.source_path or robot.mjcf_path)
-                worker = ctx.Process(target=_planner_process, daemon=True,
-                                     args=(source, robot.flange_frame, stage_refs, stop, replan_period, counts))
-            elif mode != "alone":
+            if mode.startswith("thread"):
                 stop = threading.Event()
                 worker = threading.Thread(target=_planner_replans, daemon=True,
                                           args=(robot, stage_refs, stop, replan_period, counts))
                 if "0.1 ms" in mode:
                     sys.setswitchinterval(1e-4)
-            if worker is not None:
                 worker.start()
                 ready = time.perf_counter() + 120.0
-                while counts.get("replans", 0) < 5 and time.perf_counter() < ready:  # its imports, first solves
+                while counts.get("replans", 0) < 5 and time.perf_counter() < ready:  # its first solves
                     time.sleep(0.05)
-            ctrl = AdaptiveDynamicInversion(dyn)
+            runtime = AsyncCascadeController(dyn, CascadeConfig(), robot.timestep) if mode.startswith("runtime") else None
+            ctrl = AdaptiveDynamicInversion(dyn) if runtime is None else runtime
+            if runtime is not None:
+                runtime.reset(ref)
             plant = Plant(robot, scenario.uncertainty, scenario.disturbances)
             plant.reset(ref.q[0], ref.qd[0])
-            plant.schedule(len(ref.t))
-            latency = np.zeros(len(ref.t))
+            plant.schedule(ref.steps)
+            latency, after = np.zeros(ref.steps), np.zeros(ref.steps)
             tick = time.perf_counter()
             replans_before, late_before = counts.get("replans", 0), counts.get("late", 0)
-            for k in range(len(ref.t)):
+            for k in range(ref.steps):
                 q, qd = plant.measure()
                 start = time.perf_counter()
-                tau, _ = ctrl.track(q, qd, ref.q[k], ref.qd[k], ref.qdd[k])
+                tau, _ = ctrl.track(q, qd, ref.q[k], ref.qd[k], ref.qdd[k]) if runtime is None else runtime.step(k, q, qd)
                 latency[k] = time.perf_counter() - start
+                if runtime is not None:  # the plan hand-over, once the torque is out
+                    runtime.after_step()
+                    after[k] = time.perf_counter() - start - latency[k]
                 plant.step(tau)
                 tick += period
                 while time.perf_counter() < tick:  # the control period: wait for its start
                     pass
-            replans = counts.get("replans", 0) - replans_before
-            late = counts.get("late", 0) - late_before
+            if runtime is not None:
+                stats = runtime.summary()
+                replans, late = stats["replans"], stats["late_plans"]
+                runtime.close()
+            else:
+                replans = counts.get("replans", 0) - replans_before
+                late = counts.get("late", 0) - late_before
             if worker is not None:
                 stop.set()
                 worker.join(timeout=10)
@@ -330,7 +329,9 @@ def bench_control_concurrent(robot: "str | RobotModel" = "ur5e", steps: int = 60
             us = latency[10:] * 1e6
             rows.append({"mode": mode, "steps": len(us), "p50_us": float(np.percentile(us, 50)),
                          "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
-                         "overruns": int(np.sum(us > period * 1e6)), "replans": int(replans), "late_replans": int(late)})
+                         "overruns": int(np.sum((latency[10:] + after[10:]) > period)),
+                         "after_step_p99_us": float(np.percentile(after[10:], 99) * 1e6),
+                         "replans": int(replans), "late_replans": int(late)})
     finally:
         blas.restore_original_limits()
         torch.set_num_threads(threads)

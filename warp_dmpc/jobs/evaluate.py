@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from warp_dmpc.control.cascade import CascadeConfig
-from warp_dmpc.control.registry import EVALUATED, configure
+from warp_dmpc.control.registry import EVALUATED, build_controller, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, multiple_of, to_dict
 from warp_dmpc.core.processes import die_with_parent
 from warp_dmpc.core.warp_init import init_warp_quietly
@@ -149,7 +149,8 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
 NO_TUBE = "deep-mpc, w_bar 0"
 # what the real-time runtime answered over an episode (control/realtime.py), in a --realtime row
 RUNTIME_KEYS = ("plan_latency_p50_ms", "plan_latency_p99_ms", "plan_latency_max_ms", "late_plans", "expired_plans",
-                "previous_plan_steps", "holds", "hold_steps", "paused_steps", "stop_steps", "safe_stop")
+                "previous_plan_steps", "holds", "hold_steps", "paused_steps", "stop_steps", "safe_stop", "tube_max",
+                "tube_resets")
 NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not from the checkpoint's f_hat
 
 
@@ -209,6 +210,21 @@ def evaluation_context(config: EvaluateConfig, checkpoint, fresh: bool = False) 
             config.timing.validate(period, robot.timestep, min(plans) if plans else None, "timing")
         _CONTEXTS[key] = _Context(robot, ArmDynamics(robot), net, configs, values, scenarios, period)
     return _CONTEXTS[key]
+
+
+def robot_controller(config: EvaluateConfig = EvaluateConfig(), checkpoint=None, name: str = "deep-mpc",
+                     asynchronous: bool = True, seed: int = 0):
+    """(robot, controller): the controller `dmpc evaluate --checkpoint CKPT --config FILE` runs as
+    `name`, for a user's own robot loop: at the config's control period, with the checkpoint's
+    f_hat to start from and its tube (V_hat with `config.value`), a cascade's planner in a process
+    of its own (`asynchronous`; close() the controller when done). Drive it with
+    control.timed.TimedController."""
+    c = evaluation_context(config, checkpoint, fresh=True)
+    if name not in c.configs:
+        raise ConfigError(f"controller {name!r} is not among the config's controllers: {', '.join(c.configs)}")
+    controller = build_controller(c.dyn, c.configs[name], c.period, seed, fhat=None if name == NO_PRIOR else c.net,
+                                  value_term=c.values.get(name), asynchronous=asynchronous)
+    return c.robot, controller
 
 
 def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: str, keep_record: bool = False):
@@ -473,7 +489,7 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
 
 
 DEADLINE_KEYS = ("period_ms", "periods", "missed_deadlines", "step_p50_us", "step_p99_us", "step_max_us",
-                 "after_step_p99_us", "simulator_late_periods")
+                 "after_step_p99_us", "late_starts")
 
 
 def _deadline_report(rows: list, config: EvaluateConfig) -> list[str]:
@@ -484,13 +500,14 @@ def _deadline_report(rows: list, config: EvaluateConfig) -> list[str]:
              f"actuator latency {1e3 * t.actuator_latency:g} ms, jitter up to {1e3 * t.jitter:g} ms, servo lag "
              f"{1e3 * t.servo_delay:g} ms" + (f", a planner stall of {1e3 * t.stall:g} ms at {t.stall_at:g} s" if t.stall
                                                else "") + ". "
-             "A missed deadline: a torque not out by its period's end (the plant went on with the last one). The "
+             "A missed deadline: a torque not out by its period's end (the plant went on with the last one); a period "
+             "started late: its step began over a quarter period late (the plant's computation or the OS). The "
              "step: measurement to torque; after-step: the plan hand-over done after the torque is out. Late plans "
              "came after the step they start at (the previous plan went on meanwhile); a hold brakes to rest "
              "when a plan runs out, pausing the task (paused steps); a safe stop is latched.", "",
-             "| scenario | controller | missed / periods | step p50 us | step p99 us | step max us | after-step p99 us "
-             "| plan latency p50 / p99 / max ms | late plans | steps on the previous plan | holds (steps) | paused steps "
-             "| safe stop |", "|" + "---|" * 13]
+             "| scenario | controller | missed / periods | periods started late | step p50 us | step p99 us | step max us "
+             "| after-step p99 us | plan latency p50 / p99 / max ms | late plans | steps on the previous plan "
+             "| holds (steps) | paused steps | safe stop |", "|" + "---|" * 14]
 
     def ms(r, key):
         v = r.get(key)
@@ -499,6 +516,7 @@ def _deadline_report(rows: list, config: EvaluateConfig) -> list[str]:
     for r in (r for r in rows if r["trial"] == 0):
         plans = "holds" in r
         lines.append(f"| {r['scenario']} | {r['controller']} | {r.get('missed_deadlines', '')} / {r.get('periods', '')} | "
+                     f"{r.get('late_starts', '')} | "
                      f"{ms(r, 'step_p50_us')} | {ms(r, 'step_p99_us')} | {ms(r, 'step_max_us')} | "
                      f"{ms(r, 'after_step_p99_us')} | "
                      + (f"{ms(r, 'plan_latency_p50_ms')} / {ms(r, 'plan_latency_p99_ms')} / {ms(r, 'plan_latency_max_ms')} | "

@@ -6,8 +6,9 @@ Each period k starts at t0 + k T on the wall clock; the controller wakes `jitter
 (uniform, seeded), gets the measurement `sensor_latency` old, and its torque reaches the motors
 `actuator_latency` later, through a first-order servo of time constant `servo_delay`. A torque not
 ready by the period's end is a missed deadline: the plant goes on with the last torque it had and
-the late one takes over from the next period. The plant's own computation (MuJoCo) is not the
-controller's: a period the simulation itself made late is counted apart (`simulator_late`).
+the late one takes over from the next period. A period whose step began more than a quarter period
+late (the plant's own computation, MuJoCo's, or the OS) is counted too (`late_starts`): most missed
+deadlines on a shared machine are those, not the step's own time.
 
 Latencies are whole plant steps; the plant is stepped at its own step, so a 2 ms control period
 on the 1 ms plant applies each torque over two plant steps.
@@ -65,14 +66,15 @@ class RealtimeConfig:
 
 
 def _spin_until(deadline: float) -> None:
-    """Wait for `deadline` (perf_counter seconds): sleep while far from it, spin the last 0.5 ms
-    (the OS's sleep overshoots by up to about that)."""
+    """Wait for `deadline` (perf_counter seconds) by spinning on the clock: the OS's sleep wakes up
+    to a millisecond late on this machine, which a 1 ms period cannot absorb (the loop's core is
+    its own; the planner has another). Sleeps only while more than 5 ms remain."""
     while True:
         left = deadline - time.perf_counter()
         if left <= 0:
             return
-        if left > 5e-4:
-            time.sleep(left - 5e-4)
+        if left > 5e-3:
+            time.sleep(left - 5e-3)
 
 
 def run_realtime_episode(robot: RobotModel, dyn: ArmDynamics, reference: JointReference, spec: EpisodeSpec,
@@ -115,7 +117,7 @@ def _run(robot, dyn, reference, spec, timing: RealtimeConfig, controller, seeds)
     compute, housekeeping = np.zeros(steps), np.zeros(steps)
     after_step = getattr(controller, "after_step", None)
     missed = np.zeros(steps, dtype=bool)
-    simulator_late = 0
+    late_starts = 0
     measured = deque(maxlen=sensor_delay + 1)  # the last sensor_delay + 1 plant steps' measurements
     commands: deque = deque()  # torques on their way to the motors, one per plant step
     held = servo_tau = None
@@ -131,7 +133,7 @@ def _run(robot, dyn, reference, spec, timing: RealtimeConfig, controller, seeds)
             tick = t0 + k * period
             woke = time.perf_counter()
             if woke > tick + 0.25 * period:
-                simulator_late += 1  # the plant's own steps (or the OS) made this period late
+                late_starts += 1  # the plant's own steps, or the OS, made this period start late
                 if woke > tick + period:  # a whole period behind: the schedule restarts from now
                     t0, tick = t0 + woke - tick, woke
             _spin_until(tick + jitter[k])
@@ -176,7 +178,7 @@ def _run(robot, dyn, reference, spec, timing: RealtimeConfig, controller, seeds)
                  "missed_steps": np.flatnonzero(missed)[:100].tolist(),  # (the first 100)
                  "step_p50_us": float(np.percentile(us, 50)), "step_p99_us": float(np.percentile(us, 99)),
                  "step_max_us": float(us.max()), "after_step_p99_us": float(np.percentile(housekeeping, 99) * 1e6),
-                 "simulator_late_periods": simulator_late,
+                 "late_starts": late_starts,
                  "sensor_latency_ms": timing.sensor_latency * 1e3, "actuator_latency_ms": timing.actuator_latency * 1e3,
                  "jitter_ms": timing.jitter * 1e3, "servo_delay_ms": timing.servo_delay * 1e3,
                  "stall_ms": timing.stall * 1e3}
