@@ -52,9 +52,9 @@ def test_an_episode_whose_steps_faulted_is_a_failure(tmp_path, monkeypatch):
             p.fill_(float("nan"))
     original = ev.scenario_controller
 
-    def build(dyn, config, scenario, dt, seed=0, fhat=None, value_term=None):
+    def build(dyn, config, scenario, dt, seed=0, fhat=None, value_term=None, **kwargs):
         poisoned = nan_net if config.kind == "adaptive" else fhat
-        return original(dyn, config, scenario, dt, seed, fhat=poisoned, value_term=value_term)
+        return original(dyn, config, scenario, dt, seed, fhat=poisoned, value_term=value_term, **kwargs)
 
     monkeypatch.setattr(ev, "scenario_controller", build)
     config = EvaluateConfig(robot="planar2", scenarios="a", controllers="computed-torque,adaptive", max_duration=0.3)

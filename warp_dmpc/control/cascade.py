@@ -26,7 +26,7 @@ import numpy as np
 
 from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversionConfig
 from warp_dmpc.control.base import StepInfo, check_reference_step
-from warp_dmpc.control.plan_following import FollowedPlan
+from warp_dmpc.control.plan_following import FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
@@ -276,11 +276,13 @@ class CascadeController:
         x = np.concatenate([q, qd])
         if k >= self._next_replan and np.all(np.isfinite(x)):
             self._replan(k, x)
-        if self._plan is None:  # no plan yet (no finite measurement, or a failed first solve)
-            r = self.reference
-            out = self.inner.track(q, qd, r.q[k], r.qd[k], r.qdd[k])
-        else:
-            out = self.inner.track(q, qd, *self._desired(k))
+        # no plan yet (no finite measurement, or a failed first solve): the reference itself
+        return self._track(k, q, qd, on_plan=self._plan is not None)
+
+    def _track(self, k: int, q, qd, on_plan: bool) -> tuple[np.ndarray, StepInfo]:
+        """The inversion's torque towards x_d at step k, or the reference's point; f_hat's
+        compensation summed for the learned torque budget."""
+        out = self.inner.track(q, qd, *(self._desired(k) if on_plan else reference_at(self.reference, k)))
         if self._learned_budget:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1

@@ -263,14 +263,7 @@ class AsyncCascadeController(CascadeController):
             rs.stop_steps += 1
         elif self._braking is not None:
             rs.hold_steps += 1
-        if self._plan is None and self._braking is None:  # no plan yet: the reference itself
-            out = self.inner.track(q, qd, *reference_at(self.reference, k))
-        else:
-            out = self.inner.track(q, qd, *self._desired(k))
-        if self._learned_budget:
-            self._f_hat_sum += self.inner.compensation
-            self._f_hat_steps += 1
-        return out
+        return self._track(k, q, qd, on_plan=self._plan is not None or self._braking is not None)
 
     def after_step(self) -> None:
         """The work of the last step that its torque did not wait for; call it once the torque is
