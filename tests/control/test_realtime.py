@@ -140,6 +140,8 @@ def test_a_crashed_planner_brings_the_arm_to_a_safe_stop_inside_its_ranges(arm):
         q, qd, torques = _simulated_loop(robot, scenario, ref, ctrl, 1800,
                                          on_step=lambda k: ctrl.kill_planner() if k == 300 else None)
         stats = ctrl.summary()
+        _simulated_loop(robot, scenario, ref, ctrl, 300)  # the next episode: a new planner process
+        assert ctrl.worker.alive and ctrl.summary()["safe_stop"] == ""
     assert stats["safe_stop"] == "the planner process ended" and stats["stop_steps"] >= 1400
     assert np.abs(qd).max() < 0.01  # at rest (rad/s)
     assert np.all(q > robot.joint_range[:, 0]) and np.all(q < robot.joint_range[:, 1])
@@ -222,10 +224,22 @@ def test_a_control_period_that_is_no_multiple_of_the_plant_step_is_refused():
         RealtimeConfig().validate(0.0015, 0.001)
 
 
-def test_the_planner_process_cannot_share_the_inner_loops_network(arm):
+def test_the_planner_process_cannot_share_the_inner_loops_network_nor_plan_from_the_measurement(arm):
     robot, dyn, _, _ = arm
     with pytest.raises(ConfigError, match="learned_plan"):
         AsyncCascadeController(dyn, replace(preset("deep-mpc"), learned_plan=True), robot.timestep)
+    with pytest.raises(ConfigError, match="replan_from"):
+        AsyncCascadeController(dyn, replace(preset("deep-mpc"), replan_from="measured"), robot.timestep)
+
+
+def test_a_paused_reference_holds_its_point_and_keeps_the_episodes_length(arm):
+    _, _, _, ref = arm
+    paused = ref.paused(500, 40)
+    assert paused.steps == ref.steps and len(paused.t) == len(ref.t) + 40
+    np.testing.assert_array_equal(paused.q[500:540], np.repeat(ref.q[500:501], 40, axis=0))
+    assert not paused.qd[500:540].any() and not paused.qdd[500:540].any()
+    np.testing.assert_array_equal(paused.q[540:], ref.q[500:])
+    np.testing.assert_array_equal(paused.t, ref.t[0] + 0.001 * np.arange(len(ref.t) + 40))
 
 
 def test_evaluate_realtime_reports_the_deadlines_beside_the_tracking(tmp_path):

@@ -277,4 +277,5 @@ class AdaptiveDynamicInversion:
             self._pqdd[:] = 0.0
             self._point.launch_inverse_dynamics()
             self.last_safe_tau = np.clip(self._ptau, -self.limit, self.limit)
+        self._in_flight.append(self.last_safe_tau.copy())  # (it acts too: the observer's history keeps time)
         return self.last_safe_tau.copy(), StepInfo(saturated=False, fault=reason, observer_error=np.zeros(2 * n), loss=0.0, f_hat=np.zeros(n))

@@ -128,9 +128,9 @@ class PlannerWorker:
         c, r, k = self.config, self.reference, request.step
         stages = stage_reference(r, k, self.hold, c.horizon, c.dt_mpc, c.euler_velocities)
         planner = self.planner
-        if self._last is not None and k - self._last[0] >= 2 * self.hold:
-            # a stage or more without a plan (a stall, a fault): the planner's warm start, shifted a stage
-            # per solve, no longer lines up with time; a real-time iteration from it was measured to throw
+        if self._last is not None and k - self._last[0] > 2 * self.hold:
+            # more than a stage skipped (a stall, faults): the planner's warm start, shifted a stage per
+            # solve, no longer lines up with time; a real-time iteration from it was measured to throw
             # the arm about after a 0.6 s stall (tests/control/test_realtime.py). Start over from the request
             self._last = None
             try:

@@ -173,7 +173,11 @@ class AsyncCascadeController(CascadeController):
         if config.learned_plan:
             raise ConfigError("controller.learned_plan: a planner in its own process cannot plan with the inner "
                               "loop's f_hat (it learns in this process); plan on the nominal model")
+        if config.replan_from != "desired":
+            raise ConfigError("controller.replan_from: a planner in its own process plans a stage ahead, from the "
+                              "desired state there; 'measured' would make every plan a stage late")
         self.runtime, self.clock = runtime, clock
+        self._value_term = value_term
         super().__init__(dyn, config, dt, seed, value_term, fhat)
         self.runtime_stats = RuntimeStats()
         self._stall = 0.0
@@ -184,6 +188,11 @@ class AsyncCascadeController(CascadeController):
         return PlannerProcess(dyn.robot, self.config, self.dt, value_term, self.runtime.start_timeout)
 
     def reset(self, reference: JointReference) -> None:
+        """A new episode; a planner process that ended in the last one is started again."""
+        if not self.worker.alive:
+            self.worker.close()
+            self.worker = self._start_planner(self.dyn, None, self._value_term)
+        self._stall = 0.0
         super().reset(reference)
         self.runtime_stats = RuntimeStats()
         self._outstanding: tuple[PlanRequest, float] | None = None
@@ -191,6 +200,8 @@ class AsyncCascadeController(CascadeController):
         self._stopped = False
         self._pending: tuple[int, np.ndarray] | None = None  # (k, x) of the step whose after_step is due
         self._pause: tuple[int, int] | None = None  # (at, until): the reference paused at `at` until step `until`
+        self._arrived: PlanReply | None = None  # a plan that came before its start step, until then
+        self._hold_since: int | None = None  # the step the current hold began at
 
     def inject_stall(self, seconds: float) -> None:
         """The planner sleeps `seconds` before it answers the next request (tests, `--realtime`)."""
@@ -215,22 +226,27 @@ class AsyncCascadeController(CascadeController):
         return self._plan.desired(k)
 
     def _receive(self, k: int) -> None:
+        """Take the reply that came, if one did; follow it from its start step (the first step that
+        uses it is k + 1 when the caller calls after_step, else k)."""
+        first = k + 1 if self._split else k
         reply = self.worker.poll()
-        if reply is None or self._outstanding is None:
-            return
-        sent = self._outstanding[1]
-        self._outstanding = None
-        rs = self.runtime_stats
-        rs.latency.append(self.clock() - sent)
-        self.stats.solve_seconds.append(reply.seconds)
-        rs.late_plans += k > reply.step
-        if self._stopped:
-            return
-        if reply.plan is not None and k > reply.step + (len(reply.plan) - 1) * self.hold:
-            rs.expired_plans += 1
-            return
-        if self._accept(reply):
-            self._braking = self._pause = None  # a plan again: the hold ends, the task goes on
+        if reply is not None and self._outstanding is not None:
+            sent = self._outstanding[1]
+            self._outstanding = None
+            rs = self.runtime_stats
+            rs.latency.append(self.clock() - sent)
+            self.stats.solve_seconds.append(reply.seconds)
+            rs.late_plans += first > reply.step
+            if reply.plan is not None and first > reply.step + (len(reply.plan) - 1) * self.hold:
+                rs.expired_plans += 1
+            elif self._braking is not None and reply.step < (self._hold_since or 0):
+                rs.expired_plans += 1  # asked for before the hold, along the reference the hold paused
+            elif not self._stopped:
+                self._arrived = reply
+        if self._arrived is not None and first >= self._arrived.step:  # its start step has come
+            reply, self._arrived = self._arrived, None
+            if self._accept(reply):
+                self._braking = self._pause = self._hold_since = None  # a plan again: the hold ends, the task goes on
 
     def _safe_stop(self, k: int, x: np.ndarray, reason: str) -> None:
         self._stopped = True
@@ -257,8 +273,9 @@ class AsyncCascadeController(CascadeController):
         if not self._stopped and self._plan is not None and self._braking is None and k > self._plan.end_step:
             rs.holds += 1  # the plan ran out: brake from where it ended, then hold
             q_d, qd_d, _ = self._plan.desired(self._plan.end_step)
-            self._braking = Braking.within(k, q_d, qd_d, self.runtime.stop_deceleration, self.dyn.robot.joint_range,
-                                           self.dt)
+            self._braking = Braking.within(self._plan.end_step, q_d, qd_d, self.runtime.stop_deceleration,
+                                           self.dyn.robot.joint_range, self.dt)
+            self._hold_since = k
         if self._stopped:
             rs.stop_steps += 1
         elif self._braking is not None:

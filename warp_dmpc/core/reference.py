@@ -51,4 +51,4 @@ class JointReference:
         rot = self.flange_rot if self.flange_rot.ndim == 2 else held(self.flange_rot)
         return JointReference(self.t[0] + dt * np.arange(len(self.t) + steps), held(self.q), held(self.qd, True),
                               held(self.qdd, True), held(self.flange_pos), rot, held(self.flange_vel, True),
-                              held(self.flange_acc, True), self.task, self.stats, self.episode_steps)
+                              held(self.flange_acc, True), self.task, self.stats, self.steps)

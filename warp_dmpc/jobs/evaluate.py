@@ -496,7 +496,7 @@ def _deadline_report(rows: list, config: EvaluateConfig) -> list[str]:
     """The --realtime section: each nominal episode's deadlines and what the runtime answered."""
     t = config.timing
     lines = ["## Deadlines (wall clock)", "",
-             f"Control period {rows[0].get('period_ms', 0):g} ms; injected: sensor latency {1e3 * t.sensor_latency:g} ms, "
+             f"Control period {max(r.get('period_ms', 0) for r in rows):g} ms; injected: sensor latency {1e3 * t.sensor_latency:g} ms, "
              f"actuator latency {1e3 * t.actuator_latency:g} ms, jitter up to {1e3 * t.jitter:g} ms, servo lag "
              f"{1e3 * t.servo_delay:g} ms" + (f", a planner stall of {1e3 * t.stall:g} ms at {t.stall_at:g} s" if t.stall
                                                else "") + ". "

@@ -6,7 +6,7 @@ Each period k starts at t0 + k T on the wall clock; the controller wakes `jitter
 (uniform, seeded), gets the measurement `sensor_latency` old, and its torque reaches the motors
 `actuator_latency` later, through a first-order servo of time constant `servo_delay`. A torque not
 ready by the period's end is a missed deadline: the plant goes on with the last torque it had and
-the late one takes over from the next period. A period whose step began more than a quarter period
+the late one acts in the next period, unless that period's own torque is on time. A period whose step began more than a quarter period
 late (the plant's own computation, MuJoCo's, or the OS) is counted too (`late_starts`): most missed
 deadlines on a shared machine are those, not the step's own time.
 
