@@ -175,7 +175,7 @@ def _run(robot, dyn, reference, spec, timing: RealtimeConfig, controller, seeds)
         torch.set_num_threads(threads)
     us = compute * 1e6
     deadlines = {"period_ms": period * 1e3, "periods": steps, "missed_deadlines": int(missed.sum()),
-                 "missed_steps": np.flatnonzero(missed)[:100].tolist(),  # (the first 100)
+                 "missed_steps": np.flatnonzero(missed).tolist(),
                  "step_p50_us": float(np.percentile(us, 50)), "step_p99_us": float(np.percentile(us, 99)),
                  "step_max_us": float(us.max()), "after_step_p99_us": float(np.percentile(housekeeping, 99) * 1e6),
                  "late_starts": late_starts,
