@@ -194,6 +194,14 @@ def test_update_laws_do_what_they_say(rng):
     UpdateLaw(params, UpdateLawConfig(law="adam", rate=1e-3, bound=1e6)).step(grads)
     for b, p, g in zip(before, params, grads):
         np.testing.assert_allclose(p - b, -1e-3 * np.sign(g), rtol=1e-4)
+    # a law run every 2 ms (time_scale 2) steps twice the rate given per millisecond, its leak too
+    before = [p.copy() for p in params]
+    UpdateLaw(params, UpdateLawConfig(law="sign", rate=1e-3, bound=1e6, bound_mode="sigma", sigma=0.1),
+              time_scale=2.0).step(grads)
+    for b, p, g in zip(before, params, grads):
+        np.testing.assert_allclose(p, (b - 2e-3 * np.sign(g)) * (1 - 2e-3 * 0.1))
+    with pytest.raises(ConfigError, match="time_scale"):
+        UpdateLaw(params, UpdateLawConfig(), time_scale=0.0)
 
 
 def test_non_finite_input_and_weights_are_caught_and_the_run_goes_on(robots, cpu_dynamics):
@@ -325,3 +333,25 @@ def test_controllers_own_their_arrays(robots, cpu_dynamics):
         ctrl = make()
         dyn.inverse_dynamics(r.home_q[None], np.zeros((1, r.n)), np.zeros((1, r.n)), np.full((1, r.n, 6), 50.0))
         np.testing.assert_array_equal(torque(ctrl, r.home_q, np.zeros(r.n), *ref), clean)
+
+
+@pytest.mark.slow
+def test_the_sign_law_adapts_as_fast_per_second_at_a_2_ms_period(robots, cpu_dynamics):
+    """The UR5e's scenario f (random forces on three links) at a UR e-series' 2 ms period, the plant at
+    its 1 ms: the law's rate is per millisecond, so each 2 ms step moves the weights twice as far.
+    Measured: final-window RMS 0.079 mm, as at 1 ms (0.045); with the rate taken per step (half the
+    adaptation per second) 1.89 mm, the forces never learned."""
+    from warp_dmpc.sim.metrics import tracking_metrics
+    from warp_dmpc.sim.scenarios import builtin_scenarios
+
+    robot, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+    scenario = builtin_scenarios(robot, ["f"])["f"]
+    ref = joint_reference(robot, scenario.path, scenario.duration, 0.002)
+    final = {}
+    for rate in (1e-3, 0.5e-3):  # (0.5e-3 per ms: what 1e-3 per step was at 2 ms)
+        config = DynamicInversionConfig(update=UpdateLawConfig(rate=rate))
+        ctrl = AdaptiveDynamicInversion(dyn, config, dt=0.002)
+        assert ctrl.law.rate == pytest.approx(2 * rate)
+        record = run_episode(robot, dyn, ref, EpisodeSpec(scenario, 0, 0.002, config), controller=ctrl)
+        final[rate] = tracking_metrics(record, scenario.onsets, robot.torque_limit)["final_rms_mm"]
+    assert final[1e-3] < 0.25 and final[0.5e-3] > 4 * final[1e-3], final

@@ -30,7 +30,7 @@ from warp_dmpc.core.config import ConfigError, check_non_negative, check_positiv
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
 from warp_dmpc.nets.fhat import FastMLP, NetworkConfig, UncertaintyNet
-from warp_dmpc.nets.update_laws import UpdateLaw, UpdateLawConfig
+from warp_dmpc.nets.update_laws import RATE_PERIOD, UpdateLaw, UpdateLawConfig
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,8 @@ class AdaptiveDynamicInversion:
         if fhat is not None:
             self.net.load_state_dict(fhat.state_dict())
         self.mlp = FastMLP(self.net)
-        self.law = UpdateLaw(self.mlp.params, config.update)
+        self.law = UpdateLaw(self.mlp.params, config.update, time_scale=self.dt / RATE_PERIOD,
+                             flat=self.mlp.flat if learning == "numpy" else None)
         self._initial_params = [p.copy() for p in self.mlp.params]  # the fallback: f_hat = 0 or the trained one
         self.record_gradients = False  # when True, `gradient_norms` gets each update's per-layer norms
         self.gradient_norms: list[np.ndarray] = []
@@ -182,7 +183,7 @@ class AdaptiveDynamicInversion:
         n, c = self.n, self.config
         x = np.concatenate([q, qd])
         self.steps += 1
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return self._hold("non-finite measurement", q_ref)
         e = np.zeros(2 * n) if self.x_hat is None else x - self.x_hat
         loss = 0.5 * float(e @ (self.weight * e))
@@ -190,20 +191,21 @@ class AdaptiveDynamicInversion:
         if c.adapt and self._have_forward and np.abs(e[n:]).max() >= c.update.dead_zone:
             # dL/df_hat(x_prev) through the one-step sensitivity dx_hat/df_hat = dt [0; I].
             grads = self._gradients(-self.dt * (self.weight[n:] * e[n:]))
-            if all(np.all(np.isfinite(g)) for g in grads):
+            flat = self.mlp.grad_flat if self.learning == "numpy" else None  # (the list's buffer)
+            if np.isfinite(flat).all() if flat is not None else all(np.all(np.isfinite(g)) for g in grads):
                 if self.record_gradients:
                     self.gradient_norms.append(np.array([np.linalg.norm(g) for g in grads[0::2]]))
-                self.law.step(grads)
+                self.law.step(grads if flat is None else flat)
                 self.updates += 1
             else:  # skip the update: the weights stay as they were
                 fault = "non-finite gradient: update skipped"
                 self.faults += 1
         f_hat = self._forward(x) if c.adapt else np.zeros(n)
         self._have_forward = c.adapt
-        if not np.all(np.isfinite(f_hat)):
+        if not np.isfinite(f_hat).all():
             # Fall back to the nominal model (f_hat = 0: the initial weights) and go on learning.
             for p, p0 in zip(self.mlp.params, self._initial_params):
-                p[...] = p0
+                p[...] = p0  # (in place: the torch module's tensors are views of them)
             f_hat = self._forward(x)
             fault = "non-finite network output: weights reset"
             self.faults += 1
@@ -219,7 +221,7 @@ class AdaptiveDynamicInversion:
         tau = self._torque(q, qd, feedback - f_hat, mass)
         if c.compensation_filter > 0.0 and np.any(np.abs(tau) > self.limit):
             tau = self._towards_filtered(q, tau, f_hat, mass)
-        if not np.all(np.isfinite(tau)):
+        if not np.isfinite(tau).all():
             return self._hold("non-finite torque", q_ref)
         tau_sat = np.clip(tau, -self.limit, self.limit)
         saturated = bool(np.any(tau_sat != tau))

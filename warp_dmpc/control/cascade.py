@@ -245,8 +245,17 @@ class CascadeController:
         e1, e1_dot = phi[0, 0] * e + phi[0, 1] * e_dot, phi[1, 0] * e + phi[1, 1] * e_dot
         return e1, e1_dot, -(lam + gamma) * e1_dot - lam * gamma * e1
 
-    def _accept(self, reply: PlanReply) -> bool:
-        """Follow the plan of `reply` from its start step on, or (a fault) keep the last good plan."""
+    def _followed(self, reply: PlanReply) -> FollowedPlan | None:
+        """The x_d of a reply's plan along the current reference (None: a fault, no plan)."""
+        if reply.plan is None:
+            return None
+        return FollowedPlan(reply.step, reply.plan, reply.knot_velocity, self.dt, self.config.dt_mpc,
+                            reference=self.reference, reference_states=reply.stages,
+                            reference_velocity=reply.reference_velocity, euler=self.config.euler_velocities)
+
+    def _accept(self, reply: PlanReply, followed: FollowedPlan | None = None) -> bool:
+        """Follow the plan of `reply` from its start step on, or (a fault) keep the last good plan.
+        followed: its x_d, built beforehand along the current reference (`_followed`)."""
         st = self.stats
         if reply.plan is None:
             st.faults += 1
@@ -256,9 +265,7 @@ class CascadeController:
         st.cost.append(reply.cost)
         st.iterations.append(reply.iterations)
         st.stationarity.append(reply.stationarity)
-        self._plan = FollowedPlan(reply.step, reply.plan, reply.knot_velocity, self.dt, self.config.dt_mpc,
-                                  reference=self.reference, reference_states=reply.stages,
-                                  reference_velocity=reply.reference_velocity, euler=self.config.euler_velocities)
+        self._plan = followed if followed is not None and followed.reference is self.reference else self._followed(reply)
         return True
 
     def _replan(self, k: int, x: np.ndarray) -> None:

@@ -26,6 +26,7 @@ import math
 import multiprocessing as mp
 import os
 import pickle
+import select
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ import warp as wp
 
 from warp_dmpc.control.base import StepInfo
 from warp_dmpc.control.cascade import CascadeConfig, CascadeController
-from warp_dmpc.control.plan_following import Braking, reference_at
+from warp_dmpc.control.plan_following import Braking, FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PAUSE, RESET, STOP, PlanReply, PlanRequest, serve
 from warp_dmpc.core.config import ConfigError, check_positive
 from warp_dmpc.core.errors import DmpcError
@@ -92,7 +93,11 @@ class PlannerProcess:
             raise ConfigError(f"the planner: {message}")
         self.n, self.horizon = robot.n, config.horizon
         self.episode = 0
-        self.ended = False  # its pipe closed: the process is gone
+        self.ended = False  # its pipe closed: the process is gone (a process that ends closes its end)
+        # One poll object on the pipe for the episode: Connection.poll builds a selector per call
+        # (measured: a third of the hand-over's time, every period)
+        self._poller = select.poll()
+        self._poller.register(self._conn.fileno(), select.POLLIN)
 
     def reset(self, reference: JointReference) -> None:
         """A new episode along `reference` (replies to an earlier episode's requests are dropped)."""
@@ -113,9 +118,9 @@ class PlannerProcess:
             self.ended = True
 
     def poll(self) -> PlanReply | None:
-        """This episode's reply, if one has come."""
+        """This episode's reply, if one has come; a pipe the process closed (it ended) sets `ended`."""
         try:
-            while self._conn.poll():
+            while self._poller.poll(0):  # (readable, or hung up: recv then raises EOFError)
                 episode, reply = PlanReply.unpack(self._conn.recv_bytes(), self.n, self.horizon)
                 if episode == self.episode:
                     return reply
@@ -200,7 +205,8 @@ class AsyncCascadeController(CascadeController):
         self._stopped = False
         self._pending: tuple[int, np.ndarray] | None = None  # (k, x) of the step whose after_step is due
         self._pause: tuple[int, int] | None = None  # (at, until): the reference paused at `at` until step `until`
-        self._arrived: PlanReply | None = None  # a plan that came before its start step, until then
+        self._arrived: tuple[PlanReply, FollowedPlan | None] | None = None  # a plan that came before its
+        # start step (with its x_d), until then
         self._hold_since: int | None = None  # the step the current hold began at
 
     def inject_stall(self, seconds: float) -> None:
@@ -241,11 +247,11 @@ class AsyncCascadeController(CascadeController):
                 rs.expired_plans += 1
             elif self._braking is not None and reply.step < (self._hold_since or 0):
                 rs.expired_plans += 1  # asked for before the hold, along the reference the hold paused
-            elif not self._stopped:
-                self._arrived = reply
-        if self._arrived is not None and first >= self._arrived.step:  # its start step has come
-            reply, self._arrived = self._arrived, None
-            if self._accept(reply):
+            elif not self._stopped:  # its x_d built now, in the period it came: its start step's has the next request
+                self._arrived = (reply, self._followed(reply))
+        if self._arrived is not None and first >= self._arrived[0].step:  # its start step has come
+            (reply, followed), self._arrived = self._arrived, None
+            if self._accept(reply, followed):
                 self._braking = self._pause = self._hold_since = None  # a plan again: the hold ends, the task goes on
 
     def _safe_stop(self, k: int, x: np.ndarray, reason: str) -> None:
@@ -309,7 +315,7 @@ class AsyncCascadeController(CascadeController):
         self._receive(k)
         if self._stopped:
             return
-        if not self.worker.alive:
+        if self.worker.ended:  # (seen on the pipe by the poll above: no system call per period)
             return self._safe_stop(k, x, "the planner process ended")
         if self._outstanding is not None and self.clock() - self._outstanding[1] > self.runtime.planner_timeout:
             return self._safe_stop(k, x, f"no plan within {self.runtime.planner_timeout:g} s")

@@ -132,13 +132,30 @@ class FastMLP:
     def __init__(self, net: UncertaintyNet):
         layers = net.linear_layers()
         activation = net.activation
-        self.weights = [layer.weight.detach().numpy() for layer in layers]  # views, [out, in]
-        self.biases = [layer.bias.detach().numpy() for layer in layers]
-        self.params = [p for pair in zip(self.weights, self.biases) for p in pair]
+        tensors = [t for layer in layers for t in (layer.weight, layer.bias)]
+        # All parameters in one buffer, the torch module's tensors views of it: an online step checks
+        # and updates the buffer in one operation each, not one per tensor (a third of the step's time)
+        self.flat = np.concatenate([t.detach().numpy().ravel() for t in tensors])
+        self.offsets = np.cumsum([0] + [t.numel() for t in tensors])[:-1]
+        self.params = self._views(self.flat, tensors)
+        with torch.no_grad():
+            for t, view in zip(tensors, self.params):
+                t.data = torch.from_numpy(view)
+        self.weights, self.biases = self.params[0::2], self.params[1::2]  # [out, in], [out]
+        self.grad_flat = np.zeros_like(self.flat)  # the last backward's gradients, laid out as `flat`
+        self.grads = self._views(self.grad_flat, tensors)
         self.activation, self.scale, self.n = activation, net.scale, net.n
         self._inputs: list[np.ndarray] = []  # the input of every layer, from the last forward
         self._pre: list[np.ndarray] = []  # every hidden layer's pre-activation
         self._outputs: list[np.ndarray] = []  # every hidden layer's activation output
+
+    @staticmethod
+    def _views(buffer: np.ndarray, tensors) -> list[np.ndarray]:
+        views, at = [], 0
+        for t in tensors:
+            views.append(buffer[at : at + t.numel()].reshape(tuple(t.shape)))
+            at += t.numel()
+        return views
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """f_hat(x) [n] for x [2n]; keeps what `backward` needs."""
@@ -155,17 +172,16 @@ class FastMLP:
         return self.scale * (self.weights[-1] @ h + self.biases[-1])
 
     def backward(self, grad_out: np.ndarray) -> list[np.ndarray]:
-        """Gradients [dW_0, db_0, dW_1, ...] of grad_out . f_hat at the last forward's input."""
+        """Gradients [dW_0, db_0, dW_1, ...] of grad_out . f_hat at the last forward's input: views of
+        `grad_flat`, which the next call overwrites."""
         g = self.scale * grad_out
-        grads: list[np.ndarray] = []
         for layer in range(len(self.weights) - 1, -1, -1):
-            grads += [np.outer(g, self._inputs[layer]), g]
+            np.outer(g, self._inputs[layer], out=self.grads[2 * layer])
+            self.grads[2 * layer + 1][:] = g
             if layer > 0:
                 g = (self.weights[layer].T @ g) * activation_slope(self.activation, self._pre[layer - 1],
                                                                    self._outputs[layer - 1])
-        # grads were collected from the last layer back: reorder to (W0, b0, W1, b1, ...)
-        pairs = [grads[i : i + 2] for i in range(0, len(grads), 2)][::-1]
-        return [t for pair in pairs for t in pair]
+        return self.grads
 
 
 def net_params(net: UncertaintyNet | None, device: str = "cpu") -> tuple[kern.NetParams, int, int]:
