@@ -96,13 +96,16 @@ def test_unbounded_randomisation_is_refused_before_any_episode(table, message, t
     assert not out.exists()
 
 
-def test_a_command_on_the_cpu_prints_no_warp_start_up_chatter():
+def test_a_command_on_the_cpu_prints_no_warp_start_up_chatter(tmp_path):
     """Warp's native library writes the CUDA driver's absence to stderr on a machine without a GPU,
-    and Warp its banner to stdout: neither reaches a command's output (a failure would still)."""
-    proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", "check", "planar2", "--samples", "4"],
-                          capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert "CUDA" not in proc.stderr and "Warp" not in proc.stderr and "initialized" not in proc.stdout
+    and Warp its banner to stdout: neither reaches a command's output (a failure would still), nor
+    that of its worker processes (generate's printed the driver's note once per worker)."""
+    for args in (["check", "planar2", "--samples", "4"],
+                 ["generate", "--robot", "planar2", "--scenarios", "a,b", "--episodes", "1", "--max-duration", "0.2",
+                  "--workers", "2", "--out", str(tmp_path / "ds.zarr")]):
+        proc = subprocess.run([sys.executable, "-m", "warp_dmpc.cli", *args], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        assert "CUDA" not in proc.stderr and "Warp" not in proc.stderr and "initialized" not in proc.stdout, proc.stderr
 
 
 def test_a_non_finite_actuator_range_is_refused_and_a_missing_torque_limit_is_said(tmp_path):

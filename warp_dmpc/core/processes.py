@@ -8,6 +8,8 @@ import os
 import signal
 import sys
 
+from warp_dmpc.core.warp_init import init_warp_quietly
+
 
 def die_with_parent(parent: int) -> None:
     """The kernel kills this process when its parent (pid `parent`) dies (Linux's
@@ -17,3 +19,10 @@ def die_with_parent(parent: int) -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     if os.getppid() != parent:  # the parent died before the line above
         os._exit(1)
+
+
+def start_worker(parent: int, log_level: int | None = None) -> None:
+    """A spawned worker's initializer: it dies with its parent, and Warp starts as in the parent,
+    quietly (no banner, no note of the CUDA driver's absence on a machine without a GPU)."""
+    die_with_parent(parent)
+    init_warp_quietly(log_level)

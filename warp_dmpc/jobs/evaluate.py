@@ -32,8 +32,7 @@ import warp as wp
 from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.control.registry import EVALUATED, build_controller, configure
 from warp_dmpc.core.config import ConfigError, from_dict, join_key, multiple_of, to_dict
-from warp_dmpc.core.processes import die_with_parent
-from warp_dmpc.core.warp_init import init_warp_quietly
+from warp_dmpc.core.processes import start_worker
 from warp_dmpc.dynamics.arm import ArmDynamics
 from warp_dmpc.jobs.generate import connect_ray
 from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
@@ -271,13 +270,6 @@ def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: 
     return row, curve, record if keep_record else None
 
 
-def _worker_start(parent: int, log_level: int) -> None:
-    """A worker's initializer: it dies with its parent, and Warp logs there as in the parent (the CLI
-    quiets its module-load lines)."""
-    die_with_parent(parent)
-    init_warp_quietly(log_level)
-
-
 class EpisodePool:
     """Runs evaluation episodes (`_run_task`'s (scenario index, trial, controller, keep record)
     tasks) in this process (workers = 1), in spawned worker processes kept for the pool's life,
@@ -295,7 +287,7 @@ class EpisodePool:
             connect_ray(self.ray_address)
         elif self.workers > 1:
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_worker_start, initargs=(os.getpid(), wp.config.log_level))
+                                             initializer=start_worker, initargs=(os.getpid(), wp.config.log_level))
         return self
 
     def __exit__(self, *exc) -> None:

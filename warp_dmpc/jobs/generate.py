@@ -31,7 +31,7 @@ from warp_dmpc.control.registry import ControllerConfig
 from warp_dmpc.core import atomic
 from warp_dmpc.core.config import ConfigError, check_positive, join_key, to_dict
 from warp_dmpc.core.errors import DmpcError
-from warp_dmpc.core.processes import die_with_parent
+from warp_dmpc.core.processes import start_worker
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.datasets import DONE, FAILED, DatasetWriter, config_sha256, open_dataset
 from warp_dmpc.datasets.store import check_replaceable
@@ -203,8 +203,8 @@ def _run_and_write(p: Plan, dyn: ArmDynamics, writer: DatasetWriter, index: int)
 
 
 def _run_shards_in_processes(config, out: str, shards: list[list[int]], workers: int, on_done) -> None:
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
-                             initargs=(os.getpid(),)) as pool:
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=start_worker,
+                             initargs=(os.getpid(), wp.config.log_level)) as pool:
         futures = [pool.submit(run_shard, config, out, s) for s in shards]
         try:
             for future in as_completed(futures):
