@@ -204,6 +204,33 @@ def test_update_laws_do_what_they_say(rng):
         UpdateLaw(params, UpdateLawConfig(), time_scale=0.0)
 
 
+@pytest.mark.parametrize("law,bound_mode", [("sign", "projection"), ("gradient", "projection"), ("adam", "projection"),
+                                             ("sign", "sigma")])
+def test_the_law_on_one_flat_buffer_steps_as_the_law_per_tensor(law, bound_mode, rng):
+    """The online loop's law updates f_hat's parameters as one buffer (`UpdateLaw(flat=...)`): over 50
+    steps, with the norm bound reached, the same weights as the law tensor by tensor."""
+    shapes = [(8, 5), (8,), (3, 8), (3,)]
+    start = [rng.normal(0, 1, s) for s in shapes]
+    config = UpdateLawConfig(law=law, rate=0.05, bound=3.0, bound_mode=bound_mode, sigma=0.1)
+    per_tensor = [p.copy() for p in start]
+    flat = np.concatenate([p.ravel() for p in start])
+    views, at = [], 0
+    for s in shapes:
+        views.append(flat[at: at + int(np.prod(s))].reshape(s))
+        at += int(np.prod(s))
+    a, b = UpdateLaw(per_tensor, config, time_scale=2.0), UpdateLaw(views, config, time_scale=2.0, flat=flat)
+    for _ in range(50):
+        grads = [rng.normal(0, 1, s) for s in shapes]
+        a.step(grads)
+        b.step(np.concatenate([g.ravel() for g in grads]))
+    for p, q in zip(per_tensor, views):
+        np.testing.assert_allclose(q, p, rtol=1e-12, atol=1e-12)
+    if bound_mode == "projection":
+        assert max(np.linalg.norm(p) for p in per_tensor) == pytest.approx(3.0)  # the bound was reached
+    with pytest.raises(ConfigError, match="not views of the flat buffer"):
+        UpdateLaw([p.copy() for p in views], config, flat=flat)
+
+
 def test_non_finite_input_and_weights_are_caught_and_the_run_goes_on(robots, cpu_dynamics):
     r = robots["ur5e"]
     ctrl = AdaptiveDynamicInversion(cpu_dynamics["ur5e"])
