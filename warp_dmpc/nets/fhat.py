@@ -136,7 +136,6 @@ class FastMLP:
         # All parameters in one buffer, the torch module's tensors views of it: an online step checks
         # and updates the buffer in one operation each, not one per tensor (a third of the step's time)
         self.flat = np.concatenate([t.detach().numpy().ravel() for t in tensors])
-        self.offsets = np.cumsum([0] + [t.numel() for t in tensors])[:-1]
         self.params = self._views(self.flat, tensors)
         with torch.no_grad():
             for t, view in zip(tensors, self.params):
