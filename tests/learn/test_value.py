@@ -3,6 +3,8 @@ against finite differences), the Warp -> torch bridge (the plan's adjoint is the
 cost-to-go), the n-step targets, the quadratic form's shape, that Algorithm 1's fit lowers its
 loss, and that the learned V_hat lets a short horizon track as a twice longer one does (planar2)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -188,28 +190,34 @@ def test_learned_value_lets_a_short_horizon_track_like_a_longer_one(cpu_dynamics
 
 @pytest.mark.slow
 def test_evaluate_runs_the_deep_mpc_with_the_trained_value(tmp_path, cpu_dynamics, monkeypatch):
-    """`dmpc evaluate --value`: the V_hat `dmpc train` left beside the f_hat checkpoint is the deep
-    MPC planner's value term, at the horizon it was trained at; without one, a one-line error."""
+    """`dmpc evaluate --checkpoint`: the V_hat `dmpc train` left beside the f_hat checkpoint is the
+    deep MPC planner's terminal value by default, on the sqp planner at the horizon it was trained
+    at, with the same planner without it as a row; without one, the deep MPC runs as before."""
     import warp_dmpc.jobs.evaluate as ev
     from warp_dmpc.jobs.generate import GenerateConfig, generate
     from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
+    from warp_dmpc.planning.sqp import SQPRTI
 
     dyn = cpu_dynamics["planar2"]
     generate(GenerateConfig(robot="planar2", scenarios="a", episodes=2, max_duration=0.3), tmp_path / "d.zarr")
     fhat = train_fhat(tmp_path / "d.zarr", dyn, FHatTrainConfig(epochs=1), tmp_path / "ck").checkpoint
-    config = ev.EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05, value=True)
-    with pytest.raises(ConfigError, match="no V_hat beside the checkpoint"):
-        ev.evaluate(config, tmp_path / "refused", fhat)
-    assert not (tmp_path / "refused").exists()
+    config = ev.EvaluateConfig(robot="planar2", scenarios="a", controllers="deep-mpc", max_duration=0.05)
+    before = ev.evaluate(config, tmp_path / "before", fhat)
+    assert before["value_horizon"] is None and ev.NO_VALUE not in {r["controller"] for r in before["rows"]}
     train_value(tmp_path / "d.zarr", dyn, ValueTrainConfig(rounds=1, fit_steps=5, starts=2, eval_starts=1, replans=3,
                                                            horizon=5), out_dir=tmp_path / "ck")
     seen = []
     original = ev.scenario_controller
     monkeypatch.setattr(ev, "scenario_controller", lambda *a, **k: seen.append(original(*a, **k)) or seen[-1])
     result = ev.evaluate(config, tmp_path / "run", fhat)
-    planner = seen[0].planner
-    assert isinstance(planner.value_term, ValueTerm) and planner.N == 5 and result["value_horizon"] == 5
+    planners = {name: c.planner for name, c in zip([r["controller"] for r in result["rows"]], seen)}
+    deep, plain = planners["deep-mpc"], planners[ev.NO_VALUE]
+    assert isinstance(deep, SQPRTI) and isinstance(deep.value_term, ValueTerm) and deep.N == 5
+    assert isinstance(plain, SQPRTI) and plain.value_term is None and plain.N == 5
+    assert result["value_horizon"] == 5
     assert "V_hat as terminal value, horizon 5" in (tmp_path / "run" / "report.md").read_text()
+    off = ev.evaluate(replace(config, value=False), tmp_path / "off", fhat)
+    assert off["value_horizon"] is None
 
 
 def test_value_term_of_the_quadratic_form_equals_autograd_and_follows_new_weights():

@@ -239,3 +239,56 @@ def test_the_torque_bounds_make_room_for_the_inner_loops_compensation(robots, cp
     assert np.all(np.abs(applied) <= r.torque_limit + 1e-9)
     np.testing.assert_allclose(applied[:, 1], np.sign(gravity[1]) * r.torque_limit[1], atol=1e-6)
     assert np.abs(res.plan[-1, 1] - r.home_q[1]) > 1e-3  # it cannot hold the arm up with what is left
+
+
+def _value_term(n, scale, seed=1):
+    """A quadratic V_hat with a random (non-identity) metric: its net's last layer perturbed."""
+    import torch
+
+    from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
+
+    config = ValueConfig(seed=seed, value_scale=scale)
+    net = ValueNet(n, config)
+    with torch.no_grad():
+        net.mlp[-1].bias.add_(0.3 * torch.randn(net.mlp[-1].bias.shape, generator=torch.Generator().manual_seed(seed)))
+    return ValueTerm(net, config)
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_v_hat_is_the_terminal_cost_and_the_costates_are_the_objectives_gradient(robots, cpu_dynamics, planner):
+    """With V_hat's quadratic form as terminal value (Deep Value MPC): from a start off the
+    reference the converged plan meets its KKT conditions to 1e-6 with V_hat's exact gradient and
+    Hessian in the model; the returned costates (V_hat's Sobolev target) equal central finite
+    differences of the whole objective in the start state, controls held, to 1e-5 relative; a
+    V_hat far heavier than the stage costs pulls x_N onto the terminal centre; and the planners
+    refuse a V_hat they cannot take exactly (the running mode). Measured: 1e-9 relative."""
+    r, dyn = robots["ur5e"], cpu_dynamics["ur5e"]
+    n, path = r.n, _moving_reference(r, dyn)
+    ref = path[:N + 1]
+    x0 = ref[0] + np.concatenate([np.full(n, 0.01), np.full(n, -0.01)])
+    ends = {}
+    for scale in (0.0, 1e4):
+        term = None if scale == 0 else _value_term(n, scale)
+        mpc = PLANNERS[planner](dyn, CostConfig(), CONVERGE, value_term=term)
+        mpc.reset(x0[:n])
+        res = mpc.solve(x0, ref, adjoint=True)
+        assert not res.fault and res.stationarity <= 1e-6, (res.fault, res.stationarity)
+        ends[scale] = np.linalg.norm(res.plan[-1] - mpc._centre(ref))
+    p0 = res.adjoint[0]
+    from warp_dmpc.planning.prediction import reference_feedforward
+
+    ur = reference_feedforward(dyn, ref, DT, None, mpc.lower[0], mpc.upper[0])
+    zeros_K = np.zeros((N, n, 2 * n))
+
+    def objective(start):
+        xs, us = mpc.rollout(start, res.plan, res.controls, np.zeros((N, n)), zeros_K, mpc.steps)
+        return mpc._merit(xs[:1], us[:1], ref, ur, mpc._centre(ref))[1][0]
+
+    eps = 1e-6
+    fd = np.array([(objective(x0 + eps * e) - objective(x0 - eps * e)) / (2 * eps) for e in np.eye(2 * n)])
+    assert np.allclose(p0, fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max()), (p0, fd)
+    assert ends[1e4] < 0.2 * ends[0.0], ends
+    running = _value_term(n, 1.0)
+    running.config = replace(running.config, mode="running")
+    with pytest.raises(ConfigError, match="terminal quadratic form only"):
+        PLANNERS[planner](dyn, CostConfig(), CONVERGE, value_term=running)

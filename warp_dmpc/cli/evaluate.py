@@ -24,7 +24,7 @@ def evaluate(
     trials: int = typer.Option(None, min=0, help="Randomised trials per scenario besides the nominal one [default: 0]."),
     max_duration: float = typer.Option(None, help="Cut every scenario to at most this many seconds."),
     seed: int = typer.Option(None, help="Seed of the trials' randomisation and the controllers [default: 0]."),
-    value: bool = typer.Option(False, "--value", help="The deep MPC with the checkpoint's V_hat (vhat.ckpt beside it), at its training horizon."),
+    value: bool = typer.Option(None, "--value/--no-value", help="With --checkpoint and a V_hat beside it (vhat.ckpt): the deep MPC with it at its training horizon, and the same planner without it as a row [default: on]."),
     constants: bool = typer.Option(None, "--constants/--no-constants", help="With --checkpoint: the cascades plan in the tube (rho, w_bar) dmpc train stored in it, and the deep MPC without it is a row [default: on]."),
     config: Path = typer.Option(None, help="An evaluate config TOML: top-level keys as the options above (which override it); [controller.NAME] tables set any controller's parameters."),
     sweep: str = typer.Option(None, help="Also the disturbance-magnitude sweep over these factors, e.g. 1,2,4,8,16."),
@@ -50,9 +50,14 @@ def evaluate(
     from warp_dmpc.jobs.evaluate import EvaluateConfig, disturbance_sweep
     from warp_dmpc.jobs.evaluate import evaluate as run
 
+    if value and checkpoint is None:
+        raise DmpcError("--value: the deep MPC's V_hat comes from a checkpoint: give --checkpoint")
+    if value and not (checkpoint.parent / "vhat.ckpt").exists():
+        raise DmpcError(f"--value: no V_hat beside the checkpoint: {checkpoint.parent / 'vhat.ckpt'} not found "
+                        "(dmpc train --value-rounds)")
     cfg = from_dict(EvaluateConfig, load_toml(config), str(config)) if config else EvaluateConfig()
     overrides = {"robot": robot, "flange": flange, "package_path": package_path, "scenarios": scenarios, "controllers": controllers, "trials": trials,
-                 "max_duration": max_duration, "seed": seed, "value": value or None, "constants": constants}
+                 "max_duration": max_duration, "seed": seed, "value": value, "constants": constants}
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     timing = {"sensor_latency": sensor_latency, "actuator_latency": actuator_latency, "jitter": jitter,
               "servo_delay": servo_delay, **_stall(stall)}

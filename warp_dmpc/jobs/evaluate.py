@@ -75,9 +75,10 @@ class EvaluateConfig:
     trials: int = 0  # randomised trials per scenario besides its nominal episode
     max_duration: float = float("inf")  # s, cuts every scenario short
     seed: int = 0
-    value: bool = False  # the deep MPC with the checkpoint's V_hat (vhat.ckpt beside it) as terminal
-    # value, at the horizon V_hat was trained at. Off by default: measured on the UR5e (README), the
-    # short horizon with V_hat tracked 2x worse and solved slower than N = 30 without it
+    value: bool = True  # with a checkpoint that has a V_hat beside it (vhat.ckpt): the deep MPC with it
+    # as terminal value, on the planner and at the horizon V_hat was trained for, and the same planner
+    # without it as a row. Measured on the UR5e (README): N = 10 with V_hat keeps g and i as N = 30
+    # without it, at about half the replan time
     constants: bool = True  # with a checkpoint, the cascades plan with the tube `dmpc train` stored in it
     # (its rho and w_bar), and the report adds the deep MPC without tightening (w_bar = 0) as a row
     controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's
@@ -114,35 +115,37 @@ class EvaluateConfig:
 def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple:
     """(the trained f_hat or None, {name: controller config}, {name: its V_hat value term}): with a
     checkpoint, every adaptive network has the checkpoint's architecture, so its weights fit; with
-    `config.value`, the V_hat that `dmpc train` left next to it (vhat.ckpt) becomes the deep MPC's
-    terminal value, whose planner then runs at the horizon V_hat was trained at."""
-    if config.value and checkpoint is None:
-        raise ConfigError("--value: the deep MPC's V_hat comes from a checkpoint: give --checkpoint")
+    `config.value` and a V_hat that `dmpc train` left next to it (vhat.ckpt), V_hat becomes the deep
+    MPC's terminal value (and its ablation rows'), on the planner and at the horizon it was trained
+    for. The rows without each artefact: untightened, no f_hat prior, no V_hat (the same planner)."""
     ck = None
     if checkpoint is None:
-        net, network, value = None, None, None  # value: (V_hat's term, its training horizon)
+        net, network, value = None, None, None  # value: (V_hat's term, the ValueTrainConfig it was trained with)
     else:
         net, ck = load_fhat(checkpoint, expect_robot=robot.name, expect_flange=robot.flange_frame)
         network = from_dict(FHatTrainConfig, ck.meta["config"]["fhat"], "fhat").network
         vhat = Path(checkpoint).parent / VALUE_CHECKPOINT
-        if config.value and not vhat.exists():
-            raise ConfigError(f"--value: no V_hat beside the checkpoint: {vhat} not found (dmpc train --value-rounds)")
-        value = load_vhat(vhat, expect_robot=robot.name, expect_flange=robot.flange_frame)[:2] if config.value else None
+        value = (load_vhat(vhat, expect_robot=robot.name, expect_flange=robot.flange_frame)[:2]
+                 if config.value and vhat.exists() else None)
     every = configure(config.controller, network)
     tube = _checkpoint_tube(ck) if checkpoint is not None and config.constants else None
     if tube is not None:  # every cascade plans in the tube the checkpoint's data measured
         every = {name: replace(c, cost=replace(c.cost, rho=tube[0], w_bar=tube[1])) if isinstance(c, CascadeConfig) else c
                  for name, c in every.items()}
-    if value is not None:
-        deep = every["deep-mpc"]
-        # V_hat's term serves the gradient planner, at the horizon V_hat was trained at
-        every["deep-mpc"] = replace(deep, planner="gradient", solver=replace(deep.solver, horizon=value[1]))
+    if value is not None:  # the planner V_hat learned the cost-to-go of, at the horizon it was trained at
+        deep, trained = every["deep-mpc"], value[1]
+        every["deep-mpc"] = (replace(deep, planner="sqp", gauss_newton=replace(deep.gauss_newton, horizon=trained.horizon))
+                             if trained.planner == "sqp" else
+                             replace(deep, planner="gradient", solver=replace(deep.solver, horizon=trained.horizon)))
     configs = {name: every[name] for name in config.names()}
     if tube is not None and "deep-mpc" in configs:  # the ablation: the same plans untightened
         configs[NO_TUBE] = replace(configs["deep-mpc"], cost=replace(configs["deep-mpc"].cost, w_bar=0.0))
     if checkpoint is not None and "deep-mpc" in configs:  # the ablation: the same, learning from zero
         configs[NO_PRIOR] = configs["deep-mpc"]
-    return net, configs, {"deep-mpc": value[0]} if value is not None and "deep-mpc" in configs else {}
+    if value is None or "deep-mpc" not in configs:
+        return net, configs, {}
+    configs[NO_VALUE] = configs["deep-mpc"]  # the ablation: the same planner and horizon without V_hat
+    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR) if name in configs}
 
 
 NO_TUBE = "deep-mpc, w_bar 0"
@@ -151,6 +154,7 @@ RUNTIME_KEYS = ("plan_latency_p50_ms", "plan_latency_p99_ms", "plan_latency_max_
                 "previous_plan_steps", "holds", "hold_steps", "paused_steps", "stop_steps", "safe_stop", "tube_max",
                 "tube_resets")
 NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not from the checkpoint's f_hat
+NO_VALUE = "deep-mpc, no V_hat"  # the deep MPC's planner and horizon without the checkpoint's V_hat
 
 
 def _checkpoint_tube(ck) -> tuple[float, float] | None:
@@ -440,7 +444,8 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
              + (f" The cascades plan in the checkpoint's tube (rho {result['tube']['rho']:.3g}, w_bar "
                 f"{result['tube']['w_bar']:.3g}); `{NO_TUBE}` is the deep MPC without tightening." if result.get("tube")
                 else "")
-             + (f" `{NO_PRIOR}` is the deep MPC learning f_hat online from zero." if NO_PRIOR in configs else ""),
+             + (f" `{NO_PRIOR}` is the deep MPC learning f_hat online from zero." if NO_PRIOR in configs else "")
+             + (f" `{NO_VALUE}` is the deep MPC's planner at the same horizon without V_hat." if NO_VALUE in configs else ""),
              "", "## Nominal episodes", "",
              "RMS where no limit binds: over the steps 0.3 s away from where the reference itself crosses a joint range, "
              "speed limit or task-space constraint. Steps past a limit, and the worst excess: joint range (rad) / speed "

@@ -50,4 +50,9 @@ def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=Dyna
     """`closed_loop_deviations` on a dataset's scenarios, every MPC stage of dt_mpc (a multiple of
     the dataset's control step, else a ConfigError)."""
     hold = multiple_of("dt_mpc", dt_mpc, float(dataset.attrs["dt_ctrl"]), "control step")
-    return closed_loop_deviations(dyn, dataset_scenarios(dataset), hold, fhat=fhat, inner=inner)
+    scenarios = dataset_scenarios(dataset)
+    # Where a scenario states limits of its own (g-i), its reference crosses them: the inner loop
+    # following it there measures how infeasible the reference is (a dataset of a-i: h's saturation
+    # left no terminal set), not the tube it keeps around a plan that keeps the limits.
+    free = [s for s in scenarios if not s.constrained] or scenarios
+    return closed_loop_deviations(dyn, free, hold, fhat=fhat, inner=inner)

@@ -30,7 +30,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure  # figures without pyplot: no backend, no global state
 
+from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.core.atomic import atomic_write_text, one_line
 from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict
 from warp_dmpc.datasets import check_dataset_robot, open_dataset
@@ -50,7 +51,9 @@ from warp_dmpc.learn.value import ValueLearner
 from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
 from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
-from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.planning.ilqr import GaussNewtonConfig
+from warp_dmpc.planning.registry import build_planner
 
 FHAT_CHECKPOINT = "fhat.ckpt"
 METRICS_CSV = "metrics_fhat.csv"
@@ -422,7 +425,9 @@ VALUE_CHECKPOINT = "vhat.ckpt"
 @dataclass(frozen=True)
 class ValueTrainConfig:
     """Algorithm 1 in `dmpc train`: `rounds` of (fit, evaluate on held-out episodes, online
-    episodes), after a first collection from the dataset's own states."""
+    episodes), after a first collection from the dataset's own states. V_hat learns the cost-to-go
+    of the planner it will serve, with the deep MPC's cost and tube (CascadeConfig's): `planner`
+    "sqp" (the deep MPC's, which takes V_hat's quadratic form exactly) or "gradient"."""
 
     rounds: int = 3
     fit_steps: int = 200
@@ -431,22 +436,48 @@ class ValueTrainConfig:
     replans: int = 40  # per online or evaluation episode
     horizon: int = 10
     seed: int = 0
+    planner: str = "sqp"
 
     def validate(self, where: str = "vhat") -> None:
         for name in ("rounds", "fit_steps", "starts", "eval_starts", "replans", "horizon"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{where}.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.planner not in VALUE_PLANNERS:
+            raise ConfigError(f"{where}.planner: V_hat serves {' or '.join(VALUE_PLANNERS)}, got {self.planner!r}")
+
+    def planner_settings(self):
+        """The planner's settings at V_hat's horizon (a GaussNewtonConfig or a SolverConfig)."""
+        return GaussNewtonConfig(horizon=self.horizon) if self.planner == "sqp" else SolverConfig(horizon=self.horizon)
 
 
-def _stage_starts(ds, episodes: list[int], hold: int, count: int, need: int, rng) -> tuple[list, np.ndarray, np.ndarray]:
+VALUE_PLANNERS = ("sqp", "gradient")
+
+
+def _admissible(planner, x: np.ndarray) -> bool:
+    """Whether the planner can start from x (a state past a constraint has no feasible plan)."""
+    try:
+        planner.constraints.check_start(x) if hasattr(planner, "constraints") else None
+    except ConfigError:
+        return False
+    return True
+
+
+def _stage_starts(ds, episodes: list[int], hold: int, count: int, need: int, rng, planner) -> tuple[list, np.ndarray, np.ndarray]:
     """(stage references per start [T, 2n], start states [S, 2n], offsets [S]) drawn from the
-    episodes' own states (q, qd) at stage times, their reference q_ref, qd_ref every `hold` steps."""
+    episodes' own states (q, qd) at stage times, their reference q_ref, qd_ref every `hold` steps;
+    a state the planner cannot start from (past a limit: the datasets' controllers keep none) is
+    drawn again, at most 20 times per start."""
     refs, states, offsets = [], [], []
-    for i in rng.choice(episodes, size=count, replace=True):
-        e = ds.episode(int(i), ["q", "qd", "q_ref", "qd_ref"])
-        stages = np.concatenate([e["q_ref"][::hold], e["qd_ref"][::hold]], axis=1).astype(np.float64)
-        x = np.concatenate([e["q"][::hold], e["qd"][::hold]], axis=1).astype(np.float64)
-        k = int(rng.integers(0, max(1, len(stages) - need)))
+    for _ in range(count):
+        for _ in range(20):
+            e = ds.episode(int(rng.choice(episodes)), ["q", "qd", "q_ref", "qd_ref"])
+            stages = np.concatenate([e["q_ref"][::hold], e["qd_ref"][::hold]], axis=1).astype(np.float64)
+            x = np.concatenate([e["q"][::hold], e["qd"][::hold]], axis=1).astype(np.float64)
+            k = int(rng.integers(0, max(1, len(stages) - need)))
+            if _admissible(planner, x[k]):
+                break
+        else:
+            raise ConfigError(f"vhat: 20 draws from the dataset's episodes {episodes} found no state within the limits")
         refs.append(stages)
         states.append(x[k])
         offsets.append(k)
@@ -477,13 +508,16 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         ck.recover(path)
         if path.exists() and not resume and not overwrite:
             raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
-        solver = SolverConfig(horizon=config.horizon)
+        solver = config.planner_settings()
         hold = int(round(solver.dt_mpc / float(ds.attrs["dt_ctrl"])))
-        learner = ValueLearner(dyn, value, solver=solver)
+        cost = CascadeConfig().cost  # the deep MPC's cost and tube
+        learner = ValueLearner(dyn, value, cost, solver, planner=config.planner)
         train_eps, val_eps = split_episodes(ds, 0.25)
         need = config.horizon + config.replans + 2
-        tr_refs, tr_x, tr_k = _stage_starts(ds, train_eps, hold, config.starts, need, np.random.default_rng([config.seed, 0]))
-        ev_refs, ev_x, ev_k = _stage_starts(ds, val_eps, hold, config.eval_starts, need, np.random.default_rng([config.seed, 1]))
+        tr_refs, tr_x, tr_k = _stage_starts(ds, train_eps, hold, config.starts, need,
+                                            np.random.default_rng([config.seed, 0]), learner.mpc)
+        ev_refs, ev_x, ev_k = _stage_starts(ds, val_eps, hold, config.eval_starts, need,
+                                            np.random.default_rng([config.seed, 1]), learner.mpc)
         losses, errors, start, restored = [], [], 0, False
         data_sha = ck.dataset_sha256(ds)
         configs = {"vhat": to_dict(config), "value": to_dict(value)}
@@ -521,7 +555,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         if not restored:  # round 0: the dataset's plans and the baseline without V_hat (in the checkpoint once saved)
             for r, x, k in zip(tr_refs, tr_x, tr_k):
                 learner.collect(x[None], r[np.minimum(np.arange(k, k + config.horizon + 1), len(r) - 1)][None])
-            errors.append(episodes(ev_refs, ev_x, ev_k, False, GradientMPC(dyn, learner.cost, solver)))  # no V_hat
+            errors.append(episodes(ev_refs, ev_x, ev_k, False, build_planner(config.planner, dyn, learner.cost, solver)))  # no V_hat
             save(0)
         for rnd in range(start, config.rounds):
             losses += [h["loss"] for h in learner.fit(config.fit_steps)]
@@ -580,19 +614,21 @@ def _restore_learner(learner, c, where: str) -> None:
 
 
 def load_vhat(path: str | os.PathLike, expect_robot: str | None = None, expect_flange: str | None = None):
-    """(the trained V_hat as the MPC's value term, the horizon it was trained at, the checkpoint)
-    of a vhat checkpoint, checked as `load_checkpoint`."""
+    """(the trained V_hat as the MPC's value term, the ValueTrainConfig it was trained with: its
+    planner and horizon, the checkpoint) of a vhat checkpoint, checked as `load_checkpoint`."""
 
     c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="vhat", expect_flange=expect_flange)
     try:
         configs = c.meta.get("config") or {}
         value = from_dict(ValueConfig, configs.get("value"), "value")
-        horizon = from_dict(ValueTrainConfig, configs.get("vhat"), "vhat").horizon
+        trained = from_dict(ValueTrainConfig, configs.get("vhat"), "vhat")
+        if "planner" not in configs["vhat"]:  # written before V_hat served the sqp planner
+            trained = replace(trained, planner="gradient")
         net = ValueNet(int(c.meta["n"]), value)
         net.load_state_dict(_prefixed(c.tensors, "value/"))
     except (ConfigError, KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ck.CheckpointError(f"{path}: its V_hat is unusable: {one_line(e)}") from None
-    return ValueTerm(net, value), horizon, c
+    return ValueTerm(net, value), trained, c
 
 
 def _plot_value(out_dir: Path, losses: list[float], errors: list[float], fit_steps: int, robot: str) -> Path:

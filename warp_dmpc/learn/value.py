@@ -28,7 +28,9 @@ import torch
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
 from warp_dmpc.planning.cost import CostConfig, tracking_stage_costs
-from warp_dmpc.planning.gradient import GradientMPC, SolverConfig
+from warp_dmpc.planning.gradient import SolverConfig
+from warp_dmpc.planning.ilqr import GaussNewtonConfig
+from warp_dmpc.planning.registry import build_planner
 
 
 def stage_costs(plan: np.ndarray, reference: np.ndarray, cost: CostConfig, config: ValueConfig) -> np.ndarray:
@@ -65,17 +67,23 @@ class ValueLearner:
 
     `collect(starts, references)` solves from each start and stores the plans; `fit(steps)`
     takes Adam steps on the n-step and Sobolev losses; `mpc` is the planner (with V_hat) to
-    deploy, e.g. as the cascade's planner."""
+    deploy, e.g. as the cascade's planner: `planner` names it (planning.registry), `solver` holds
+    its settings (a SolverConfig for "gradient", a GaussNewtonConfig for "sqp" and "ilqr", which take
+    V_hat's quadratic form as their exact terminal cost)."""
 
     def __init__(self, dyn, config: ValueConfig = ValueConfig(), cost: CostConfig = CostConfig(),
-                 solver: SolverConfig = SolverConfig(), net=None, warm_solves: int = 3):
+                 solver: SolverConfig | GaussNewtonConfig = SolverConfig(), net=None, warm_solves: int = 3,
+                 planner: str = "gradient"):
         config.validate()
         if config.cost == "sparse":  # no dense tracking: the value alone steers towards the reference
             cost = replace(cost, q_weight=0.0, qd_weight=0.0)
-        self.cost, self.solver = cost, solver
+        if planner != "gradient" and config.sobolev_target == "cost-to-go":
+            raise ConfigError("value.sobolev_target = 'cost-to-go' needs the gradient planner's adjoint pass; "
+                              f"the {planner} planner gives the objective's costates ('objective')")
+        self.cost, self.solver, self.planner = cost, solver, planner
         self._start_fit(dyn.n, config, solver.horizon, config.buffer_size)
         self.term = ValueTerm(self.value, config)
-        self.mpc = GradientMPC(dyn, cost, solver, net=net, value_term=self.term)
+        self.mpc = build_planner(planner, dyn, cost, solver, net=net, value_term=self.term)
         self.warm_solves = warm_solves  # solves per start (warm-started) before its plan is stored
 
     @classmethod
@@ -195,7 +203,7 @@ class ValueLearner:
             net.error_scale.copy_(error_scale)
 
     def closed_loop(self, stages: np.ndarray, starts: np.ndarray, offsets: np.ndarray, replans: int,
-                    record: bool = True, mpc: GradientMPC | None = None) -> dict:
+                    record: bool = True, mpc=None) -> dict:
         """Online episodes on the nominal model: from x0 = starts[j] at stage index offsets[j] of the
         stage reference `stages` [T, 2n], replan `replans` times, holding each first control over
         dt_mpc at the model's own step. Every solve is stored (record) for the next fit. Returns
@@ -204,9 +212,9 @@ class ValueLearner:
         `mpc`: another planner to run instead (a baseline without V_hat), never recorded."""
         planner = self.mpc if mpc is None else mpc
         dyn = planner.dyn
-        hold = int(round(self.solver.dt_mpc / dyn.robot.timestep))
+        hold = int(round(planner.dt_mpc / dyn.robot.timestep))
         plant = dyn.rollout_problem(1, hold)
-        N, n, tracking, final = self.solver.horizon, self.n, [], []
+        N, n, tracking, final = planner.horizon, self.n, [], []
         for x0, k0 in zip(starts, offsets):
             planner.reset(x0[:n])
             x = x0.copy()

@@ -162,15 +162,31 @@ class ValueTerm:
         out[rows] = grad.numpy()
         return float(total.detach()), out
 
-    def _quadratic(self, states, reference, w, rows) -> tuple[float, np.ndarray]:
+    def terminal_metric(self, reference_end: np.ndarray) -> np.ndarray:
+        """M(r_N) [2n, 2n] of the terminal value V_hat(x_N) = (x_N - r_N)' M (x_N - r_N): its
+        gradient 2 M e and Hessian 2 M are exact, so a Gauss-Newton planner takes the quadratic
+        form as a terminal cost with no approximation (`check_gauss_newton` first)."""
+        return self._metrics(np.asarray(reference_end, dtype=np.float64)[None])[0]
+
+    def check_gauss_newton(self, planner: str) -> None:
+        """The sqp and ilqr planners take the quadratic form at stage N only (ConfigError otherwise)."""
+        if self.net.form != "quadratic" or self.config.mode != "terminal":
+            raise ConfigError(f"the {planner} planner takes V_hat as a terminal quadratic form only (value.form = "
+                              f"'quadratic', value.mode = 'terminal'), got form {self.net.form!r}, mode {self.config.mode!r}")
+
+    def _metrics(self, reference_rows: np.ndarray) -> np.ndarray:
         # Parameter versions count in-place updates (Adam steps, load_state_dict): new weights, new M.
-        key = (reference[rows].tobytes(), *(t._version for t in self._tensors))
+        key = (reference_rows.tobytes(), *(t._version for t in self._tensors))
         if key != self._key:
             with torch.no_grad():
-                self._metric = self.net.metric(torch.as_tensor(reference[rows], dtype=torch.float64)).numpy()
+                self._metric = self.net.metric(torch.as_tensor(reference_rows, dtype=torch.float64)).numpy()
             self._key = key
+        return self._metric
+
+    def _quadratic(self, states, reference, w, rows) -> tuple[float, np.ndarray]:
+        metric = self._metrics(reference[rows])
         e = states[rows] - reference[rows]
-        Me = np.einsum("rij,rj->ri", self._metric, e)
+        Me = np.einsum("rij,rj->ri", metric, e)
         out = np.zeros_like(states)
         out[rows] = 2.0 * w[rows, None] * Me
         return float((w[rows] * (e * Me).sum(-1)).sum()), out

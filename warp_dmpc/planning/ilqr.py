@@ -7,7 +7,7 @@ so they hold exactly at convergence, not as a penalty's compromise.
 
 The problem, over the controls v_0 .. v_{N-1} from the start x_0:
 
-  min  sum_{i<N} ||x_i - r_i||_Q^2 + ||v_i - u_i^r||_R^2 + ||x_N - c||_Q^2
+  min  sum_{i<N} ||x_i - r_i||_Q^2 + ||v_i - u_i^r||_R^2 + ||x_N - c||_Q^2 + V_hat(x_N, c)
   s.t. x_{i+1} = F(x_i, v_i)                                    (nominal + f_hat, prediction.py)
        |v_i| <= tau_max - c_tau m_i                               (box, hard)
        g_j(x_i) + c_j m_i <= 0, i = 1 .. N                        (joint and task rows, constraints.py)
@@ -17,7 +17,9 @@ with m_i = (1 - rho^i) / (1 - rho) w_bar the tube's radius, u^r the reference's 
 torques (the controls under which the model follows it, so a feasible reference is the optimum),
 and the terminal set centred on the reference's last state with its joint angles projected into
 the tightened position limits (c: a trajectory-tracking terminal ingredient, in place of the
-artificial steady setpoint, which a moving reference's end never is).
+artificial steady setpoint, which a moving reference's end never is). V_hat, when given, is the
+learned cost-to-go beyond the horizon (Deep Value MPC, learn/value.py): its quadratic form
+(x_N - c)' M(c) (x_N - c), whose gradient and Hessian the Gauss-Newton model takes exactly.
 
 One iteration: the warm start's closed-loop rollout, the stage Jacobians of the dynamics and
 constraints (one batched launch each), the Riccati pass in numpy, and a batch of line-search step
@@ -154,10 +156,13 @@ class RiccatiPass:
 
 class ConstrainedILQR:
     """Constrained iLQR on the Warp prediction model (module docstring). `net`: f_hat (shared,
-    read at every solve), or None for the nominal model."""
+    read at every solve), or None for the nominal model. `value_term`: a trained V_hat
+    (nets.value.ValueTerm, its quadratic form) as the terminal cost beyond the horizon, or None."""
+
+    PLANNER = "ilqr"
 
     def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: GaussNewtonConfig = GaussNewtonConfig(), net=None,
-                 dt_ctrl: float | None = None):
+                 dt_ctrl: float | None = None, value_term=None):
         robot = dyn.robot
         solver.validate()
         solver.check_steps(robot, dt_ctrl)
@@ -165,8 +170,14 @@ class ConstrainedILQR:
         check_feasible(robot, cost, solver.horizon)
         if net is not None and net.n != robot.n:
             raise ConfigError(f"the learned model is for a {net.n}-joint arm, {robot.name} has {robot.n} joints")
+        if value_term is not None:
+            value_term.check_gauss_newton(self.PLANNER)
+            if value_term.net.n != robot.n:
+                raise ConfigError(f"V_hat is for a {value_term.net.n}-joint arm, {robot.name} has {robot.n} joints")
         n, N = robot.n, solver.horizon
         self.dyn, self.robot, self.n, self.net = dyn, robot, n, net
+        self.value_term = value_term
+        self._value_metric = None  # M(c) of this solve's terminal value (None: no V_hat)
         self.solver, self.cost_config = solver, cost
         self.N = self.horizon = N
         self.dt_mpc = solver.dt_mpc
@@ -253,6 +264,8 @@ class ConstrainedILQR:
         d = x - reference[None]
         d[:, -1] = x[:, -1] - centre
         track = np.einsum("sij,j,sij->s", d, self.Q, d)
+        if self._value_metric is not None:
+            track = track + np.einsum("si,ij,sj->s", d[:, -1], self._value_metric, d[:, -1])
         du = u - ur[None]
         track = track + np.einsum("sij,j,sij->s", du, self.R, du)
         g = self.constraints.evaluate(x, jacobian=False)
@@ -269,6 +282,9 @@ class ConstrainedILQR:
         d[-1] = x[-1] - centre
         lx = 2 * self.Q * d
         lxx = np.tile(np.diag(2 * self.Q), (N + 1, 1, 1))
+        if self._value_metric is not None:
+            lx[-1] += 2 * self._value_metric @ d[-1]
+            lxx[-1] += 2 * self._value_metric
         lu = 2 * self.R * (u - ur)
         g, G = self.constraints.evaluate(x)
         nu = np.maximum(self.lam + self.mu * g, 0.0)
@@ -325,6 +341,8 @@ class ConstrainedILQR:
         reference = as_float64("reference", reference, (N + 1, 2 * n))
         ur = reference_feedforward(self.dyn, reference, cfg.dt_mpc, self.net, self.lower[0], self.upper[0])
         centre = self._centre(reference)
+        if self.value_term is not None:
+            self._value_metric = self.value_term.terminal_metric(centre)
         if self._fresh:
             self.u[...] = ur
             self._fresh = False

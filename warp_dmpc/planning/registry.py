@@ -19,20 +19,16 @@ def _gradient(dyn, cost: CostConfig, settings: SolverConfig, net, dt_ctrl, value
 
 
 def _ilqr(dyn, cost: CostConfig, settings: GaussNewtonConfig, net, dt_ctrl, value_term) -> Planner:
-    if value_term is not None:
-        raise ConfigError("the ilqr planner takes no value term yet (V_hat serves the gradient planner)")
-    return ConstrainedILQR(dyn, cost, settings, net=net, dt_ctrl=dt_ctrl)
+    return ConstrainedILQR(dyn, cost, settings, net=net, dt_ctrl=dt_ctrl, value_term=value_term)
 
 
 def _sqp(dyn, cost: CostConfig, settings: GaussNewtonConfig, net, dt_ctrl, value_term) -> Planner:
-    if value_term is not None:
-        raise ConfigError("the sqp planner takes no value term yet (V_hat serves the gradient planner)")
-    return SQPRTI(dyn, cost, settings, net=net, dt_ctrl=dt_ctrl)
+    return SQPRTI(dyn, cost, settings, net=net, dt_ctrl=dt_ctrl, value_term=value_term)
 
 
 def _mppi(dyn, cost: CostConfig, settings: MPPIConfig, net, dt_ctrl, value_term) -> Planner:
     if value_term is not None:
-        raise ConfigError("the mppi planner takes no value term (V_hat serves the gradient planner)")
+        raise ConfigError("the mppi planner takes no value term (V_hat serves the sqp, ilqr and gradient planners)")
     return MPPI.on_model(dyn, cost, settings, net=net)
 
 

@@ -41,9 +41,11 @@ class SQPRTI(ConstrainedILQR):
     Warp launches (stage Jacobians, constraint rows, the batched rollout) and replaces the
     Riccati pass and the multiplier updates by one DAQP solve per iteration."""
 
+    PLANNER = "sqp"
+
     def __init__(self, dyn, cost: CostConfig = CostConfig(), solver: GaussNewtonConfig = GaussNewtonConfig(), net=None,
-                 dt_ctrl: float | None = None):
-        super().__init__(dyn, cost, solver, net=net, dt_ctrl=dt_ctrl)
+                 dt_ctrl: float | None = None, value_term=None):
+        super().__init__(dyn, cost, solver, net=net, dt_ctrl=dt_ctrl, value_term=value_term)
         self.qp_faults = 0
 
     def _restart(self, q) -> None:
@@ -74,6 +76,8 @@ class SQPRTI(ConstrainedILQR):
             d = x - reference
             d[-1] = x[-1] - centre
             hx = (2 * self.Q * d)[1:]
+            if self._value_metric is not None:  # V_hat's gradient at x_N
+                hx[-1] += 2 * self._value_metric @ d[-1]
             hu = 2 * self.R * (u - ur)
             Sf = S.reshape(N * 2 * n, Nn)
             push = Sf.T @ hx.ravel()
@@ -101,6 +105,8 @@ class SQPRTI(ConstrainedILQR):
                 break
             H = (Sf.T * weights) @ Sf
             H[np.diag_indices(Nn)] += np.tile(2 * self.R, N)
+            if self._value_metric is not None:  # V_hat's Hessian at x_N, exact for its quadratic form
+                H += 2 * S[-1].T @ self._value_metric @ S[-1]
             if self.dual_terminal > 0:  # the terminal set's curvature at its multiplier
                 SN = S[-1]
                 H += self.dual_terminal * 2 * SN.T @ self.P @ SN
@@ -134,7 +140,25 @@ class SQPRTI(ConstrainedILQR):
                 break  # (real-time iteration: the residuals stay those of the last linearisation point)
         if not np.isfinite(track):
             track = float(self._merit(x[None], u[None], reference, ur, centre)[1][0])
-        return self._finish(x0, x, u, centre, track, g, timer, fault, iters, stationarity)
+        costates = self._costates(x, u, reference, ur, centre) if adjoint and not fault else None
+        return self._finish(x0, x, u, centre, track, g, timer, fault, iters, stationarity, adjoint=costates)
+
+    def _costates(self, x, u, reference, ur, centre) -> np.ndarray:
+        """[N+1, 2n] dJ/dx_i of the Lagrangian at the returned plan (its last QP's duals on the
+        constraint rows and the terminal set), by one more linearisation there: at the optimum the
+        gradient of the cost-to-go from each stage, V_hat's Sobolev target."""
+        A, B = self._linearise(x, u)
+        d = x - reference
+        d[-1] = x[-1] - centre
+        lx = 2 * self.Q * d
+        if self._value_metric is not None:
+            lx[-1] += 2 * self._value_metric @ d[-1]
+        lx[-1] += self.dual_terminal * 2 * self.P @ d[-1]
+        if self.constraints.m:
+            _, G = self.constraints.evaluate(x)
+            lx[1:] += np.einsum("imk,im->ik", G[1:], self.duals[1:])
+        self._load(A, B, lx, self.passes.view["lxx"], 2 * self.R * (u - ur))
+        return self.passes.costates()[0].copy()
 
     def _shift(self) -> None:
         self.duals[:-1] = self.duals[1:].copy()
