@@ -113,6 +113,36 @@ def constraints_table(robot: str = "ur5e") -> str:
     return "\n".join(lines)
 
 
+def deep_value_table(robot: str = "ur5e") -> str:
+    """The deep value MPC through the pipeline (scripts/deep_value_runs.sh): on g-i with the
+    checkpoint's f_hat, tube and V_hat, each ablation row, and the deep MPC without V_hat (its default
+    30-stage plan); over the nominal episode and the randomised trials, how many kept every limit."""
+    base = DOCS / "deep_value" / robot
+    runs = [json.loads((base / name / "metrics.json").read_text()) for name in ("limits", "limits_no_value")]
+    lines = ["| scenario | controller | planner | episodes within every limit | steps past a limit, nominal "
+             "(range / speed / task) | saturation | RMS where no limit binds, mm | final RMS mm, median | solve p50 / p99 ms |",
+             "|" + " --- |" * 9]
+    for scenario in dict.fromkeys(r["scenario"] for r in runs[0]["rows"]):
+        for k, data in enumerate(runs):
+            for name in dict.fromkeys(r["controller"] for r in data["rows"]):
+                if k and name != "deep-mpc":
+                    continue  # the run without V_hat: its deep MPC only (the ablations are the first run's)
+                every = [r for r in data["rows"] if r["scenario"] == scenario and r["controller"] == name]
+                r = next(e for e in every if e["trial"] == 0)
+                cfg = data["controllers"][name]
+                planner = (f"N = {cfg['gauss_newton']['horizon']}" + (", V_hat" if data["value_horizon"] and name in
+                           ("deep-mpc", "deep-mpc, w_bar 0", "deep-mpc, no f_hat prior") else "")) if "gauss_newton" in cfg else ""
+                steps = [r.get(k, 0) for k in ("position_violation_steps", "speed_violation_steps")]
+                steps += [r["task_violation_steps"]] if "task_violation_steps" in r else []
+                within = sum(sum(e.get(k, 0) for k in LIMIT_STEPS) == 0 for e in every)
+                v = sorted(e["final_rms_mm"] for e in every)
+                median = 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])
+                solve = f"{fmt(r['solve_p50_ms'])} / {fmt(r['solve_p99_ms'])}" if r.get("solve_p50_ms") else ""
+                lines.append(f"| {scenario} | {name} | {planner} | {within} / {len(every)} | {' / '.join(map(str, steps))} | "
+                             f"{fmt(r['saturation'])} | {fmt(r['free_rms_mm'])} | {fmt(median)} | {solve} |")
+    return "\n".join(lines)
+
+
 def gradients_table(path: Path = DOCS / "gradients" / "gradients.json") -> str:
     """`dmpc experiment gradients`: per-layer median gradient norms, the largest, and the tracking."""
     rows = json.loads(path.read_text())["rows"]
@@ -230,7 +260,7 @@ def realtime_table() -> str:
 
 
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
-          "constraints": constraints_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
+          "constraints": constraints_table, "deep_value": deep_value_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
           "tune": tune_table, "check": check_table, "control": control_table, "realtime": realtime_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
