@@ -512,6 +512,29 @@ def test_the_tube_comes_from_the_inner_loops_closed_loop(dataset_w, dyn):
         tube_w_bar(deviations, *metric[:2], quantile=0.0)
 
 
+def test_the_tube_is_measured_where_the_reference_keeps_the_limits(monkeypatch):
+    """`dataset_tube` runs the inner loop on the dataset's scenarios that state no limits of their
+    own: on g-i the reference itself crosses them, so following it measures the reference's
+    infeasibility (a dataset of a-i: h's saturation left no terminal set), not the tube kept about
+    a plan that keeps them; a dataset of constrained scenarios only is measured on them all."""
+    from types import SimpleNamespace
+
+    import warp_dmpc.jobs.tube as tube
+    from warp_dmpc.core.config import to_dict
+    from warp_dmpc.robots.model import as_robot
+    from warp_dmpc.sim.scenarios import load_scenarios
+
+    robot = as_robot("planar2")
+    seen = []
+    monkeypatch.setattr(tube, "closed_loop_deviations", lambda dyn, scenarios, hold, **k: seen.append(
+        ([s.name for s in scenarios], hold)))
+    for names, expected in (("a,b,g,h,i", ["a", "b"]), ("g,i", ["g", "i"])):
+        data = SimpleNamespace(url=names, attrs={"dt_ctrl": 0.001, "config": {
+            "scenarios": [to_dict(s) for s in load_scenarios(names, robot)]}})
+        tube.dataset_tube(data, None, 0.01)
+        assert seen[-1] == (expected, 10)
+
+
 def test_training_refuses_what_validate_rejects(tmp_path, dyn):
     """One reader, one set of checks: a status code validate rejects (and the first of its
     problems) refuses f_hat's training, the constants and V_hat's, before any work."""
