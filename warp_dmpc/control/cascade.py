@@ -31,7 +31,7 @@ from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanReque
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.planning.cost import CostConfig, p_norm, terminal_metric
+from warp_dmpc.planning.cost import CostConfig, cascade_cost, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
 from warp_dmpc.planning.ilqr import GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPIConfig
@@ -53,7 +53,7 @@ class CascadeConfig:
     # away from the constraint at every stage while its start stays put: the inner loop follows that
     # phantom speed and settled 4.8 mm through scenario g's table (docs/results/constraints). w_bar =
     # 0.05 keeps g's table and i's ranges (0.01 left 66 steps past i's range); a-f are unchanged
-    cost: CostConfig = field(default_factory=lambda: CostConfig(rho=0.1, w_bar=0.05))
+    cost: CostConfig = field(default_factory=cascade_cost)
     gauss_newton: GaussNewtonConfig = field(default_factory=GaussNewtonConfig)  # sqp's and ilqr's settings
     # The plan is the inner loop's x_d: Adam's steps dither its accelerations by about the step
     # size, a ripple the inner loop cannot follow; 10x finer steps than the MPC alone takes tracked

@@ -77,8 +77,9 @@ class EvaluateConfig:
     seed: int = 0
     value: bool = True  # with a checkpoint that has a V_hat beside it (vhat.ckpt): the deep MPC with it
     # as terminal value, on the planner and at the horizon V_hat was trained for, and the same planner
-    # without it as a row. Measured on the UR5e (README): N = 10 with V_hat keeps g and i as N = 30
-    # without it, at about half the replan time
+    # without it as a row. Measured on the UR5e (README, docs/results/deep_value): N = 10 with V_hat
+    # keeps g and i where N = 30 without it crossed i's speed limit, at 1.9-3.0 ms per solve against
+    # 12.7-26.8; V_hat's own row changes no outcome there
     constants: bool = True  # with a checkpoint, the cascades plan with the tube `dmpc train` stored in it
     # (its rho and w_bar), and the report adds the deep MPC without tightening (w_bar = 0) as a row
     controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's

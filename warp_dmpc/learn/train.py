@@ -40,7 +40,6 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure  # figures without pyplot: no backend, no global state
 
-from warp_dmpc.control.cascade import CascadeConfig
 from warp_dmpc.core.atomic import atomic_write_text, one_line
 from warp_dmpc.core.config import ConfigError, check_positive, from_dict, to_dict
 from warp_dmpc.datasets import check_dataset_robot, open_dataset
@@ -51,6 +50,7 @@ from warp_dmpc.learn.value import ValueLearner
 from warp_dmpc.nets.fhat import NetworkConfig, UncertaintyNet
 from warp_dmpc.nets.update_laws import LAWS, UpdateLaw, UpdateLawConfig
 from warp_dmpc.nets.value import ValueConfig, ValueNet, ValueTerm
+from warp_dmpc.planning.cost import cascade_cost
 from warp_dmpc.planning.gradient import SolverConfig
 from warp_dmpc.planning.ilqr import GaussNewtonConfig
 from warp_dmpc.planning.registry import build_planner
@@ -426,7 +426,7 @@ VALUE_CHECKPOINT = "vhat.ckpt"
 class ValueTrainConfig:
     """Algorithm 1 in `dmpc train`: `rounds` of (fit, evaluate on held-out episodes, online
     episodes), after a first collection from the dataset's own states. V_hat learns the cost-to-go
-    of the planner it will serve, with the deep MPC's cost and tube (CascadeConfig's): `planner`
+    of the planner it will serve, with the deep MPC's cost and tube (planning.cost.cascade_cost): `planner`
     "sqp" (the deep MPC's, which takes V_hat's quadratic form exactly) or "gradient"."""
 
     rounds: int = 3
@@ -454,9 +454,12 @@ VALUE_PLANNERS = ("sqp", "gradient")
 
 
 def _admissible(planner, x: np.ndarray) -> bool:
-    """Whether the planner can start from x (a state past a constraint has no feasible plan)."""
+    """Whether the planner can start from x (a state past a constraint has no feasible plan; the
+    gradient planner keeps its constraints as penalties and starts anywhere)."""
+    if not hasattr(planner, "constraints"):
+        return True
     try:
-        planner.constraints.check_start(x) if hasattr(planner, "constraints") else None
+        planner.constraints.check_start(x)
     except ConfigError:
         return False
     return True
@@ -510,7 +513,7 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
             raise ck.CheckpointError(f"{where} already exists: resume it or overwrite it")
         solver = config.planner_settings()
         hold = int(round(solver.dt_mpc / float(ds.attrs["dt_ctrl"])))
-        cost = CascadeConfig().cost  # the deep MPC's cost and tube
+        cost = cascade_cost()  # the deep MPC's cost and tube
         learner = ValueLearner(dyn, value, cost, solver, planner=config.planner)
         train_eps, val_eps = split_episodes(ds, 0.25)
         need = config.horizon + config.replans + 2

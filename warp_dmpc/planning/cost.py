@@ -273,6 +273,12 @@ def setpoint_bounds(robot: RobotModel, config: CostConfig) -> tuple[np.ndarray, 
     return lo, hi
 
 
+def cascade_cost() -> CostConfig:
+    """The cost and tube of the deep MPC (the cascade's planner, control/cascade.py says why), in
+    one place for the cascade and for V_hat, which learns that planner's cost-to-go."""
+    return CostConfig(rho=0.1, w_bar=0.05)
+
+
 def check_feasible(robot: RobotModel, config: CostConfig, horizon: int) -> None:
     """Refuse constants whose tightening leaves no admissible state or control at the last stage,
     or no terminal set: the MPC could only ever report violations."""
