@@ -167,6 +167,25 @@ def test_resume_after_an_interruption_is_bitwise_identical(dataset_a, dyn, tmp_p
     assert again.epochs_run == 0 and again.val_mae == resumed.val_mae
 
 
+def test_the_checkpoint_deploys_the_best_validation_epoch(dataset_a, dyn, tmp_path):
+    """Early stopping's choice: the checkpoint keeps the last epoch's state for a resume and deploys
+    the epoch of the lowest validation MAE (load_fhat, the result's net, the constants' f_hat); a
+    fit that never beats the nominal model (a step size that throws it about) deploys f_hat = 0."""
+    for name, cfg, expect_zero in (("fit", FHatTrainConfig(epochs=4, network=SMALL, batch_size=400), False),
+                                   ("thrown", FHatTrainConfig(epochs=2, network=SMALL, batch_size=400, rate=3.0), True)):
+        seen = []
+        result = train_fhat(dataset_a, dyn, cfg, tmp_path / name, constants_fn=lambda net: seen.append(net) or None)
+        meta = load_checkpoint(tmp_path / name / "fhat.ckpt").meta
+        best = int(np.argmin(result.val_mae))
+        assert result.best_epoch == best == meta["progress"]["best_epoch"], (name, result.val_mae)
+        assert meta["metrics"]["best_val_mae"] == min(result.val_mae)
+        net, _ = load_fhat(tmp_path / name / "fhat.ckpt")
+        x = torch.randn(16, 2 * dyn.n, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        for other in (result.net, seen[0]):
+            assert torch.equal(net(x), other(x)), name
+        assert (best == 0) == expect_zero and (torch.count_nonzero(net(x)) == 0) == expect_zero, (name, result.val_mae)
+
+
 def test_resume_refuses_another_config_dataset_or_robot(dataset_a, dataset_w, dyn, cpu_dynamics, tmp_path):
     cfg = FHatTrainConfig(epochs=1, network=SMALL)
     train_fhat(dataset_a, dyn, cfg, tmp_path)

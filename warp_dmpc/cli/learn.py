@@ -86,8 +86,11 @@ def train(
                 value = train_value(ds, dyn, vcfg, out_dir=out, resume=resume, overwrite=overwrite,
                                     on_round=lambda r, m: progress.update(
                                         vtask, completed=r, info=f"loss {m['loss']:.3g}, held-out error {m['eval_error_rad']:.4g} rad"))
+    best = result.best_epoch
     console.print(f"f_hat: validation MAE {result.val_mae[0]:.4g} -> {result.val_mae[-1]:.4g} rad/s^2 "
-                  f"(the nominal model's: {result.zero_mae:.4g}), {result.transitions_per_s:,.0f} transitions/s")
+                  f"(the nominal model's: {result.zero_mae:.4g}), {result.transitions_per_s:,.0f} transitions/s; "
+                  + (f"the checkpoint deploys epoch {best} ({result.val_mae[best]:.4g})" if best else
+                     "no epoch beat the nominal model: the checkpoint deploys f_hat = 0"))
     c = result.constants
     if c is not None:
         console.print(f"constants: rho {c['rho']:.4f}, w_bar {c['w_bar']:.4g}, alpha {c['alpha']:.4g} (in the checkpoint)")

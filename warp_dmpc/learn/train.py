@@ -24,6 +24,7 @@ which `train_fhat` fixes at 1 unless told otherwise).
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import math
@@ -100,7 +101,7 @@ class TrainProgress:
 
 @dataclass
 class FHatResult:
-    net: UncertaintyNet
+    net: UncertaintyNet  # the best epoch's network (`best_epoch`), the one the checkpoint deploys
     checkpoint: Path
     metrics_csv: Path
     figures: list[Path]
@@ -113,6 +114,7 @@ class FHatResult:
     train_seconds: float  # in batches only
     transitions_per_s: float
     constants: dict | None
+    best_epoch: int = 0  # the epoch of the lowest validation MAE (0: before training, f_hat = 0)
 
 
 # ---- data ---------------------------------------------------------------------------------------
@@ -189,6 +191,17 @@ class FHatTrainer:
             out[f"optim/m/{i}"], out[f"optim/v/{i}"] = torch.from_numpy(m), torch.from_numpy(v)
         out["optim/t"] = torch.tensor(law.steps, dtype=torch.int64)
         return out
+
+    def parameters_copy(self) -> dict[str, torch.Tensor]:
+        return {k: p.detach().clone() for k, p in zip(self.names, self.params)}
+
+    def network_with(self, parameters: dict[str, torch.Tensor]) -> UncertaintyNet:
+        """A copy of the network holding `parameters` (the training's own stays as it is)."""
+        net = copy.deepcopy(self.net)
+        with torch.no_grad():
+            for k, p in net.named_parameters():
+                p.copy_(parameters[k])
+        return net
 
     def restore(self, tensors: dict[str, torch.Tensor], where: str) -> None:
         for k, p in zip(self.names, self.params):
@@ -284,7 +297,9 @@ def train_fhat(dataset, dyn: ArmDynamics, config: FHatTrainConfig = FHatTrainCon
                constants_fn: Callable[[UncertaintyNet], object] | None = None,
                threads: int | None = 1) -> FHatResult:
     """Fit f_hat to the dataset's transitions; writes out_dir/fhat.ckpt after every epoch
-    (atomically), out_dir/metrics_fhat.csv, and the figures at the end.
+    (atomically), out_dir/metrics_fhat.csv, and the figures at the end. The checkpoint deploys the
+    epoch of the lowest validation MAE (early stopping's choice; epoch 0, the untrained f_hat = 0,
+    when no epoch beats the nominal model), beside the last epoch's state that a resume continues.
 
     dataset: a TrajectoryDataset or anything `open_dataset` takes. resume: continue the checkpoint
     in out_dir (same config but for `epochs`, same dataset), or start when there is none; without
@@ -324,6 +339,7 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
     trainer = FHatTrainer(dyn.n, config, *_xy(ds, dyn, train_eps, config), *_xy(ds, dyn, val_eps, config))
     zero_mae = float(torch.mean(torch.abs(trainer.f_val)))
     batch_loss, val_mae, constants, start = [], [trainer.val_mae()], None, 0
+    best = (0, trainer.parameters_copy())  # (epoch, parameters) of the lowest validation MAE so far
     data_sha = ck.dataset_sha256(ds)
     if resume and path.exists():
         c = ck.load_checkpoint(path, expect_robot=dyn.robot.name, expect_kind="fhat")
@@ -343,9 +359,12 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
         if len(val_mae) != start + 1 or len(batch_loss) != start * trainer.batches:
             raise ck.CheckpointError(f"{where}: its metrics do not cover its {start} epochs")
         constants = c.meta.get("constants") if start == config.epochs else None
+        best = (int(c.meta["progress"].get("best_epoch", start)),
+                {k: c.tensors.get(f"best/{k}", c.tensors[f"param/{k}"]).clone() for k in trainer.names})
 
     def save(epoch: int) -> None:
         tensors = trainer.state()
+        tensors.update({f"best/{k}": t for k, t in best[1].items()})
         tensors["metrics/batch_loss"] = torch.tensor(batch_loss, dtype=torch.float64)
         tensors["metrics/val_mae"] = torch.tensor(val_mae, dtype=torch.float64)
         meta = {
@@ -359,8 +378,10 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
             "constants": constants,
             "progress": {"epoch": epoch, "epochs": config.epochs, "batch": 0, "batches_per_epoch": trainer.batches,
                          "complete": epoch == config.epochs, "torch_threads": torch.get_num_threads(),
+                         "best_epoch": best[0],
                          "batch_order": "np.random.default_rng([seed, epoch]).permutation (no RNG state to keep)"},
-            "metrics": {"val_mae": val_mae[-1], "zero_mae": zero_mae, "train_transitions": len(trainer.x)},
+            "metrics": {"val_mae": val_mae[-1], "best_val_mae": val_mae[best[0]], "zero_mae": zero_mae,
+                        "train_transitions": len(trainer.x)},
         }
         ck.save_checkpoint(path, tensors, meta)
 
@@ -376,26 +397,30 @@ def _train_fhat(ds, dyn, config, out_dir, resume, overwrite, on_progress, consta
         losses = trainer.epoch(e, cb)
         batch_loss += losses
         val_mae.append(trainer.val_mae())
+        if val_mae[-1] < val_mae[best[0]]:
+            best = (e + 1, trainer.parameters_copy())
         save(e + 1)
         write_metrics_csv(csv_path, batch_loss, val_mae, zero_mae, trainer.batches)
         if on_progress:
             on_progress(TrainProgress("fhat", e + 1, config.epochs, trainer.batches, trainer.batches,
                                       float(np.mean(losses)), val_mae[-1]))
+    deployed = trainer.network_with(best[1])
     if constants_fn is not None and constants is None:
-        constants = _plain_constants(constants_fn(trainer.net))
+        constants = _plain_constants(constants_fn(deployed))
         save(config.epochs)
     write_metrics_csv(csv_path, batch_loss, val_mae, zero_mae, trainer.batches)
     figures = plot_fhat_figures(out_dir, batch_loss, val_mae, zero_mae, trainer.batches, f"({dyn.robot.name})")
     epochs_run = config.epochs - start
     seen = epochs_run * len(trainer.x)
-    return FHatResult(trainer.net, path, csv_path, figures, batch_loss, val_mae, zero_mae, trainer.batches,
+    return FHatResult(deployed, path, csv_path, figures, batch_loss, val_mae, zero_mae, trainer.batches,
                       len(trainer.x), epochs_run, trainer.seconds,
-                      seen / trainer.seconds if trainer.seconds > 0 else float("nan"), constants)
+                      seen / trainer.seconds if trainer.seconds > 0 else float("nan"), constants, best[0])
 
 
 def load_fhat(path: str | os.PathLike, expect_robot: str | None = None,
               expect_flange: str | None = None) -> tuple[UncertaintyNet, ck.Checkpoint]:
-    """The trained network of an f_hat checkpoint (and the checkpoint), checked as `load_checkpoint`."""
+    """The trained network of an f_hat checkpoint, its best validation epoch's parameters (a checkpoint
+    written before they were kept: its last epoch's), and the checkpoint, checked as `load_checkpoint`."""
     c = ck.load_checkpoint(path, expect_robot=expect_robot, expect_kind="fhat", expect_flange=expect_flange)
     try:
         config = from_dict(FHatTrainConfig, (c.meta.get("config") or {}).get("fhat"), "fhat")
@@ -408,7 +433,7 @@ def load_fhat(path: str | os.PathLike, expect_robot: str | None = None,
     if c.meta.get("param_order") != trainer.names:
         raise ck.CheckpointError(f"{path}: its parameters {c.meta.get('param_order')} are not this network's")
     for k, p in zip(trainer.names, trainer.params):
-        t = c.tensors.get(f"param/{k}")
+        t = c.tensors.get(f"best/{k}", c.tensors.get(f"param/{k}"))
         if t is None or t.shape != p.shape or t.dtype != p.dtype:
             raise ck.CheckpointError(f"{path}: parameter {k} is missing or of another shape or type")
         with torch.no_grad():
