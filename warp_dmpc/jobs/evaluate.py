@@ -78,8 +78,8 @@ class EvaluateConfig:
     value: bool = True  # with a checkpoint that has a V_hat beside it (vhat.ckpt): the deep MPC with it
     # as terminal value, on the planner and at the horizon V_hat was trained for, and the same planner
     # without it as a row. Measured on the UR5e (README, docs/results/deep_value): N = 10 with V_hat
-    # keeps g and i where N = 30 without it crossed i's speed limit, at 1.9-3.0 ms per solve against
-    # 12.7-26.8; V_hat's own row changes no outcome there
+    # keeps g as N = 30 without it does and runs faster than real time where N = 30 does not; V_hat's
+    # own row differs only in i's excursions past the range
     constants: bool = True  # with a checkpoint, the cascades plan with the tube `dmpc train` stored in it
     # (its rho and w_bar), and the report adds the deep MPC without tightening (w_bar = 0) as a row
     controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's
