@@ -4,7 +4,7 @@
 # `dmpc evaluate --checkpoint` on g-i (3 randomised trials) with every artefact used and its
 # ablation rows, the same without V_hat (the default 30-stage plan), and a-f.
 # Results in docs/results/deep_value/ROBOT (the datasets and checkpoints stay in runs/deep_value).
-# Usage: bash scripts/deep_value_runs.sh [ur5e panda]   (about 15 min per robot on 2 cores)
+# Usage: bash scripts/deep_value_runs.sh [ur5e panda]   (11 min for the UR5e, 16 for the Panda, on 2 cores)
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 for robot in "${@:-ur5e}"; do
