@@ -274,16 +274,23 @@ class ConstrainedILQR:
         merit = merit + _psi(g_terminal, self.lam_terminal, self.mu_terminal)
         return merit, track, g, g_terminal
 
+    def _tracking_gradient(self, x, reference, centre):
+        """(d [N+1, 2n] the plan's deviations, its last from the terminal centre; the tracking cost's
+        gradient in the states, V_hat's at x_N included) of a plan x [N+1, 2n]."""
+        d = x - reference
+        d[-1] = x[-1] - centre
+        lx = 2 * self.Q * d
+        if self._value_metric is not None:
+            lx[-1] += 2 * self._value_metric @ d[-1]
+        return d, lx
+
     def _derivatives(self, x, u, reference, ur, centre):
         """The Gauss-Newton model of the merit: (lx [N+1, 2n], lxx [N+1, 2n, 2n], lu [N, n]),
         luu = 2 R; and (g [N+1, m], terminal g)."""
         N = self.N
-        d = x - reference
-        d[-1] = x[-1] - centre
-        lx = 2 * self.Q * d
+        _, lx = self._tracking_gradient(x, reference, centre)
         lxx = np.tile(np.diag(2 * self.Q), (N + 1, 1, 1))
         if self._value_metric is not None:
-            lx[-1] += 2 * self._value_metric @ d[-1]
             lxx[-1] += 2 * self._value_metric
         lu = 2 * self.R * (u - ur)
         g, G = self.constraints.evaluate(x)

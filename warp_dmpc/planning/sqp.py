@@ -73,11 +73,7 @@ class SQPRTI(ConstrainedILQR):
             A, B = self._linearise(x, u)
             S = condense(A, B)
             g, G = self.constraints.evaluate(x)
-            d = x - reference
-            d[-1] = x[-1] - centre
-            hx = (2 * self.Q * d)[1:]
-            if self._value_metric is not None:  # V_hat's gradient at x_N
-                hx[-1] += 2 * self._value_metric @ d[-1]
+            hx = self._tracking_gradient(x, reference, centre)[1][1:]
             hu = 2 * self.R * (u - ur)
             Sf = S.reshape(N * 2 * n, Nn)
             push = Sf.T @ hx.ravel()
@@ -148,11 +144,7 @@ class SQPRTI(ConstrainedILQR):
         constraint rows and the terminal set), by one more linearisation there: at the optimum the
         gradient of the cost-to-go from each stage, V_hat's Sobolev target."""
         A, B = self._linearise(x, u)
-        d = x - reference
-        d[-1] = x[-1] - centre
-        lx = 2 * self.Q * d
-        if self._value_metric is not None:
-            lx[-1] += 2 * self._value_metric @ d[-1]
+        d, lx = self._tracking_gradient(x, reference, centre)
         lx[-1] += self.dual_terminal * 2 * self.P @ d[-1]
         if self.constraints.m:
             _, G = self.constraints.evaluate(x)
