@@ -49,11 +49,12 @@ def evaluate(
     from warp_dmpc.core.config import from_dict, load_toml
     from warp_dmpc.jobs.evaluate import EvaluateConfig, disturbance_sweep
     from warp_dmpc.jobs.evaluate import evaluate as run
+    from warp_dmpc.learn.train import VALUE_CHECKPOINT
 
     if value and checkpoint is None:
         raise DmpcError("--value: the deep MPC's V_hat comes from a checkpoint: give --checkpoint")
-    if value and not (checkpoint.parent / "vhat.ckpt").exists():
-        raise DmpcError(f"--value: no V_hat beside the checkpoint: {checkpoint.parent / 'vhat.ckpt'} not found "
+    if value and not (checkpoint.parent / VALUE_CHECKPOINT).exists():
+        raise DmpcError(f"--value: no V_hat beside the checkpoint: {checkpoint.parent / VALUE_CHECKPOINT} not found "
                         "(dmpc train --value-rounds)")
     cfg = from_dict(EvaluateConfig, load_toml(config), str(config)) if config else EvaluateConfig()
     overrides = {"robot": robot, "flange": flange, "package_path": package_path, "scenarios": scenarios, "controllers": controllers, "trials": trials,

@@ -495,12 +495,18 @@ def _stage_starts(ds, episodes: list[int], hold: int, count: int, need: int, rng
     episodes' own states (q, qd) at stage times, their reference q_ref, qd_ref every `hold` steps;
     a state the planner cannot start from (past a limit: the datasets' controllers keep none) is
     drawn again, at most 20 times per start."""
-    refs, states, offsets = [], [], []
+    refs, states, offsets, read = [], [], [], {}
+
+    def stage_states(i: int) -> tuple[np.ndarray, np.ndarray]:  # (reference, states) at the stages, read once
+        if i not in read:
+            e = ds.episode(i, ["q", "qd", "q_ref", "qd_ref"])
+            read[i] = (np.concatenate([e["q_ref"][::hold], e["qd_ref"][::hold]], axis=1).astype(np.float64),
+                       np.concatenate([e["q"][::hold], e["qd"][::hold]], axis=1).astype(np.float64))
+        return read[i]
+
     for _ in range(count):
         for _ in range(20):
-            e = ds.episode(int(rng.choice(episodes)), ["q", "qd", "q_ref", "qd_ref"])
-            stages = np.concatenate([e["q_ref"][::hold], e["qd_ref"][::hold]], axis=1).astype(np.float64)
-            x = np.concatenate([e["q"][::hold], e["qd"][::hold]], axis=1).astype(np.float64)
+            stages, x = stage_states(int(rng.choice(episodes)))
             k = int(rng.integers(0, max(1, len(stages) - need)))
             if _admissible(planner, x[k]):
                 break
