@@ -531,11 +531,13 @@ def test_the_tube_comes_from_the_inner_loops_closed_loop(dataset_w, dyn):
         tube_w_bar(deviations, *metric[:2], quantile=0.0)
 
 
-def test_the_tube_is_measured_where_the_reference_keeps_the_limits(monkeypatch):
+def test_the_tube_is_measured_where_the_reference_keeps_the_limits_and_the_arm_has_the_torque(monkeypatch):
     """`dataset_tube` runs the inner loop on the dataset's scenarios that state no limits of their
     own: on g-i the reference itself crosses them, so following it measures the reference's
     infeasibility (a dataset of a-i: h's saturation left no terminal set), not the tube kept about
-    a plan that keeps them; a dataset of constrained scenarios only is measured on them all."""
+    a plan that keeps them; a dataset of constrained scenarios only is measured on them all. A
+    scenario whose inner loop saturates in more than 1 % of its steps is left out (the Panda's f:
+    7 %, whose 0.92 P-norm deviation made w_bar 0.36, against the UR5e's 0.027), and says why."""
     from types import SimpleNamespace
 
     import warp_dmpc.jobs.tube as tube
@@ -544,14 +546,23 @@ def test_the_tube_is_measured_where_the_reference_keeps_the_limits(monkeypatch):
     from warp_dmpc.sim.scenarios import load_scenarios
 
     robot = as_robot("planar2")
-    seen = []
-    monkeypatch.setattr(tube, "closed_loop_deviations", lambda dyn, scenarios, hold, **k: seen.append(
-        ([s.name for s in scenarios], hold)))
-    for names, expected in (("a,b,g,h,i", ["a", "b"]), ("g,i", ["g", "i"])):
+    seen, saturation = [], {"a": 0.0, "b": 0.07, "g": 0.3, "i": 0.0}
+    monkeypatch.setattr(tube, "scenario_deviations", lambda dyn, s, hold, **k: (
+        seen.append((s.name, hold)) or np.full((2, 4), len(seen)), saturation[s.name]))
+    for names, measured, kept in (("a,b,g,h,i", ["a", "b"], ("a",)), ("g,i", ["g", "i"], ("i",))):
+        seen.clear()
         data = SimpleNamespace(url=names, attrs={"dt_ctrl": 0.001, "config": {
             "scenarios": [to_dict(s) for s in load_scenarios(names, robot)]}})
-        tube.dataset_tube(data, None, 0.01)
-        assert seen[-1] == (expected, 10)
+        result = tube.dataset_tube(data, None, 0.01)
+        assert seen == [(name, 10) for name in measured] and result.scenarios == kept
+        np.testing.assert_array_equal(result.deviations, np.concatenate(
+            [np.full((2, 4), measured.index(name) + 1) for name in kept]))
+        assert all(name in result.left_out for name in names.split(",") if name not in kept)
+    assert result.left_out["g"] == "the inner loop saturated in 30.0% of its steps"
+    saturation.update(a=0.5, b=0.5)  # every scenario saturating: the tube is measured on them all
+    data = SimpleNamespace(url="a,b", attrs={"dt_ctrl": 0.001, "config": {
+        "scenarios": [to_dict(s) for s in load_scenarios("a,b", robot)]}})
+    assert tube.dataset_tube(data, None, 0.01).scenarios == ("a", "b")
 
 
 def test_training_refuses_what_validate_rejects(tmp_path, dyn):

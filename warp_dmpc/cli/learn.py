@@ -43,7 +43,7 @@ def train(
     from warp_dmpc.core.config import ConfigError
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
-    from warp_dmpc.jobs.tube import dataset_tube
+    from warp_dmpc.jobs.tube import dataset_tube, recorded
     from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
     from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
     from warp_dmpc.robots import dataset_robot
@@ -62,8 +62,12 @@ def train(
             try:
                 # the cascade's tube: the inner loop, from this f_hat, on the dataset's scenarios
                 tube = dataset_tube(ds, dyn, dt_mpc, fhat=net, inner=DynamicInversionConfig(network=cfg.network))
-                return constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
-                                              tighten_torque=tighten_torque, tube=tube, quantile=TUBE_QUANTILE)
+                if any("saturated" in why for why in tube.left_out.values()):
+                    notes.append("the tube leaves out " + "; ".join(f"{name} ({why})" for name, why in tube.left_out.items()
+                                                                    if "saturated" in why))
+                return recorded(constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
+                                                       tighten_torque=tighten_torque, tube=tube.deviations,
+                                                       quantile=TUBE_QUANTILE), tube)
             except ConfigError as exc:  # reported, not fatal: f_hat is trained and kept
                 notes.append(f"constants not estimated: {exc}")
                 return None
@@ -136,7 +140,7 @@ def constants(
     from warp_dmpc.control.adaptive import DynamicInversionConfig
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
-    from warp_dmpc.jobs.tube import dataset_tube
+    from warp_dmpc.jobs.tube import dataset_tube, recorded
     from warp_dmpc.planning.constants import constants_from_dataset
     from warp_dmpc.robots import dataset_robot
 
@@ -144,9 +148,12 @@ def constants(
         model = dataset_robot(ds, robot, package_path or "")
         dyn = ArmDynamics(model)
         inner = DynamicInversionConfig()
-        deviations = dataset_tube(ds, dyn, dt_mpc, inner=inner) if tube else None
+        measured = dataset_tube(ds, dyn, dt_mpc, inner=inner) if tube else None
         result = constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, holdout=holdout,
-                                        quantile=quantile, tighten_torque=tighten_torque, tube=deviations)
+                                        quantile=quantile, tighten_torque=tighten_torque,
+                                        tube=None if measured is None else measured.deviations)
+        if measured is not None:
+            result = recorded(result, measured)
     path = result.save(out)
     table = Table(title=f"Robust MPC constants, {model.name}, dt_mpc = {dt_mpc} s, N = {horizon}")
     for h in ("constant", "value", "from"):
@@ -156,7 +163,7 @@ def constants(
                   f"worst contraction over {proc['rho']['samples']} perturbed states")
     table.add_row("w_bar", f"{result.w_bar:.4g}",
                   f"quantile {quantile} of the inner loop's deviation from its reference at {proc['w_bar']['stages']} "
-                  "stages, / (1 + rho)" if tube else
+                  f"stages of {', '.join(proc['w_bar']['scenarios'])}, / (1 + rho)" if tube else
                   f"quantile {quantile} of the model's one-stage error over {proc['stages_held_out']} held-out stages")
     table.add_row("alpha", f"{result.alpha:.4g}", proc["alpha"]["limiting"])
     table.add_row("c_q", ", ".join(f"{c:.3g}" for c in result.c_q), "position limits' Lipschitz constant in P")

@@ -11,7 +11,9 @@ Controller (residual mode):  u = M(q) (qdd_d - Lambda (qd - qd_d) - Gamma s - f_
 with s = (qd - qd_d) + Lambda (q - q_d): with f_hat = f_check the error obeys s' = -Gamma s.
 In `full` mode the network estimates the whole drift: u = M(q) (qdd_d - ... - f_hat).
 Where u would pass a torque limit, the compensated f_hat moves towards its low-passed value as far as
-the limit asks (`compensation_filter`), so the limit clips the estimate's chatter, not its mean.
+the limit asks (`compensation_filter`), so the limit clips the estimate's chatter, not its mean; what
+still passes a limit is saturated by Gauss's principle of least constraint (`saturation`,
+control/saturation.py): the torque within the limits whose acceleration is nearest the commanded one.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import warp as wp
 
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.observer_kernels import observer_step_kernel
+from warp_dmpc.control.saturation import SATURATION_MODES, least_constraint_torque
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics, PointEvaluation
@@ -59,6 +62,12 @@ class DynamicInversionConfig:
     # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
     # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
     # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
+    saturation: str = "least-constraint"  # the torque applied where the command passes a limit: the one
+    # within the limits whose acceleration is nearest the commanded one in the inertia's metric (Gauss's
+    # principle, control/saturation.py), or "clip" (per joint). The clip's torque deficit on one joint
+    # moves the others through the coupling: measured, the deep MPC crossed the Panda's i range in 280
+    # steps (0 with least constraint), the inversion alone tracked h 28 mm RMS (19) and lost the Panda's
+    # f (277 mm, 41); README, saturation
     actuator_delay: float = 0.0  # s, the known time from a torque's return to the motors applying it (a
     # whole number of control steps): the observer integrates the torque acting now, the one returned this
     # long ago. Measured on the wall clock (docs/results/realtime): with 2 ms of actuator latency and the
@@ -70,6 +79,8 @@ class DynamicInversionConfig:
     def validate(self, where: str = "controller") -> None:
         check_positive(where, lam=self.lam, gamma=self.gamma)
         check_non_negative(where, compensation_filter=self.compensation_filter, actuator_delay=self.actuator_delay)
+        if self.saturation not in SATURATION_MODES:
+            raise ConfigError(f"{where}.saturation: expected one of {', '.join(SATURATION_MODES)}, got {self.saturation!r}")
         self.network.validate(f"{where}.network")
         self.observer.validate(f"{where}.observer")
         self.update.validate(f"{where}.update")
@@ -79,8 +90,9 @@ class AdaptiveDynamicInversion:
     """The online loop's controller: observer update, f_hat update, torque, in one call per step.
 
     `step(k, q, qd)` follows the reference given to `reset`; `track(q, qd, q_ref, qd_ref, qdd_ref)`
-    follows an explicit reference point (the cascade's plan). The torque is saturated at the actuator limits and the observer integrates the saturated torque
-    (the applied one), so saturation never feeds a wrong training signal (anti-windup)."""
+    follows an explicit reference point (the cascade's plan). The torque is saturated at the actuator
+    limits (`DynamicInversionConfig.saturation`) and the observer integrates the saturated torque (the
+    applied one), so saturation never feeds a wrong training signal (anti-windup)."""
 
     def __init__(self, dyn: ArmDynamics, config: DynamicInversionConfig = DynamicInversionConfig(),
                  dt: float | None = None, seed: int = 0, learning: str = "numpy", fhat: UncertaintyNet | None = None):
@@ -224,6 +236,8 @@ class AdaptiveDynamicInversion:
         if not np.isfinite(tau).all():
             return self._hold("non-finite torque", q_ref)
         tau_sat = np.clip(tau, -self.limit, self.limit)
+        if c.saturation == "least-constraint" and not np.array_equal(tau_sat, tau):
+            tau_sat = least_constraint_torque(tau, self._mass_matrix(q) if mass is None else mass, self.limit)
         saturated = bool(np.any(tau_sat != tau))
         self.saturated_steps += saturated
         # Observer prediction for the next step, with the torque actually applied.

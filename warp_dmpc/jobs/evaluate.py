@@ -231,13 +231,19 @@ def robot_controller(config: EvaluateConfig = EvaluateConfig(), checkpoint=None,
     return c.robot, controller
 
 
+def episode_seed(seed: int, trial: int, scenario: str) -> int:
+    """The seed of an evaluation's episode (its plant's disturbances and its controller's), from the
+    evaluation's seed, the trial (0: the nominal episode) and the scenario's name."""
+    return int(np.random.SeedSequence([seed, trial, *scenario.encode()]).generate_state(1)[0])
+
+
 def _run_task(config: EvaluateConfig, checkpoint, index: int, trial: int, name: str, keep_record: bool = False):
     """One episode of the evaluation (scenario `index`, trial, controller `name`): (its row, its
     error curve for a nominal episode or None, its record when `keep_record`). A function of its
     arguments alone, so any process gives the same row."""
     c = evaluation_context(config, checkpoint)
     s = c.scenarios[index]
-    seed = int(np.random.SeedSequence([config.seed, trial, *s.name.encode()]).generate_state(1)[0])
+    seed = episode_seed(config.seed, trial, s.name)
     scenario = s if trial == 0 else Randomization().apply(s, np.random.default_rng(seed))
     cfg = c.configs[name]
     ctrl = scenario_controller(c.dyn, cfg, scenario, c.period, seed, fhat=None if name == NO_PRIOR else c.net,

@@ -8,7 +8,7 @@ reference in P), not under the inner loop."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -30,29 +30,62 @@ def dataset_scenarios(dataset) -> list[Scenario]:
     return [from_dict(Scenario, t, f"{dataset.url}: scenarios[{i}]") for i, t in enumerate(tables)]
 
 
+TUBE_SATURATION = 0.01  # fraction of its steps past which a scenario's inner loop lacks the torque for a tube
+
+
+@dataclass(frozen=True)
+class Tube:
+    """The deviations [B, 2n] a tube is measured from, and the scenarios left out of it (name:
+    the fraction of its steps the inner loop saturated)."""
+
+    deviations: np.ndarray
+    scenarios: tuple[str, ...]
+    left_out: dict
+
+
+def scenario_deviations(dyn: ArmDynamics, scenario: Scenario, hold: int, fhat=None, inner=DynamicInversionConfig(),
+                        duration: float = TUBE_DURATION, seed: int = 0) -> tuple[np.ndarray, float]:
+    """([B, 2n] x - x_ref every `hold` control steps, the fraction of steps saturated) of the
+    adaptive inner loop (started from `fhat`, a trained network, or from zero) on the scenario's
+    nominal episode, cut to `duration`."""
+    robot = dyn.robot
+    s = replace(scenario, duration=min(scenario.duration, duration))
+    ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+    ctrl = AdaptiveDynamicInversion(controlled_dynamics(dyn, s), inner, seed=seed, fhat=fhat)
+    record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, inner), controller=ctrl)
+    x = np.concatenate([record["q"], record["qd"]], axis=1)
+    deviation = (x - np.concatenate([record["q_ref"], record["qd_ref"]], axis=1))[::hold]
+    return deviation, float(np.mean(record["saturated"] > 0))
+
+
 def closed_loop_deviations(dyn: ArmDynamics, scenarios, hold: int, fhat=None, inner=DynamicInversionConfig(),
                            duration: float = TUBE_DURATION, seed: int = 0) -> np.ndarray:
-    """[B, 2n] x - x_ref of the adaptive inner loop (started from `fhat`, a trained network, or
-    from zero) on each scenario's nominal episode, cut to `duration`, every `hold` control steps."""
-    robot = dyn.robot
-    deviations = []
-    for s in scenarios:
-        s = replace(s, duration=min(s.duration, duration))
-        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
-        ctrl = AdaptiveDynamicInversion(controlled_dynamics(dyn, s), inner, seed=seed, fhat=fhat)
-        record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, inner), controller=ctrl)
-        x = np.concatenate([record["q"], record["qd"]], axis=1)
-        deviations.append((x - np.concatenate([record["q_ref"], record["qd_ref"]], axis=1))[::hold])
-    return np.concatenate(deviations)
+    """[B, 2n] `scenario_deviations` of every scenario, concatenated."""
+    return np.concatenate([scenario_deviations(dyn, s, hold, fhat, inner, duration, seed)[0] for s in scenarios])
 
 
-def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=DynamicInversionConfig()) -> np.ndarray:
-    """`closed_loop_deviations` on a dataset's scenarios, every MPC stage of dt_mpc (a multiple of
-    the dataset's control step, else a ConfigError)."""
+def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=DynamicInversionConfig()) -> Tube:
+    """`scenario_deviations` on a dataset's scenarios, every MPC stage of dt_mpc (a multiple of
+    the dataset's control step, else a ConfigError). Where a scenario states limits of its own
+    (g-i), its reference crosses them: the inner loop following it there measures how infeasible
+    the reference is (a dataset of a-i: h's saturation left no terminal set), not the tube it keeps
+    around a plan that keeps the limits. A scenario whose disturbance asks more torque than the arm
+    has (its inner loop saturated in more than TUBE_SATURATION of the steps: the Panda's f, whose
+    noise pushes its 87 N m shoulder by up to 60 N m) measures the actuators, not the tube: both are
+    left out, unless nothing would be left."""
     hold = multiple_of("dt_mpc", dt_mpc, float(dataset.attrs["dt_ctrl"]), "control step")
     scenarios = dataset_scenarios(dataset)
-    # Where a scenario states limits of its own (g-i), its reference crosses them: the inner loop
-    # following it there measures how infeasible the reference is (a dataset of a-i: h's saturation
-    # left no terminal set), not the tube it keeps around a plan that keeps the limits.
     free = [s for s in scenarios if not s.constrained] or scenarios
-    return closed_loop_deviations(dyn, free, hold, fhat=fhat, inner=inner)
+    measured = {s.name: scenario_deviations(dyn, s, hold, fhat=fhat, inner=inner) for s in free}
+    kept = [name for name, (_, saturated) in measured.items() if saturated <= TUBE_SATURATION] or list(measured)
+    left_out = {s.name: "states limits of its own" for s in scenarios if s.name not in measured}
+    left_out.update({name: f"the inner loop saturated in {saturated:.1%} of its steps" for name, (_, saturated)
+                     in measured.items() if name not in kept})
+    return Tube(np.concatenate([measured[name][0] for name in kept]), tuple(kept), left_out)
+
+
+def recorded(constants, tube: Tube):
+    """`constants` (a planning.constants.RobustConstants from `tube`) with the scenarios its tube was
+    measured on, and those left out and why, in its procedure's w_bar."""
+    w_bar = dict(constants.procedure.get("w_bar", {}), scenarios=list(tube.scenarios), left_out=dict(tube.left_out))
+    return replace(constants, procedure={**constants.procedure, "w_bar": w_bar})
