@@ -11,9 +11,10 @@ weights or units changes):
          = argmin (a - a_c)^T M (a - a_c),  a = M^-1 (tau - b)  (b: the bias forces),
 
 a box-constrained QP of n variables, solved exactly by DAQP (the SQP planner's QP solver).
-Measured (README, the self-adaptive inversion under saturation): the deep MPC on the Panda's
-scenario i kept the work cell's range in every step (280 steps past it with the clip); the
-inversion alone tracked h 19 mm RMS (28 with the clip) and the Panda's f 41 mm (277, diverging).
+Measured (README, saturation by least constraint; docs/results/constraints, evaluate_panda_f): the
+deep MPC on the Panda's scenario i kept the work cell's range in every step of the nominal episode
+(280 steps past it with the clip); the inversion alone tracked the UR5e's h 19.5 mm RMS (28.3 with
+the clip) and came back on the Panda's f, 41 mm (277, past the arm's range, with the clip).
 """
 
 from __future__ import annotations
