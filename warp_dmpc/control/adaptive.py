@@ -67,7 +67,8 @@ class DynamicInversionConfig:
     # principle, control/saturation.py), or "clip" (per joint). The clip's torque deficit on one joint
     # moves the others through the coupling: measured, the deep MPC crossed the Panda's i range in 280
     # steps (0 with least constraint), the inversion alone tracked h 28 mm RMS (19) and lost the Panda's
-    # f (277 mm, 41); README, saturation
+    # f over 8 s (277 mm, 41); it costs on the Panda's f in 6 s (final window 1.59 -> 2.05 mm). README,
+    # saturation by least constraint
     actuator_delay: float = 0.0  # s, the known time from a torque's return to the motors applying it (a
     # whole number of control steps): the observer integrates the torque acting now, the one returned this
     # long ago. Measured on the wall clock (docs/results/realtime): with 2 ms of actuator latency and the
