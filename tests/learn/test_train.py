@@ -557,8 +557,9 @@ def test_the_tube_is_measured_where_the_reference_keeps_the_limits_and_the_arm_h
         assert seen == [(name, 10) for name in measured] and result.scenarios == kept
         np.testing.assert_array_equal(result.deviations, np.concatenate(
             [np.full((2, 4), measured.index(name) + 1) for name in kept]))
-        assert all(name in result.left_out for name in names.split(",") if name not in kept)
-    assert result.left_out["g"] == "the inner loop saturated in 30.0% of its steps"
+        assert sorted(result.left_out()) == sorted(name for name in names.split(",") if name not in kept)
+    assert result.saturated == {"g": 0.3} and result.constrained == ()
+    assert result.left_out()["g"] == "the inner loop saturated in 30.0% of its steps"
     saturation.update(a=0.5, b=0.5)  # every scenario saturating: the tube is measured on them all
     data = SimpleNamespace(url="a,b", attrs={"dt_ctrl": 0.001, "config": {
         "scenarios": [to_dict(s) for s in load_scenarios("a,b", robot)]}})

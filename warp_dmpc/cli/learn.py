@@ -62,9 +62,9 @@ def train(
             try:
                 # the cascade's tube: the inner loop, from this f_hat, on the dataset's scenarios
                 tube = dataset_tube(ds, dyn, dt_mpc, fhat=net, inner=DynamicInversionConfig(network=cfg.network))
-                if any("saturated" in why for why in tube.left_out.values()):
-                    notes.append("the tube leaves out " + "; ".join(f"{name} ({why})" for name, why in tube.left_out.items()
-                                                                    if "saturated" in why))
+                if tube.saturated:
+                    notes.append("the tube leaves out " + "; ".join(f"{name} (the inner loop saturated in {f:.1%} of its "
+                                                                    "steps)" for name, f in tube.saturated.items()))
                 return recorded(constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
                                                        tighten_torque=tighten_torque, tube=tube.deviations,
                                                        quantile=TUBE_QUANTILE), tube)

@@ -35,12 +35,19 @@ TUBE_SATURATION = 0.01  # fraction of its steps past which a scenario's inner lo
 
 @dataclass(frozen=True)
 class Tube:
-    """The deviations [B, 2n] a tube is measured from, and the scenarios left out of it (name:
-    the fraction of its steps the inner loop saturated)."""
+    """The deviations [B, 2n] a tube is measured from, the scenarios they come from, and those left
+    out: the ones that state limits of their own, and the saturated ones (name: the fraction of its
+    steps the inner loop saturated)."""
 
     deviations: np.ndarray
     scenarios: tuple[str, ...]
-    left_out: dict
+    constrained: tuple[str, ...]
+    saturated: dict[str, float]
+
+    def left_out(self) -> dict[str, str]:
+        """Each scenario left out, and why."""
+        return {**{name: "states limits of its own" for name in self.constrained},
+                **{name: f"the inner loop saturated in {f:.1%} of its steps" for name, f in self.saturated.items()}}
 
 
 def scenario_deviations(dyn: ArmDynamics, scenario: Scenario, hold: int, fhat=None, inner=DynamicInversionConfig(),
@@ -78,14 +85,13 @@ def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=Dyna
     free = [s for s in scenarios if not s.constrained] or scenarios
     measured = {s.name: scenario_deviations(dyn, s, hold, fhat=fhat, inner=inner) for s in free}
     kept = [name for name, (_, saturated) in measured.items() if saturated <= TUBE_SATURATION] or list(measured)
-    left_out = {s.name: "states limits of its own" for s in scenarios if s.name not in measured}
-    left_out.update({name: f"the inner loop saturated in {saturated:.1%} of its steps" for name, (_, saturated)
-                     in measured.items() if name not in kept})
-    return Tube(np.concatenate([measured[name][0] for name in kept]), tuple(kept), left_out)
+    return Tube(np.concatenate([measured[name][0] for name in kept]), tuple(kept),
+                tuple(s.name for s in scenarios if s.name not in measured),
+                {name: saturated for name, (_, saturated) in measured.items() if name not in kept})
 
 
 def recorded(constants, tube: Tube):
     """`constants` (a planning.constants.RobustConstants from `tube`) with the scenarios its tube was
     measured on, and those left out and why, in its procedure's w_bar."""
-    w_bar = dict(constants.procedure.get("w_bar", {}), scenarios=list(tube.scenarios), left_out=dict(tube.left_out))
+    w_bar = dict(constants.procedure.get("w_bar", {}), scenarios=list(tube.scenarios), left_out=tube.left_out())
     return replace(constants, procedure={**constants.procedure, "w_bar": w_bar})
