@@ -63,8 +63,8 @@ def train(
                 # the cascade's tube: the inner loop, from this f_hat, on the dataset's scenarios
                 tube = dataset_tube(ds, dyn, dt_mpc, fhat=net, inner=DynamicInversionConfig(network=cfg.network))
                 if tube.saturated:
-                    notes.append("the tube leaves out " + "; ".join(f"{name} (the inner loop saturated in {f:.1%} of its "
-                                                                    "steps)" for name, f in tube.saturated.items()))
+                    why = tube.left_out()
+                    notes.append("the tube leaves out " + "; ".join(f"{name} ({why[name]})" for name in tube.saturated))
                 return recorded(constants_from_dataset(ds, dyn, inner.lam, inner.gamma, dt_mpc, horizon, net=net,
                                                        tighten_torque=tighten_torque, tube=tube.deviations,
                                                        quantile=TUBE_QUANTILE), tube)

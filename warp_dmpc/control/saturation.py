@@ -22,8 +22,9 @@ from __future__ import annotations
 import daqp
 import numpy as np
 
+from warp_dmpc.planning.sqp import DAQP_INF
+
 SATURATION_MODES = ("least-constraint", "clip")
-_DAQP_INF = 1e30  # DAQP's "no bound"
 
 
 def least_constraint_torque(tau: np.ndarray, mass: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -36,7 +37,7 @@ def least_constraint_torque(tau: np.ndarray, mass: np.ndarray, limit: np.ndarray
         return tau.copy()
     h = np.linalg.inv(mass)
     h = 0.5 * (h + h.T)
-    bound = np.where(np.isfinite(limit), limit, _DAQP_INF)
+    bound = np.where(np.isfinite(limit), limit, DAQP_INF)
     x, _, flag, _ = daqp.solve(h, -h @ tau, np.zeros((0, len(tau))), bound.copy(), -bound)
     x = np.asarray(x, dtype=np.float64)
     if flag < 1 or not np.all(np.isfinite(x)):

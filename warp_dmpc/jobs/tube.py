@@ -83,11 +83,11 @@ def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=Dyna
     hold = multiple_of("dt_mpc", dt_mpc, float(dataset.attrs["dt_ctrl"]), "control step")
     scenarios = dataset_scenarios(dataset)
     free = [s for s in scenarios if not s.constrained] or scenarios
-    measured = {s.name: scenario_deviations(dyn, s, hold, fhat=fhat, inner=inner) for s in free}
-    kept = [name for name, (_, saturated) in measured.items() if saturated <= TUBE_SATURATION] or list(measured)
-    return Tube(np.concatenate([measured[name][0] for name in kept]), tuple(kept),
-                tuple(s.name for s in scenarios if s.name not in measured),
-                {name: saturated for name, (_, saturated) in measured.items() if name not in kept})
+    measured = [scenario_deviations(dyn, s, hold, fhat=fhat, inner=inner) for s in free]
+    kept = [i for i, (_, saturated) in enumerate(measured) if saturated <= TUBE_SATURATION] or range(len(free))
+    return Tube(np.concatenate([measured[i][0] for i in kept]), tuple(free[i].name for i in kept),
+                tuple(s.name for s in scenarios if s not in free),
+                {s.name: m[1] for i, (s, m) in enumerate(zip(free, measured)) if i not in kept})
 
 
 def recorded(constants, tube: Tube):

@@ -24,6 +24,8 @@ from warp_dmpc.planning.ilqr import ConstrainedILQR, GaussNewtonConfig
 
 SCREEN = 0.5  # constraint rows with g > -SCREEN enter the QP (rad, rad/s or m from their limit)
 
+DAQP_INF = 1e30  # DAQP's "no bound"
+
 
 def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """S [N, 2n, N n]: d x_{i+1} / d u_j of the linearised rollout (zero for j > i)."""
@@ -108,7 +110,7 @@ class SQPRTI(ConstrainedILQR):
                 H += self.dual_terminal * 2 * SN.T @ self.P @ SN
             A_qp = np.vstack([C, c_terminal[None]])
             upper = np.concatenate([hi, -g[1:].ravel()[rows], [-g_terminal]])
-            lower = np.concatenate([lo, np.full(len(rows) + 1, -1e30)])
+            lower = np.concatenate([lo, np.full(len(rows) + 1, -DAQP_INF)])
             step, _, flag, info = daqp.solve(H, grad, A_qp, upper, lower)
             tick("qp")
             iters += 1
