@@ -516,7 +516,7 @@ def test_the_tube_comes_from_the_inner_loops_closed_loop(dataset_w, dyn):
 
     (scenario,) = dataset_scenarios(dataset_w)
     assert scenario.name == "w" and scenario.duration == 1.0
-    deviations = closed_loop_deviations(dyn, [scenario], hold=10)
+    (deviations,) = closed_loop_deviations(dyn, [scenario], hold=10)
     assert deviations.shape == (100, 2 * dyn.n)
     metric = metric_weights(20.0)
     d = p_norm(deviations, metric)
@@ -526,18 +526,23 @@ def test_the_tube_comes_from_the_inner_loops_closed_loop(dataset_w, dyn):
     e = dataset_w.episode(dataset_w.done_episodes()[1], ["q", "qd", "q_ref", "qd_ref"])
     recorded = np.concatenate([e["q"] - e["q_ref"], e["qd"] - e["qd_ref"]], axis=1).astype(np.float64)
     assert np.quantile(p_norm(recorded, metric), 0.99) > 3 * np.quantile(d, 0.99)
+    # one array per scenario: the tube holds under each, the largest of their quantiles, where
+    # pooled the calm stages would dilute the rough ones below the rough scenario's own quantile
+    rough = 3.0 * deviations
+    w_each, info = tube_w_bar([deviations, rough], *metric)
+    assert w_each == pytest.approx(3.0 * c.w_bar, rel=1e-12) and info["group_quantiles"][1] == max(info["group_quantiles"])
+    assert tube_w_bar(np.concatenate([deviations, rough]), *metric)[0] < 0.9 * w_each
     # the quantile's bounds, in one line
     with pytest.raises(ConfigError, match=r"w_bar.quantile: must be in \(0, 1\]"):
         tube_w_bar(deviations, *metric[:2], quantile=0.0)
 
 
-def test_the_tube_is_measured_where_the_reference_keeps_the_limits_and_the_arm_has_the_torque(monkeypatch):
-    """`dataset_tube` runs the inner loop on the dataset's scenarios that state no limits of their
-    own: on g-i the reference itself crosses them, so following it measures the reference's
-    infeasibility (a dataset of a-i: h's saturation left no terminal set), not the tube kept about
-    a plan that keeps them; a dataset of constrained scenarios only is measured on them all. A
-    scenario whose inner loop saturates in more than 1 % of its steps is left out (the Panda's f:
-    7 %, whose 0.92 P-norm deviation made w_bar 0.36, against the UR5e's 0.027), and says why."""
+def test_the_tube_is_measured_on_every_scenario_where_the_arm_has_the_torque(monkeypatch):
+    """`dataset_tube` runs the inner loop on each of the dataset's scenarios, the constraint ones
+    too (their limits are the controllers', and the plant follows the reference past them under
+    their disturbance: i's noise sets the UR5e's tube). A scenario whose inner loop saturates in
+    more than 1 % of its steps is left out (h's torque budget; the Panda's f: 7 %, whose 0.92
+    P-norm deviation made w_bar 0.36), and says why; with every scenario saturating, all are kept."""
     from types import SimpleNamespace
 
     import warp_dmpc.jobs.tube as tube
@@ -546,24 +551,34 @@ def test_the_tube_is_measured_where_the_reference_keeps_the_limits_and_the_arm_h
     from warp_dmpc.sim.scenarios import load_scenarios
 
     robot = as_robot("planar2")
-    seen, saturation = [], {"a": 0.0, "b": 0.07, "g": 0.3, "i": 0.0}
+    seen, saturation = [], {"a": 0.0, "b": 0.07, "g": 0.0, "h": 0.3, "i": 0.0}
     monkeypatch.setattr(tube, "scenario_deviations", lambda dyn, s, hold, **k: (
         seen.append((s.name, hold)) or np.full((2, 4), len(seen)), saturation[s.name]))
-    for names, measured, kept in (("a,b,g,h,i", ["a", "b"], ("a",)), ("g,i", ["g", "i"], ("i",))):
-        seen.clear()
-        data = SimpleNamespace(url=names, attrs={"dt_ctrl": 0.001, "config": {
-            "scenarios": [to_dict(s) for s in load_scenarios(names, robot)]}})
-        result = tube.dataset_tube(data, None, 0.01)
-        assert seen == [(name, 10) for name in measured] and result.scenarios == kept
-        np.testing.assert_array_equal(result.deviations, np.concatenate(
-            [np.full((2, 4), measured.index(name) + 1) for name in kept]))
-        assert sorted(result.left_out()) == sorted(name for name in names.split(",") if name not in kept)
-    assert result.saturated == {"g": 0.3} and result.constrained == ()
-    assert result.left_out()["g"] == "the inner loop saturated in 30.0% of its steps"
-    saturation.update(a=0.5, b=0.5)  # every scenario saturating: the tube is measured on them all
-    data = SimpleNamespace(url="a,b", attrs={"dt_ctrl": 0.001, "config": {
-        "scenarios": [to_dict(s) for s in load_scenarios("a,b", robot)]}})
-    assert tube.dataset_tube(data, None, 0.01).scenarios == ("a", "b")
+    names = "a,b,g,h,i"
+    data = SimpleNamespace(url=names, attrs={"dt_ctrl": 0.001, "config": {
+        "scenarios": [to_dict(s) for s in load_scenarios(names, robot)]}})
+    result = tube.dataset_tube(data, None, 0.01)
+    assert seen == [(name, 10) for name in names.split(",")] and result.scenarios == ("a", "g", "i")
+    for deviation, value in zip(result.deviations, (1, 3, 5)):  # each scenario's own, in order
+        np.testing.assert_array_equal(deviation, np.full((2, 4), value))
+    assert result.saturated == {"b": 0.07, "h": 0.3}
+    assert result.left_out() == {"b": "the inner loop saturated in 7.0% of its steps",
+                                 "h": "the inner loop saturated in 30.0% of its steps"}
+    saturation.update(a=0.5, g=0.5, i=0.5)  # every scenario saturating: the tube is measured on them all
+    assert tube.dataset_tube(data, None, 0.01).scenarios == tuple(names.split(","))
+
+
+def test_the_tube_counts_saturation_at_the_torque_the_controller_was_given(cpu_dynamics):
+    """h's torque budget narrows the arm's limit: following its reference, the inner loop saturates
+    at the budget (so h is left out of the tube) though never at the arm's own limits."""
+    from warp_dmpc.jobs.tube import scenario_deviations
+    from warp_dmpc.sim.scenarios import builtin_scenarios
+
+    planar = cpu_dynamics["planar2"]
+    h = builtin_scenarios(planar.robot, ["h"])["h"]
+    _, at_budget = scenario_deviations(planar, h, 10)  # the payload, picked at 2 s, needs more than the budget
+    _, at_arm = scenario_deviations(planar, replace(h, joint_limits=()), 10)
+    assert at_budget > 0.05 and at_arm == 0.0
 
 
 def test_training_refuses_what_validate_rejects(tmp_path, dyn):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.table import Table
@@ -129,7 +130,9 @@ def constants(
     dt_mpc: float = typer.Option(0.01, help="The MPC's stage, s."),
     horizon: int = typer.Option(30, min=1, help="Stages N."),
     holdout: float = typer.Option(0.25, help="Share of the episodes held out for w_bar."),
-    quantile: float = typer.Option(1.0, help="w_bar is this quantile of the held-out one-stage errors (1: the max)."),
+    quantile: Optional[float] = typer.Option(None, help="w_bar is this quantile of the held-out one-stage errors "
+                                                       "(default 1, the max), with --tube of each scenario's "
+                                                       "deviations (default 0.99, as `dmpc train`)."),
     tighten_torque: bool = typer.Option(True, help="Tighten the torque limits too (else the actuators saturate)."),
     tube: bool = typer.Option(False, help="rho and w_bar of the cascade's tube (what `dmpc train` stores): the "
                                           "adaptive inner loop's deviation from its reference on the dataset's "
@@ -141,9 +144,11 @@ def constants(
     from warp_dmpc.datasets import open_dataset
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.jobs.tube import dataset_tube, recorded
-    from warp_dmpc.planning.constants import constants_from_dataset
+    from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
     from warp_dmpc.robots import dataset_robot
 
+    if quantile is None:
+        quantile = TUBE_QUANTILE if tube else 1.0
     with open_dataset(dataset) as ds:
         model = dataset_robot(ds, robot, package_path or "")
         dyn = ArmDynamics(model)
@@ -162,8 +167,9 @@ def constants(
     table.add_row("rho", f"{result.rho:.4f}", proc["rho"]["source"] if tube else
                   f"worst contraction over {proc['rho']['samples']} perturbed states")
     table.add_row("w_bar", f"{result.w_bar:.4g}",
-                  f"quantile {quantile} of the inner loop's deviation from its reference at {proc['w_bar']['stages']} "
-                  f"stages of {', '.join(proc['w_bar']['scenarios'])}, / (1 + rho)" if tube else
+                  f"quantile {quantile} of the inner loop's deviation from its reference, the largest of "
+                  f"{', '.join(proc['w_bar']['scenarios'])}'s ({proc['w_bar']['limiting']}'s), "
+                  f"{proc['w_bar']['stages']} stages in all, / (1 + rho)" if tube else
                   f"quantile {quantile} of the model's one-stage error over {proc['stages_held_out']} held-out stages")
     table.add_row("alpha", f"{result.alpha:.4g}", proc["alpha"]["limiting"])
     table.add_row("c_q", ", ".join(f"{c:.3g}" for c in result.c_q), "position limits' Lipschitz constant in P")

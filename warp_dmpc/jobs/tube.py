@@ -35,26 +35,25 @@ TUBE_SATURATION = 0.01  # fraction of its steps past which a scenario's inner lo
 
 @dataclass(frozen=True)
 class Tube:
-    """The deviations [B, 2n] a tube is measured from, the scenarios they come from, and those left
-    out: the ones that state limits of their own, and the saturated ones (name: the fraction of its
-    steps the inner loop saturated)."""
+    """The deviations a tube is measured from, [B_s, 2n] for each scenario it was measured on
+    (`scenarios`), and the scenarios left out because their inner loop saturated (name: the
+    fraction of its steps)."""
 
-    deviations: np.ndarray
+    deviations: tuple[np.ndarray, ...]
     scenarios: tuple[str, ...]
-    constrained: tuple[str, ...]
     saturated: dict[str, float]
 
     def left_out(self) -> dict[str, str]:
         """Each scenario left out, and why."""
-        return {**{name: "states limits of its own" for name in self.constrained},
-                **{name: f"the inner loop saturated in {f:.1%} of its steps" for name, f in self.saturated.items()}}
+        return {name: f"the inner loop saturated in {f:.1%} of its steps" for name, f in self.saturated.items()}
 
 
 def scenario_deviations(dyn: ArmDynamics, scenario: Scenario, hold: int, fhat=None, inner=DynamicInversionConfig(),
                         duration: float = TUBE_DURATION, seed: int = 0) -> tuple[np.ndarray, float]:
     """([B, 2n] x - x_ref every `hold` control steps, the fraction of steps saturated) of the
     adaptive inner loop (started from `fhat`, a trained network, or from zero) on the scenario's
-    nominal episode, cut to `duration`."""
+    nominal episode, cut to `duration`. Saturated: at the torque limits the controller was given
+    (a scenario's torque budget narrows the arm's)."""
     robot = dyn.robot
     s = replace(scenario, duration=min(scenario.duration, duration))
     ref = joint_reference(robot, s.path, s.duration, robot.timestep)
@@ -62,36 +61,41 @@ def scenario_deviations(dyn: ArmDynamics, scenario: Scenario, hold: int, fhat=No
     record = run_episode(robot, dyn, ref, EpisodeSpec(s, seed, robot.timestep, inner), controller=ctrl)
     x = np.concatenate([record["q"], record["qd"]], axis=1)
     deviation = (x - np.concatenate([record["q_ref"], record["qd_ref"]], axis=1))[::hold]
-    return deviation, float(np.mean(record["saturated"] > 0))
+    limit = s.controlled_robot(robot).torque_limit
+    return deviation, float(np.mean(np.any(np.abs(record["tau"]) >= limit - 1e-9, axis=1)))
 
 
 def closed_loop_deviations(dyn: ArmDynamics, scenarios, hold: int, fhat=None, inner=DynamicInversionConfig(),
-                           duration: float = TUBE_DURATION, seed: int = 0) -> np.ndarray:
-    """[B, 2n] `scenario_deviations` of every scenario, concatenated."""
-    return np.concatenate([scenario_deviations(dyn, s, hold, fhat, inner, duration, seed)[0] for s in scenarios])
+                           duration: float = TUBE_DURATION, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """`scenario_deviations` of every scenario, one [B_s, 2n] array each."""
+    return tuple(scenario_deviations(dyn, s, hold, fhat, inner, duration, seed)[0] for s in scenarios)
 
 
 def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=DynamicInversionConfig()) -> Tube:
-    """`scenario_deviations` on a dataset's scenarios, every MPC stage of dt_mpc (a multiple of
-    the dataset's control step, else a ConfigError). Where a scenario states limits of its own
-    (g-i), its reference crosses them: the inner loop following it there measures how infeasible
-    the reference is (a dataset of a-i: h's saturation left no terminal set), not the tube it keeps
-    around a plan that keeps the limits. A scenario whose disturbance asks more torque than the arm
-    has (its inner loop saturated in more than TUBE_SATURATION of the steps: the Panda's f, whose
-    noise pushes its 87 N m shoulder by up to 60 N m) measures the actuators, not the tube: both are
-    left out, unless nothing would be left."""
+    """`scenario_deviations` on each of a dataset's scenarios, every MPC stage of dt_mpc (a
+    multiple of the dataset's control step, else a ConfigError). The constraint scenarios count:
+    their limits are the work cell's, given to the controllers, and the plant has the room to
+    follow the reference past them, so the inner loop meets their disturbances as it will around
+    a plan that keeps the limits (i's noise on every link moved the UR5e's joints 0.15 rad/s off
+    their reference, three times a-f's typical deviation). A scenario whose reference asks more
+    torque than the controller has (its inner loop saturated in more than TUBE_SATURATION of the
+    steps: h's torque budget; the Panda's f, whose noise pushes its 87 N m shoulder by up to
+    60 N m) measures the actuators, not the tube: it is left out, unless nothing would be left."""
     hold = multiple_of("dt_mpc", dt_mpc, float(dataset.attrs["dt_ctrl"]), "control step")
     scenarios = dataset_scenarios(dataset)
-    free = [s for s in scenarios if not s.constrained] or scenarios
-    measured = [scenario_deviations(dyn, s, hold, fhat=fhat, inner=inner) for s in free]
-    kept = [i for i, (_, saturated) in enumerate(measured) if saturated <= TUBE_SATURATION] or range(len(free))
-    return Tube(np.concatenate([measured[i][0] for i in kept]), tuple(free[i].name for i in kept),
-                tuple(s.name for s in scenarios if s not in free),
-                {s.name: m[1] for i, (s, m) in enumerate(zip(free, measured)) if i not in kept})
+    measured = [scenario_deviations(dyn, s, hold, fhat=fhat, inner=inner) for s in scenarios]
+    kept = [i for i, (_, saturated) in enumerate(measured) if saturated <= TUBE_SATURATION] or range(len(scenarios))
+    return Tube(tuple(measured[i][0] for i in kept), tuple(scenarios[i].name for i in kept),
+                {s.name: m[1] for i, (s, m) in enumerate(zip(scenarios, measured)) if i not in kept})
 
 
 def recorded(constants, tube: Tube):
     """`constants` (a planning.constants.RobustConstants from `tube`) with the scenarios its tube was
-    measured on, and those left out and why, in its procedure's w_bar."""
-    w_bar = dict(constants.procedure.get("w_bar", {}), scenarios=list(tube.scenarios), left_out=tube.left_out())
+    measured on (each with its quantile), and those left out and why, in its procedure's w_bar."""
+    w_bar = dict(constants.procedure.get("w_bar", {}))
+    quantiles = w_bar.pop("group_quantiles", None)
+    w_bar.update(scenarios=list(tube.scenarios), left_out=tube.left_out())
+    if quantiles is not None:
+        w_bar["scenario_quantiles"] = dict(zip(tube.scenarios, quantiles))
+        w_bar["limiting"] = tube.scenarios[int(np.argmax(quantiles))]
     return replace(constants, procedure={**constants.procedure, "w_bar": w_bar})

@@ -372,16 +372,24 @@ def tube_w_bar(deviations, p_q: float, p_qd: float, p_x: float = 0.0, quantile: 
     """w_bar of the cascade's tube: the `quantile` of ||x - x_ref||_P over a closed loop's stages,
     deviations [B, 2n] of the measured state from the reference the inner loop was following (in
     the cascade that reference is the plan, and the tube is how far the inner loop lets the arm
-    stray from it). Divided by 1 + TUBE_RHO, so that the tube's radius (1 - rho^i)/(1 - rho) w_bar
-    reaches the quantile from stage 2 on."""
+    stray from it), or a sequence of such arrays, one per disturbance (scenario): then the largest
+    of their quantiles, since the tube must hold under each, and pooled, the calm ones would dilute
+    the rough one (the UR5e's a-f with i: 0.030 pooled, where i alone needs 0.085). Divided by
+    1 + TUBE_RHO, so that the tube's radius (1 - rho^i)/(1 - rho) w_bar reaches the quantile from
+    stage 2 on."""
     if not 0.0 < quantile <= 1.0:
         raise ConfigError(f"w_bar.quantile: must be in (0, 1], got {quantile}")
-    if len(deviations) == 0:
+    groups = [deviations] if isinstance(deviations, np.ndarray) else list(deviations)
+    groups = [np.asarray(g, dtype=np.float64) for g in groups]
+    if not groups or any(len(g) == 0 for g in groups):
         raise ShapeError("deviations: no held-out stages")
-    d = p_norm(np.asarray(deviations, dtype=np.float64), _metric(p_q, p_qd, p_x))
-    w_bar = float(np.quantile(d, quantile)) / (1.0 + TUBE_RHO)
-    return w_bar, {"source": TUBE_SOURCE, "stages": int(len(d)),
-                   "quantile": quantile, "max": float(d.max()), "median": float(np.median(d))}
+    metric = _metric(p_q, p_qd, p_x)
+    norms = [p_norm(g, metric) for g in groups]
+    quantiles = [float(np.quantile(d, quantile)) for d in norms]
+    d = np.concatenate(norms)
+    w_bar = max(quantiles) / (1.0 + TUBE_RHO)
+    return w_bar, {"source": TUBE_SOURCE, "stages": int(len(d)), "quantile": quantile, "max": float(d.max()),
+                   "median": float(np.median(d)), "group_quantiles": quantiles}
 
 
 def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: float, dt_mpc: float, horizon: int,
@@ -390,8 +398,8 @@ def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: floa
     """All four from data: rho from `states` (e.g. the dataset's), w_bar from held_out = (x, v, x_next)
     under `predict`, c_j at `states`, alpha around `setpoints_q`. The procedure records the tube's
     radius w_bar / (1 - rho) next to the perturbations' P-size: rho is only measured out to the latter.
-    tube: deviations [B, 2n] of a closed loop from its reference: then rho = TUBE_RHO and w_bar
-    their quantile (`tube_w_bar`), the cascade's tube, in place of the model's one-stage error."""
+    tube: deviations [B, 2n] of a closed loop from its reference (or one such array per scenario):
+    then rho = TUBE_RHO and w_bar their quantile (`tube_w_bar`), the cascade's tube, in place of the model's one-stage error."""
     p_q, p_qd, p_x = metric_weights(lam)
     if tube is None:
         rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed,
@@ -436,7 +444,7 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     3. alpha is taken around setpoints at the reference's joint angles of every episode.
     `net`: the learned f_hat the MPC plans with (None: the nominal model, so w_bar bounds the
     whole disturbance). `tube`: deviations [B, 2n] of the cascade's inner loop from what it
-    followed (jobs/tube.py): then rho and w_bar are its tube's (`tube_w_bar`, their `quantile`)."""
+    followed, or one such array per scenario (jobs/tube.py): then rho and w_bar are its tube's (`tube_w_bar`, their `quantile`)."""
     robot = dyn.robot
     check_dataset_robot(dataset, robot)
     dt_ctrl = float(dataset.attrs["dt_ctrl"])
