@@ -72,6 +72,40 @@ def test_the_limits_scenario_runs_past_a_range_and_a_speed_limit(robots, ur5e_gh
     assert np.all(r.joint_range[:, 1] > ref.q.max(0))  # the arm's own range holds the reference
 
 
+def test_the_limits_noise_leaves_every_joint_torque_to_spare(robots, cpu_dynamics):
+    """i's noise on every link, each pushing its worst way, takes at most 73 % of a joint's torque
+    limit (about what 25 N takes of the UR5e's): the Panda's mass-scaled 24.7 N would take 106 %
+    of its joint 2, so its noise is fitted down; the UR5e keeps 25 N. The share is checked against
+    MuJoCo's own centre-of-mass Jacobians (the plant applies the noise there)."""
+    import mujoco
+
+    from warp_dmpc.sim.plant import Plant
+    from warp_dmpc.sim.scenarios import I_NOISE_TORQUE_SHARE, noise_torque_share
+
+    for name, force in (("ur5e", 25.0), ("panda", 17.03)):
+        r, dyn = robots[name], cpu_dynamics[name]
+        (i,) = load_scenarios("i", r)
+        (noise,) = i.disturbances
+        assert noise.force == pytest.approx((force,) * 3, abs=0.01)
+        q = joint_reference(r, i.path, i.duration, r.timestep).q[::20]
+        plant = Plant(r)
+        model, data = plant.model, plant.data
+        jac = np.zeros((3, model.nv))
+        shares = []
+        for pose in q:
+            data.qpos[: r.n] = pose
+            mujoco.mj_forward(model, data)
+            reach = np.zeros(r.n)
+            for body in r.link_body_ids:
+                mujoco.mj_jacBodyCom(model, data, jac, None, int(body))
+                reach += np.abs(jac[:, : r.n]).T @ np.asarray(noise.force)
+            shares.append(reach / r.torque_limit)
+        share = float(np.max(shares))
+        assert noise_torque_share(dyn, q, noise.force) == pytest.approx(share, rel=1e-6)
+        assert share <= I_NOISE_TORQUE_SHARE + 1e-9 and share > 0.7
+    assert noise_torque_share(cpu_dynamics["panda"], q, (24.70,) * 3) > 1.05
+
+
 @pytest.mark.parametrize("robot", ["panda", "planar2"])
 def test_every_shipped_arm_gets_the_constraint_scenarios(robots, robot):
     r = robots[robot]

@@ -179,6 +179,11 @@ UR5E_MOVING_MASS = 16.9949  # kg: the forces and payloads of the table are the U
 CONSTRAINT_SCENARIOS = ("g", "h", "i")  # where a controller that ignores limits fails
 SCENARIOS = DEFAULT_PATHS + CONSTRAINT_SCENARIOS
 _PATH_OF = {"g": "a", "h": "b", "i": "f"}  # the constraint scenarios' paths are variations of these
+# The most of a joint's torque limit scenario i's noise may take (every link pushed its worst way, at
+# the reference's poses): the UR5e's 25 N take 72 % of its shoulder lift's 150 N m. The Panda's
+# mass-scaled 24.7 N took 106 % of its joint 2's 87 N m: no controller keeps a limit where the noise
+# alone can overpower a joint (its inner loop saturated in 19 % of i's steps); fitted, 17 N.
+I_NOISE_TORQUE_SHARE = 0.73
 RATED_PAYLOAD = {"ur5e": 5.0, "panda": 3.0}  # kg, the makers' rated payloads; other arms: scaled from the UR5e's
 
 
@@ -196,7 +201,8 @@ def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
       i "limits": f's line at twice its speed, with work-cell joint limits the reference runs
         0.15 rad past (on the joint that moves the flange furthest; half its stroke if that is
         shorter) and 20 % past (the speed limit of the joint that moves the flange fastest) in
-        every cycle, under band-limited 25 N on every link.
+        every cycle, under band-limited 25 N on every link (less where that could take more than
+        73 % of a joint's torque, about what it takes of the UR5e's: the Panda's 17 N).
     The table's forces and payloads are the UR5e's; another arm gets them scaled by its moving
     mass (the Panda: x0.99, the 2 kg planar arm: x0.12), so that each task stays within the
     arm's torque limits as it does for the UR5e. A user's arm gets the paths scaled to its reach
@@ -235,7 +241,7 @@ def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
                               description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
         "g": lambda: _table_scenario(robot, paths["a"], push_a()),
         "h": lambda: _torque_budget_scenario(robot, replace(paths["b"], period=1.5), RATED_PAYLOAD.get(robot.name, 5.0 * k)),
-        "i": lambda: _limits_scenario(robot, replace(paths["f"], period=paths["f"].period / 2), noise()),
+        "i": lambda: _limits_scenario(robot, replace(paths["f"], period=paths["f"].period / 2), noise()[0]),
     }
     return {key: table[key]() for key in names}
 
@@ -276,7 +282,7 @@ def _torque_budget_scenario(robot: RobotModel, eight: PathSpec, payload: float) 
                                 f"{robot.joint_names[j]} limited to {budget.torque:.3g} N m (85 % of what the reference needs)")
 
 
-def _limits_scenario(robot: RobotModel, line: PathSpec, noise) -> Scenario:
+def _limits_scenario(robot: RobotModel, line: PathSpec, noise: WrenchDisturbance) -> Scenario:
     duration = 8.0
     ref = joint_reference(robot, line, duration, robot.timestep)
     q0 = ref.q[0]
@@ -293,10 +299,29 @@ def _limits_scenario(robot: RobotModel, line: PathSpec, noise) -> Scenario:
     s = int(np.argmax(np.abs(ref.qd).max(0) * lever))  # the joint that moves the flange fastest
     speed = JointLimit(robot.joint_names[s], speed=float(np.abs(ref.qd[:, s]).max() / 1.2))
     limits = (position, speed) if s != j else (replace(position, speed=speed.speed),)
-    return Scenario("i", duration, line, noise, joint_limits=limits,
+    share = noise_torque_share(ArmDynamics(robot), ref.q[::20], noise.force)
+    if share > I_NOISE_TORQUE_SHARE:  # the arm has the torque to keep a tube under the noise, as the UR5e has
+        noise = replace(noise, force=tuple(f * I_NOISE_TORQUE_SHARE / share for f in noise.force))
+    return Scenario("i", duration, line, (noise,), joint_limits=limits,
                     description=f"limits: f's line at twice its speed; {robot.joint_names[j]}'s range {past:.3g} rad short of "
-                                f"the reference, {robot.joint_names[s]}'s speed limit 20 % below it; band-limited 25 N "
-                                "on every link")
+                                f"the reference, {robot.joint_names[s]}'s speed limit 20 % below it; band-limited "
+                                f"{noise.force[0]:.3g} N on every link")
+
+
+def noise_torque_share(dyn: ArmDynamics, q: np.ndarray, force) -> float:
+    """The largest share of a joint's torque limit that a force of `force` (N per world axis) on
+    every link can take at the configurations q [K, n], each link and axis pushing its worst way:
+    max over q and joints of sum_links,axes |J^T f| / torque limit."""
+    n = dyn.n
+    zeros = np.zeros((len(q), n))
+    still = dyn.inverse_dynamics(q, zeros, zeros)
+    reach = np.zeros((len(q), n))
+    for link in range(n):
+        for axis in range(3):
+            wrench = np.zeros((len(q), n, 6))
+            wrench[:, link, axis] = force[axis]
+            reach += np.abs(dyn.inverse_dynamics(q, zeros, zeros, wrench) - still)
+    return float((reach / dyn.robot.torque_limit).max())
 
 
 def _second_via_time(path: PathSpec) -> float:
