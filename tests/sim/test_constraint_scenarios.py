@@ -59,6 +59,32 @@ def test_the_torque_budget_binds_only_with_the_payload(robots, cpu_dynamics, ur5
     assert r.torque_limit[j] == 150.0  # the arm itself keeps its own
 
 
+@pytest.mark.parametrize("robot", ["ur5e", "panda", "planar2"])
+def test_every_arm_can_hold_the_torque_budgets_path_with_its_payload(robots, cpu_dynamics, robot):
+    """h stays a task the arm can do slower: holding the path still with the payload takes at most
+    80 % of the budget on its joint (the UR5e's shoulder lift 78 %), while the reference at speed
+    needs more than it in parts of each loop. The Panda's joint 2, which the payload loads most,
+    would need 97 %: its budget goes on the most loaded joint that holds (joint 5)."""
+    r, dyn = robots[robot], cpu_dynamics[robot]
+    (h,) = load_scenarios("h", r)
+    (budget,) = h.joint_limits
+    ref = joint_reference(r, h.path, h.duration, r.timestep)
+    after = ref.t >= 2.0
+    mass = h.uncertainty.payload_changes[0].mass
+    _, jac = dyn.link_points(ref.q[after], [r.flange_link], [r.flange_pos], jacobians=True)
+    zeros = np.zeros_like(ref.q[after])
+    hold = np.abs(dyn.inverse_dynamics(ref.q[after], zeros, zeros) - mass * np.einsum("tkj,k->tj", jac[:, 0], r.gravity))
+    need = np.abs(dyn.inverse_dynamics(ref.q[after], ref.qd[after], ref.qdd[after])
+                  + mass * np.einsum("tkj,tk->tj", jac[:, 0], ref.flange_acc[after] - r.gravity))
+    j = r.joint_names.index(budget.joint)
+    assert hold[:, j].max() <= 0.8 * budget.torque and np.mean(need[:, j] > budget.torque) > 0.05
+    assert budget.torque == pytest.approx(0.85 * need[:, j].max(), rel=1e-9)
+    expected = {"ur5e": "shoulder_lift_joint", "panda": "joint5", "planar2": "joint1"}[robot]
+    assert budget.joint == expected
+    if robot == "panda":  # the joint the payload loads most could not hold it
+        assert hold[:, 1].max() > 0.95 * 0.85 * need[:, 1].max()
+
+
 def test_the_limits_scenario_runs_past_a_range_and_a_speed_limit(robots, ur5e_ghi):
     r = robots["ur5e"]
     scenarios, refs = ur5e_ghi

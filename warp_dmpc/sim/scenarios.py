@@ -179,6 +179,11 @@ UR5E_MOVING_MASS = 16.9949  # kg: the forces and payloads of the table are the U
 CONSTRAINT_SCENARIOS = ("g", "h", "i")  # where a controller that ignores limits fails
 SCENARIOS = DEFAULT_PATHS + CONSTRAINT_SCENARIOS
 _PATH_OF = {"g": "a", "h": "b", "i": "f"}  # the constraint scenarios' paths are variations of these
+# Scenario h's budget: this share of the torque the reference needs on one joint, the one it loads most
+# among those on which holding the path still with the payload takes at most H_HOLD_SHARE of the
+# budget. The UR5e's shoulder lift holds it with 78 %; the Panda's joint 2 needed 97 %, leaving no
+# torque to move (every controller lost the path), so the Panda's budget is on another joint.
+H_BUDGET_SHARE, H_HOLD_SHARE = 0.85, 0.8
 # The most of a joint's torque limit scenario i's noise may take (every link pushed its worst way, at
 # the reference's poses): the UR5e's 25 N take 72 % of its shoulder lift's 150 N m. The Panda's
 # mass-scaled 24.7 N took 106 % of its joint 2's 87 N m: no controller keeps a limit where the noise
@@ -197,7 +202,9 @@ def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
       h "torque budget": b's figure-eight at 1.5 s per loop (smaller where the arm is too slow), a payload at the arm's rated maximum
         picked at 2 s, and a torque budget on the joint that payload loads most: 85 % of the
         torque the reference then needs (the point-mass payload on the nominal model), so the
-        reference cannot be followed at full speed in parts of each loop;
+        reference cannot be followed at full speed in parts of each loop; among the joints that
+        can hold the path still with the payload within 80 % of that budget (the Panda's joint 2
+        cannot, and its budget goes on joint 5);
       i "limits": f's line at twice its speed, with work-cell joint limits the reference runs
         0.15 rad past (on the joint that moves the flange furthest; half its stroke if that is
         shorter) and 20 % past (the speed limit of the joint that moves the flange fastest) in
@@ -270,16 +277,25 @@ def _torque_budget_scenario(robot: RobotModel, eight: PathSpec, payload: float) 
                 raise
     dyn = ArmDynamics(robot)
     after = ref.t >= pick
-    tau = dyn.inverse_dynamics(ref.q[after], ref.qd[after], ref.qdd[after])
-    jac = dyn.kinematics(ref.q[after]).flange_jac[:, :3]  # [T, 3, n] translational
-    tau = tau + payload * np.einsum("tkj,tk->tj", jac, ref.flange_acc[after] - robot.gravity)
-    need = np.abs(tau).max(axis=0)
-    j = int(np.argmax(need / robot.torque_limit))
-    budget = JointLimit(robot.joint_names[j], torque=float(0.85 * need[j]))
+    q = ref.q[after]
+    jac = dyn.kinematics(q).flange_jac[:, :3]  # [T, 3, n] translational
+    tau = dyn.inverse_dynamics(q, ref.qd[after], ref.qdd[after])
+    need = np.abs(tau + payload * np.einsum("tkj,tk->tj", jac, ref.flange_acc[after] - robot.gravity)).max(axis=0)
+    zeros = np.zeros_like(q)
+    hold = np.abs(dyn.inverse_dynamics(q, zeros, zeros) - payload * np.einsum("tkj,k->tj", jac, robot.gravity)).max(axis=0)
+    # the joint the task loads most among those that can still hold the path with the payload within
+    # the budget (H_HOLD_SHARE of it), so that the path can be followed slower where it must
+    holds = hold <= H_HOLD_SHARE * H_BUDGET_SHARE * need
+    if not holds.any():
+        raise ConfigError(f"scenario h: no joint of {robot.name} holds the path with {payload:g} kg within "
+                          f"{H_HOLD_SHARE * 100:.0f} % of a budget of {H_BUDGET_SHARE * 100:.0f} % of what it needs")
+    j = int(np.argmax(np.where(holds, need / robot.torque_limit, -np.inf)))
+    budget = JointLimit(robot.joint_names[j], torque=float(H_BUDGET_SHARE * need[j]))
     return Scenario("h", duration, eight, (), Uncertainty(payload_changes=(PayloadChange(pick, payload),)),
                     joint_limits=(budget,),
                     description=f"torque budget: b's figure-eight ({eight.amplitude:g} m) at 1.5 s per loop, {payload:g} kg picked at 2 s, "
-                                f"{robot.joint_names[j]} limited to {budget.torque:.3g} N m (85 % of what the reference needs)")
+                                f"{robot.joint_names[j]} limited to {budget.torque:.3g} N m ({H_BUDGET_SHARE * 100:.0f} % of what the "
+                                "reference needs)")
 
 
 def _limits_scenario(robot: RobotModel, line: PathSpec, noise: WrenchDisturbance) -> Scenario:
