@@ -106,11 +106,14 @@ def test_an_unknown_saturation_mode_is_one_line():
 @pytest.mark.slow
 def test_least_constraint_keeps_the_pandas_range_where_the_clip_crossed_it(robots, cpu_dynamics):
     """The deep MPC (its defaults, f_hat from zero) on `dmpc evaluate --robot panda`'s nominal episode
-    of scenario i, its first 6 s: its plans hold joint 4 at the work cell's range while the shoulder
-    brakes at its 87 N m limit under the noise. Clipped, the shoulder's deficit moved joint 4 past the
-    range (110 steps by 6 s, by up to 9.9 mrad); saturated by least constraint, no step passes it."""
+    of scenario i, its first 6 s, under f's mass-scaled 24.7 N (i's noise before its fit to the
+    Panda's torque, which can take 106 % of joint 2's): its plans hold joint 4 at the work cell's
+    range while the shoulder brakes at its 87 N m limit under the noise. Clipped, the shoulder's
+    deficit moved joint 4 past the range (110 steps by 6 s, by up to 9.9 mrad); saturated by least
+    constraint, no step passes it."""
     robot, dyn = robots["panda"], cpu_dynamics["panda"]
-    scenario = replace(builtin_scenarios(robot, ["i"])["i"], duration=6.0)
+    built = builtin_scenarios(robot, ["f", "i"])
+    scenario = replace(built["i"], duration=6.0, disturbances=built["f"].disturbances)
     ref = joint_reference(robot, scenario.path, scenario.duration, robot.timestep, preview=PREVIEW)
     seed = episode_seed(0, 0, "i")
     steps = {}
