@@ -76,8 +76,8 @@ def dataset_tube(dataset, dyn: ArmDynamics, dt_mpc: float, fhat=None, inner=Dyna
     multiple of the dataset's control step, else a ConfigError). The constraint scenarios count:
     their limits are the work cell's, given to the controllers, and the plant has the room to
     follow the reference past them, so the inner loop meets their disturbances as it will around
-    a plan that keeps the limits (i's noise on every link moved the UR5e's joints 0.15 rad/s off
-    their reference, three times a-f's typical deviation). A scenario whose reference asks more
+    a plan that keeps the limits (i's noise on every link: a 99 % deviation of 0.094 in P on the
+    UR5e, against 0.017-0.059 on a-f). A scenario whose reference asks more
     torque than the controller has (its inner loop saturated in more than TUBE_SATURATION of the
     steps: h's torque budget; the Panda's f, whose noise pushes its 87 N m shoulder by up to
     60 N m) measures the actuators, not the tube: it is left out, unless nothing would be left."""

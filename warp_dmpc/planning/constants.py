@@ -399,7 +399,8 @@ def estimate_constants(dyn: ArmDynamics, lam: float, gamma: float, dt_ctrl: floa
     under `predict`, c_j at `states`, alpha around `setpoints_q`. The procedure records the tube's
     radius w_bar / (1 - rho) next to the perturbations' P-size: rho is only measured out to the latter.
     tube: deviations [B, 2n] of a closed loop from its reference (or one such array per scenario):
-    then rho = TUBE_RHO and w_bar their quantile (`tube_w_bar`), the cascade's tube, in place of the model's one-stage error."""
+    then rho = TUBE_RHO and w_bar their quantile (`tube_w_bar`), the cascade's tube, in place of
+    the model's one-stage error."""
     p_q, p_qd, p_x = metric_weights(lam)
     if tube is None:
         rho, rho_info = estimate_rho(dyn, lam, gamma, dt_ctrl, dt_mpc, states, p_q, p_qd, perturbation, seed=seed,
@@ -444,7 +445,8 @@ def constants_from_dataset(dataset, dyn: ArmDynamics, lam: float, gamma: float, 
     3. alpha is taken around setpoints at the reference's joint angles of every episode.
     `net`: the learned f_hat the MPC plans with (None: the nominal model, so w_bar bounds the
     whole disturbance). `tube`: deviations [B, 2n] of the cascade's inner loop from what it
-    followed, or one such array per scenario (jobs/tube.py): then rho and w_bar are its tube's (`tube_w_bar`, their `quantile`)."""
+    followed, or one such array per scenario (jobs/tube.py): then rho and w_bar are its tube's
+    (`tube_w_bar`, their `quantile`)."""
     robot = dyn.robot
     check_dataset_robot(dataset, robot)
     dt_ctrl = float(dataset.attrs["dt_ctrl"])
