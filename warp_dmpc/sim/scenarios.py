@@ -303,7 +303,8 @@ def _limits_scenario(robot: RobotModel, line: PathSpec, noise: WrenchDisturbance
     ref = joint_reference(robot, line, duration, robot.timestep)
     q0 = ref.q[0]
     reach_up, reach_down = ref.q.max(0) - q0, q0 - ref.q.min(0)
-    jac = ArmDynamics(robot).kinematics(q0[None]).flange_jac[0, :3]
+    dyn = ArmDynamics(robot)
+    jac = dyn.kinematics(q0[None]).flange_jac[0, :3]
     lever = np.linalg.norm(jac, axis=0)  # m/rad: how far the flange moves per radian of each joint
     j = int(np.argmax(np.maximum(reach_up, reach_down) * lever))  # the joint that moves the flange most
     excursion = max(reach_up[j], reach_down[j])
@@ -315,7 +316,7 @@ def _limits_scenario(robot: RobotModel, line: PathSpec, noise: WrenchDisturbance
     s = int(np.argmax(np.abs(ref.qd).max(0) * lever))  # the joint that moves the flange fastest
     speed = JointLimit(robot.joint_names[s], speed=float(np.abs(ref.qd[:, s]).max() / 1.2))
     limits = (position, speed) if s != j else (replace(position, speed=speed.speed),)
-    share = noise_torque_share(ArmDynamics(robot), ref.q[::20], noise.force)
+    share = noise_torque_share(dyn, ref.q[::20], noise.force)
     if share > I_NOISE_TORQUE_SHARE:  # the arm has the torque to keep a tube under the noise, as the UR5e has
         noise = replace(noise, force=tuple(f * I_NOISE_TORQUE_SHARE / share for f in noise.force))
     return Scenario("i", duration, line, (noise,), joint_limits=limits,
@@ -328,15 +329,15 @@ def noise_torque_share(dyn: ArmDynamics, q: np.ndarray, force) -> float:
     """The largest share of a joint's torque limit that a force of `force` (N per world axis) on
     every link can take at the configurations q [K, n], each link and axis pushing its worst way:
     max over q and joints of sum_links,axes |J^T f| / torque limit."""
-    n = dyn.n
-    zeros = np.zeros((len(q), n))
-    still = dyn.inverse_dynamics(q, zeros, zeros)
-    reach = np.zeros((len(q), n))
+    n, k = dyn.n, len(q)
+    pushes = 3 * n + 1  # each link and axis alone, then none: one batched inverse dynamics
+    wrench = np.zeros((pushes, k, n, 6))
     for link in range(n):
-        for axis in range(3):
-            wrench = np.zeros((len(q), n, 6))
-            wrench[:, link, axis] = force[axis]
-            reach += np.abs(dyn.inverse_dynamics(q, zeros, zeros, wrench) - still)
+        wrench[3 * link : 3 * link + 3, :, link, :3] = np.diag(np.asarray(force, dtype=np.float64))[:, None]
+    zeros = np.zeros((pushes * k, n))
+    tau = dyn.inverse_dynamics(np.tile(q, (pushes, 1)), zeros, zeros, wrench.reshape(pushes * k, n, 6))
+    tau = tau.reshape(pushes, k, n)
+    reach = np.abs(tau[:-1] - tau[-1]).sum(axis=0)
     return float((reach / dyn.robot.torque_limit).max())
 
 
