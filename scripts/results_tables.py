@@ -120,8 +120,9 @@ def deep_value_table(robot: str = "ur5e") -> str:
     base = DOCS / "deep_value" / robot
     runs = [json.loads((base / name / "metrics.json").read_text()) for name in ("limits", "limits_no_value")]
     lines = ["| scenario | controller | planner | episodes within every limit | steps past a limit, nominal "
-             "(range / speed / task) | saturation | RMS where no limit binds, mm | final RMS mm, median | solve p50 / p99 ms |",
-             "|" + " --- |" * 9]
+             "(range / speed / task) | saturation | RMS where no limit binds, mm | RMS from the path, mm | final RMS mm, median "
+             "| solve p50 / p99 ms |",
+             "|" + " --- |" * 10]
     for scenario in dict.fromkeys(r["scenario"] for r in runs[0]["rows"]):
         for k, data in enumerate(runs):
             for name in dict.fromkeys(r["controller"] for r in data["rows"]):
@@ -131,7 +132,7 @@ def deep_value_table(robot: str = "ur5e") -> str:
                 r = next(e for e in every if e["trial"] == 0)
                 cfg = data["controllers"][name]
                 planner = (f"N = {cfg['gauss_newton']['horizon']}" + (", V_hat" if data["value_horizon"] and name in
-                           ("deep-mpc", "deep-mpc, w_bar 0", "deep-mpc, no f_hat prior") else "")) if "gauss_newton" in cfg else ""
+                           ("deep-mpc", "deep-mpc, w_bar 0", "deep-mpc, no f_hat prior", "deep-mpc, nominal budget") else "")) if "gauss_newton" in cfg else ""
                 steps = [r.get(k, 0) for k in ("position_violation_steps", "speed_violation_steps")]
                 steps += [r["task_violation_steps"]] if "task_violation_steps" in r else []
                 within = sum(sum(e.get(k, 0) for k in LIMIT_STEPS) == 0 for e in every)
@@ -139,7 +140,8 @@ def deep_value_table(robot: str = "ur5e") -> str:
                 median = 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])
                 solve = f"{fmt(r['solve_p50_ms'])} / {fmt(r['solve_p99_ms'])}" if r.get("solve_p50_ms") else ""
                 lines.append(f"| {scenario} | {name} | {planner} | {within} / {len(every)} | {' / '.join(map(str, steps))} | "
-                             f"{fmt(r['saturation'])} | {fmt(r['free_rms_mm'])} | {fmt(median)} | {solve} |")
+                             f"{fmt(r['saturation'])} | {fmt(r['free_rms_mm'])} | "
+                             f"{fmt(r['path_rms_mm']) if 'path_rms_mm' in r else ''} | {fmt(median)} | {solve} |")
     return "\n".join(lines)
 
 

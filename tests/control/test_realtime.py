@@ -64,9 +64,11 @@ def _spec(arm, name="deep-mpc", dt=None, config=None):
 def test_requests_and_replies_cross_the_pipe_as_they_were():
     n, horizon = 6, 30
     rng = np.random.default_rng(0)
-    request = PlanRequest(40, rng.normal(size=2 * n), rng.normal(size=n), rng.normal(size=n), stall=0.2)
+    request = PlanRequest(40, rng.normal(size=2 * n), rng.normal(size=n), rng.normal(size=n), stall=0.2,
+                          retime=(0.9, 0.8, 440))
     episode, back = PlanRequest.unpack(request.pack(7), n)
-    assert episode == 7 and back.step == 40 and back.stall == 0.2
+    assert episode == 7 and back.step == 40 and back.stall == 0.2 and back.retime == (0.9, 0.8, 440)
+    assert PlanRequest.unpack(replace(request, retime=None).pack(7), n)[1].retime is None
     for field in ("start", "speed", "torque_offset"):
         np.testing.assert_array_equal(getattr(back, field), getattr(request, field))
     assert PlanRequest.unpack(replace(request, torque_offset=None).pack(7), n)[1].torque_offset is None
@@ -290,3 +292,21 @@ def test_an_observer_told_the_actuator_latency_tracks_through_it(arm):
     assert told_rms < 2.0 * episode_metrics(robot, dyn, scenario, simulated)["rms_mm"] + 0.01
     with pytest.raises(ConfigError, match="actuator_delay: 0.0015 s is not a multiple of the control step"):
         AdaptiveDynamicInversion(dyn, replace(told, actuator_delay=0.0015), dt=robot.timestep)
+
+
+def test_on_the_wall_clock_the_planner_process_retimes_its_reference_as_the_controller_does():
+    """Scenario h's budget (UR5e, 5 s: the payload picked at 2 s): the controller and its planner
+    process retime their own copies of the reference from the rates each request carries; were they
+    to differ, each plan would start off x_d and the arm would leave its tube. It slows the path
+    and keeps the torque within the budget as in simulated time."""
+    robot = RobotModel.from_mjcf("ur5e")
+    dyn = ArmDynamics(robot)
+    scenario = replace(load_scenarios("h", robot)[0], duration=5.0)
+    ref = joint_reference(robot, scenario.path, scenario.duration, robot.timestep, preview=PREVIEW)
+    spec = EpisodeSpec(scenario, 0, robot.timestep, preset("deep-mpc"))
+    with scenario_controller(dyn, preset("deep-mpc"), scenario, robot.timestep, 0, asynchronous=True) as ctrl:
+        record, _ = run_realtime_episode(robot, dyn, ref, spec, controller=ctrl)
+        stats, slowest = ctrl.summary(), ctrl.reference.phases()[1].min()
+    m = episode_metrics(robot, dyn, scenario, record)
+    assert slowest < 0.8 and stats["tube_resets"] == 0 and stats["holds"] == 0 and stats["safe_stop"] == ""
+    assert m["saturation"] < 0.1 and m["path_rms_mm"] < 3.0

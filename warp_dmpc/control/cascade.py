@@ -28,6 +28,7 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.plan_following import FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
+from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -36,6 +37,9 @@ from warp_dmpc.planning.gradient import SolverConfig
 from warp_dmpc.planning.ilqr import GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPIConfig
 from warp_dmpc.planning.registry import PLANNERS, TORQUE_BOUND_PLANNERS, build_planner
+
+TORQUE_BUDGETS = ("learned", "nominal", "learned-bounds")
+RETIME_STAGES = 4  # a retimed reference is computed this many horizons ahead (and retimed again half way)
 
 
 @dataclass(frozen=True)
@@ -65,11 +69,16 @@ class CascadeConfig:
     # nominal model, which the inner loop makes the plant follow (measured: the online-learned
     # f_hat is right only near the states it just saw; planning with it over 0.3 s tracked 2-8x
     # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
-    torque_budget: str = "nominal"  # nominal: the plan's own nominal torque kept within the limits (the
-    # inner loop saturates where its f_hat compensation asks for more); learned: the plan's torque
-    # bounds shifted by that compensation (-M f_hat, its mean over the last stage, held over the
-    # horizon), so the torque applied keeps them. Not the default: measured on scenario h (a torque
-    # budget the payload makes bind) the learned budget tracked worse (docs/results/constraints)
+    torque_budget: str = "learned"  # learned: the path is slowed (time_scaling) where the torque the inner loop
+    # will apply passes a limit, its f_hat compensation -M f_hat (the payload it picked) evaluated on the path
+    # ahead. Measured on scenario h, from zero: saturation 32 -> 2 % (UR5e) and 66 -> 17 % (Panda), the
+    # flange 14 -> 1.0 and 18 -> 0.4 mm from the path (README, the constraint scenarios). nominal: the
+    # nominal model's torque alone (the inner loop saturates where its compensation asks for more).
+    # learned-bounds: as learned, and the plan's torque bounds shifted by the compensation (its mean over
+    # the last stage, held over the horizon): that held mean chatters with the sign law, and measured on
+    # h the plans left their constraints and the arm the path (UR5e 32 -> 46 % saturation, Panda speed limits)
+    time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)  # the path slowed where its
+    # torque would pass a limit (control/time_scaling.py; what it counts: torque_budget)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
     euler_velocities: bool = True  # the plan's speeds in the semi-implicit Euler model's own sense:
@@ -96,8 +105,9 @@ class CascadeConfig:
             raise ConfigError(f"{where}.replan_from: expected 'desired' or 'measured', got {self.replan_from!r}")
         if not self.reset_radius > 0:
             raise ConfigError(f"{where}.reset_radius: must be positive, got {self.reset_radius}")
-        if self.torque_budget not in ("learned", "nominal"):
-            raise ConfigError(f"{where}.torque_budget: expected 'learned' or 'nominal', got {self.torque_budget!r}")
+        if self.torque_budget not in TORQUE_BUDGETS:
+            raise ConfigError(f"{where}.torque_budget: expected one of {', '.join(TORQUE_BUDGETS)}, got "
+                              f"{self.torque_budget!r}")
         if self.planner not in PLANNERS:
             raise ConfigError(f"{where}.planner: unknown {self.planner!r}; expected one of {', '.join(PLANNERS)}")
         self.cost.validate(f"{where}.cost")
@@ -105,6 +115,7 @@ class CascadeConfig:
         self.gauss_newton.validate(f"{where}.gauss_newton")
         self.mppi.validate(f"{where}.mppi")
         self.inner.validate(f"{where}.inner")
+        self.time_scaling.validate(f"{where}.time_scaling")
         if self.inner.network.mode != "residual":
             raise ConfigError(f"{where}.inner.network.mode: the MPC plans with a residual f_hat; got "
                               f"{self.inner.network.mode!r}")
@@ -166,8 +177,10 @@ class CascadeController:
         self.worker = self._start_planner(dyn, net, value_term)
         self.reference: JointReference | None = None
         self.stats = CascadeStats()
-        # only a plan without f_hat in its model, on a planner with hard torque bounds, and an inner loop that learns
-        self._learned_budget = (config.torque_budget == "learned" and net is None and config.inner.adapt
+        # f_hat's compensation in the budget: with an inner loop that learns, on a plan without f_hat in its
+        # model; in the plan's own torque bounds only on a planner with hard ones
+        self._learned_scaling = config.torque_budget != "nominal" and net is None and config.inner.adapt
+        self._learned_budget = (config.torque_budget == "learned-bounds" and self._learned_scaling
                                 and config.planner in TORQUE_BOUND_PLANNERS)
 
     def _start_planner(self, dyn: ArmDynamics, net, value_term):
@@ -223,7 +236,29 @@ class CascadeController:
             mass = self.dyn.mass_matrix(start[None, : self.n])[0]
             offset = -mass @ (self._f_hat_sum / self._f_hat_steps)
             self._f_hat_sum[:], self._f_hat_steps = 0.0, 0
-        return PlanRequest(step, start, speed, offset)
+        return PlanRequest(step, start, speed, offset, retime=self._retime(step))
+
+    def _retime(self, step: int) -> tuple[float, float, int] | None:
+        """How the reference is to be retimed from `step` where the path ahead needs more torque than
+        the limits give (control/time_scaling.py): (its rate there, its rate a stage later, the samples
+        retimed), which the planner applies to its reference and this controller to its own
+        (`_follow_retime`); None where the rate stays as it is and the retimed samples reach far enough."""
+        ts = self.config.time_scaling
+        if not ts.enabled:
+            return None
+        learned = self.inner.mlp.batch if self._learned_scaling else None  # f_hat on the path ahead
+        now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned)
+        span = RETIME_STAGES * (self.config.horizon + 1) * self.hold  # what a plan reads, with room for faults
+        until = self.reference.valid_until
+        if rate == now and (until is None or step + span // 2 < until):
+            return None
+        return now, rate, span
+
+    def _follow_retime(self, request: PlanRequest) -> None:
+        """This controller's reference retimed as `request` asks the planner to retime its own."""
+        if request.retime is not None:
+            now, rate, span = request.retime
+            self.reference = self.reference.retimed(request.step, now, rate, self.hold, span)
 
     def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) the inner loop is to follow at step k."""
@@ -273,6 +308,7 @@ class CascadeController:
         self._next_replan = k + self.hold  # whatever happens, the next try is a stage later
         request = self._request(k, x)
         reply = self.worker.solve(request)
+        self.reference = self.worker.reference  # (retimed as the request asked: the same object, made once)
         self.stats.solve_seconds.append(time.perf_counter() - clock)
         self._accept(reply)
 

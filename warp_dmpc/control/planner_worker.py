@@ -42,19 +42,24 @@ class PlanRequest:
     speed: np.ndarray
     torque_offset: np.ndarray | None = None  # [n] the inner loop's f_hat compensation (the learned torque budget)
     stall: float = 0.0  # s the planner waits before it solves: an injected stall (tests, `dmpc evaluate --realtime`)
+    retime: tuple[float, float, int] | None = None  # the reference retimed from `step` (JointReference.retimed:
+    # its rate there, a stage later, the samples computed), as the controller retimes its own; None: as it is
 
     def pack(self, episode: int) -> bytes:
         n = len(self.speed)
         offset = np.full(n, np.nan) if self.torque_offset is None else self.torque_offset
-        return PLAN + np.concatenate([[episode, self.step, self.stall], self.start, self.speed, offset]).tobytes()
+        retime = (np.nan, np.nan, np.nan) if self.retime is None else self.retime
+        return PLAN + np.concatenate([[episode, self.step, self.stall, *retime], self.start, self.speed,
+                                      offset]).tobytes()
 
     @classmethod
     def unpack(cls, message: bytes, n: int) -> tuple[int, "PlanRequest"]:
         """(episode, request) of a packed request."""
         v = np.frombuffer(message, dtype=np.float64, offset=1)
-        offset = v[3 + 3 * n:]
-        return int(v[0]), cls(int(v[1]), v[3: 3 + 2 * n], v[3 + 2 * n: 3 + 3 * n],
-                              None if np.isnan(offset).all() else offset, float(v[2]))
+        offset = v[6 + 3 * n:]
+        retime = None if np.isnan(v[3]) else (float(v[3]), float(v[4]), int(v[5]))
+        return int(v[0]), cls(int(v[1]), v[6: 6 + 2 * n], v[6 + 2 * n: 6 + 3 * n],
+                              None if np.isnan(offset).all() else offset, float(v[2]), retime)
 
 
 _FIGURES = ("violation", "terminal_violation", "cost", "iterations", "stationarity", "seconds")
@@ -125,6 +130,9 @@ class PlannerWorker:
         if request.stall > 0:
             time.sleep(request.stall)
         clock = time.perf_counter()
+        if request.retime is not None:  # as the controller retimes its own reference
+            now, rate, span = request.retime
+            self.reference = self.reference.retimed(request.step, now, rate, self.hold, span)
         c, r, k = self.config, self.reference, request.step
         stages = stage_reference(r, k, self.hold, c.horizon, c.dt_mpc, c.euler_velocities)
         planner = self.planner

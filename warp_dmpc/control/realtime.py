@@ -324,6 +324,7 @@ class AsyncCascadeController(CascadeController):
             if self._braking is not None:  # holding: the task waits, the next plan takes it up where it paused
                 self._pause_reference(k + self.hold)
             request = self._request(k, x, ahead=self.hold if self._plan is not None else 0)
+            self._follow_retime(request)  # (the planner process retimes its own copy as it takes the request)
             request.stall, self._stall = self._stall, 0.0
             self.worker.send(request)
             self._outstanding = (request, self.clock())

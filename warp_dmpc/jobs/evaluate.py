@@ -58,8 +58,11 @@ def succeeded(metrics: dict, constrained: bool = False) -> bool:
     """Bounded error, no faulted step and no step past a limit: a step that held a safe torque (a
     non-finite measurement, network output or torque) is not control, whatever the error it
     left. The error is the final window's, or (`constrained`: a scenario whose reference crosses
-    its limits, which no controller may follow there) the RMS where no limit binds."""
-    error = metrics["free_rms_mm"] if constrained else metrics["final_rms_mm"]
+    its limits, which no controller may follow there) the RMS where no limit binds, or the RMS
+    distance from the path where that is less (a path slowed where a torque budget binds is
+    followed late, not left)."""
+    error = (min(metrics["free_rms_mm"], metrics.get("path_rms_mm", np.inf)) if constrained
+             else metrics["final_rms_mm"])
     return bool(np.isfinite(error) and error < SUCCESS_MM and metrics.get("faults", 0) == 0
                 and sum(metrics.get(k, 0) for k in LIMIT_STEPS) == 0)
 
@@ -143,10 +146,13 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
         configs[NO_TUBE] = replace(configs["deep-mpc"], cost=replace(configs["deep-mpc"].cost, w_bar=0.0))
     if checkpoint is not None and "deep-mpc" in configs:  # the ablation: the same, learning from zero
         configs[NO_PRIOR] = configs["deep-mpc"]
+    if checkpoint is not None and "deep-mpc" in configs and configs["deep-mpc"].torque_budget != "nominal":
+        configs[NOMINAL_BUDGET] = replace(configs["deep-mpc"], torque_budget="nominal")  # the ablation: the path
+        # slowed for the nominal model's torque alone, not for f_hat's compensation
     if value is None or "deep-mpc" not in configs:
         return net, configs, {}
     configs[NO_VALUE] = configs["deep-mpc"]  # the ablation: the same planner and horizon without V_hat
-    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR) if name in configs}
+    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR, NOMINAL_BUDGET) if name in configs}
 
 
 NO_TUBE = "deep-mpc, w_bar 0"
@@ -156,6 +162,7 @@ RUNTIME_KEYS = ("plan_latency_p50_ms", "plan_latency_p99_ms", "plan_latency_max_
                 "tube_resets")
 NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not from the checkpoint's f_hat
 NO_VALUE = "deep-mpc, no V_hat"  # the deep MPC's planner and horizon without the checkpoint's V_hat
+NOMINAL_BUDGET = "deep-mpc, nominal budget"  # its time scaling blind to f_hat's compensation (torque_budget)
 
 
 def _checkpoint_tube(ck) -> tuple[float, float] | None:

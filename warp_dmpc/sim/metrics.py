@@ -15,6 +15,27 @@ def flange_error(record: dict) -> np.ndarray:
     return np.linalg.norm(record["flange_pos"] - record["flange_ref"], axis=1)
 
 
+def path_distance(points: np.ndarray, path: np.ndarray, stride: int = 20, candidates: int = 4) -> np.ndarray:
+    """[T] distance (m) from each point [T, 3] to the polyline through `path` [P, 3]: how far the
+    flange is from the path, whenever along it (a controller that slows down where it must is not
+    charged for the delay, only for leaving the path). The nearest of every `stride`-th sample
+    picks `candidates` stretches of the path, and the segments within a stride of each are measured."""
+    P = len(path)
+    if P < 2:
+        return np.linalg.norm(points - path[:1], axis=1)
+    coarse = path[::stride]
+    d2 = ((points[:, None, :] - coarse[None]) ** 2).sum(-1)  # [T, P / stride]
+    k = min(candidates, len(coarse))
+    best = np.argpartition(d2, k - 1, axis=1)[:, :k] * stride  # [T, k] sample indices
+    window = np.arange(-stride, stride + 1)
+    idx = np.clip((best[:, :, None] + window).reshape(len(points), -1), 0, P - 2)  # [T, W] segment indices
+    a, seg = path[idx], path[idx + 1] - path[idx]
+    rel = points[:, None, :] - a
+    s = np.clip(np.einsum("twi,twi->tw", rel, seg) / np.maximum(np.einsum("twi,twi->tw", seg, seg), 1e-300), 0.0, 1.0)
+    gap = rel - s[..., None] * seg
+    return np.sqrt(np.einsum("twi,twi->tw", gap, gap).min(axis=1))
+
+
 def recovery_times(t: np.ndarray, error: np.ndarray, onsets, threshold: float = RECOVERY_THRESHOLD) -> list[float]:
     """Per onset: the time after it until the error is below `threshold` for good (until the next
     onset or the end); 0 if it never left, inf if it never came back."""
@@ -116,6 +137,7 @@ def episode_metrics(robot: RobotModel, dyn, scenario, record: dict) -> dict:
     limited = scenario.controlled_robot(robot)
     out = {**tracking_metrics(record, scenario.onsets, limited.torque_limit),
            **constraint_violations(limited, record, dyn, scenario.constraints)}
+    out["path_rms_mm"] = float(np.sqrt(np.mean(path_distance(record["flange_pos"], record["flange_ref"]) ** 2)) * 1e3)
     if "q_ref" in record:
         out["free_rms_mm"] = free_rms_mm(record, reference_beyond_limits(limited, record, dyn, scenario.constraints))
     return out

@@ -1,0 +1,120 @@
+"""Time scaling of the reference where its torque passes a budget (control/time_scaling.py): the
+retimed reference is the same path at the rate given, the rate bound is where the arm's own
+inverse dynamics meets the limit, and on scenario h the learned budget slows the path so that the
+torque the inner loop applies (its f_hat compensation of the payload included) keeps the budget."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from warp_dmpc.control.registry import preset
+from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, rate_bounds
+from warp_dmpc.core.config import ConfigError
+from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
+from warp_dmpc.sim.metrics import episode_metrics
+from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.scenarios import load_scenarios
+
+
+@pytest.fixture(scope="module")
+def ur5e_h(robots):
+    robot = robots["ur5e"]
+    s = load_scenarios("h", robot)[0]
+    return robot, s, joint_reference(robot, s.path, s.duration, robot.timestep)
+
+
+def test_a_retimed_reference_is_the_same_path_at_the_rate_given(ur5e_h):
+    _, _, ref = ur5e_h
+    dt, at, ramp = ref.dt, 1000, 100
+    slow = ref.retimed(at, 1.0, 0.5, ramp)
+    np.testing.assert_array_equal(slow.q[:at], ref.q[:at])
+    phase, rate = slow.phases()
+    assert rate[at] == 1.0 and rate[at + ramp] == 0.5 and np.all(rate[at + ramp:] == 0.5)
+    # past the ramp the phase runs at half speed: ramp dt (1 + 0.5) / 2 covered during it
+    m = np.arange(at + ramp, len(ref.t))
+    np.testing.assert_allclose(phase[m], phase[at] + ramp * dt * 0.75 + (m - at - ramp) * dt * 0.5, atol=1e-12)
+    # the derivatives are those of the positions it gives (central differences, away from the ramp's
+    # end where the rate has a corner), the ramp included; as consistent as the source's own
+    k = np.arange(at + 5, at + 3 * ramp)
+    k = k[np.abs(k - at - ramp) > 1]
+    qd_fd = (slow.q[k + 1] - slow.q[k - 1]) / (2 * dt)
+    qdd_fd = (slow.qd[k + 1] - slow.qd[k - 1]) / (2 * dt)
+    assert np.abs(qd_fd - slow.qd[k]).max() < 1e-4 * np.abs(slow.qd[k]).max()
+    assert np.abs(qdd_fd - slow.qdd[k]).max() < 1e-3 * np.abs(slow.qdd[k]).max()
+    # the same rate again changes nothing: the tail is sampled from the source, not re-interpolated
+    again = slow.retimed(3000, 0.5, 0.5, 10)
+    np.testing.assert_allclose(again.q, slow.q, atol=1e-12)
+    assert again.source is ref and slow.retimed(3000, 0.5, 1.0, 10).qd[4000:4010].max() > slow.qd[4000:4010].max()
+    # a pause holds the phase
+    held = slow.paused(2000, 40)
+    assert np.all(held.phases()[0][2000:2040] == phase[2000]) and not held.phases()[1][2000:2039].any()
+
+
+def test_the_rate_bound_is_where_the_arms_inverse_dynamics_meets_the_limit(cpu_dynamics, ur5e_h):
+    """At each sample ahead the bound is the rate at which the Warp inverse dynamics of the scaled
+    motion, with a learned compensation -M f_hat, reaches the budget less the margin on some joint."""
+    robot, s, ref = ur5e_h
+    dyn = controlled_dynamics(cpu_dynamics["ur5e"], s)
+    config = TimeScalingConfig()
+    f_hat = np.zeros(robot.n)
+    f_hat[1] = 8.0  # rad/s^2 on the shoulder lift: about a payload's pull
+
+    def learned(x):
+        return np.tile(f_hat, (len(x), 1))
+
+    ahead, bound = rate_bounds(dyn, ref, 3.0, 1.0, config, learned)
+    assert bound.min() < 0.8 and bound.max() == 1.0
+    idx = np.rint((3.0 + ahead) / ref.dt).astype(int)
+    q, qd, qdd = ref.q[idx], ref.qd[idx], ref.qdd[idx]
+    limit = dyn.robot.torque_limit * (1 - config.margin)
+
+    def share(sigma):
+        tau = dyn.inverse_dynamics(q, sigma[:, None] * qd, sigma[:, None] ** 2 * qdd) - dyn.mass_matrix(q) @ f_hat
+        return (np.abs(tau) / limit).max(axis=1)
+
+    bound_ = bound < 1
+    np.testing.assert_allclose(share(bound)[bound_], 1.0, atol=1e-6)
+    assert np.all(share(bound)[~bound_] <= 1.0) and np.all(share(bound + 1e-3)[bound_] > 1.0)
+    # without the compensation the nominal model needs less than the budget here: no bound
+    assert rate_bounds(dyn, ref, 3.0, 1.0, config)[1].min() == 1.0
+    # the next rate moves towards the bound ahead by at most rate x stage
+    step = int(round(3.4 / ref.dt))  # where the bound is below 1 at the sample itself
+    now, nxt = next_rate(dyn, ref, step, 0.01, config, learned)
+    assert now == 1.0 and nxt == pytest.approx(1.0 - config.rate * 0.01)
+    assert next_rate(dyn, ref, step, 0.01, config) == (1.0, 1.0)
+
+
+def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots):
+    robot = robots["ur5e"]
+    dyn = cpu_dynamics["ur5e"]
+    for s in load_scenarios("a,d,f", robot):
+        ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+        assert min(rate_bounds(dyn, ref, p, 1.0, TimeScalingConfig())[1].min() for p in np.arange(0, s.duration, 0.5)) == 1.0
+
+
+def test_bad_time_scaling_is_refused():
+    for bad in ({"margin": 1.0}, {"floor": 0.0}, {"rate": 0.0}, {"lookahead": -1.0}):
+        with pytest.raises(ConfigError, match="time_scaling"):
+            replace(preset("deep-mpc"), time_scaling=replace(TimeScalingConfig(), **bad)).validate()
+
+
+def test_the_learned_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dynamics, ur5e_h):
+    """Scenario h on the UR5e (5 kg picked at 2 s, the shoulder lift held to 85 % of what the
+    reference needs), learning from zero: with f_hat's compensation in the time scaling the torque
+    saturates in about 2 % of the steps (the pick's first half second, before f_hat knows the
+    payload) and the flange keeps within about 1 mm of the path; with the nominal model's torque
+    alone the path is never slowed, 32 % saturate and the flange strays 14 mm from the path."""
+    robot, s, ref = ur5e_h
+    dyn = cpu_dynamics["ur5e"]
+    out = {}
+    for budget in ("learned", "nominal"):
+        config = replace(preset("deep-mpc"), torque_budget=budget)
+        ctrl = scenario_controller(dyn, config, s, robot.timestep, 0)
+        record = run_episode(robot, dyn, ref, EpisodeSpec(s, 0, robot.timestep, config), controller=ctrl)
+        out[budget] = (episode_metrics(robot, dyn, s, record), ctrl.reference.phases()[1].min())
+    (learned, slowest), (nominal, nominal_slowest) = out["learned"], out["nominal"]
+    assert slowest < 0.5 and nominal_slowest == 1.0
+    assert learned["saturation"] < 0.04 < 0.25 < nominal["saturation"]
+    assert learned["path_rms_mm"] < 2.0 and nominal["path_rms_mm"] > 8.0
+    assert learned["position_violation_steps"] == learned["speed_violation_steps"] == 0

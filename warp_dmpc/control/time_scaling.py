@@ -1,0 +1,96 @@
+"""The path's speed where its torque passes a budget: time scaling of the reference (a reference
+governor in the sense of time-optimal path parameterisation, Bobrow et al. 1985; Pham 2014).
+
+Passed at a rate sigma = d phase / dt, a path q_s(phase) needs the torque
+    tau(sigma) = g(q) + o + sigma D q_s' + sigma^2 (M(q) q_s'' + c(q, q_s')) + sigma' M(q) q_s'
+(D the joints' damping, o the torque the inner loop adds for f_hat: the learned part of the budget,
+the payload it picked). At sigma' = 0 the largest rate that keeps every limit at each sample of the
+path ahead is found by bisection on that quadratic. The rate now may be at
+most what still lets it come down to every such bound ahead at |sigma'| <= `rate`: the
+maximum-velocity curve's backward pass, on a lookahead window. The tracking MPC then follows a
+reference its torque limits admit, and the flange follows the path, slower where it must.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from warp_dmpc.core.config import ConfigError, check_positive
+from warp_dmpc.core.reference import JointReference
+from warp_dmpc.dynamics.arm import ArmDynamics
+
+
+@dataclass(frozen=True)
+class TimeScalingConfig:
+    enabled: bool = True  # off: the reference is followed at its own time, whatever torque it needs
+    margin: float = 0.2  # share of each torque limit kept for the inner loop's feedback and f_hat's chatter
+    # (measured on h, UR5e: with 0.1 and f_hat's mean over the last stage, 12 % of the steps saturated)
+    rate: float = 1.0  # 1/s, the most |d sigma / dt|: a change of speed along the path costs
+    # sigma' M q_s' of torque, about 10 N m on the UR5e's shoulder at 1/s on scenario h's eight
+    lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead
+    stride: float = 0.02  # s along the path between the samples checked
+    floor: float = 0.2  # the slowest rate: the path is never stopped for good
+
+    def validate(self, where: str = "time_scaling") -> None:
+        check_positive(where, rate=self.rate, lookahead=self.lookahead, stride=self.stride)
+        if not 0.0 <= self.margin < 1.0:
+            raise ConfigError(f"{where}.margin: expected a share in [0, 1), got {self.margin}")
+        if not 0.0 < self.floor <= 1.0:
+            raise ConfigError(f"{where}.floor: expected a rate in (0, 1], got {self.floor}")
+
+
+def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate: float, config: TimeScalingConfig,
+                learned=None) -> tuple[np.ndarray, np.ndarray]:
+    """(along-path times [S], the largest rate [S] at each) of the source path ahead of `phase` (s
+    along it) whose torque keeps the limits less the margin, with the inner loop's f_hat
+    compensation -M f_hat when `learned` (f_hat of states [S, 2n], evaluated on the path ahead passed
+    at `rate`) is given, else the nominal model's torque alone."""
+    src = reference.source if reference.source is not None else reference
+    ahead = np.arange(0.0, config.lookahead + 1e-9, config.stride)
+    idx = np.clip(np.rint((phase + ahead) / src.dt).astype(int), 0, len(src.t) - 1)
+    q, qd, qdd = src.q[idx], src.qd[idx], src.qdd[idx]
+    zeros = np.zeros_like(qd)
+    # tau(sigma) = hold + sigma d1 + sigma^2 d2 (d1 the joints' damping, d2 inertia and Coriolis), from the
+    # torques at sigma = 1 and 1/2 and at rest
+    rows = [(q, qd, qdd), (q, 0.5 * qd, 0.25 * qdd), (q, zeros, zeros)]
+    if learned is not None:  # -M f_hat as the torque of the acceleration -f_hat at rest, less gravity
+        rows.append((q, zeros, -learned(np.concatenate([q, rate * qd], axis=1))))
+    tau = dyn.inverse_dynamics(*(np.concatenate(a) for a in zip(*rows)))
+    S = len(idx)
+    full, half, rest = tau[:S], tau[S: 2 * S], tau[2 * S: 3 * S]
+    d1 = 4 * (half - rest) - (full - rest)
+    d2 = (full - rest) - d1
+    hold = rest if learned is None else tau[3 * S:]
+    limit = dyn.robot.torque_limit * (1.0 - config.margin)
+
+    def keeps(sigma):  # [S] every joint within its limit at the rates sigma [S]
+        s = sigma[:, None]
+        return np.all(np.abs(hold + s * d1 + s * s * d2) <= limit, axis=1)
+
+    lo, hi = np.zeros(S), np.ones(S)
+    done = keeps(hi)
+    if done.all():  # (the common case: the path ahead needs less than the budget)
+        return ahead, hi
+    lo[done] = 1.0
+    stuck = ~keeps(lo)  # not even held there
+    for _ in range(24):  # bisection to the first rate where a limit is met (to 2^-24)
+        mid = 0.5 * (lo + hi)
+        ok = keeps(mid)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return ahead, np.where(done, 1.0, np.where(stuck, 0.0, lo))
+
+
+def next_rate(dyn: ArmDynamics, reference: JointReference, step: int, dt_stage: float, config: TimeScalingConfig,
+              learned=None) -> tuple[float, float]:
+    """(the rate at control step `step`, the rate one stage later) for `reference` retimed from
+    `step`: towards the largest rate that can still come down to every bound ahead, by at most
+    `config.rate` dt_stage (learned: as `rate_bounds`)."""
+    phase, rate = reference.phases()
+    step = min(step, len(reference.t) - 1)
+    now = float(rate[step])
+    ahead, bound = rate_bounds(dyn, reference, float(phase[step]), now, config, learned)
+    allowed = float(np.min(bound + config.rate * ahead))  # (reaching a sample takes at least its path time)
+    change = config.rate * dt_stage
+    return now, float(np.clip(min(allowed, 1.0), max(now - change, config.floor), now + change))
