@@ -81,8 +81,7 @@ class EvaluateConfig:
     value: bool = True  # with a checkpoint that has a V_hat beside it (vhat.ckpt): the deep MPC with it
     # as terminal value, on the planner and at the horizon V_hat was trained for, and the same planner
     # without it as a row. Measured on the UR5e (README, docs/results/deep_value): N = 10 with V_hat
-    # keeps g as N = 30 without it does and runs faster than real time where N = 30 does not; V_hat's
-    # own row differs only in i's excursions past the range
+    # keeps g-i as N = 30 without it does, replanning in 0.6x its time
     constants: bool = True  # with a checkpoint, the cascades plan with the tube `dmpc train` stored in it
     # (its rho and w_bar), and the report adds the deep MPC without tightening (w_bar = 0) as a row
     controller: dict[str, Any] = field(default_factory=dict)  # [controller.NAME] tables: a preset's
