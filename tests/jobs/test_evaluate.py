@@ -51,9 +51,13 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     inner = seen[0].inner
     # it started from the trained weights (and adapted from there: the fallback is the trained f_hat)
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), inner._initial_params))
-    # the ablation row without the prior: the same deep MPC, its f_hat learned from zero
-    assert [r["controller"] for r in result["rows"]][-1] == ev.NO_PRIOR
-    fresh = seen[-1].inner
+    # the ablation rows: without the prior (the same deep MPC, its f_hat learned from zero), and with
+    # the nominal torque budget (the time scaling blind to f_hat's compensation), from the prior
+    names = [r["controller"] for r in result["rows"]]
+    assert names[-2:] == [ev.NO_PRIOR, ev.NOMINAL_BUDGET]
+    assert seen[-1].config.torque_budget == "nominal" and seen[0].config.torque_budget == "learned"
+    assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), seen[-1].inner._initial_params))
+    fresh = seen[names.index(ev.NO_PRIOR)].inner
     assert not all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), fresh._initial_params))
     assert ev.NO_PRIOR in (tmp_path / "report.md").read_text()
     # the training figures next to the checkpoint come into the run directory and its report
