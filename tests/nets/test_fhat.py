@@ -37,8 +37,6 @@ def test_every_evaluator_equals_the_torch_network(activation, rng):
     for row in x:
         np.testing.assert_allclose(mlp.forward(row), net(torch.from_numpy(row)).detach().numpy(), rtol=1e-12,
                                    atol=1e-12)
-    # and batched on its weights (the time scaling's f_hat on the path ahead), leaving backward's state
-    np.testing.assert_allclose(mlp.batch(x), want, rtol=1e-12, atol=1e-12)
     seed = rng.normal(0, 1, n)
     net.zero_grad()
     net(torch.from_numpy(x[-1])).backward(torch.from_numpy(seed))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import ClassVar
 
 import numpy as np
@@ -32,6 +33,7 @@ from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.nets.fhat import network_forward
 from warp_dmpc.planning.cost import CostConfig, cascade_cost, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
 from warp_dmpc.planning.ilqr import GaussNewtonConfig
@@ -71,12 +73,14 @@ class CascadeConfig:
     # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
     torque_budget: str = "learned"  # learned: the path is slowed (time_scaling) where the torque the inner loop
     # will apply passes a limit, its f_hat compensation -M f_hat (the payload it picked) evaluated on the path
-    # ahead. Measured on scenario h, from zero: saturation 32 -> 2 % (UR5e) and 66 -> 17 % (Panda), the
-    # flange 14 -> 1.0 and 18 -> 0.4 mm from the path (README, the constraint scenarios). nominal: the
+    # ahead. Measured on scenario h with dmpc train's checkpoint (README, V_hat in the cascade): saturation
+    # 28-44 -> 4.3-6.5 % (UR5e) and 67-68 -> 14-29 % (Panda), the flange 8.4-23.8 -> 0.76-2.7 and 19-20 ->
+    # 0.40-2.3 mm from the path; on the Panda's i it cost one episode of 4 its speed limit. nominal: the
     # nominal model's torque alone (the inner loop saturates where its compensation asks for more).
     # learned-bounds: as learned, and the plan's torque bounds shifted by the compensation (its mean over
-    # the last stage, held over the horizon): that held mean chatters with the sign law, and measured on
-    # h the plans left their constraints and the arm the path (UR5e 32 -> 46 % saturation, Panda speed limits)
+    # the last stage, held over the horizon): that held mean chatters with the sign law, and in one
+    # diagnostic episode on h (UR5e, from zero) the plans left their constraints and the arm the path
+    # (46 % saturation, 259 steps past the speed limits)
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)  # the path slowed where its
     # torque would pass a limit (control/time_scaling.py; what it counts: torque_budget)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
@@ -246,7 +250,7 @@ class CascadeController:
         ts = self.config.time_scaling
         if not ts.enabled:
             return None
-        learned = self.inner.mlp.batch if self._learned_scaling else None  # f_hat on the path ahead
+        learned = partial(network_forward, self.inner.net) if self._learned_scaling else None  # f_hat on the path ahead
         now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned)
         span = RETIME_STAGES * (self.config.horizon + 1) * self.hold  # what a plan reads, with room for faults
         until = self.reference.valid_until

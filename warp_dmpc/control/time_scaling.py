@@ -26,7 +26,8 @@ from warp_dmpc.dynamics.arm import ArmDynamics
 class TimeScalingConfig:
     enabled: bool = True  # off: the reference is followed at its own time, whatever torque it needs
     margin: float = 0.2  # share of each torque limit kept for the inner loop's feedback and f_hat's chatter
-    # (measured on h, UR5e: with 0.1 and f_hat's mean over the last stage, 12 % of the steps saturated)
+    # (in diagnostic episodes on h, UR5e, from zero: 0.2 left 1.8 % of the steps saturated, 0.3 1.6 %; 0.1
+    # with f_hat's mean over the last stage held, 12 %)
     rate: float = 1.0  # 1/s, the most |d sigma / dt|: a change of speed along the path costs
     # sigma' M q_s' of torque, about 10 N m on the UR5e's shoulder at 1/s on scenario h's eight
     lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead

@@ -170,14 +170,6 @@ class FastMLP:
         self._inputs.append(h)
         return self.scale * (self.weights[-1] @ h + self.biases[-1])
 
-    def batch(self, x: np.ndarray) -> np.ndarray:
-        """f_hat(x) [S, n] for x [S, 2n], leaving what `backward` needs as the last `forward` left it."""
-        n = self.n
-        h = np.concatenate([np.sin(x[:, :n]), np.cos(x[:, :n]), x[:, n:]], axis=1)
-        for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            h = activate(self.activation, h @ w.T + b)
-        return self.scale * (h @ self.weights[-1].T + self.biases[-1])
-
     def backward(self, grad_out: np.ndarray) -> list[np.ndarray]:
         """Gradients [dW_0, db_0, dW_1, ...] of grad_out . f_hat at the last forward's input: views of
         `grad_flat`, which the next call overwrites."""
