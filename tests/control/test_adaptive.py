@@ -276,8 +276,9 @@ def test_adaptive_controller_in_an_episode(robots, cpu_dynamics):
 
 def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_as_the_limit_asks(cpu_dynamics):
     """u(f) = ID(q, qd, a - f) is affine in the compensated f: the torque returned is u at the f
-    nearest f_hat, on the segment to the filtered estimate, whose torque keeps every limit (checked
-    against the Warp inverse dynamics), and u at the filtered estimate where no point of it does."""
+    nearest f_hat, on the segment to the filtered estimate, whose torque keeps every limit less the
+    headroom (checked against the Warp inverse dynamics), and u at the filtered estimate where no
+    point of it does, which is inside the limits where that estimate is."""
     dyn = cpu_dynamics["planar2"]
     ctrl = AdaptiveDynamicInversion(dyn)
     q, qd, a = np.array([0.3, -0.5]), np.array([0.2, 0.1]), np.array([1.0, -2.0])
@@ -286,16 +287,24 @@ def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_
         return dyn.inverse_dynamics(q[None], qd[None], (a - f)[None])[0]
 
     f_hat, f_bar = np.array([-40.0, 25.0]), np.array([-2.0, 1.0])
-    ctrl.limit = np.abs(torque(f_bar)) + np.array([0.5, 3.0])  # the filtered torque keeps both limits
+    headroom = ctrl.config.compensation_headroom
+    ctrl.limit = (np.abs(torque(f_bar)) + np.array([0.5, 3.0])) / (1 - headroom)  # the filtered torque keeps both
     raw = torque(f_hat)
     assert np.any(np.abs(raw) > ctrl.limit)
     ctrl.compensation = f_bar
     out = ctrl._towards_filtered(q, raw, f_hat, None)
+    inside = ctrl.limit * (1.0 - headroom)
     lam = np.linspace(0.0, 1.0, 100001)
-    keeps = [np.all(np.abs(torque(f_hat + x * (f_bar - f_hat))) <= ctrl.limit + 1e-9) for x in lam]
-    first = lam[int(np.argmax(keeps))]  # the least departure that keeps the limits, to 1e-5
+    keeps = [np.all(np.abs(torque(f_hat + x * (f_bar - f_hat))) <= inside + 1e-9) for x in lam]
+    first = lam[int(np.argmax(keeps))]  # the least departure that keeps the limits less the headroom, to 1e-5
     np.testing.assert_allclose(out, torque(f_hat + first * (f_bar - f_hat)), atol=1e-4 * np.abs(raw).max())
-    assert np.all(np.abs(out) <= ctrl.limit + 1e-9) and 0.0 < first < 1.0
+    assert np.all(np.abs(out) <= inside + 1e-9) and 0.0 < first < 1.0
+    assert np.abs(out).max() / ctrl.limit[np.argmax(np.abs(out))] == pytest.approx(1 - headroom, abs=1e-6)  # at no limit
+    # the filtered estimate inside the limits, not inside the headroom: all the way to it, unsaturated
+    ctrl.limit = np.abs(torque(f_bar)) / (1 - headroom / 2)
+    out = ctrl._towards_filtered(q, raw, f_hat, None)
+    np.testing.assert_allclose(out, torque(f_bar), atol=1e-9)
+    assert np.all(np.abs(out) < ctrl.limit)
     ctrl.limit = np.abs(torque(f_bar)) - 0.1  # not even the filtered estimate fits: all the way to it
     np.testing.assert_allclose(ctrl._towards_filtered(q, raw, f_hat, None), torque(f_bar), atol=1e-9)
 
@@ -309,6 +318,8 @@ def test_bad_adaptive_config():
         replace(DynamicInversionConfig(), lam=0.0).validate()
     with pytest.raises(ConfigError, match="compensation_filter: must be >= 0"):
         replace(DynamicInversionConfig(), compensation_filter=-0.01).validate()
+    with pytest.raises(ConfigError, match="compensation_headroom: expected a share in"):
+        replace(DynamicInversionConfig(), compensation_headroom=1.0).validate()
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from warp_dmpc.control.registry import preset
-from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, rate_bounds
+from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_torque, rate_bounds
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
@@ -78,11 +78,38 @@ def test_the_rate_bound_is_where_the_arms_inverse_dynamics_meets_the_limit(cpu_d
     assert np.all(share(bound)[~bound_] <= 1.0) and np.all(share(bound + 1e-3)[bound_] > 1.0)
     # without the compensation the nominal model needs less than the budget here: no bound
     assert rate_bounds(dyn, ref, 3.0, 1.0, config)[1].min() == 1.0
+    # a torque the inner loop is measured to apply beyond the model, held ahead, bounds the same way
+    offset = -dyn.mass_matrix(q[:1])[0] @ f_hat
+    _, held = rate_bounds(dyn, ref, 3.0, 1.0, config, offset=offset)
+    tau = dyn.inverse_dynamics(q, held[:, None] * qd, held[:, None] ** 2 * qdd) + offset
+    share = (np.abs(tau) / limit).max(axis=1)
+    np.testing.assert_allclose(share[held < 1], 1.0, atol=1e-6)
+    assert held.min() < 0.95 and np.all(share[held == 1] <= 1.0)
     # the next rate moves towards the bound ahead by at most rate x stage
     step = int(round(3.4 / ref.dt))  # where the bound is below 1 at the sample itself
     now, nxt = next_rate(dyn, ref, step, 0.01, config, learned)
     assert now == 1.0 and nxt == pytest.approx(1.0 - config.rate * 0.01)
     assert next_rate(dyn, ref, step, 0.01, config) == (1.0, 1.0)
+
+
+def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_dynamics, ur5e_h):
+    """Where the rate is steady, the torque path_torque says the retimed path needs at a step is
+    the Warp inverse dynamics of the reference's own sample there (q, sigma q', sigma^2 q''), with
+    the compensation -M f_hat of f_hat at (q, sigma q')."""
+    robot, s, ref = ur5e_h
+    dyn = controlled_dynamics(cpu_dynamics["ur5e"], s)
+    slow = ref.retimed(1000, 1.0, 0.6, 100)
+    k = 2500
+
+    def learned(x):
+        return 0.1 * x[:, robot.n:] + 1.0  # a compensation that depends on the speed it is passed at
+
+    x = np.concatenate([slow.q[k], slow.qd[k]])[None]
+    want = (dyn.inverse_dynamics(slow.q[k][None], slow.qd[k][None], slow.qdd[k][None])[0]
+            - dyn.mass_matrix(slow.q[k][None])[0] @ learned(x)[0])
+    np.testing.assert_allclose(path_torque(dyn, slow, k, learned), want, atol=1e-3 * np.abs(want).max())
+    np.testing.assert_allclose(path_torque(dyn, slow, k), dyn.inverse_dynamics(slow.q[k][None], slow.qd[k][None],
+                                                                               slow.qdd[k][None])[0], rtol=1e-3, atol=1e-6)
 
 
 def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots):
@@ -94,7 +121,7 @@ def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dy
 
 
 def test_bad_time_scaling_is_refused():
-    for bad in ({"margin": 1.0}, {"floor": 0.0}, {"rate": 0.0}, {"lookahead": -1.0}):
+    for bad in ({"margin": 1.0}, {"floor": 0.0}, {"rate": 0.0}, {"lookahead": -1.0}, {"measured": -0.1}):
         with pytest.raises(ConfigError, match="time_scaling"):
             replace(preset("deep-mpc"), time_scaling=replace(TimeScalingConfig(), **bad)).validate()
 
@@ -102,7 +129,7 @@ def test_bad_time_scaling_is_refused():
 def test_the_learned_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dynamics, ur5e_h):
     """Scenario h on the UR5e (5 kg picked at 2 s, the shoulder lift held to 85 % of what the
     reference needs), learning from zero: with f_hat's compensation in the time scaling the torque
-    saturates in about 2 % of the steps (the pick's first half second, before f_hat knows the
+    saturates in about 1.6 % of the steps (the pick's first half second, before f_hat knows the
     payload) and the flange keeps within about 1 mm of the path; with the nominal model's torque
     alone the path is never slowed, 32 % saturate and the flange strays 14 mm from the path."""
     robot, s, ref = ur5e_h
@@ -115,6 +142,6 @@ def test_the_learned_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dy
         out[budget] = (episode_metrics(robot, dyn, s, record), ctrl.reference.phases()[1].min())
     (learned, slowest), (nominal, nominal_slowest) = out["learned"], out["nominal"]
     assert slowest < 0.5 and nominal_slowest == 1.0
-    assert learned["saturation"] < 0.04 < 0.25 < nominal["saturation"]
+    assert learned["saturation"] < 0.03 < 0.25 < nominal["saturation"]
     assert learned["path_rms_mm"] < 2.0 and nominal["path_rms_mm"] > 8.0
     assert learned["position_violation_steps"] == learned["speed_violation_steps"] == 0

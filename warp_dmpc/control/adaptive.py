@@ -62,6 +62,10 @@ class DynamicInversionConfig:
     # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
     # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
     # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
+    compensation_headroom: float = 0.05  # share of each limit the filtered compensation stops short of:
+    # moved only as far as the limit asks, the torque lands on the limit, saturated; on h (UR5e, with the
+    # checkpoint) 304 of the 342 steps at a limit were such steps, where the filtered estimate kept 7.5 N m
+    # (median) inside the shoulder's 71 N m
     saturation: str = "least-constraint"  # the torque applied where the command passes a limit: the one
     # within the limits whose acceleration is nearest the commanded one in the inertia's metric (Gauss's
     # principle, control/saturation.py), or "clip" (per joint). The clip's torque deficit on one joint
@@ -80,6 +84,8 @@ class DynamicInversionConfig:
     def validate(self, where: str = "controller") -> None:
         check_positive(where, lam=self.lam, gamma=self.gamma)
         check_non_negative(where, compensation_filter=self.compensation_filter, actuator_delay=self.actuator_delay)
+        if not 0.0 <= self.compensation_headroom < 1.0:
+            raise ConfigError(f"{where}.compensation_headroom: expected a share in [0, 1), got {self.compensation_headroom}")
         if self.saturation not in SATURATION_MODES:
             raise ConfigError(f"{where}.saturation: expected one of {', '.join(SATURATION_MODES)}, got {self.saturation!r}")
         self.network.validate(f"{where}.network")
@@ -149,6 +155,7 @@ class AdaptiveDynamicInversion:
         self.last_safe_tau: np.ndarray | None = None  # None: hold gravity compensation
         self.f_hat = np.zeros(self.n)  # the last step's estimate of what the model misses (rad/s^2)
         self.compensation: np.ndarray | None = None  # the (filtered) f_hat the last torque compensated
+        self.command: np.ndarray | None = None  # the last torque asked for, before the limits
         self.saturated_steps = 0
         self._in_flight: deque = deque(maxlen=self.delay + 1)  # the torques returned, the oldest acting now
         self.steps = 0
@@ -232,6 +239,7 @@ class AdaptiveDynamicInversion:
         feedback = qdd_ref - c.lam * derr - c.gamma * s
         mass = self._mass_matrix(q) if c.network.mode == "full" else None
         tau = self._torque(q, qd, feedback - f_hat, mass)
+        self.command = tau  # what the inversion asks for, before the filter and the limits
         if c.compensation_filter > 0.0 and np.any(np.abs(tau) > self.limit):
             tau = self._towards_filtered(q, tau, f_hat, mass)
         if not np.isfinite(tau).all():
@@ -255,12 +263,12 @@ class AdaptiveDynamicInversion:
 
     def _towards_filtered(self, q, tau, f_hat, mass) -> np.ndarray:
         """The torque with its compensation moved from f_hat towards the filtered estimate only as far as
-        it takes to keep every joint within its limit (all the way where even that does not): the
-        compensation's chatter is what the limit clips, not its mean."""
+        it takes to keep every joint `compensation_headroom` inside its limit (all the way where even
+        that does not): the compensation's chatter is what the limit takes, not its mean."""
         mass = self._mass_matrix(q) if mass is None else mass
         slope = -mass @ (self.compensation - f_hat)  # d tau / d lambda along f = f_hat + lambda (f_bar - f_hat)
         lo, hi = 0.0, 1.0
-        for t, d, limit in zip(tau, slope, self.limit):
+        for t, d, limit in zip(tau, slope, self.limit * (1.0 - self.config.compensation_headroom)):
             if d > 0:  # t + lambda d within [-limit, limit]
                 lo, hi = max(lo, (-limit - t) / d), min(hi, (limit - t) / d)
             elif d < 0:

@@ -29,7 +29,7 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.plan_following import FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
-from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate
+from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_torque
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -204,6 +204,8 @@ class CascadeController:
         self._plan: FollowedPlan | None = None  # the last good plan
         self._next_replan = 0
         self._f_hat_sum, self._f_hat_steps = np.zeros(self.n), 0  # the inner loop's f_hat since the last replan
+        self._command_sum, self._command_steps = np.zeros(self.n), 0  # the inner loop's torque since then
+        self._unexplained = np.zeros(self.n)  # the low-passed torque it asked beyond the time scaling's model
 
     def _tube_distance(self, d: np.ndarray) -> float:
         return float(p_norm(d, terminal_metric(self.config.cost)))
@@ -251,7 +253,14 @@ class CascadeController:
         if not ts.enabled:
             return None
         learned = partial(network_forward, self.inner.net) if self._learned_scaling else None  # f_hat on the path ahead
-        now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned)
+        offset = None
+        if ts.measured > 0.0 and self._learned_scaling and self._command_steps:  # what the model misses now
+            # (the stage's mean: the sign law's chatter averages out), held ahead
+            missed = self._command_sum / self._command_steps - path_torque(self.dyn, self.reference, step, learned)
+            self._unexplained += self.config.dt_mpc / (ts.measured + self.config.dt_mpc) * (missed - self._unexplained)
+            self._command_sum[:], self._command_steps = 0.0, 0
+            offset = self._unexplained
+        now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned, offset)
         span = RETIME_STAGES * (self.config.horizon + 1) * self.hold  # what a plan reads, with room for faults
         until = self.reference.valid_until
         if rate == now and (until is None or step + span // 2 < until):
@@ -333,6 +342,9 @@ class CascadeController:
         if self._learned_budget:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1
+        if self._learned_scaling and self.inner.command is not None:
+            self._command_sum += self.inner.command
+            self._command_steps += 1
         return out
 
     def summary(self) -> dict:

@@ -4,8 +4,9 @@ governor in the sense of time-optimal path parameterisation, Bobrow et al. 1985;
 Passed at a rate sigma = d phase / dt, a path q_s(phase) needs the torque
     tau(sigma) = g(q) + o + sigma D q_s' + sigma^2 (M(q) q_s'' + c(q, q_s')) + sigma' M(q) q_s'
 (D the joints' damping, o the torque the inner loop adds for f_hat: the learned part of the budget,
-the payload it picked). At sigma' = 0 the largest rate that keeps every limit at each sample of the
-path ahead is found by bisection on that quadratic. The rate now may be at
+the payload it picked; optionally also the torque the inner loop is measured to ask beyond all that,
+low-passed and held ahead: `measured`). At sigma' = 0 the largest rate that keeps every limit at
+each sample of the path ahead is found by bisection on that quadratic. The rate now may be at
 most what still lets it come down to every such bound ahead at |sigma'| <= `rate`: the
 maximum-velocity curve's backward pass, on a lookahead window. The tracking MPC then follows a
 reference its torque limits admit, and the flange follows the path, slower where it must.
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError, check_positive
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
 
@@ -33,37 +34,61 @@ class TimeScalingConfig:
     lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead
     stride: float = 0.02  # s along the path between the samples checked
     floor: float = 0.2  # the slowest rate: the path is never stopped for good
+    measured: float = 0.0  # s, the low-pass of the torque the inner loop commands beyond this model's
+    # prediction at the path's point now, held in the budget ahead (0: not counted). Off by default: in the
+    # nominal episodes with dmpc train's checkpoint (diagnostic, not a committed run), 0.05 s took h's
+    # saturation from 1.8 to 0.7 % (UR5e) and 16 to 13 % (Panda), but it counts i's noise: the Panda's i
+    # path was slowed until the arm crossed its range in 93 steps (0 without), and at 0.25 s its RMS where
+    # no limit binds rose from 8.4 to 12.7 mm
 
     def validate(self, where: str = "time_scaling") -> None:
         check_positive(where, rate=self.rate, lookahead=self.lookahead, stride=self.stride)
+        check_non_negative(where, measured=self.measured)
         if not 0.0 <= self.margin < 1.0:
             raise ConfigError(f"{where}.margin: expected a share in [0, 1), got {self.margin}")
         if not 0.0 < self.floor <= 1.0:
             raise ConfigError(f"{where}.floor: expected a rate in (0, 1], got {self.floor}")
 
 
-def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate: float, config: TimeScalingConfig,
-                learned=None) -> tuple[np.ndarray, np.ndarray]:
-    """(along-path times [S], the largest rate [S] at each) of the source path ahead of `phase` (s
-    along it) whose torque keeps the limits less the margin, with the inner loop's f_hat
-    compensation -M f_hat when `learned` (f_hat of states [S, 2n], evaluated on the path ahead passed
-    at `rate`) is given, else the nominal model's torque alone."""
-    src = reference.source if reference.source is not None else reference
-    ahead = np.arange(0.0, config.lookahead + 1e-9, config.stride)
-    idx = np.clip(np.rint((phase + ahead) / src.dt).astype(int), 0, len(src.t) - 1)
+def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rate: float, learned=None):
+    """(hold, d1, d2) [S, n] of tau(sigma) = hold + sigma d1 + sigma^2 d2 at the source path's
+    `phases` (s along it): d1 the joints' damping, d2 inertia and Coriolis, hold gravity with f_hat's
+    compensation -M f_hat when `learned` (f_hat of states [S, 2n], on the path passed at `rate`)."""
+    idx = np.clip(np.rint(phases / src.dt).astype(int), 0, len(src.t) - 1)
     q, qd, qdd = src.q[idx], src.qd[idx], src.qdd[idx]
     zeros = np.zeros_like(qd)
-    # tau(sigma) = hold + sigma d1 + sigma^2 d2 (d1 the joints' damping, d2 inertia and Coriolis), from the
-    # torques at sigma = 1 and 1/2 and at rest
-    rows = [(q, qd, qdd), (q, 0.5 * qd, 0.25 * qdd), (q, zeros, zeros)]
+    rows = [(q, qd, qdd), (q, 0.5 * qd, 0.25 * qdd), (q, zeros, zeros)]  # sigma = 1, 1/2, at rest
     if learned is not None:  # -M f_hat as the torque of the acceleration -f_hat at rest, less gravity
         rows.append((q, zeros, -learned(np.concatenate([q, rate * qd], axis=1))))
     tau = dyn.inverse_dynamics(*(np.concatenate(a) for a in zip(*rows)))
     S = len(idx)
     full, half, rest = tau[:S], tau[S: 2 * S], tau[2 * S: 3 * S]
     d1 = 4 * (half - rest) - (full - rest)
-    d2 = (full - rest) - d1
-    hold = rest if learned is None else tau[3 * S:]
+    return (rest if learned is None else tau[3 * S:]), d1, (full - rest) - d1
+
+
+def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None) -> np.ndarray:
+    """[n] the torque this model says the path needs at control step `step` of `reference`, at its
+    phase and rate there (learned: as `rate_bounds`)."""
+    phase, rate = reference.phases()
+    step = min(step, len(reference.t) - 1)
+    src = reference.source if reference.source is not None else reference
+    hold, d1, d2 = _torque_terms(dyn, src, np.array([phase[step]]), float(rate[step]), learned)
+    return (hold + rate[step] * d1 + rate[step] ** 2 * d2)[0]
+
+
+def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate: float, config: TimeScalingConfig,
+                learned=None, offset=None) -> tuple[np.ndarray, np.ndarray]:
+    """(along-path times [S], the largest rate [S] at each) of the source path ahead of `phase` (s
+    along it) whose torque keeps the limits less the margin, with the inner loop's f_hat
+    compensation -M f_hat when `learned` (f_hat of states [S, 2n], evaluated on the path ahead passed
+    at `rate`) is given, else the nominal model's torque alone; `offset` [n]: a torque held ahead."""
+    src = reference.source if reference.source is not None else reference
+    ahead = np.arange(0.0, config.lookahead + 1e-9, config.stride)
+    hold, d1, d2 = _torque_terms(dyn, src, phase + ahead, rate, learned)
+    S = len(ahead)
+    if offset is not None:
+        hold = hold + offset
     limit = dyn.robot.torque_limit * (1.0 - config.margin)
 
     def keeps(sigma):  # [S] every joint within its limit at the rates sigma [S]
@@ -84,14 +109,14 @@ def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate:
 
 
 def next_rate(dyn: ArmDynamics, reference: JointReference, step: int, dt_stage: float, config: TimeScalingConfig,
-              learned=None) -> tuple[float, float]:
+              learned=None, offset=None) -> tuple[float, float]:
     """(the rate at control step `step`, the rate one stage later) for `reference` retimed from
     `step`: towards the largest rate that can still come down to every bound ahead, by at most
-    `config.rate` dt_stage (learned: as `rate_bounds`)."""
+    `config.rate` dt_stage (learned, offset: as `rate_bounds`)."""
     phase, rate = reference.phases()
     step = min(step, len(reference.t) - 1)
     now = float(rate[step])
-    ahead, bound = rate_bounds(dyn, reference, float(phase[step]), now, config, learned)
+    ahead, bound = rate_bounds(dyn, reference, float(phase[step]), now, config, learned, offset)
     allowed = float(np.min(bound + config.rate * ahead))  # (reaching a sample takes at least its path time)
     change = config.rate * dt_stage
     return now, float(np.clip(min(allowed, 1.0), max(now - change, config.floor), now + change))
