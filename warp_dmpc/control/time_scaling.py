@@ -26,11 +26,14 @@ from warp_dmpc.dynamics.arm import ArmDynamics
 @dataclass(frozen=True)
 class TimeScalingConfig:
     enabled: bool = True  # off: the reference is followed at its own time, whatever torque it needs
-    margin: float = 0.2  # share of each torque limit kept for the inner loop's feedback and f_hat's chatter
-    # (in diagnostic episodes on h, UR5e, from zero: 0.2 left 1.8 % of the steps saturated, 0.3 1.6 %; 0.1
-    # with f_hat's mean over the last stage held, 12 %)
-    rate: float = 1.0  # 1/s, the most |d sigma / dt|: a change of speed along the path costs
-    # sigma' M q_s' of torque, about 10 N m on the UR5e's shoulder at 1/s on scenario h's eight
+    margin: float = 0.3  # share of each torque limit kept for the inner loop's feedback and f_hat's chatter
+    rate: float = 3.0  # 1/s, the most |d sigma / dt| down: a change of speed along the path costs sigma' M q_s'
+    # of torque (about 10 N m on the UR5e's shoulder at 1/s on scenario h's eight), and a slow one comes late,
+    # after f_hat's estimate of the load ahead has changed. Diagnostic runs on h with dmpc train's checkpoint
+    # (4 episodes per arm, not a committed run): the share of steps saturated, margin 0.2 and rate 1/s, 1.8-3.3 %
+    # (UR5e) and 13-20 % (Panda); 0.2 and 3/s, 0-3.1 and 3.6-5.7 %; 0.3 and 3/s, 0-1.9 and 1.4-2.6 %; 0.3 at
+    # 1/s with 1 s of lookahead, 0.5-3.4 and 10-13 %; at 10/s (margin 0.2) the speed change costs: 18 % (UR5e)
+    rise: float = 1.0  # 1/s, the most d sigma / dt back up
     lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead
     stride: float = 0.02  # s along the path between the samples checked
     floor: float = 0.2  # the slowest rate: the path is never stopped for good
@@ -42,7 +45,7 @@ class TimeScalingConfig:
     # no limit binds rose from 8.4 to 12.7 mm
 
     def validate(self, where: str = "time_scaling") -> None:
-        check_positive(where, rate=self.rate, lookahead=self.lookahead, stride=self.stride)
+        check_positive(where, rate=self.rate, rise=self.rise, lookahead=self.lookahead, stride=self.stride)
         check_non_negative(where, measured=self.measured)
         if not 0.0 <= self.margin < 1.0:
             raise ConfigError(f"{where}.margin: expected a share in [0, 1), got {self.margin}")
@@ -118,5 +121,5 @@ def next_rate(dyn: ArmDynamics, reference: JointReference, step: int, dt_stage: 
     now = float(rate[step])
     ahead, bound = rate_bounds(dyn, reference, float(phase[step]), now, config, learned, offset)
     allowed = float(np.min(bound + config.rate * ahead))  # (reaching a sample takes at least its path time)
-    change = config.rate * dt_stage
-    return now, float(np.clip(min(allowed, 1.0), max(now - change, config.floor), now + change))
+    return now, float(np.clip(min(allowed, 1.0), max(now - config.rate * dt_stage, config.floor),
+                              now + config.rise * dt_stage))

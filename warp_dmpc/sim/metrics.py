@@ -15,14 +15,17 @@ def flange_error(record: dict) -> np.ndarray:
     return np.linalg.norm(record["flange_pos"] - record["flange_ref"], axis=1)
 
 
-def path_distance(points: np.ndarray, path: np.ndarray, stride: int = 20, candidates: int = 4) -> np.ndarray:
+def path_distance(points: np.ndarray, path: np.ndarray, stride: int = 20, candidates: int = 4,
+                  nearest: bool = False):
     """[T] distance (m) from each point [T, 3] to the polyline through `path` [P, 3]: how far the
     flange is from the path, whenever along it (a controller that slows down where it must is not
     charged for the delay, only for leaving the path). The nearest of every `stride`-th sample
-    picks `candidates` stretches of the path, and the segments within a stride of each are measured."""
+    picks `candidates` stretches of the path, and the segments within a stride of each are measured.
+    nearest: also [T] the path sample each point is nearest (the start of its nearest segment)."""
     P = len(path)
     if P < 2:
-        return np.linalg.norm(points - path[:1], axis=1)
+        d = np.linalg.norm(points - path[:1], axis=1)
+        return (d, np.zeros(len(points), dtype=int)) if nearest else d
     coarse = path[::stride]
     d2 = ((points[:, None, :] - coarse[None]) ** 2).sum(-1)  # [T, P / stride]
     k = min(candidates, len(coarse))
@@ -33,7 +36,10 @@ def path_distance(points: np.ndarray, path: np.ndarray, stride: int = 20, candid
     rel = points[:, None, :] - a
     s = np.clip(np.einsum("twi,twi->tw", rel, seg) / np.maximum(np.einsum("twi,twi->tw", seg, seg), 1e-300), 0.0, 1.0)
     gap = rel - s[..., None] * seg
-    return np.sqrt(np.einsum("twi,twi->tw", gap, gap).min(axis=1))
+    d2 = np.einsum("twi,twi->tw", gap, gap)
+    best = d2.argmin(axis=1)
+    d = np.sqrt(d2[np.arange(len(points)), best])
+    return (d, idx[np.arange(len(points)), best]) if nearest else d
 
 
 def recovery_times(t: np.ndarray, error: np.ndarray, onsets, threshold: float = RECOVERY_THRESHOLD) -> list[float]:
@@ -117,15 +123,31 @@ def reference_beyond_limits(robot: RobotModel, record: dict, dyn=None, constrain
     return beyond
 
 
-def free_rms_mm(record: dict, beyond: np.ndarray, margin_s: float = FREE_MARGIN_S) -> float:
-    """RMS flange error (mm) over the steps at least `margin_s` away from any step in `beyond`:
-    the tracking where no constraint binds (nan when there is none)."""
+def _near(record: dict, beyond: np.ndarray, margin_s: float) -> np.ndarray:
+    """[T] bool: the steps within `margin_s` of a step in `beyond`."""
     t = record["t"]
     dt = t[1] - t[0] if len(t) > 1 else 1.0
     reach = int(round(margin_s / dt))
-    near = np.convolve(beyond.astype(np.float64), np.ones(2 * reach + 1), mode="same") > 0 if beyond.any() else beyond
-    free = flange_error(record)[~near]
-    return float(np.sqrt(np.mean(free**2)) * 1e3) if len(free) else float("nan")
+    return np.convolve(beyond.astype(np.float64), np.ones(2 * reach + 1), mode="same") > 0 if beyond.any() else beyond
+
+
+def _rms_mm(error: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(error**2)) * 1e3) if len(error) else float("nan")
+
+
+def free_rms_mm(record: dict, beyond: np.ndarray, margin_s: float = FREE_MARGIN_S) -> float:
+    """RMS flange error (mm) over the steps at least `margin_s` away from any step in `beyond`:
+    the tracking where no constraint binds (nan when there is none)."""
+    return _rms_mm(flange_error(record)[~_near(record, beyond, margin_s)])
+
+
+def path_rms_mm(record: dict, beyond: np.ndarray | None = None, margin_s: float = FREE_MARGIN_S) -> float:
+    """RMS distance (mm) of the flange from the reference's path (`path_distance`), over the steps
+    whose nearest point of the path is at least `margin_s` (of the reference's own time) away from
+    where the reference crosses a limit (`beyond`, [T] along the reference; None: every step): the
+    path followed where it can be, whenever along it."""
+    d, at = path_distance(record["flange_pos"], record["flange_ref"], nearest=True)
+    return _rms_mm(d if beyond is None else d[~_near(record, beyond, margin_s)[at]])
 
 
 def episode_metrics(robot: RobotModel, dyn, scenario, record: dict) -> dict:
@@ -133,11 +155,13 @@ def episode_metrics(robot: RobotModel, dyn, scenario, record: dict) -> dict:
     `scenario`, against the limits its controllers were given: the arm's own narrowed by the
     scenario's joint limits, and its task-space constraints; `free_rms_mm`, the RMS where the
     reference keeps every position, speed and task-space limit (`FREE_MARGIN_S` away from
-    where it does not; a torque budget is not judged there)."""
+    where it does not; a torque budget is not judged there), and `path_rms_mm` over the same
+    part of the path."""
     limited = scenario.controlled_robot(robot)
     out = {**tracking_metrics(record, scenario.onsets, limited.torque_limit),
            **constraint_violations(limited, record, dyn, scenario.constraints)}
-    out["path_rms_mm"] = float(np.sqrt(np.mean(path_distance(record["flange_pos"], record["flange_ref"]) ** 2)) * 1e3)
-    if "q_ref" in record:
-        out["free_rms_mm"] = free_rms_mm(record, reference_beyond_limits(limited, record, dyn, scenario.constraints))
+    beyond = reference_beyond_limits(limited, record, dyn, scenario.constraints) if "q_ref" in record else None
+    out["path_rms_mm"] = path_rms_mm(record, beyond)
+    if beyond is not None:
+        out["free_rms_mm"] = free_rms_mm(record, beyond)
     return out
