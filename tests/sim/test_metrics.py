@@ -1,7 +1,6 @@
 """The distance to the path (sim/metrics.path_distance, path_rms_mm) against the exact answer and brute force."""
 
 import numpy as np
-
 import pytest
 
 from warp_dmpc.sim.metrics import path_distance, path_rms_mm
