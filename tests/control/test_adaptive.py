@@ -280,7 +280,7 @@ def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_
     headroom (checked against the Warp inverse dynamics), and u at the filtered estimate where no
     point of it does, which is inside the limits where that estimate is."""
     dyn = cpu_dynamics["planar2"]
-    ctrl = AdaptiveDynamicInversion(dyn)
+    ctrl = AdaptiveDynamicInversion(dyn, replace(DynamicInversionConfig(), compensation_headroom=0.05))
     q, qd, a = np.array([0.3, -0.5]), np.array([0.2, 0.1]), np.array([1.0, -2.0])
 
     def torque(f):
@@ -307,6 +307,11 @@ def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_
     assert np.all(np.abs(out) < ctrl.limit)
     ctrl.limit = np.abs(torque(f_bar)) - 0.1  # not even the filtered estimate fits: all the way to it
     np.testing.assert_allclose(ctrl._towards_filtered(q, raw, f_hat, None), torque(f_bar), atol=1e-9)
+    # without the headroom (the default) the least departure lands on the limit itself
+    plain = AdaptiveDynamicInversion(dyn)
+    plain.limit, plain.compensation = np.abs(torque(f_bar)) + np.array([0.5, 3.0]), f_bar
+    out = plain._towards_filtered(q, raw, f_hat, None)
+    assert np.all(np.abs(out) <= plain.limit + 1e-9) and np.isclose(np.abs(out) / plain.limit, 1.0).any()
 
 
 def test_bad_adaptive_config():

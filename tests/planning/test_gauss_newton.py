@@ -159,6 +159,19 @@ def test_torque_bounds_are_hard(robots, cpu_dynamics):
     # the plan is the model's own rollout of its controls
     one = ModelRollout(dyn, 1, N, DT)
     np.testing.assert_allclose(one.forward(res.plan[:1], res.controls[None])[0], res.plan, atol=1e-9)
+    # a plan given a share of each limit (the cascade's room for its inner loop's headroom) keeps that share
+    share = 0.9
+    mpc = SQPRTI(dyn, CostConfig(torque_share=share), CONVERGE)
+    mpc.reset(r.home_q)
+    res = mpc.solve(np.concatenate([r.home_q, np.zeros(6)]), _hold(r, r.home_q + 0.5))
+    assert not res.fault and np.all(np.abs(res.controls) <= share * r.torque_limit + 1e-9)
+    assert np.any(np.abs(res.controls) >= share * r.torque_limit - 1e-6)
+    with pytest.raises(ConfigError, match="torque_share: expected a share in"):
+        CostConfig(torque_share=0.0).validate()
+    # the cascade's planner leaves its inner loop's compensation headroom, where there is one
+    roomy = replace(CascadeConfig(), inner=replace(CascadeConfig().inner, compensation_headroom=0.05))
+    assert CascadeController(dyn, roomy).planner_config().cost.torque_share == pytest.approx(0.95)
+    assert CascadeController(dyn).planner_config().cost.torque_share == 1.0
 
 
 def test_bad_settings_are_refused_in_one_line(robots, cpu_dynamics):

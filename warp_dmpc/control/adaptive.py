@@ -62,10 +62,13 @@ class DynamicInversionConfig:
     # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
     # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
     # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
-    compensation_headroom: float = 0.05  # share of each limit the filtered compensation stops short of:
-    # moved only as far as the limit asks, the torque lands on the limit, saturated; on h (UR5e, with the
-    # checkpoint) 304 of the 342 steps at a limit were such steps, where the filtered estimate kept 7.5 N m
-    # (median) inside the shoulder's 71 N m
+    compensation_headroom: float = 0.0  # share of each limit the filtered compensation stops short of (the
+    # cascade's plans then use the limits less it: CascadeController.planner_config). Moved only as far as
+    # the limit asks, the torque lands on the limit, saturated: on h (UR5e, with the checkpoint) 304 of the
+    # 342 steps at a limit were such steps. Off by default: in diagnostic runs with dmpc train's checkpoint
+    # 0.05 took h's saturated steps from 1.1-2.5 to 0-1.9 % (UR5e) and 4.8-6.8 to 1.4-2.6 % (Panda), but
+    # braking at i's range with 5 % less torque the Panda's deep MPC crossed it (47-87 steps in the nominal
+    # episode, 0 without, in all 4 episodes)
     saturation: str = "least-constraint"  # the torque applied where the command passes a limit: the one
     # within the limits whose acceleration is nearest the commanded one in the inertia's metric (Gauss's
     # principle, control/saturation.py), or "clip" (per joint). The clip's torque deficit on one joint

@@ -59,7 +59,7 @@ class StageConstraints:
                                  for link, point, c in zip(self._links, self._points, cost.constraints)])
         self.m = len(self.names)
         big = 1e9  # stands for "no limit"
-        tau = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, big)
+        tau = np.where(np.isfinite(robot.torque_limit), robot.torque_limit * cost.torque_share, big)
         self.torque_bound = tau[None] - c_tau[None] * self.margin[:horizon, None]  # [N, n]
         if np.any(self.torque_bound <= 0):
             raise ConfigError("infeasible limits: the tightening c_tau w_bar (1 - rho^i)/(1 - rho) uses up a torque limit")

@@ -44,6 +44,8 @@ class CostConfig:
     c_q: float | tuple[float, ...] = 0.05  # 1/lam: the metric's position Lipschitz constant
     c_qd: float | tuple[float, ...] = 1.4142135623730951  # sqrt(2)
     c_tau: float | tuple[float, ...] = 0.0  # none by default: the actuators saturate
+    torque_share: float = 1.0  # share of each torque limit a plan may use (the cascade leaves its inner
+    # loop's compensation headroom: control/cascade.py)
     mu: float = 1e7  # penalty weight of the stage constraints (above the position weight, or they lose)
     terminal_mu: float = 1e4  # of the terminal set: soft, since a moving reference's stage N is
     # never at rest; stiff, it fights the tracking terms and stalls the gradient steps
@@ -66,6 +68,8 @@ class CostConfig:
             raise ConfigError(f"{where}: the terminal metric P is not positive semidefinite (p_x^2 > p_q p_qd)")
         if not 0.0 < self.rho < 1.0:
             raise ConfigError(f"{where}.rho: must be in (0, 1), got {self.rho}")
+        if not 0.0 < self.torque_share <= 1.0:
+            raise ConfigError(f"{where}.torque_share: expected a share in (0, 1], got {self.torque_share}")
         for i, constraint in enumerate(self.constraints):
             constraint.validate(f"{where}.constraints[{i}]")
 
@@ -130,7 +134,7 @@ def cost_params(robot: RobotModel, config: CostConfig, device: str = "cpu") -> k
     p.p_weight = arr(np.concatenate([np.full(n, config.terminal_weight), np.full(n, config.terminal_weight_qd)]))
     p.p_cross = arr(np.full(n, config.terminal_weight_cross))
     p.q_min, p.q_max = arr(finite(robot.joint_range[:, 0], -big)), arr(finite(robot.joint_range[:, 1]))
-    p.qd_max, p.tau_max = arr(finite(robot.velocity_limit)), arr(finite(robot.torque_limit))
+    p.qd_max, p.tau_max = arr(finite(robot.velocity_limit)), arr(finite(robot.torque_limit * config.torque_share))
     p.c_q, p.c_qd, p.c_tau = (arr(config.per_joint(name, n)) for name in ("c_q", "c_qd", "c_tau"))
     p.rho, p.w_bar, p.alpha, p.mu, p.terminal_mu = (
         wp.float64(v) for v in (config.rho, config.w_bar, config.alpha, config.mu, config.terminal_mu))
@@ -290,7 +294,8 @@ def check_feasible(robot: RobotModel, config: CostConfig, horizon: int) -> None:
         if np.isfinite(hi - lo) and 2 * c_q[j] * margin >= hi - lo:
             raise ConfigError(f"infeasible limits: joint {j}'s position range {hi - lo:.3g} rad is used up by the "
                               f"tightening 2 c_q w_bar (1 - rho^N)/(1 - rho) = {2 * c_q[j] * margin:.3g} rad")
-        for name, limit, c in (("speed", robot.velocity_limit[j], c_qd[j]), ("torque", robot.torque_limit[j], c_tau[j])):
+        for name, limit, c in (("speed", robot.velocity_limit[j], c_qd[j]),
+                               ("torque", robot.torque_limit[j] * config.torque_share, c_tau[j])):
             if np.isfinite(limit) and c * margin >= limit:
                 raise ConfigError(f"infeasible limits: joint {j}'s {name} limit {limit:.3g} is used up by the "
                                   f"tightening c w_bar (1 - rho^N)/(1 - rho) = {c * margin:.3g}")

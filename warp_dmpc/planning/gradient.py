@@ -88,7 +88,7 @@ class GradientMPC:
         self._multiplier = self.cost.multiplier.numpy()  # views: the multipliers live in the kernel's arrays
         self._terminal_multiplier = self.cost.terminal_multiplier.numpy()
         self._cost_inputs = self.cost.views()
-        self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, 1e9)
+        self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit * cost.torque_share, 1e9)
         self._eps = 1e-6
         self.reset(robot.home_q)
 

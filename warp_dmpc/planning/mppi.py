@@ -79,7 +79,7 @@ class MPPI:
         self.cost = RolloutCost(robot, cost, K, N)
         self._setpoint_lo, self._setpoint_hi = setpoint_bounds(robot, cost)
         self.plan_cost = RolloutCost(robot, cost, 1, N)
-        self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit, 1e9)
+        self.limit = np.where(np.isfinite(robot.torque_limit), robot.torque_limit * cost.torque_share, 1e9)
         self.net = net  # the learned f_hat the rollouts use (for the feedforward guess), or None
         self.sigma = np.zeros(n)  # per joint, set at every solve from the inertia
         # Preallocated per-replan buffers.
