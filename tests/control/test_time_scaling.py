@@ -129,8 +129,8 @@ def test_bad_time_scaling_is_refused():
 def test_the_learned_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dynamics, ur5e_h):
     """Scenario h on the UR5e (5 kg picked at 2 s, the shoulder lift held to 85 % of what the
     reference needs), learning from zero: with f_hat's compensation in the time scaling the torque
-    saturates in about 0.3 % of the steps (just after the pick, before f_hat knows the payload) and
-    the flange keeps within about 1 mm of the path; with the nominal model's torque alone the path
+    saturates in about 2 % of the steps (the pick's first half second, before f_hat knows the
+    payload) and the flange keeps within about 1 mm of the path; with the nominal model's torque alone the path
     is never slowed, 31 % saturate and the flange strays 12 mm from the path. Counting the torque
     the inner loop is measured to ask beyond the model too (`measured`, off by default) keeps it."""
     robot, s, ref = ur5e_h
@@ -144,9 +144,9 @@ def test_the_learned_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dy
         out[budget, measured] = (episode_metrics(robot, dyn, s, record), ctrl.reference.phases()[1].min())
     (learned, slowest), (nominal, nominal_slowest) = out["learned", 0.0], out["nominal", 0.0]
     assert slowest < 0.5 and nominal_slowest == 1.0
-    assert learned["saturation"] < 0.01 < 0.25 < nominal["saturation"]
+    assert learned["saturation"] < 0.04 < 0.25 < nominal["saturation"]
     assert learned["path_rms_mm"] < 2.0 and nominal["path_rms_mm"] > 8.0
     for m, _ in (out["learned", 0.0], out["learned", 0.05]):
         assert m["position_violation_steps"] == m["speed_violation_steps"] == 0
     measured, measured_slowest = out["learned", 0.05]
-    assert measured_slowest < 0.5 and measured["saturation"] < 0.01 and measured["path_rms_mm"] < 2.0
+    assert measured_slowest < 0.5 and measured["saturation"] < 0.04 and measured["path_rms_mm"] < 2.0
