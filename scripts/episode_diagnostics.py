@@ -13,10 +13,14 @@ randomisation and controller), in this process with the planner inline, so it ne
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
 import numpy as np
 
+from warp_dmpc.control.cascade import CascadeController
+from warp_dmpc.control.time_scaling import holding_torque
 from warp_dmpc.jobs.evaluate import NO_PRIOR, EvaluateConfig, episode_seed, evaluation_context
+from warp_dmpc.nets.fhat import network_forward
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
 from warp_dmpc.sim.scenarios import Randomization
 
@@ -48,6 +52,16 @@ def main() -> None:
         return out
 
     inner.track = recording_track
+    holding = []  # a cascade's: the time scaling's torque of the path held still there, g + o (f_hat's compensation)
+    step = ctrl.step
+
+    def recording_step(k, q, qd):
+        out = step(k, q, qd)
+        if isinstance(ctrl, CascadeController):
+            holding.append(holding_torque(ctrl.dyn, ctrl.reference, k, partial(network_forward, inner.net)))
+        return out
+
+    ctrl.step = recording_step
     rec = run_episode(c.robot, c.dyn, c.reference(nominal), EpisodeSpec(scenario, seed, c.period, c.configs[name]),
                       controller=ctrl)
     robot = scenario.controlled_robot(c.robot)
@@ -67,6 +81,13 @@ def main() -> None:
             print(f"from 0.5 s after the pick, the command beyond its limit: median {np.median(beyond):.2f}, "
                   f"max {beyond.max():.2f} N m; the torque's step-to-step standard deviation there "
                   f"{np.std(np.diff(tau[t >= pick + 0.5], axis=0), axis=0).round(2).tolist()} N m")
+        if holding:
+            j = int(np.argmax(saturated.sum(0)))
+            held = np.abs(np.array(holding)[: len(t), j])[t >= pick + 0.5]
+            margin = ctrl.config.time_scaling.margin
+            print(f"joint {j}'s torque held still on the path (the time scaling's g + o), from 0.5 s after the pick: "
+                  f"over {1 - margin:.0%} of its limit in {np.mean(held > (1 - margin) * robot.torque_limit[j]):.1%} "
+                  f"of the steps, over the limit in {np.mean(held > robot.torque_limit[j]):.1%}")
     over = np.abs(rec["qd"]) > robot.velocity_limit + 1e-9
     if over.any():
         first = int(np.flatnonzero(over.any(1))[0])

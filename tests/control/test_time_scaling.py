@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from warp_dmpc.control.registry import preset
-from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_torque, rate_bounds
+from warp_dmpc.control.time_scaling import TimeScalingConfig, holding_torque, next_rate, path_torque, rate_bounds
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
@@ -95,7 +95,7 @@ def test_the_rate_bound_is_where_the_arms_inverse_dynamics_meets_the_limit(cpu_d
 def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_dynamics, ur5e_h):
     """Where the rate is steady, the torque path_torque says the retimed path needs at a step is
     the Warp inverse dynamics of the reference's own sample there (q, sigma q', sigma^2 q''), with
-    the compensation -M f_hat of f_hat at (q, sigma q')."""
+    the compensation -M f_hat of f_hat at (q, sigma q'); holding_torque is its part at rest."""
     robot, s, ref = ur5e_h
     dyn = controlled_dynamics(cpu_dynamics["ur5e"], s)
     slow = ref.retimed(1000, 1.0, 0.6, 100)
@@ -110,6 +110,12 @@ def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_d
     np.testing.assert_allclose(path_torque(dyn, slow, k, learned), want, atol=1e-3 * np.abs(want).max())
     np.testing.assert_allclose(path_torque(dyn, slow, k), dyn.inverse_dynamics(slow.q[k][None], slow.qd[k][None],
                                                                                slow.qdd[k][None])[0], rtol=1e-3, atol=1e-6)
+    # what no rate removes: holding the path still there, gravity and the compensation at (q, sigma q')
+    rest = np.zeros((1, robot.n))
+    gravity = dyn.inverse_dynamics(slow.q[k][None], rest, rest)[0]
+    np.testing.assert_allclose(holding_torque(dyn, slow, k), gravity, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(holding_torque(dyn, slow, k, learned), gravity - dyn.mass_matrix(slow.q[k][None])[0]
+                               @ learned(x)[0], atol=1e-3 * np.abs(want).max())
 
 
 def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots):

@@ -81,6 +81,16 @@ def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=
     return (hold + rate[step] * d1 + rate[step] ** 2 * d2)[0]
 
 
+def holding_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None) -> np.ndarray:
+    """[n] the part of `path_torque` no rate removes: the torque of holding the path still at control
+    step `step` (gravity, with f_hat's compensation when `learned`, evaluated at the rate there).
+    Where it passes a limit less the margin, slowing cannot keep the budget."""
+    phase, rate = reference.phases()
+    step = min(step, len(reference.t) - 1)
+    src = reference.source if reference.source is not None else reference
+    return _torque_terms(dyn, src, np.array([phase[step]]), float(rate[step]), learned)[0][0]
+
+
 def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate: float, config: TimeScalingConfig,
                 learned=None, offset=None) -> tuple[np.ndarray, np.ndarray]:
     """(along-path times [S], the largest rate [S] at each) of the source path ahead of `phase` (s
