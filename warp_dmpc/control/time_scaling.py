@@ -29,11 +29,12 @@ class TimeScalingConfig:
     margin: float = 0.2  # share of each torque limit kept for the inner loop's feedback and f_hat's chatter
     rate: float = 1.0  # 1/s, the most |d sigma / dt| down: a change of speed along the path costs sigma' M q_s'
     # of torque (about 10 N m on the UR5e's shoulder at 1/s on scenario h's eight). Faster and with a wider
-    # margin h saturates less, but the path is slowed where the arm has the torque: diagnostic runs with dmpc
-    # train's checkpoint (not committed runs), the share of h's steps saturated and the Panda's e (whose arm
-    # has the torque: 0.03 % saturated at the nominal budget) RMS by the time, 0.2 and 1/s: UR5e 4.3-5.7 %,
-    # Panda 20-23 %, e 0.1 mm; 0.2 and 3/s: 3.5-3.6 %, 12-13 %, e 2.7 mm; 0.3 and 3/s: 1.1-2.5 %, 4.8-6.8 %,
-    # e 43 mm (a committed run of that setting, since replaced); 0.25 and 3/s, e 13 mm
+    # margin h saturates less, but the path is slowed where the arm has the torque. With dmpc train's
+    # checkpoint, the share of h's steps saturated (UR5e, Panda) and the Panda's e (whose arm has the torque:
+    # 0.03 % saturated at the nominal budget) RMS by the time where no limit binds: 0.2 and 1/s (the
+    # committed docs/results/deep_value run): 4.3-6.5 %, 18-29 %, e 0.13 mm; 0.3 and 3/s (a committed run,
+    # since replaced): 1.1-2.5 %, 4.8-6.8 %, e 43 mm; diagnostic runs, 0.2 and 3/s: 3.5-3.6 %, 12-13 %,
+    # e 2.7 mm; 0.25 and 3/s, e 13 mm
     rise: float = 1.0  # 1/s, the most d sigma / dt back up
     lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead
     stride: float = 0.02  # s along the path between the samples checked
