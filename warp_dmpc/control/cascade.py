@@ -353,8 +353,8 @@ class CascadeController:
         if self._learned_budget:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1
-        if self._learned_scaling and self.inner.command is not None:
-            self._command_sum += self.inner.command
+        if self._learned_scaling and self.config.time_scaling.measured > 0.0 and self.inner.command is not None:
+            self._command_sum += self.inner.command  # (only `measured` reads it)
             self._command_steps += 1
         return out
 

@@ -72,24 +72,31 @@ def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rat
     return (rest if learned is None else tau[3 * S:]), d1, (full - rest) - d1
 
 
+def _source(reference: JointReference) -> JointReference:
+    """The path as it was made, which a retimed reference passes at its rate."""
+    return reference.source if reference.source is not None else reference
+
+
+def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=None):
+    """(hold, d1, d2) [n] of `_torque_terms` at control step `step` of `reference`, and its rate there."""
+    phase, rate = reference.phases()
+    step = min(step, len(reference.t) - 1)
+    hold, d1, d2 = _torque_terms(dyn, _source(reference), np.array([phase[step]]), float(rate[step]), learned)
+    return hold[0], d1[0], d2[0], rate[step]
+
+
 def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None) -> np.ndarray:
     """[n] the torque this model says the path needs at control step `step` of `reference`, at its
     phase and rate there (learned: as `rate_bounds`)."""
-    phase, rate = reference.phases()
-    step = min(step, len(reference.t) - 1)
-    src = reference.source if reference.source is not None else reference
-    hold, d1, d2 = _torque_terms(dyn, src, np.array([phase[step]]), float(rate[step]), learned)
-    return (hold + rate[step] * d1 + rate[step] ** 2 * d2)[0]
+    hold, d1, d2, rate = _terms_now(dyn, reference, step, learned)
+    return hold + rate * d1 + rate ** 2 * d2
 
 
 def holding_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None) -> np.ndarray:
     """[n] the part of `path_torque` no rate removes: the torque of holding the path still at control
     step `step` (gravity, with f_hat's compensation when `learned`, evaluated at the rate there).
     Where it passes a limit less the margin, slowing cannot keep the budget."""
-    phase, rate = reference.phases()
-    step = min(step, len(reference.t) - 1)
-    src = reference.source if reference.source is not None else reference
-    return _torque_terms(dyn, src, np.array([phase[step]]), float(rate[step]), learned)[0][0]
+    return _terms_now(dyn, reference, step, learned)[0]
 
 
 def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate: float, config: TimeScalingConfig,
@@ -98,9 +105,8 @@ def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate:
     along it) whose torque keeps the limits less the margin, with the inner loop's f_hat
     compensation -M f_hat when `learned` (f_hat of states [S, 2n], evaluated on the path ahead passed
     at `rate`) is given, else the nominal model's torque alone; `offset` [n]: a torque held ahead."""
-    src = reference.source if reference.source is not None else reference
     ahead = np.arange(0.0, config.lookahead + 1e-9, config.stride)
-    hold, d1, d2 = _torque_terms(dyn, src, phase + ahead, rate, learned)
+    hold, d1, d2 = _torque_terms(dyn, _source(reference), phase + ahead, rate, learned)
     S = len(ahead)
     if offset is not None:
         hold = hold + offset
