@@ -13,15 +13,17 @@ randomisation and controller), in this process with the planner inline, so it ne
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
 
-from warp_dmpc.control.cascade import CascadeController
+from warp_dmpc.control.cascade import TORQUE_BUDGETS, CascadeController
 from warp_dmpc.control.time_scaling import holding_torque
 from warp_dmpc.jobs.evaluate import NO_PRIOR, EvaluateConfig, episode_seed, evaluation_context
 from warp_dmpc.nets.fhat import network_forward
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
+from warp_dmpc.sim.metrics import episode_metrics
 from warp_dmpc.sim.scenarios import Randomization
 
 
@@ -32,6 +34,8 @@ def main() -> None:
     ap.add_argument("trial", type=int)
     ap.add_argument("controller")
     ap.add_argument("--no-value", action="store_true", help="the 30-stage plan, as `dmpc evaluate --no-value`")
+    ap.add_argument("--budget", choices=TORQUE_BUDGETS, help="a cascade's torque_budget instead of its own")
+    ap.add_argument("--headroom", type=float, help="the inner loop's compensation_headroom instead of its own")
     a = ap.parse_args()
     config = EvaluateConfig(robot=a.robot, scenarios=a.scenario, value=not a.no_value,
                             controllers="computed-torque,adaptive,deep-mpc")
@@ -40,7 +44,11 @@ def main() -> None:
     seed = episode_seed(config.seed, a.trial, nominal.name)
     scenario = nominal if a.trial == 0 else Randomization().apply(nominal, np.random.default_rng(seed))
     name = a.controller
-    ctrl = scenario_controller(c.dyn, c.configs[name], scenario, c.period, seed, fhat=None if name == NO_PRIOR else c.net,
+    chosen = c.configs[name] if a.budget is None else replace(c.configs[name], torque_budget=a.budget)
+    if a.headroom is not None:  # (a cascade's inner loop, or the inversion itself)
+        inner_config = replace(getattr(chosen, "inner", chosen), compensation_headroom=a.headroom)
+        chosen = replace(chosen, inner=inner_config) if hasattr(chosen, "inner") else inner_config
+    ctrl = scenario_controller(c.dyn, chosen, scenario, c.period, seed, fhat=None if name == NO_PRIOR else c.net,
                                value_term=c.values.get(name), asynchronous=False)
     inner = getattr(ctrl, "inner", ctrl)
     commands = []  # the torque the inversion asked for at each step, before the limits
@@ -58,13 +66,19 @@ def main() -> None:
     def recording_step(k, q, qd):
         out = step(k, q, qd)
         if isinstance(ctrl, CascadeController):
-            holding.append(holding_torque(ctrl.dyn, ctrl.reference, k, partial(network_forward, inner.net)))
+            learned, payload = ctrl.budget_model()
+            if learned is None and payload is None:  # (the nominal budget: what f_hat's compensation would add)
+                learned = partial(network_forward, inner.net)
+            holding.append(holding_torque(ctrl.dyn, ctrl.reference, k, learned, payload))
         return out
 
     ctrl.step = recording_step
     rec = run_episode(c.robot, c.dyn, c.reference(nominal), EpisodeSpec(scenario, seed, c.period, c.configs[name]),
                       controller=ctrl)
     robot = scenario.controlled_robot(c.robot)
+    m = episode_metrics(c.robot, c.dyn, scenario, rec)
+    print(f"final-window RMS {m['final_rms_mm']:.4g} mm, RMS from the path {m['path_rms_mm']:.4g} mm, saturated "
+          f"{100 * m['saturation']:.3g} % of the steps, worst recovery {m['worst_recovery_s']:.3g} s")
     t, tau, command = rec["t"], rec["tau"], np.array(commands)[: len(rec["t"])]
     saturated = np.abs(tau) >= robot.torque_limit - 1e-9
     print(f"{a.robot} {a.scenario} trial {a.trial} {name}: {saturated.any(1).sum()} of {len(t)} steps saturated, "
@@ -98,6 +112,9 @@ def main() -> None:
               f"{(np.abs(rec['qd']) - robot.velocity_limit).max():.3f} rad/s")
     _, rate = ctrl.reference.phases()
     print(f"the path's rate: min {rate[: len(t)].min():.3f}, mean {rate[: len(t)].mean():.3f}")
+    if isinstance(ctrl, CascadeController) and np.isfinite(ctrl.stats.payload_mass):
+        print(f"the payload the torque budget identified at the end: {ctrl.stats.payload_mass:.3f} kg "
+              f"(the plant's: {rec['payload_mass'][-1]:.3f} kg)")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Time scaling of the reference where its torque passes a budget (control/time_scaling.py): the
 retimed reference is the same path at the rate given, the rate bound is where the arm's own
-inverse dynamics meets the limit, and on scenario h the learned budget slows the path so that the
-torque the inner loop applies (its f_hat compensation of the payload included) keeps the budget."""
+inverse dynamics meets the limit (with a payload's torque, as dynamics/payload.py gives it), and on
+scenario h the payload budget slows the path so that the torque the inner loop applies (its f_hat
+compensation of the payload included) keeps the budget."""
 
 from dataclasses import replace
 
@@ -11,6 +12,7 @@ import pytest
 from warp_dmpc.control.registry import preset
 from warp_dmpc.control.time_scaling import TimeScalingConfig, holding_torque, next_rate, path_torque, rate_bounds
 from warp_dmpc.core.config import ConfigError
+from warp_dmpc.dynamics.payload import payload_torque
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
 from warp_dmpc.sim.paths import joint_reference
@@ -95,7 +97,8 @@ def test_the_rate_bound_is_where_the_arms_inverse_dynamics_meets_the_limit(cpu_d
 def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_dynamics, ur5e_h):
     """Where the rate is steady, the torque path_torque says the retimed path needs at a step is
     the Warp inverse dynamics of the reference's own sample there (q, sigma q', sigma^2 q''), with
-    the compensation -M f_hat of f_hat at (q, sigma q'); holding_torque is its part at rest."""
+    the compensation -M f_hat of f_hat at (q, sigma q') or a payload's torque; holding_torque is its
+    part at rest."""
     robot, s, ref = ur5e_h
     dyn = controlled_dynamics(cpu_dynamics["ur5e"], s)
     slow = ref.retimed(1000, 1.0, 0.6, 100)
@@ -116,6 +119,14 @@ def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_d
     np.testing.assert_allclose(holding_torque(dyn, slow, k), gravity, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(holding_torque(dyn, slow, k, learned), gravity - dyn.mass_matrix(slow.q[k][None])[0]
                                @ learned(x)[0], atol=1e-3 * np.abs(want).max())
+    # a payload on the flange: its torque at the retimed motion, and its weight alone held still
+    theta = np.array([5.0, 0.0, 0.0, 0.25])
+    carried = payload_torque(dyn, theta, slow.q[k], slow.qd[k], slow.qdd[k])[0]
+    np.testing.assert_allclose(path_torque(dyn, slow, k, payload=theta), path_torque(dyn, slow, k) + carried,
+                               atol=1e-3 * np.abs(carried).max())
+    np.testing.assert_allclose(holding_torque(dyn, slow, k, payload=theta),
+                               gravity + payload_torque(dyn, theta, slow.q[k], rest[0], rest[0])[0],
+                               rtol=1e-6, atol=1e-9)
 
 
 def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots):
@@ -132,27 +143,55 @@ def test_bad_time_scaling_is_refused():
             replace(preset("deep-mpc"), time_scaling=replace(TimeScalingConfig(), **bad)).validate()
 
 
-def test_the_learned_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dynamics, ur5e_h):
+def _episode(robot, dyn, s, budget, measured=0.0):
+    """(metrics, the rate at each step, the payload identified) of one deep-MPC episode learning from zero."""
+    config = replace(preset("deep-mpc"), torque_budget=budget)
+    config = replace(config, time_scaling=replace(config.time_scaling, measured=measured))
+    ctrl = scenario_controller(dyn, config, s, robot.timestep, 0)
+    ref = joint_reference(robot, s.path, s.duration, robot.timestep)
+    record = run_episode(robot, dyn, ref, EpisodeSpec(s, 0, robot.timestep, config), controller=ctrl)
+    rate = ctrl.reference.phases()[1][: len(record["t"])]
+    return episode_metrics(robot, dyn, s, record), rate, ctrl.summary()["payload_kg"]
+
+
+def test_the_payload_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dynamics, ur5e_h):
     """Scenario h on the UR5e (5 kg picked at 2 s, the shoulder lift held to 85 % of what the
-    reference needs), learning from zero: with f_hat's compensation in the time scaling the torque
-    saturates in about 2 % of the steps (the pick's first half second, before f_hat knows the
-    payload) and the flange keeps within about 1 mm of the path; with the nominal model's torque alone the path
-    is never slowed, 31 % saturate and the flange strays 12 mm from the path. Counting the torque
-    the inner loop is measured to ask beyond the model too (`measured`, off by default) keeps it."""
-    robot, s, ref = ur5e_h
+    reference needs), learning from zero. With the payload the inner loop's f_hat compensation is
+    seen to carry (identified within 2 % of the plant's 5 kg) in the time scaling, the torque
+    saturates in 2.4 % of the steps (mostly in the pick's first 0.25 s, before f_hat knows the
+    payload) and the flange keeps within 1.2 mm of the path; with f_hat itself on the path
+    (`learned`) 2.9 %; with the nominal model's torque alone the path is never slowed, 32 % saturate
+    and the flange strays 14 mm from the path. Counting the torque the inner loop is measured to ask
+    beyond the model too (`measured`, off by default) keeps it (2.1 %)."""
+    robot, s, _ = ur5e_h
     dyn = cpu_dynamics["ur5e"]
-    out = {}
-    for budget, measured in (("learned", 0.0), ("nominal", 0.0), ("learned", 0.05)):
-        config = replace(preset("deep-mpc"), torque_budget=budget)
-        config = replace(config, time_scaling=replace(config.time_scaling, measured=measured))
-        ctrl = scenario_controller(dyn, config, s, robot.timestep, 0)
-        record = run_episode(robot, dyn, ref, EpisodeSpec(s, 0, robot.timestep, config), controller=ctrl)
-        out[budget, measured] = (episode_metrics(robot, dyn, s, record), ctrl.reference.phases()[1].min())
-    (learned, slowest), (nominal, nominal_slowest) = out["learned", 0.0], out["nominal", 0.0]
-    assert slowest < 0.5 and nominal_slowest == 1.0
-    assert learned["saturation"] < 0.04 < 0.25 < nominal["saturation"]
-    assert learned["path_rms_mm"] < 2.0 and nominal["path_rms_mm"] > 8.0
-    for m, _ in (out["learned", 0.0], out["learned", 0.05]):
+    payload, rate, kg = _episode(robot, dyn, s, "payload")
+    learned, _, learned_kg = _episode(robot, dyn, s, "learned")
+    nominal, nominal_rate, _ = _episode(robot, dyn, s, "nominal")
+    measured, measured_rate, _ = _episode(robot, dyn, s, "payload", 0.05)
+    assert kg == pytest.approx(5.0, rel=0.02) and np.isnan(learned_kg)
+    assert rate.min() < 0.5 and nominal_rate.min() == 1.0
+    assert payload["saturation"] < 0.03 < 0.25 < nominal["saturation"]
+    assert payload["saturation"] <= learned["saturation"]
+    assert payload["path_rms_mm"] < 2.0 and nominal["path_rms_mm"] > 8.0
+    for m in (payload, learned, measured):
         assert m["position_violation_steps"] == m["speed_violation_steps"] == 0
-    measured, measured_slowest = out["learned", 0.05]
-    assert measured_slowest < 0.5 and measured["saturation"] < 0.04 and measured["path_rms_mm"] < 2.0
+    assert measured_rate.min() < 0.5 and measured["saturation"] < 0.03 and measured["path_rms_mm"] < 2.0
+
+
+def test_the_payload_budget_leaves_alone_a_path_the_arm_has_the_torque_for(cpu_dynamics, robots):
+    """Scenario e on the Panda (3 kg picked at the second via point, 20 N on wrist 1 from 1 s),
+    learning from zero: the payload identified (2.9 kg, its offset held within reach) never slows
+    the path, which the arm has the torque for (the nominal budget saturates no step), and it tracks
+    as the nominal budget does; f_hat itself on the path ahead (`learned`), evaluated at states it
+    was not fit on, slows it and ends 4x farther from the reference (0.025 against 0.0063 mm).
+    Unbounded, the fit put the pick's torque step in a centre of mass 63 m out and slowed to 0.74."""
+    robot, dyn = robots["panda"], cpu_dynamics["panda"]
+    s = load_scenarios("e", robot)[0]
+    payload, rate, kg = _episode(robot, dyn, s, "payload")
+    learned, learned_rate, _ = _episode(robot, dyn, s, "learned")
+    nominal, _, _ = _episode(robot, dyn, s, "nominal")
+    assert 2.5 < kg < 3.3 and nominal["saturation"] == 0.0
+    assert rate.min() == 1.0 and learned_rate.min() < 1.0
+    assert payload["final_rms_mm"] == pytest.approx(nominal["final_rms_mm"], rel=0.1)
+    assert learned["final_rms_mm"] > 2.0 * payload["final_rms_mm"]

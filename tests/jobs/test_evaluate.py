@@ -55,7 +55,7 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     # the nominal torque budget (the time scaling blind to f_hat's compensation), from the prior
     names = [r["controller"] for r in result["rows"]]
     assert names[-2:] == [ev.NO_PRIOR, ev.NOMINAL_BUDGET]
-    assert seen[-1].config.torque_budget == "nominal" and seen[0].config.torque_budget == "learned"
+    assert seen[-1].config.torque_budget == "nominal" and seen[0].config.torque_budget == "payload"
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), seen[-1].inner._initial_params))
     fresh = seen[names.index(ev.NO_PRIOR)].inner
     assert not all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), fresh._initial_params))

@@ -29,10 +29,11 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.plan_following import FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
-from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_torque
+from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_torque, source_path
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.dynamics.payload import PathRegressors, PayloadEstimator
 from warp_dmpc.nets.fhat import network_forward
 from warp_dmpc.planning.cost import CostConfig, cascade_cost, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
@@ -40,7 +41,7 @@ from warp_dmpc.planning.ilqr import GaussNewtonConfig
 from warp_dmpc.planning.mppi import MPPIConfig
 from warp_dmpc.planning.registry import PLANNERS, TORQUE_BOUND_PLANNERS, build_planner
 
-TORQUE_BUDGETS = ("learned", "nominal", "learned-bounds")
+TORQUE_BUDGETS = ("payload", "learned", "nominal", "learned-bounds")
 RETIME_STAGES = 4  # a retimed reference is computed this many horizons ahead (and retimed again half way)
 
 
@@ -71,12 +72,18 @@ class CascadeConfig:
     # nominal model, which the inner loop makes the plant follow (measured: the online-learned
     # f_hat is right only near the states it just saw; planning with it over 0.3 s tracked 2-8x
     # worse on scenarios a and b and diverged on d-f; see docs/results/mpc)
-    torque_budget: str = "learned"  # learned: the path is slowed (time_scaling) where the torque the inner loop
-    # will apply passes a limit, its f_hat compensation -M f_hat (the payload it picked) evaluated on the path
-    # ahead. Measured on scenario h with dmpc train's checkpoint (README, V_hat in the cascade): saturation
-    # 28-44 -> 4.3-6.5 % (UR5e) and 67-68 -> 14-29 % (Panda), the flange 8.4-23.8 -> 0.76-2.7 and 19-20 ->
-    # 0.40-2.3 mm from the path; on the Panda's i it cost one episode of 4 its speed limit. nominal: the
-    # nominal model's torque alone (the inner loop saturates where its compensation asks for more).
+    torque_budget: str = "payload"  # payload: the path is slowed (time_scaling) where the torque the inner loop
+    # will apply passes a limit, with the payload its f_hat compensation -M f_hat is seen to carry: (m, m c)
+    # identified by least squares over the last 0.3 s (dynamics/payload.py), whose torque on the path ahead
+    # scales with the rate as the arm's own (its gravity stays, its inertia goes with sigma^2). learned: f_hat
+    # itself evaluated on the path ahead at (q, sigma q'): on a periodic path f_hat has learned the payload's
+    # inertial torque as a function of the state, which then does not fall with sigma, so holding the path
+    # still looked dearer than it is (on the Panda's h over 80 % of the budget in 14 % of the steps, none with
+    # the payload) and the path was slowed where the arm had the torque (the Panda's e 0.083 mm against the
+    # inversion alone's 0.017). In the nominal episodes with dmpc train's checkpoint (diagnostic runs,
+    # scripts/episode_diagnostics.py): h saturated 4.3 -> 2.9 % (UR5e) and 20 -> 7.6 % (Panda), e 0.017 mm, and
+    # the Panda's i trial 3 kept its speed limit (101 steps past it with learned). nominal: the nominal
+    # model's torque alone (the inner loop saturates where its compensation asks for more).
     # learned-bounds: as learned, and the plan's torque bounds shifted by the compensation (its mean over
     # the last stage, held over the horizon): that held mean chatters with the sign law, and in one
     # diagnostic episode on h (UR5e, from zero) the plans left their constraints and the arm the path
@@ -139,6 +146,7 @@ class CascadeStats:
     # inner loop let the arm stray from the plan it followed (what the tightening's rho and w_bar bound)
     resets: int = 0  # replans from the measurement because it left the tube
     faults: int = 0  # solves that stopped on a non-finite value (the previous plan went on)
+    payload_mass: float = float("nan")  # kg, the payload the "payload" torque budget identified last
 
     def summary(self) -> dict[str, float]:
         s = np.asarray(self.solve_seconds)
@@ -161,6 +169,7 @@ class CascadeStats:
             "tube_max": float(np.max(self.tube)) if self.tube else float("nan"),
             "tube_resets": self.resets,
             "solver_faults": self.faults,
+            "payload_kg": self.payload_mass,
         }
 
 
@@ -183,7 +192,9 @@ class CascadeController:
         self.stats = CascadeStats()
         # f_hat's compensation in the budget: with an inner loop that learns, on a plan without f_hat in its
         # model; in the plan's own torque bounds only on a planner with hard ones
-        self._learned_scaling = config.torque_budget != "nominal" and net is None and config.inner.adapt
+        adapts = net is None and config.inner.adapt
+        self._learned_scaling = config.torque_budget in ("learned", "learned-bounds") and adapts
+        self._payload = PayloadEstimator(dyn) if config.torque_budget == "payload" and adapts else None
         self._learned_budget = (config.torque_budget == "learned-bounds" and self._learned_scaling
                                 and config.planner in TORQUE_BOUND_PLANNERS)
 
@@ -217,6 +228,12 @@ class CascadeController:
         self._f_hat_sum, self._f_hat_steps = np.zeros(self.n), 0  # the inner loop's f_hat since the last replan
         self._command_sum, self._command_steps = np.zeros(self.n), 0  # the inner loop's torque since then
         self._unexplained = np.zeros(self.n)  # the low-passed torque it asked beyond the time scaling's model
+        self._seen = np.zeros(4 * self.n)  # sums since the last retiming of q, qd, qdd_d and f_hat: the payload's data
+        self._seen_steps = 0
+        self._regressors = None  # the payload's regressors on the path (not on the reference: it is pickled
+        if self._payload is not None:  # for a planner process)
+            self._payload.reset()
+            self._regressors = PathRegressors(self.dyn, source_path(self.reference))
 
     def _tube_distance(self, d: np.ndarray) -> float:
         return float(p_norm(d, terminal_metric(self.config.cost)))
@@ -263,20 +280,44 @@ class CascadeController:
         ts = self.config.time_scaling
         if not ts.enabled:
             return None
-        learned = partial(network_forward, self.inner.net) if self._learned_scaling else None  # f_hat on the path ahead
+        self._identified_payload()
+        learned, payload = self.budget_model()
         offset = None
-        if ts.measured > 0.0 and self._learned_scaling and self._command_steps:  # what the model misses now
+        if self._counts_command and self._command_steps:  # what the model misses now
             # (the stage's mean: the sign law's chatter averages out), held ahead
-            missed = self._command_sum / self._command_steps - path_torque(self.dyn, self.reference, step, learned)
+            missed = (self._command_sum / self._command_steps
+                      - path_torque(self.dyn, self.reference, step, learned, payload))
             self._unexplained += self.config.dt_mpc / (ts.measured + self.config.dt_mpc) * (missed - self._unexplained)
             self._command_sum[:], self._command_steps = 0.0, 0
             offset = self._unexplained
-        now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned, offset)
+        now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned, offset, payload,
+                              self._regressors)
         span = RETIME_STAGES * (self.config.horizon + 1) * self.hold  # what a plan reads, with room for faults
         until = self.reference.valid_until
         if rate == now and (until is None or step + span // 2 < until):
             return None
         return now, rate, span
+
+    def budget_model(self):
+        """(learned, payload): what the time scaling adds to the nominal model's torque now (its `learned`
+        f_hat on the path and `payload` theta; None where the torque budget does not count it)."""
+        learned = partial(network_forward, self.inner.net) if self._learned_scaling else None
+        return learned, (None if self._payload is None else self._payload.theta)
+
+    @property
+    def _counts_command(self) -> bool:
+        """Whether the inner loop's torque is summed for the time scaling's `measured` part."""
+        return (self._learned_scaling or self._payload is not None) and self.config.time_scaling.measured > 0.0
+
+    def _identified_payload(self) -> None:
+        """theta = (m, m c) of the payload the inner loop's f_hat compensation is seen to carry, updated with
+        the means since the last call (the sign law's chatter averages out over a stage)."""
+        if self._payload is not None and self._seen_steps:
+            q, qd, qdd, f_hat = np.split(self._seen / self._seen_steps, 4)
+            torque = -self.dyn.mass_matrix(q[None])[0] @ f_hat  # what the inner loop adds for f_hat
+            self._payload.update(q, qd, qdd, torque, self._seen_steps * self.dt)
+            self._seen[:], self._seen_steps = 0.0, 0
+            self.stats.payload_mass = self._payload.mass
 
     def _follow_retime(self, request: PlanRequest) -> None:
         """This controller's reference retimed as `request` asks the planner to retime its own."""
@@ -349,11 +390,15 @@ class CascadeController:
     def _track(self, k: int, q, qd, on_plan: bool) -> tuple[np.ndarray, StepInfo]:
         """The inversion's torque towards x_d at step k, or the reference's point; f_hat's
         compensation summed for the learned torque budget."""
-        out = self.inner.track(q, qd, *(self._desired(k) if on_plan else reference_at(self.reference, k)))
+        desired = self._desired(k) if on_plan else reference_at(self.reference, k)
+        out = self.inner.track(q, qd, *desired)
         if self._learned_budget:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1
-        if self._learned_scaling and self.config.time_scaling.measured > 0.0 and self.inner.command is not None:
+        if self._payload is not None:
+            self._seen += np.concatenate([q, qd, desired[2], self.inner.f_hat])
+            self._seen_steps += 1
+        if self._counts_command and self.inner.command is not None:
             self._command_sum += self.inner.command  # (only `measured` reads it)
             self._command_steps += 1
         return out

@@ -4,8 +4,9 @@ governor in the sense of time-optimal path parameterisation, Bobrow et al. 1985;
 Passed at a rate sigma = d phase / dt, a path q_s(phase) needs the torque
     tau(sigma) = g(q) + o + sigma D q_s' + sigma^2 (M(q) q_s'' + c(q, q_s')) + sigma' M(q) q_s'
 (D the joints' damping, o the torque the inner loop adds for f_hat: the learned part of the budget,
-the payload it picked; optionally also the torque the inner loop is measured to ask beyond all that,
-low-passed and held ahead: `measured`). At sigma' = 0 the largest rate that keeps every limit at
+the payload it picked, either f_hat itself evaluated on the path or the payload identified from it,
+whose torque scales with sigma as the arm's own (dynamics/payload.py); optionally also the torque
+the inner loop is measured to ask beyond all that, low-passed and held ahead: `measured`). At sigma' = 0 the largest rate that keeps every limit at
 each sample of the path ahead is found by bisection on that quadratic. The rate now may be at
 most what still lets it come down to every such bound ahead at |sigma'| <= `rate`: the
 maximum-velocity curve's backward pass, on a lookahead window. The tracking MPC then follows a
@@ -21,6 +22,7 @@ import numpy as np
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
+from warp_dmpc.dynamics.payload import PathRegressors
 
 
 @dataclass(frozen=True)
@@ -55,10 +57,13 @@ class TimeScalingConfig:
             raise ConfigError(f"{where}.floor: expected a rate in (0, 1], got {self.floor}")
 
 
-def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rate: float, learned=None):
+def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rate: float, learned=None,
+                  payload=None, regressors: PathRegressors | None = None):
     """(hold, d1, d2) [S, n] of tau(sigma) = hold + sigma d1 + sigma^2 d2 at the source path's
     `phases` (s along it): d1 the joints' damping, d2 inertia and Coriolis, hold gravity with f_hat's
-    compensation -M f_hat when `learned` (f_hat of states [S, 2n], on the path passed at `rate`)."""
+    compensation -M f_hat when `learned` (f_hat of states [S, 2n], on the path passed at `rate`);
+    `payload`: theta = (m, m c) of a payload on the flange, its torque in each term (`regressors`: the
+    source path's cached regressors, made here when not given for it)."""
     idx = np.clip(np.rint(phases / src.dt).astype(int), 0, len(src.t) - 1)
     q, qd, qdd = src.q[idx], src.qd[idx], src.qdd[idx]
     zeros = np.zeros_like(qd)
@@ -67,46 +72,54 @@ def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rat
         rows.append((q, zeros, -learned(np.concatenate([q, rate * qd], axis=1))))
     tau = dyn.inverse_dynamics(*(np.concatenate(a) for a in zip(*rows)))
     S = len(idx)
+    if payload is not None:  # (its regressor is quadratic in qd and linear in qdd, as the arm's own torque)
+        if regressors is None or regressors.path is not src:
+            regressors = PathRegressors(dyn, src)
+        y = regressors.at(idx, (1.0, 0.5, 0.0))  # [3, S, n, 4]
+        tau[: 3 * S] += (y @ np.asarray(payload, dtype=np.float64)).reshape(3 * S, -1)
     full, half, rest = tau[:S], tau[S: 2 * S], tau[2 * S: 3 * S]
     d1 = 4 * (half - rest) - (full - rest)
     return (rest if learned is None else tau[3 * S:]), d1, (full - rest) - d1
 
 
-def _source(reference: JointReference) -> JointReference:
+def source_path(reference: JointReference) -> JointReference:
     """The path as it was made, which a retimed reference passes at its rate."""
     return reference.source if reference.source is not None else reference
 
 
-def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=None):
+def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None):
     """(hold, d1, d2) [n] of `_torque_terms` at control step `step` of `reference`, and its rate there."""
     phase, rate = reference.phases()
     step = min(step, len(reference.t) - 1)
-    hold, d1, d2 = _torque_terms(dyn, _source(reference), np.array([phase[step]]), float(rate[step]), learned)
+    hold, d1, d2 = _torque_terms(dyn, source_path(reference), np.array([phase[step]]), float(rate[step]), learned,
+                                 payload)
     return hold[0], d1[0], d2[0], rate[step]
 
 
-def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None) -> np.ndarray:
+def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None) -> np.ndarray:
     """[n] the torque this model says the path needs at control step `step` of `reference`, at its
-    phase and rate there (learned: as `rate_bounds`)."""
-    hold, d1, d2, rate = _terms_now(dyn, reference, step, learned)
+    phase and rate there (learned, payload: as `rate_bounds`)."""
+    hold, d1, d2, rate = _terms_now(dyn, reference, step, learned, payload)
     return hold + rate * d1 + rate ** 2 * d2
 
 
-def holding_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None) -> np.ndarray:
+def holding_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None) -> np.ndarray:
     """[n] the part of `path_torque` no rate removes: the torque of holding the path still at control
     step `step` (gravity, with f_hat's compensation when `learned`, evaluated at the rate there).
     Where it passes a limit less the margin, slowing cannot keep the budget."""
-    return _terms_now(dyn, reference, step, learned)[0]
+    return _terms_now(dyn, reference, step, learned, payload)[0]
 
 
 def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate: float, config: TimeScalingConfig,
-                learned=None, offset=None) -> tuple[np.ndarray, np.ndarray]:
+                learned=None, offset=None, payload=None, regressors=None) -> tuple[np.ndarray, np.ndarray]:
     """(along-path times [S], the largest rate [S] at each) of the source path ahead of `phase` (s
     along it) whose torque keeps the limits less the margin, with the inner loop's f_hat
     compensation -M f_hat when `learned` (f_hat of states [S, 2n], evaluated on the path ahead passed
-    at `rate`) is given, else the nominal model's torque alone; `offset` [n]: a torque held ahead."""
+    at `rate`) is given, else the nominal model's torque alone; `offset` [n]: a torque held ahead;
+    `payload`: theta = (m, m c), a payload's torque on the path ahead (dynamics/payload.py), with the
+    source path's `regressors` when cached."""
     ahead = np.arange(0.0, config.lookahead + 1e-9, config.stride)
-    hold, d1, d2 = _torque_terms(dyn, _source(reference), phase + ahead, rate, learned)
+    hold, d1, d2 = _torque_terms(dyn, source_path(reference), phase + ahead, rate, learned, payload, regressors)
     S = len(ahead)
     if offset is not None:
         hold = hold + offset
@@ -130,14 +143,15 @@ def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate:
 
 
 def next_rate(dyn: ArmDynamics, reference: JointReference, step: int, dt_stage: float, config: TimeScalingConfig,
-              learned=None, offset=None) -> tuple[float, float]:
+              learned=None, offset=None, payload=None, regressors=None) -> tuple[float, float]:
     """(the rate at control step `step`, the rate one stage later) for `reference` retimed from
     `step`: towards the largest rate that can still come down to every bound ahead, by at most
-    `config.rate` dt_stage (learned, offset: as `rate_bounds`)."""
+    `config.rate` dt_stage (learned, offset, payload, regressors: as `rate_bounds`)."""
     phase, rate = reference.phases()
     step = min(step, len(reference.t) - 1)
     now = float(rate[step])
-    ahead, bound = rate_bounds(dyn, reference, float(phase[step]), now, config, learned, offset)
+    ahead, bound = rate_bounds(dyn, reference, float(phase[step]), now, config, learned, offset, payload,
+                               regressors)
     allowed = float(np.min(bound + config.rate * ahead))  # (reaching a sample takes at least its path time)
     return now, float(np.clip(min(allowed, 1.0), max(now - config.rate * dt_stage, config.floor),
                               now + config.rise * dt_stage))
