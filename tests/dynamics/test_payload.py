@@ -82,7 +82,8 @@ def test_the_estimate_recovers_a_payload_from_the_torque_it_needs(robots, cpu_dy
         est.reset()
         for k in range(2000, 2300, 10):
             est.update(ref.q[k], ref.qd[k], ref.qdd[k], -2.0 * np.eye(robot.n)[joint], 0.01)
-        assert est.mass > 0.01 and np.linalg.norm(est.theta[1:]) / est.mass == pytest.approx(0.2, rel=1e-6)
+        reach = np.linalg.norm(est.theta[1:]) / est.mass
+        assert est.mass > 0.01 and reach <= 0.2 and reach == pytest.approx(0.2, rel=1e-5)
     with pytest.raises(ConfigError, match="payload.window"):
         PayloadEstimateConfig(window=0.0).validate()
     with pytest.raises(ConfigError, match="payload.reach"):

@@ -26,9 +26,10 @@ _CHUNK = 256  # samples of a path whose regressors are computed together, when t
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b for [K, 3] rows (np.cross's axis handling costs more than the product on a few rows)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    """a x b over the last axis, broadcast (np.cross's axis handling costs more than the product on a few rows)."""
+    a, b = np.broadcast_arrays(a, b)
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def payload_regressor(dyn: ArmDynamics, q, qd, qdd) -> np.ndarray:
@@ -38,17 +39,15 @@ def payload_regressor(dyn: ArmDynamics, q, qd, qdd) -> np.ndarray:
     kin = dyn.kinematics(np.concatenate([q, q + _DT * qd, q - _DT * qd]))
     jac = kin.flange_jac[:K]
     jac_dot = (kin.flange_jac[K: 2 * K] - kin.flange_jac[2 * K:]) / (2 * _DT)
-    jv, jw = jac[:, :3], jac[:, 3:]
-    acc = np.einsum("kaj,kj->ka", jac, qdd) + np.einsum("kaj,kj->ka", jac_dot, qd)  # [K, 6] a_f and alpha
-    lin, alpha = acc[:, :3] - dyn.robot.gravity, acc[:, 3:]
-    omega = np.einsum("kaj,kj->ka", jw, qd)
+    acc = jac @ qdd[:, :, None] + jac_dot @ qd[:, :, None]  # [K, 6, 1] a_f and alpha
+    lin, alpha = acc[:, None, :3, 0] - dyn.robot.gravity, acc[:, None, 3:, 0]  # [K, 1, 3]
+    omega = (jac[:, 3:] @ qd[:, :, None])[:, None, :, 0]
     axes = kin.flange_rot[:K].transpose(0, 2, 1)  # [K, 3 axes, 3]
+    force = _cross(alpha, axes) + _cross(omega, _cross(omega, axes))  # [K, 3 axes, 3]
+    jv_t, jw_t = jac[:, :3].transpose(0, 2, 1), jac[:, 3:].transpose(0, 2, 1)  # [K, n, 3]
     y = np.empty((K, dyn.n, PARAMETERS))
-    y[:, :, 0] = np.einsum("kaj,ka->kj", jv, lin)
-    for i in range(3):
-        e = axes[:, i]
-        force = _cross(alpha, e) + _cross(omega, _cross(omega, e))
-        y[:, :, 1 + i] = np.einsum("kaj,ka->kj", jv, force) + np.einsum("kaj,ka->kj", jw, _cross(e, lin))
+    y[:, :, 0] = (jv_t @ lin.transpose(0, 2, 1))[:, :, 0]
+    y[:, :, 1:] = jv_t @ force.transpose(0, 2, 1) + jw_t @ _cross(axes, lin).transpose(0, 2, 1)
     return y
 
 
@@ -103,26 +102,37 @@ class PayloadEstimator:
 
     def _fit(self) -> np.ndarray:
         """The ridge least squares' theta with m >= 0 and |c| <= reach: where the offset passes it, the
-        fit whose offset is penalised by the multiplier mu that puts it on the bound (bisection on log mu;
-        as mu grows m c goes to 0, so the bound is met)."""
+        fit whose offset is penalised by the multiplier mu that puts it on the bound (regula falsi on log mu,
+        Illinois' variant; as mu grows m c goes to 0, so the bound is met)."""
         normal = self._normal + np.diag(self.config.regularisation * np.diag(self._normal) + 1e-12)
         offset = np.diag([0.0, 1.0, 1.0, 1.0]) * (np.trace(normal) + 1e-12)
 
         def solve(mu: float) -> np.ndarray:
             return np.linalg.solve(normal + mu * offset, self._moment)
 
-        def outside(theta: np.ndarray) -> bool:
-            return bool(np.linalg.norm(theta[1:]) > self.config.reach * max(theta[0], 0.0))
+        def excess(theta: np.ndarray) -> float:  # > 0 outside the reach
+            return float(np.linalg.norm(theta[1:]) - self.config.reach * max(theta[0], 0.0))
 
         theta = solve(0.0)
-        if outside(theta):
-            lo, hi = -12.0, 6.0  # log10 mu
-            if outside(solve(10.0 ** hi)):
-                return np.zeros(PARAMETERS)  # (no positive mass explains it)
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if outside(solve(10.0 ** mid)) else (lo, mid)
+        if excess(theta) > 0.0:
+            (lo, f_lo), hi = (-12.0, excess(solve(1e-12))), 6.0  # log10 mu: outside, inside
             theta = solve(10.0 ** hi)
+            f_hi = excess(theta)
+            if f_hi > 0.0:
+                return np.zeros(PARAMETERS)  # (no positive mass explains it)
+            side = 0
+            for _ in range(40):
+                mid = hi - f_hi * (hi - lo) / (f_hi - f_lo) if f_lo > 0.0 else 0.5 * (lo + hi)
+                trial = solve(10.0 ** mid)
+                f_mid = excess(trial)
+                if f_mid > 0.0:
+                    lo, f_lo = mid, f_mid
+                    f_hi, side = (0.5 * f_hi, 1) if side == 1 else (f_hi, 1)  # (Illinois: halve the end kept)
+                else:
+                    hi, f_hi, theta = mid, f_mid, trial
+                    f_lo, side = (0.5 * f_lo, -1) if side == -1 else (f_lo, -1)
+                if -f_hi <= 1e-7 * self.config.reach * theta[0] or hi - lo < 1e-9:
+                    break
         if theta[0] <= 0.0:  # no negative mass: the torque then holds no payload
             return np.zeros(PARAMETERS)
         return theta

@@ -148,10 +148,13 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
     if checkpoint is not None and "deep-mpc" in configs and configs["deep-mpc"].torque_budget != "nominal":
         configs[NOMINAL_BUDGET] = replace(configs["deep-mpc"], torque_budget="nominal")  # the ablation: the path
         # slowed for the nominal model's torque alone, not for f_hat's compensation
+    if checkpoint is not None and "deep-mpc" in configs and configs["deep-mpc"].torque_budget == "payload":
+        configs[LEARNED_BUDGET] = replace(configs["deep-mpc"], torque_budget="learned")  # the previous design
     if value is None or "deep-mpc" not in configs:
         return net, configs, {}
     configs[NO_VALUE] = configs["deep-mpc"]  # the ablation: the same planner and horizon without V_hat
-    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR, NOMINAL_BUDGET) if name in configs}
+    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR, NOMINAL_BUDGET, LEARNED_BUDGET)
+                          if name in configs}
 
 
 NO_TUBE = "deep-mpc, w_bar 0"
@@ -162,6 +165,7 @@ RUNTIME_KEYS = ("plan_latency_p50_ms", "plan_latency_p99_ms", "plan_latency_max_
 NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not from the checkpoint's f_hat
 NO_VALUE = "deep-mpc, no V_hat"  # the deep MPC's planner and horizon without the checkpoint's V_hat
 NOMINAL_BUDGET = "deep-mpc, nominal budget"  # its time scaling blind to f_hat's compensation (torque_budget)
+LEARNED_BUDGET = "deep-mpc, learned budget"  # its time scaling with f_hat itself on the path, not the payload identified
 
 
 def _checkpoint_tube(ck) -> tuple[float, float] | None:
@@ -458,6 +462,9 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
                 f"{result['tube']['w_bar']:.3g}); `{NO_TUBE}` is the deep MPC without tightening." if result.get("tube")
                 else "")
              + (f" `{NO_PRIOR}` is the deep MPC learning f_hat online from zero." if NO_PRIOR in configs else "")
+             + (f" `{NOMINAL_BUDGET}` slows the path for the nominal model's torque alone, `{LEARNED_BUDGET}` for f_hat"
+                " itself evaluated on the path ahead, not for the payload identified from it." if LEARNED_BUDGET in configs
+                else "")
              + (f" `{NO_VALUE}` is the deep MPC's planner at the same horizon without V_hat." if NO_VALUE in configs else ""),
              "", "## Nominal episodes", "",
              "RMS where no limit binds: over the steps 0.3 s away from where the reference itself crosses a joint range, "
