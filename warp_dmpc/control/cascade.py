@@ -79,11 +79,13 @@ class CascadeConfig:
     # itself evaluated on the path ahead at (q, sigma q'): on a periodic path f_hat has learned the payload's
     # inertial torque as a function of the state, which then does not fall with sigma, so holding the path
     # still looked dearer than it is (on the Panda's h over 80 % of the budget in 14 % of the steps, none with
-    # the payload) and the path was slowed where the arm had the torque (the Panda's e 0.083 mm against the
-    # inversion alone's 0.017). In the nominal episodes with dmpc train's checkpoint (diagnostic runs,
-    # scripts/episode_diagnostics.py): h saturated 4.3 -> 2.9 % (UR5e) and 20 -> 7.6 % (Panda), e 0.017 mm, and
-    # the Panda's i trial 3 kept its speed limit (101 steps past it with learned). nominal: the nominal
-    # model's torque alone (the inner loop saturates where its compensation asks for more).
+    # the payload), and off the states f_hat was fit on the path was slowed where the arm had the torque.
+    # Measured with dmpc train's checkpoint (docs/results/deep_value, payload against learned): h saturated in
+    # 3.0-6.9 against 4.3-6.5 % of the steps (UR5e) and 8.8-14 against 18-28 % (Panda), 0.24-0.44 against
+    # 0.54-2.1 mm from the path (Panda); the Panda's e 0.017 against 0.083 mm (the inversion alone 0.017); the
+    # Panda's i kept in 4 of 4 episodes against 3 (N = 10, V_hat), but at N = 30 in 2 of 4 as with the nominal
+    # budget, where learned kept 4 (it slowed the path for i's noise). Its identification costs ~1 ms a replan.
+    # nominal: the nominal model's torque alone (the inner loop saturates where its compensation asks for more).
     # learned-bounds: as learned, and the plan's torque bounds shifted by the compensation (its mean over
     # the last stage, held over the horizon): that held mean chatters with the sign law, and in one
     # diagnostic episode on h (UR5e, from zero) the plans left their constraints and the arm the path

@@ -6,8 +6,9 @@ Passed at a rate sigma = d phase / dt, a path q_s(phase) needs the torque
 (D the joints' damping, o the torque the inner loop adds for f_hat: the learned part of the budget,
 the payload it picked, either f_hat itself evaluated on the path or the payload identified from it,
 whose torque scales with sigma as the arm's own (dynamics/payload.py); optionally also the torque
-the inner loop is measured to ask beyond all that, low-passed and held ahead: `measured`). At sigma' = 0 the largest rate that keeps every limit at
-each sample of the path ahead is found by bisection on that quadratic. The rate now may be at
+the inner loop is measured to ask beyond all that, low-passed and held ahead: `measured`). At
+sigma' = 0 the largest rate that keeps every limit at each sample of the path ahead is found by
+bisection on that quadratic. The rate now may be at
 most what still lets it come down to every such bound ahead at |sigma'| <= `rate`: the
 maximum-velocity curve's backward pass, on a lookahead window. The tracking MPC then follows a
 reference its torque limits admit, and the flange follows the path, slower where it must.
@@ -33,10 +34,11 @@ class TimeScalingConfig:
     # of torque (about 10 N m on the UR5e's shoulder at 1/s on scenario h's eight). Faster and with a wider
     # margin h saturates less, but the path is slowed where the arm has the torque. With dmpc train's
     # checkpoint, the share of h's steps saturated (UR5e, Panda) and the Panda's e (whose arm has the torque:
-    # 0.03 % saturated at the nominal budget) RMS by the time where no limit binds: 0.2 and 1/s (the
-    # committed docs/results/deep_value run): 4.3-6.5 %, 18-29 %, e 0.13 mm; 0.3 and 3/s (a committed run,
-    # since replaced): 1.1-2.5 %, 4.8-6.8 %, e 43 mm; diagnostic runs, 0.2 and 3/s: 3.5-3.6 %, 12-13 %,
-    # e 2.7 mm; 0.25 and 3/s, e 13 mm
+    # 0.03 % saturated at the nominal budget) RMS by the time where no limit binds, with the learned torque
+    # budget: 0.2 and 1/s (a committed docs/results/deep_value run): 4.3-6.5 %, 18-29 %, e 0.13 mm; 0.3 and
+    # 3/s (a committed run, since replaced): 1.1-2.5 %, 4.8-6.8 %, e 43 mm; diagnostic runs, 0.2 and 3/s:
+    # 3.5-3.6 %, 12-13 %, e 2.7 mm; 0.25 and 3/s, e 13 mm. With the payload budget (the default) at 0.2 and
+    # 1/s (the committed run): 3.0-6.9 %, 8.8-14 %, e 0.036 mm (the inversion alone's)
     rise: float = 1.0  # 1/s, the most d sigma / dt back up
     lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead
     stride: float = 0.02  # s along the path between the samples checked
