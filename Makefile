@@ -20,7 +20,7 @@ setup: $(STAMP)
 # inversion) against its baselines on scenario a, f_hat, the tube and V_hat trained offline on the
 # dataset (a-f and the constraint scenarios g-i), the evaluation of the deep MPC with all three
 # against its baselines on the six scenarios (3 s each), the table and limit scenarios g and i with
-# the deep MPC's ablations (untightened, no f_hat prior, nominal torque budget, no V_hat), and the dynamics benchmark.
+# the deep MPC's ablations (untightened, no f_hat prior, nominal and learned torque budgets, no V_hat), and the dynamics benchmark.
 demo: setup
 	$(BIN)/dmpc robots
 	$(BIN)/dmpc check ur5e --json runs/demo/check_ur5e.json
