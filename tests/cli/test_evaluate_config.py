@@ -38,7 +38,7 @@ def test_a_bad_controller_key_is_one_line(tmp_path):
     assert proc.returncode == 2 and not (tmp_path / "run").exists()
     assert proc.stderr.strip().splitlines() == [
         "error: controller.deep-mpc.reset_radus: unknown key; expected one of cost, euler_velocities, gauss_newton, inner, "
-        "learned_plan, mppi, planner, replan_from, reset_radius, solver, time_scaling, torque_budget"]
+        "learned_plan, mppi, payload, planner, replan_from, reset_radius, solver, time_scaling, torque_budget"]
     config.write_text('controllers = "deep-mpc,nobody"\n')
     proc = dmpc("evaluate", "--config", str(config), "--out", str(tmp_path / "run"))
     assert proc.returncode == 2 and "controllers: unknown ['nobody']" in proc.stderr

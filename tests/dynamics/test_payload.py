@@ -1,11 +1,15 @@
 """The payload regressor (dynamics/payload.py) against MuJoCo's inverse dynamics of the plant's own
 payload body, and its recursive least squares against a payload it is shown."""
 
+from dataclasses import replace
+
 import mujoco
 import numpy as np
 import pytest
 
-from warp_dmpc.core.config import ConfigError
+from warp_dmpc.control.cascade import CascadeConfig
+from warp_dmpc.control.registry import preset
+from warp_dmpc.core.config import ConfigError, from_dict, to_dict
 from warp_dmpc.dynamics.payload import (
     PathRegressors,
     PayloadEstimateConfig,
@@ -88,6 +92,12 @@ def test_the_estimate_recovers_a_payload_from_the_torque_it_needs(robots, cpu_dy
         PayloadEstimateConfig(window=0.0).validate()
     with pytest.raises(ConfigError, match="payload.reach"):
         PayloadEstimateConfig(reach=-1.0).validate()
+    # the cascade's own, as a TOML config would set it
+    deep = preset("deep-mpc")
+    assert deep.payload == PayloadEstimateConfig()
+    assert from_dict(CascadeConfig, {**to_dict(deep), "payload": {"reach": 0.5}}).payload.reach == 0.5
+    with pytest.raises(ConfigError, match="deep-mpc.payload.window"):
+        replace(deep, payload=PayloadEstimateConfig(window=-1.0)).validate("deep-mpc")
 
 
 def test_the_path_regressors_are_the_regressor_at_each_rate(robots, cpu_dynamics):

@@ -33,7 +33,7 @@ from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_to
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.dynamics.payload import PathRegressors, PayloadEstimator
+from warp_dmpc.dynamics.payload import PathRegressors, PayloadEstimateConfig, PayloadEstimator
 from warp_dmpc.nets.fhat import network_forward
 from warp_dmpc.planning.cost import CostConfig, cascade_cost, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
@@ -92,6 +92,8 @@ class CascadeConfig:
     # (46 % saturation, 259 steps past the speed limits)
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)  # the path slowed where its
     # torque would pass a limit (control/time_scaling.py; what it counts: torque_budget)
+    payload: PayloadEstimateConfig = field(default_factory=PayloadEstimateConfig)  # the "payload" budget's
+    # identification: its window, ridge and reach (raise the reach for a tool whose load sits farther out)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
     euler_velocities: bool = True  # the plan's speeds in the semi-implicit Euler model's own sense:
@@ -129,6 +131,7 @@ class CascadeConfig:
         self.mppi.validate(f"{where}.mppi")
         self.inner.validate(f"{where}.inner")
         self.time_scaling.validate(f"{where}.time_scaling")
+        self.payload.validate(f"{where}.payload")
         if self.inner.network.mode != "residual":
             raise ConfigError(f"{where}.inner.network.mode: the MPC plans with a residual f_hat; got "
                               f"{self.inner.network.mode!r}")
@@ -196,7 +199,7 @@ class CascadeController:
         # model; in the plan's own torque bounds only on a planner with hard ones
         adapts = net is None and config.inner.adapt
         self._learned_scaling = config.torque_budget in ("learned", "learned-bounds") and adapts
-        self._payload = PayloadEstimator(dyn) if config.torque_budget == "payload" and adapts else None
+        self._payload = PayloadEstimator(dyn, config.payload) if config.torque_budget == "payload" and adapts else None
         self._learned_budget = (config.torque_budget == "learned-bounds" and self._learned_scaling
                                 and config.planner in TORQUE_BOUND_PLANNERS)
 
