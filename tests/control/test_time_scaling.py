@@ -16,6 +16,7 @@ from warp_dmpc.dynamics.payload import payload_torque
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
 from warp_dmpc.sim.paths import joint_reference
+from warp_dmpc.sim.plant import Plant
 from warp_dmpc.sim.scenarios import load_scenarios
 
 
@@ -195,3 +196,23 @@ def test_the_payload_budget_leaves_alone_a_path_the_arm_has_the_torque_for(cpu_d
     assert rate.min() == 1.0 and learned_rate.min() < 1.0
     assert payload["final_rms_mm"] == pytest.approx(nominal["final_rms_mm"], rel=0.1)
     assert learned["final_rms_mm"] > 2.0 * payload["final_rms_mm"]
+
+
+def test_a_lost_measurement_is_no_sample_of_the_payload(cpu_dynamics, ur5e_h):
+    """20 non-finite measurements (20 ms) after h's pick: the inner loop holds its torque through
+    them, the payload's least squares passes them over (before, M(q) of their stage mean raised),
+    and the path goes on slowed for the payload identified."""
+    robot, s, _ = ur5e_h
+    dyn = cpu_dynamics["ur5e"]
+    ref = joint_reference(robot, s.path, 3.0, robot.timestep)
+    ctrl = scenario_controller(dyn, preset("deep-mpc"), s, robot.timestep, 0)
+    arm = Plant(robot, s.uncertainty, s.disturbances, robot.timestep, seed=0)
+    arm.reset(ref.q[0], ref.qd[0])
+    ctrl.reset(ref)
+    for k in range(ref.steps):
+        q, qd = arm.measure()
+        tau, _ = ctrl.step(k, q * np.nan if 2300 <= k < 2320 else q, qd)
+        assert np.isfinite(tau).all()
+        arm.step(tau)
+    assert np.isfinite(ctrl.budget_model()[1]).all() and ctrl.summary()["payload_kg"] > 3.0
+    assert ctrl.reference.phases()[1].min() < 1.0

@@ -74,6 +74,10 @@ def test_the_estimate_recovers_a_payload_from_the_torque_it_needs(robots, cpu_dy
         est.update(ref.q[k], ref.qd[k], ref.qdd[k], tau + rng.normal(0.0, 1.0, robot.n), 0.01)
     assert est.mass == pytest.approx(5.0, rel=0.03)
     assert abs(est.theta[3] / est.mass - 0.05) < 0.01
+    held = est.theta.copy()  # a sample with a NaN (a lost measurement) is passed over
+    est.update(np.full(robot.n, np.nan), ref.qd[k], ref.qdd[k], need[-1], 0.01)
+    est.update(ref.q[k], ref.qd[k], ref.qdd[k], np.full(robot.n, np.inf), 0.01)
+    assert np.array_equal(est.theta, held)
     np.testing.assert_allclose(est.torque(ref.q[idx], ref.qd[idx], ref.qdd[idx]), need, atol=0.03 * np.abs(need).max())
     for k in range(3000, 4000, 10):  # dropped: what it sees needs nothing
         est.update(ref.q[k], ref.qd[k], ref.qdd[k], rng.normal(0.0, 1.0, robot.n), 0.01)

@@ -401,8 +401,10 @@ class CascadeController:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1
         if self._payload is not None:
-            self._seen += np.concatenate([q, qd, desired[2], self.inner.f_hat])
-            self._seen_steps += 1
+            sample = np.concatenate([q, qd, desired[2], self.inner.f_hat])
+            if np.isfinite(sample).all():  # (a lost measurement is no sample of the payload)
+                self._seen += sample
+                self._seen_steps += 1
         if self._counts_command and self.inner.command is not None:
             self._command_sum += self.inner.command  # (only `measured` reads it)
             self._command_steps += 1

@@ -92,11 +92,15 @@ class PayloadEstimator:
         return float(self.theta[0])
 
     def update(self, q, qd, qdd, torque, dt: float) -> np.ndarray:
-        """Fold in one sample (torque [n] seen at q, qd, qdd [n]) dt seconds after the last; the estimate."""
+        """Fold in one sample (torque [n] seen at q, qd, qdd [n]) dt seconds after the last; the estimate.
+        A sample with a non-finite value is passed over (it would poison every estimate after it)."""
+        torque = np.asarray(torque, dtype=np.float64)
+        if not (np.isfinite(torque).all() and all(np.isfinite(a).all() for a in (q, qd, qdd))):
+            return self.theta
         y = payload_regressor(self.dyn, q, qd, qdd)[0]
         keep = np.exp(-dt / self.config.window)
         self._normal = keep * self._normal + y.T @ y
-        self._moment = keep * self._moment + y.T @ np.asarray(torque, dtype=np.float64)
+        self._moment = keep * self._moment + y.T @ torque
         self.theta = self._fit()
         return self.theta
 
