@@ -310,5 +310,8 @@ def test_on_the_wall_clock_the_planner_process_retimes_its_reference_as_the_cont
         record, _ = run_realtime_episode(robot, dyn, ref, spec, controller=ctrl)
         stats, slowest = ctrl.summary(), ctrl.reference.phases()[1].min()
     m = episode_metrics(robot, dyn, scenario, record)
-    assert slowest < 0.8 and stats["tube_resets"] <= 10 and stats["holds"] == 0 and stats["safe_stop"] == ""
-    assert m["saturation"] < 0.1 and m["path_rms_mm"] < 3.0
+    seen = {"slowest": slowest, "saturation": m["saturation"], "path_rms_mm": m["path_rms_mm"],
+            **{k: stats[k] for k in ("tube_resets", "holds", "safe_stop", "late_plans", "plan_latency_max_ms")}}
+    # (the figures in the message: a wall-clock run's failure says which one went and by how much)
+    assert slowest < 0.8 and stats["tube_resets"] <= 10 and stats["holds"] == 0 and stats["safe_stop"] == "", seen
+    assert m["saturation"] < 0.1 and m["path_rms_mm"] < 3.0, seen
