@@ -291,7 +291,7 @@ class CascadeController:
         if self._counts_command and self._command_steps:  # what the model misses now
             # (the stage's mean: the sign law's chatter averages out), held ahead
             missed = (self._command_sum / self._command_steps
-                      - path_torque(self.dyn, self.reference, step, learned, payload))
+                      - path_torque(self.dyn, self.reference, step, learned, payload, self._regressors))
             self._unexplained += self.config.dt_mpc / (ts.measured + self.config.dt_mpc) * (missed - self._unexplained)
             self._command_sum[:], self._command_steps = 0.0, 0
             offset = self._unexplained

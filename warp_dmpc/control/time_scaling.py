@@ -65,7 +65,7 @@ def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rat
     `phases` (s along it): d1 the joints' damping, d2 inertia and Coriolis, hold gravity with f_hat's
     compensation -M f_hat when `learned` (f_hat of states [S, 2n], on the path passed at `rate`);
     `payload`: theta = (m, m c) of a payload on the flange, its torque in each term (`regressors`: the
-    source path's cached regressors, made here when not given for it)."""
+    source path's cached regressors; without them, those of these samples alone are computed)."""
     idx = np.clip(np.rint(phases / src.dt).astype(int), 0, len(src.t) - 1)
     q, qd, qdd = src.q[idx], src.qd[idx], src.qdd[idx]
     zeros = np.zeros_like(qd)
@@ -76,7 +76,7 @@ def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rat
     S = len(idx)
     if payload is not None:  # (its regressor is quadratic in qd and linear in qdd, as the arm's own torque)
         if regressors is None or regressors.path is not src:
-            regressors = PathRegressors(dyn, src)
+            regressors = PathRegressors(dyn, src, chunk=1)
         y = regressors.at(idx, (1.0, 0.5, 0.0))  # [3, S, n, 4]
         tau[: 3 * S] += (y @ np.asarray(payload, dtype=np.float64)).reshape(3 * S, -1)
     full, half, rest = tau[:S], tau[S: 2 * S], tau[2 * S: 3 * S]
@@ -89,19 +89,21 @@ def source_path(reference: JointReference) -> JointReference:
     return reference.source if reference.source is not None else reference
 
 
-def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None):
+def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None,
+               regressors=None):
     """(hold, d1, d2) [n] of `_torque_terms` at control step `step` of `reference`, and its rate there."""
     phase, rate = reference.phases()
     step = min(step, len(reference.t) - 1)
     hold, d1, d2 = _torque_terms(dyn, source_path(reference), np.array([phase[step]]), float(rate[step]), learned,
-                                 payload)
+                                 payload, regressors)
     return hold[0], d1[0], d2[0], rate[step]
 
 
-def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None) -> np.ndarray:
+def path_torque(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None,
+                regressors=None) -> np.ndarray:
     """[n] the torque this model says the path needs at control step `step` of `reference`, at its
-    phase and rate there (learned, payload: as `rate_bounds`)."""
-    hold, d1, d2, rate = _terms_now(dyn, reference, step, learned, payload)
+    phase and rate there (learned, payload, regressors: as `rate_bounds`)."""
+    hold, d1, d2, rate = _terms_now(dyn, reference, step, learned, payload, regressors)
     return hold + rate * d1 + rate ** 2 * d2
 
 

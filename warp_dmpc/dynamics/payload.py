@@ -151,8 +151,8 @@ class PathRegressors:
     computed once per sample (in chunks from the first asked for): the time scaling reads the same
     samples ahead at every replan, and only the payload's estimate changes between them."""
 
-    def __init__(self, dyn: ArmDynamics, path):
-        self.dyn, self.path = dyn, path
+    def __init__(self, dyn: ArmDynamics, path, chunk: int = _CHUNK):
+        self.dyn, self.path, self.chunk = dyn, path, chunk  # chunk 1: only the samples asked for (a one-off)
         T = len(path.q)
         self._y = np.zeros((2, T, dyn.n, PARAMETERS))  # at rest (gravity only), at rate 1
         self._known = np.zeros(T, dtype=bool)
@@ -163,7 +163,7 @@ class PathRegressors:
         idx = np.asarray(idx, dtype=int)
         missing = idx[~self._known[idx]]
         if len(missing):
-            span = np.arange(missing.min(), min(missing.max() + _CHUNK, len(self._known)))
+            span = np.arange(missing.min(), min(missing.max() + self.chunk, len(self._known)))
             new = span[~self._known[span]]
             p = self.path
             zeros = np.zeros_like(p.qd[new])
