@@ -278,7 +278,9 @@ def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_
     """u(f) = ID(q, qd, a - f) is affine in the compensated f: the torque returned is u at the f
     nearest f_hat, on the segment to the filtered estimate, whose torque keeps every limit less the
     headroom (checked against the Warp inverse dynamics), and u at the filtered estimate where no
-    point of it does, which is inside the limits where that estimate is."""
+    point of it does, which is inside the limits where that estimate is. Where the torque without
+    any compensation, u(0), already asks more than the limit less the headroom, that joint's bound is
+    what u(0) asks: the headroom is taken from f_hat's compensation, never from the plan's torque."""
     dyn = cpu_dynamics["planar2"]
     ctrl = AdaptiveDynamicInversion(dyn, replace(DynamicInversionConfig(), compensation_headroom=0.05))
     q, qd, a = np.array([0.3, -0.5]), np.array([0.2, 0.1]), np.array([1.0, -2.0])
@@ -286,18 +288,23 @@ def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_
     def torque(f):
         return dyn.inverse_dynamics(q[None], qd[None], (a - f)[None])[0]
 
+    def least_departure(bound, towards):  # u at the f nearest f_hat on the segment to `towards` whose torque
+        lam = np.linspace(0.0, 1.0, 100001)  # keeps `bound`, to 1e-5
+        keeps = [np.all(np.abs(torque(f_hat + x * (towards - f_hat))) <= bound + 1e-9) for x in lam]
+        first = lam[int(np.argmax(keeps))]
+        return torque(f_hat + first * (towards - f_hat)), first
+
     f_hat, f_bar = np.array([-40.0, 25.0]), np.array([-2.0, 1.0])
     headroom = ctrl.config.compensation_headroom
+    assert np.all(np.abs(torque(np.zeros(2))) < np.abs(torque(f_bar)))  # (u(0) sets no bound below)
     ctrl.limit = (np.abs(torque(f_bar)) + np.array([0.5, 3.0])) / (1 - headroom)  # the filtered torque keeps both
     raw = torque(f_hat)
     assert np.any(np.abs(raw) > ctrl.limit)
     ctrl.compensation = f_bar
     out = ctrl._towards_filtered(q, raw, f_hat, None)
     inside = ctrl.limit * (1.0 - headroom)
-    lam = np.linspace(0.0, 1.0, 100001)
-    keeps = [np.all(np.abs(torque(f_hat + x * (f_bar - f_hat))) <= inside + 1e-9) for x in lam]
-    first = lam[int(np.argmax(keeps))]  # the least departure that keeps the limits less the headroom, to 1e-5
-    np.testing.assert_allclose(out, torque(f_hat + first * (f_bar - f_hat)), atol=1e-4 * np.abs(raw).max())
+    expected, first = least_departure(inside, f_bar)
+    np.testing.assert_allclose(out, expected, atol=1e-4 * np.abs(raw).max())
     assert np.all(np.abs(out) <= inside + 1e-9) and 0.0 < first < 1.0
     assert np.abs(out).max() / ctrl.limit[np.argmax(np.abs(out))] == pytest.approx(1 - headroom, abs=1e-6)  # at no limit
     # the filtered estimate inside the limits, not inside the headroom: all the way to it, unsaturated
@@ -307,8 +314,17 @@ def test_a_saturating_compensation_moves_towards_its_filtered_value_only_as_far_
     assert np.all(np.abs(out) < ctrl.limit)
     ctrl.limit = np.abs(torque(f_bar)) - 0.1  # not even the filtered estimate fits: all the way to it
     np.testing.assert_allclose(ctrl._towards_filtered(q, raw, f_hat, None), torque(f_bar), atol=1e-9)
-    # without the headroom (the default) the least departure lands on the limit itself
-    plain = AdaptiveDynamicInversion(dyn)
+    # a joint whose uncompensated torque asks more than the limit less the headroom keeps what it asks
+    wide = AdaptiveDynamicInversion(dyn, replace(DynamicInversionConfig(), compensation_headroom=0.5))
+    wide.limit, wide.compensation = np.array([32.0, 8.0]), -f_bar  # (a filtered estimate that lowers the torque)
+    plan = np.abs(torque(np.zeros(2)))
+    assert np.all(plan > 0.5 * wide.limit) and np.all(np.abs(torque(-f_bar)) < 0.5 * wide.limit)
+    out = wide._towards_filtered(q, raw, f_hat, None)
+    expected, first = least_departure(plan, -f_bar)
+    np.testing.assert_allclose(out, expected, atol=1e-4 * np.abs(raw).max())
+    assert 0.0 < first < 1.0 and np.isclose(np.abs(out) / plan, 1.0, atol=1e-6).any()  # on u(0), not on 0.5 L
+    # without the headroom the least departure lands on the limit itself
+    plain = AdaptiveDynamicInversion(dyn, replace(DynamicInversionConfig(), compensation_headroom=0.0))
     plain.limit, plain.compensation = np.abs(torque(f_bar)) + np.array([0.5, 3.0]), f_bar
     out = plain._towards_filtered(q, raw, f_hat, None)
     assert np.all(np.abs(out) <= plain.limit + 1e-9) and np.isclose(np.abs(out) / plain.limit, 1.0).any()

@@ -168,10 +168,6 @@ def test_torque_bounds_are_hard(robots, cpu_dynamics):
     assert np.any(np.abs(res.controls) >= share * r.torque_limit - 1e-6)
     with pytest.raises(ConfigError, match="torque_share: expected a share in"):
         CostConfig(torque_share=0.0).validate()
-    # the cascade's planner leaves its inner loop's compensation headroom, where there is one
-    roomy = replace(CascadeConfig(), inner=replace(CascadeConfig().inner, compensation_headroom=0.05))
-    assert CascadeController(dyn, roomy).planner_config().cost.torque_share == pytest.approx(0.95)
-    assert CascadeController(dyn).planner_config().cost.torque_share == 1.0
 
 
 def test_bad_settings_are_refused_in_one_line(robots, cpu_dynamics):

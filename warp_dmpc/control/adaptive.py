@@ -62,13 +62,15 @@ class DynamicInversionConfig:
     # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
     # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
     # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
-    compensation_headroom: float = 0.0  # share of each limit the filtered compensation stops short of (the
-    # cascade's plans then use the limits less it: CascadeController.planner_config). Moved only as far as
-    # the limit asks, the torque lands on the limit, saturated: on h (UR5e, with the checkpoint) 304 of the
-    # 342 steps at a limit were such steps. Off by default: in diagnostic runs with dmpc train's checkpoint
-    # 0.05 took h's saturated steps from 1.1-2.5 to 0-1.9 % (UR5e) and 4.8-6.8 to 1.4-2.6 % (Panda), but
-    # braking at i's range with 5 % less torque the Panda's deep MPC crossed it (47-87 steps in the nominal
-    # episode, 0 without, in all 4 episodes)
+    compensation_headroom: float = 0.1  # share of each limit f_hat's compensation is given none of: the filtered
+    # compensation stops that share short of the limit, unless the plan's and the feedback's torque alone ask
+    # more (then the bound is what they ask, up to the limit: a plan braking at a limit keeps all of it).
+    # Moved only as far as the limit asks, the torque lands on the limit, saturated. Measured in nominal and
+    # first randomised episodes of h with dmpc train's checkpoint (scripts/episode_diagnostics.py --headroom),
+    # saturated steps at 0 / 0.05 / 0.1: UR5e 243 / 89 / 109 and 550 / 413 / 384, Panda 821 / 504 / 439 and
+    # 718 / 333 / 71; the Panda's e 2 / - / 0 steps (final window 0.0171 / - / 0.0153 mm), its i's trial 3
+    # within every limit at each. (The previous design, the plans' torque bounds also cut by the share, had
+    # the Panda braking at i's range with 5 % less torque: 47-87 steps past it)
     saturation: str = "least-constraint"  # the torque applied where the command passes a limit: the one
     # within the limits whose acceleration is nearest the commanded one in the inertia's metric (Gauss's
     # principle, control/saturation.py), or "clip" (per joint). The clip's torque deficit on one joint
@@ -266,12 +268,19 @@ class AdaptiveDynamicInversion:
 
     def _towards_filtered(self, q, tau, f_hat, mass) -> np.ndarray:
         """The torque with its compensation moved from f_hat towards the filtered estimate only as far as
-        it takes to keep every joint `compensation_headroom` inside its limit (all the way where even
-        that does not): the compensation's chatter is what the limit takes, not its mean."""
+        it takes to keep every joint within its bound (all the way where even that does not): the
+        compensation's chatter is what the limit takes, not its mean. A joint's bound is its limit less
+        `compensation_headroom`, except where the torque without any compensation (the plan's and the
+        feedback's) already asks more: then what it asks, up to the limit itself. So f_hat's compensation
+        is given none of the last share of a limit, and a plan braking at a limit still has all of it."""
         mass = self._mass_matrix(q) if mass is None else mass
         slope = -mass @ (self.compensation - f_hat)  # d tau / d lambda along f = f_hat + lambda (f_bar - f_hat)
+        bound = self.limit
+        if self.config.compensation_headroom > 0.0:
+            uncompensated = np.abs(tau + mass @ f_hat)  # (the residual mode's compensation is -M f_hat)
+            bound = np.clip(uncompensated, self.limit * (1.0 - self.config.compensation_headroom), self.limit)
         lo, hi = 0.0, 1.0
-        for t, d, limit in zip(tau, slope, self.limit * (1.0 - self.config.compensation_headroom)):
+        for t, d, limit in zip(tau, slope, bound):
             if d > 0:  # t + lambda d within [-limit, limit]
                 lo, hi = max(lo, (-limit - t) / d), min(hi, (limit - t) / d)
             elif d < 0:

@@ -203,20 +203,9 @@ class CascadeController:
         self._learned_budget = (config.torque_budget == "learned-bounds" and self._learned_scaling
                                 and config.planner in TORQUE_BOUND_PLANNERS)
 
-    def planner_config(self) -> CascadeConfig:
-        """The config the planner is built from: its torque bounds leave the inner loop's compensation
-        headroom (`DynamicInversionConfig.compensation_headroom`, off by default), so that a plan braking
-        at a limit asks no more than the inner loop will give (on the Panda's i with the headroom, in a
-        diagnostic run: 47 steps past the range in the nominal episode, 87 with plans at the full limits)."""
-        c = self.config
-        if c.inner.compensation_filter == 0.0 or c.inner.compensation_headroom == 0.0:
-            return c
-        share = c.cost.torque_share * (1.0 - c.inner.compensation_headroom)
-        return replace(c, cost=replace(c.cost, torque_share=share))
-
     def _start_planner(self, dyn: ArmDynamics, net, value_term):
         """What answers the plan requests: here a worker called within `step` (simulated time)."""
-        c = self.planner_config()
+        c = self.config
         self.planner = build_planner(c.planner, dyn, c.cost, c.planner_settings, net=net, dt_ctrl=self.dt,
                                      value_term=value_term)
         return PlannerWorker(self.planner, c, self.dt)

@@ -190,7 +190,7 @@ class AsyncCascadeController(CascadeController):
 
     def _start_planner(self, dyn: ArmDynamics, net, value_term) -> PlannerProcess:
         self.planner = None  # it lives in the other process
-        return PlannerProcess(dyn.robot, self.planner_config(), self.dt, value_term, self.runtime.start_timeout)
+        return PlannerProcess(dyn.robot, self.config, self.dt, value_term, self.runtime.start_timeout)
 
     def reset(self, reference: JointReference) -> None:
         """A new episode; a planner process that ended in the last one is started again."""
