@@ -62,15 +62,17 @@ class DynamicInversionConfig:
     # deficit the arm falls behind by. Measured on h: the deep MPC 220 -> 11 mm RMS, the inversion alone
     # 21 -> 22 mm; the Panda's f 0.20 -> 0.16 mm; unsaturated steps unchanged. Filtering every step lagged
     # the compensation behind f's noise (0.035 -> 1.7 mm). 0: clip f_hat's torque as it is
-    compensation_headroom: float = 0.1  # share of each limit f_hat's compensation is given none of: the filtered
+    compensation_headroom: float = 0.05  # share of each limit f_hat's compensation is given none of: the filtered
     # compensation stops that share short of the limit, unless the plan's and the feedback's torque alone ask
     # more (then the bound is what they ask, up to the limit: a plan braking at a limit keeps all of it).
-    # Moved only as far as the limit asks, the torque lands on the limit, saturated. Measured in nominal and
-    # first randomised episodes of h with dmpc train's checkpoint (scripts/episode_diagnostics.py --headroom),
-    # saturated steps at 0 / 0.05 / 0.1: UR5e 243 / 89 / 109 and 550 / 413 / 384, Panda 821 / 504 / 439 and
-    # 718 / 333 / 71; the Panda's e 2 / - / 0 steps (final window 0.0171 / - / 0.0153 mm), its i's trial 3
-    # within every limit at each. (The previous design, the plans' torque bounds also cut by the share, had
-    # the Panda braking at i's range with 5 % less torque: 47-87 steps past it)
+    # Moved only as far as the limit asks, the torque lands on the limit, saturated. Measured on h with dmpc
+    # train's checkpoint (scripts/episode_diagnostics.py ROBOT h TRIAL deep-mpc --headroom H), saturated steps
+    # at 0 / 0.05 / 0.1: UR5e 243 / 89 / 109 (nominal) and 550 / 413 / 384 (trial 1); Panda 821 / 504 / 439
+    # and 718 / 333 / 71. With a retrained checkpoint the Panda's trial 2 went 14.1 / 8.2 / 25.1 %: at 0.1 the
+    # arm passed a speed limit and every joint saturated, joint 5 (2.74 N m) held the compensation's sag
+    # against the time scaling's slowest rate. The Panda's i trial 3 is the same at 0 and 0.05. (The previous
+    # design, the plans' torque bounds also cut by the share, had the Panda braking at i's range with 5 % less
+    # torque: 47-87 steps past it)
     saturation: str = "least-constraint"  # the torque applied where the command passes a limit: the one
     # within the limits whose acceleration is nearest the commanded one in the inertia's metric (Gauss's
     # principle, control/saturation.py), or "clip" (per joint). The clip's torque deficit on one joint
