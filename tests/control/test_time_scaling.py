@@ -159,11 +159,14 @@ def test_the_payload_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dy
     """Scenario h on the UR5e (5 kg picked at 2 s, the shoulder lift held to 85 % of what the
     reference needs), learning from zero. With the payload the inner loop's f_hat compensation is
     seen to carry (identified within 2 % of the plant's 5 kg) in the time scaling, the torque
-    saturates in 2.4 % of the steps (mostly in the pick's first 0.25 s, before f_hat knows the
-    payload) and the flange keeps within 1.2 mm of the path; with f_hat itself on the path
-    (`learned`) 2.9 %; with the nominal model's torque alone the path is never slowed, 32 % saturate
-    and the flange strays 14 mm from the path. Counting the torque the inner loop is measured to ask
-    beyond the model too (`measured`, off by default) keeps it (2.1 %)."""
+    saturates in 3.1 % of the steps (mostly in the pick's first 0.25 s, before f_hat knows the
+    payload) and the flange keeps within 1.7 mm of the path; with f_hat itself on the path
+    (`learned`) 0.94 % and 1.1 mm; with the nominal model's torque alone the path is never slowed, 29 %
+    saturate and the flange strays 11 mm from the path. Counting the torque the inner loop is measured
+    to ask beyond the model too (`measured`, off by default) keeps it (1.3 %, 1.6 mm). (Before the
+    inner loop's compensation headroom: 2.4, 2.9, 32 and 2.1 %. Which of payload and learned saturates
+    less changes from episode to episode on the UR5e; on the Panda's h the payload is the lower in
+    every episode of the committed deep value run.)"""
     robot, s, _ = ur5e_h
     dyn = cpu_dynamics["ur5e"]
     payload, rate, kg = _episode(robot, dyn, s, "payload")
@@ -172,12 +175,11 @@ def test_the_payload_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dy
     measured, measured_rate, _ = _episode(robot, dyn, s, "payload", 0.05)
     assert kg == pytest.approx(5.0, rel=0.02) and np.isnan(learned_kg)
     assert rate.min() < 0.5 and nominal_rate.min() == 1.0
-    assert payload["saturation"] < 0.03 < 0.25 < nominal["saturation"]
-    assert payload["saturation"] <= learned["saturation"]
-    assert payload["path_rms_mm"] < 2.0 and nominal["path_rms_mm"] > 8.0
+    assert max(payload["saturation"], learned["saturation"], measured["saturation"]) < 0.04 < 0.25 < nominal["saturation"]
+    assert max(payload["path_rms_mm"], learned["path_rms_mm"], measured["path_rms_mm"]) < 2.5 < 8.0 < nominal["path_rms_mm"]
     for m in (payload, learned, measured):
         assert m["position_violation_steps"] == m["speed_violation_steps"] == 0
-    assert measured_rate.min() < 0.5 and measured["saturation"] < 0.03 and measured["path_rms_mm"] < 2.0
+    assert measured_rate.min() < 0.5
 
 
 def test_the_payload_budget_leaves_alone_a_path_the_arm_has_the_torque_for(cpu_dynamics, robots):

@@ -81,10 +81,10 @@ class CascadeConfig:
     # still looked dearer than it is (on the Panda's h over 80 % of the budget in 14 % of the steps, none with
     # the payload), and off the states f_hat was fit on the path was slowed where the arm had the torque.
     # Measured with dmpc train's checkpoint (docs/results/deep_value, payload against learned): h saturated in
-    # 3.0-6.9 against 4.3-6.5 % of the steps (UR5e) and 8.8-14 against 18-28 % (Panda), 0.24-0.44 against
-    # 0.54-2.1 mm from the path (Panda); the Panda's e 0.017 against 0.083 mm (the inversion alone 0.017); the
-    # Panda's i kept in 4 of 4 episodes against 3 (N = 10, V_hat), but at N = 30 in 2 of 4 as with the nominal
-    # budget, where learned kept 4 (it slowed the path for i's noise). Its identification costs ~1 ms a replan.
+    # 1.1-5.2 against 1.8-3.3 % of the steps (UR5e, neither lower in every episode) and 1.9-8.2 against 13-21 %
+    # (Panda), 0.31-0.53 against 0.52-3.0 mm from the path (Panda); the Panda's e 0.019 against 0.064 mm (the
+    # inversion alone 0.019); the Panda's i kept in 4 of 4 episodes at N = 10 with V_hat against 3 (16 steps past
+    # the range), and at N = 30 in 3 of 4 as with the nominal budget. Its identification costs ~1 ms a replan.
     # nominal: the nominal model's torque alone (the inner loop saturates where its compensation asks for more).
     # learned-bounds: as learned, and the plan's torque bounds shifted by the compensation (its mean over
     # the last stage, held over the horizon): that held mean chatters with the sign law, and in one
