@@ -277,10 +277,8 @@ class AdaptiveDynamicInversion:
         is given none of the last share of a limit, and a plan braking at a limit still has all of it."""
         mass = self._mass_matrix(q) if mass is None else mass
         slope = -mass @ (self.compensation - f_hat)  # d tau / d lambda along f = f_hat + lambda (f_bar - f_hat)
-        bound = self.limit
-        if self.config.compensation_headroom > 0.0:
-            uncompensated = np.abs(tau + mass @ f_hat)  # (the residual mode's compensation is -M f_hat)
-            bound = np.clip(uncompensated, self.limit * (1.0 - self.config.compensation_headroom), self.limit)
+        uncompensated = np.abs(tau + mass @ f_hat)  # (the compensation is -M f_hat; at no headroom the bound is the limit)
+        bound = np.clip(uncompensated, self.limit * (1.0 - self.config.compensation_headroom), self.limit)
         lo, hi = 0.0, 1.0
         for t, d, limit in zip(tau, slope, bound):
             if d > 0:  # t + lambda d within [-limit, limit]

@@ -163,7 +163,8 @@ class PathRegressors:
         idx = np.asarray(idx, dtype=int)
         missing = idx[~self._known[idx]]
         if len(missing):
-            span = np.arange(missing.min(), min(missing.max() + self.chunk, len(self._known)))
+            # each missing sample and the chunk - 1 after it (overlapping windows: one span from the first)
+            span = np.unique(np.minimum((missing[:, None] + np.arange(self.chunk)).ravel(), len(self._known) - 1))
             new = span[~self._known[span]]
             p = self.path
             zeros = np.zeros_like(p.qd[new])
