@@ -1,7 +1,7 @@
 """Where one evaluation episode saturates and passes its limits, joint by joint and over time: the
 README's diagnostic figures of the deep value runs (h's saturated steps, the Panda's i crossing).
 
-    python scripts/episode_diagnostics.py ROBOT SCENARIO TRIAL CONTROLLER [--no-value]
+    python scripts/episode_diagnostics.py ROBOT SCENARIO TRIAL CONTROLLER [--no-value] [--budget B] [--headroom H] [--reserve R]
     python scripts/episode_diagnostics.py ur5e h 0 deep-mpc
     python scripts/episode_diagnostics.py panda i 3 deep-mpc
 
@@ -36,6 +36,8 @@ def main() -> None:
     ap.add_argument("--no-value", action="store_true", help="the 30-stage plan, as `dmpc evaluate --no-value`")
     ap.add_argument("--budget", choices=TORQUE_BUDGETS, help="a cascade's torque_budget instead of its own")
     ap.add_argument("--headroom", type=float, help="the inner loop's compensation_headroom instead of its own")
+    ap.add_argument("--reserve", type=float, help="a cascade's payload reserve (share of the rated payload) instead of its own")
+    ap.add_argument("--reserve-offset", type=float, help="its centre of mass's reach from the flange (m) instead of its own")
     a = ap.parse_args()
     config = EvaluateConfig(robot=a.robot, scenarios=a.scenario, value=not a.no_value,
                             controllers="computed-torque,adaptive,deep-mpc")
@@ -45,6 +47,10 @@ def main() -> None:
     scenario = nominal if a.trial == 0 else Randomization().apply(nominal, np.random.default_rng(seed))
     name = a.controller
     chosen = c.configs[name] if a.budget is None else replace(c.configs[name], torque_budget=a.budget)
+    if a.reserve is not None:
+        chosen = replace(chosen, payload=replace(chosen.payload, reserve=a.reserve))
+    if a.reserve_offset is not None:
+        chosen = replace(chosen, payload=replace(chosen.payload, reserve_offset=a.reserve_offset))
     if a.headroom is not None:  # (a cascade's inner loop, or the inversion itself)
         inner_config = replace(getattr(chosen, "inner", chosen), compensation_headroom=a.headroom)
         chosen = replace(chosen, inner=inner_config) if hasattr(chosen, "inner") else inner_config

@@ -133,7 +133,7 @@ def deep_value_table(robot: str = "ur5e") -> str:
                 cfg = data["controllers"][name]
                 planner = (f"N = {cfg['gauss_newton']['horizon']}" + (", V_hat" if data["value_horizon"] and name in
                            ("deep-mpc", "deep-mpc, w_bar 0", "deep-mpc, no f_hat prior", "deep-mpc, nominal budget",
-                            "deep-mpc, learned budget") else "")) if "gauss_newton" in cfg else ""
+                            "deep-mpc, learned budget", "deep-mpc, no payload reserve") else "")) if "gauss_newton" in cfg else ""
                 steps = [r.get(k, 0) for k in ("position_violation_steps", "speed_violation_steps")]
                 steps += [r["task_violation_steps"]] if "task_violation_steps" in r else []
                 within = sum(sum(e.get(k, 0) for k in LIMIT_STEPS) == 0 for e in every)

@@ -12,7 +12,7 @@ import pytest
 from warp_dmpc.control.registry import preset
 from warp_dmpc.control.time_scaling import TimeScalingConfig, holding_torque, next_rate, path_torque, rate_bounds
 from warp_dmpc.core.config import ConfigError
-from warp_dmpc.dynamics.payload import payload_torque
+from warp_dmpc.dynamics.payload import PayloadEstimator, payload_torque
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
 from warp_dmpc.sim.paths import joint_reference
@@ -95,6 +95,39 @@ def test_the_rate_bound_is_where_the_arms_inverse_dynamics_meets_the_limit(cpu_d
     assert next_rate(dyn, ref, step, 0.01, config) == (1.0, 1.0)
 
 
+def test_a_path_that_may_carry_several_payloads_keeps_the_limits_with_each(cpu_dynamics, ur5e_h):
+    """With thetas [P, 4] the bound at each sample is the least of those with each payload alone, and
+    the rated reserve's (5 kg, its centre of mass up to 5 cm out along each flange axis) comes where
+    its torque meets the limit less the margin (the payload regressor plus the Warp inverse dynamics
+    of the path at the bound), or at 0 where even holding the path still there passes it."""
+    robot, s, ref = ur5e_h
+    dyn = controlled_dynamics(cpu_dynamics["ur5e"], s)
+    config = TimeScalingConfig()
+    estimator = PayloadEstimator(dyn)
+    estimator.theta = np.array([2.0, 0.0, 0.01, 0.02])  # (as if identified)
+    thetas = estimator.budgeted
+    assert thetas.shape == (8, 4) and np.array_equal(thetas[0], estimator.theta)
+    np.testing.assert_allclose(np.abs(thetas[1:, 1:]).max(axis=1), [0.0] + [5.0 * 0.05] * 6)
+    assert robot.rated_payload == 5.0 and np.all(thetas[1:, 0] == 5.0)
+    ahead, bound = rate_bounds(dyn, ref, 3.0, 1.0, config, payload=thetas)
+    each = np.array([rate_bounds(dyn, ref, 3.0, 1.0, config, payload=t)[1] for t in thetas])
+    np.testing.assert_array_equal(bound, each.min(axis=0))
+    assert bound.min() < 0.9
+    idx = np.rint((3.0 + ahead) / ref.dt).astype(int)
+    q, qd, qdd = ref.q[idx], bound[:, None] * ref.qd[idx], bound[:, None] ** 2 * ref.qdd[idx]
+    tau = dyn.inverse_dynamics(q, qd, qdd)[None] + np.stack([payload_torque(dyn, t, q, qd, qdd) for t in thetas])
+    share = (np.abs(tau) / (dyn.robot.torque_limit * (1 - config.margin))).max(axis=(0, 2))
+    moving = (bound > 0) & (bound < 1)
+    np.testing.assert_allclose(share[moving], 1.0, atol=1e-5)
+    assert np.all(share[bound == 1] <= 1.0) and np.all(share[bound == 0] > 1.0)  # 0: not even held still there
+    assert moving.sum() >= 5
+    assert len(replace_reserve(estimator, 0.0).budgeted) == 1  # no reserve: the identified payload alone
+
+
+def replace_reserve(estimator, reserve):
+    return PayloadEstimator(estimator.dyn, replace(estimator.config, reserve=reserve))
+
+
 def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_dynamics, ur5e_h):
     """Where the rate is steady, the torque path_torque says the retimed path needs at a step is
     the Warp inverse dynamics of the reference's own sample there (q, sigma q', sigma^2 q''), with
@@ -133,9 +166,12 @@ def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_d
 def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots):
     robot = robots["ur5e"]
     dyn = cpu_dynamics["ur5e"]
+    reserve = PayloadEstimator(dyn).budgeted  # (nothing identified, and the rated 5 kg in reserve)
     for s in load_scenarios("a,d,f", robot):
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
-        assert min(rate_bounds(dyn, ref, p, 1.0, TimeScalingConfig())[1].min() for p in np.arange(0, s.duration, 0.5)) == 1.0
+        for payload in (None, reserve):
+            assert min(rate_bounds(dyn, ref, p, 1.0, TimeScalingConfig(), payload=payload)[1].min()
+                       for p in np.arange(0, s.duration, 0.5)) == 1.0
 
 
 def test_bad_time_scaling_is_refused():
@@ -144,10 +180,11 @@ def test_bad_time_scaling_is_refused():
             replace(preset("deep-mpc"), time_scaling=replace(TimeScalingConfig(), **bad)).validate()
 
 
-def _episode(robot, dyn, s, budget, measured=0.0):
+def _episode(robot, dyn, s, budget, measured=0.0, reserve=1.0):
     """(metrics, the rate at each step, the payload identified) of one deep-MPC episode learning from zero."""
     config = replace(preset("deep-mpc"), torque_budget=budget)
-    config = replace(config, time_scaling=replace(config.time_scaling, measured=measured))
+    config = replace(config, time_scaling=replace(config.time_scaling, measured=measured),
+                     payload=replace(config.payload, reserve=reserve))
     ctrl = scenario_controller(dyn, config, s, robot.timestep, 0)
     ref = joint_reference(robot, s.path, s.duration, robot.timestep)
     record = run_episode(robot, dyn, ref, EpisodeSpec(s, 0, robot.timestep, config), controller=ctrl)
@@ -157,29 +194,33 @@ def _episode(robot, dyn, s, budget, measured=0.0):
 
 def test_the_payload_budget_slows_the_path_so_the_torque_keeps_the_budget(cpu_dynamics, ur5e_h):
     """Scenario h on the UR5e (5 kg picked at 2 s, the shoulder lift held to 85 % of what the
-    reference needs), learning from zero. With the payload the inner loop's f_hat compensation is
-    seen to carry (identified within 2 % of the plant's 5 kg) in the time scaling, the torque
-    saturates in 3.1 % of the steps (mostly in the pick's first 0.25 s, before f_hat knows the
-    payload) and the flange keeps within 1.7 mm of the path; with f_hat itself on the path
+    reference needs), learning from zero. The payload budget keeps every limit both with the payload
+    the inner loop's f_hat compensation is seen to carry (identified within 2 % of the plant's 5 kg)
+    and with the arm's rated payload in reserve (5 kg up to 5 cm from the flange): no step saturates,
+    the flange keeps within 0.48 mm of the path, and the path is slowed before the pick too (mean rate
+    0.81 there, 0.44 over the episode). Without the reserve the pick comes unannounced: 3.1 % of the
+    steps saturate, mostly in its first 0.25 s before f_hat knows the payload, and the flange keeps
+    within 1.7 mm (rate 1.0 before the pick, 0.71 over the episode). With f_hat itself on the path
     (`learned`) 0.94 % and 1.1 mm; with the nominal model's torque alone the path is never slowed, 29 %
     saturate and the flange strays 11 mm from the path. Counting the torque the inner loop is measured
-    to ask beyond the model too (`measured`, off by default) keeps it (1.3 %, 1.6 mm). (Before the
-    inner loop's compensation headroom: 2.4, 2.9, 32 and 2.1 %. Which of payload and learned saturates
-    less changes from episode to episode on the UR5e; on the Panda's h the payload is the lower in
-    every episode of the committed deep value run.)"""
+    to ask beyond the model too (`measured`, off by default) keeps it (0 %, 0.46 mm)."""
     robot, s, _ = ur5e_h
     dyn = cpu_dynamics["ur5e"]
     payload, rate, kg = _episode(robot, dyn, s, "payload")
+    unreserved, unreserved_rate, _ = _episode(robot, dyn, s, "payload", reserve=0.0)
     learned, _, learned_kg = _episode(robot, dyn, s, "learned")
     nominal, nominal_rate, _ = _episode(robot, dyn, s, "nominal")
     measured, measured_rate, _ = _episode(robot, dyn, s, "payload", 0.05)
     assert kg == pytest.approx(5.0, rel=0.02) and np.isnan(learned_kg)
-    assert rate.min() < 0.5 and nominal_rate.min() == 1.0
-    assert max(payload["saturation"], learned["saturation"], measured["saturation"]) < 0.04 < 0.25 < nominal["saturation"]
-    assert max(payload["path_rms_mm"], learned["path_rms_mm"], measured["path_rms_mm"]) < 2.5 < 8.0 < nominal["path_rms_mm"]
-    for m in (payload, learned, measured):
+    before = slice(0, int(2.0 / robot.timestep))  # the steps before the pick
+    assert rate[before].mean() < 0.9 and unreserved_rate[before].min() == 1.0 and nominal_rate.min() == 1.0
+    assert rate.min() < 0.5 and measured_rate.min() < 0.5 and unreserved_rate.min() < 0.5
+    assert payload["saturation"] == measured["saturation"] == 0.0
+    assert 0.01 < unreserved["saturation"] < 0.04 and learned["saturation"] < 0.04 < 0.25 < nominal["saturation"]
+    assert max(payload["path_rms_mm"], measured["path_rms_mm"]) < 0.8 < unreserved["path_rms_mm"]
+    assert max(unreserved["path_rms_mm"], learned["path_rms_mm"]) < 2.5 < 8.0 < nominal["path_rms_mm"]
+    for m in (payload, unreserved, learned, measured):
         assert m["position_violation_steps"] == m["speed_violation_steps"] == 0
-    assert measured_rate.min() < 0.5
 
 
 def test_the_payload_budget_leaves_alone_a_path_the_arm_has_the_torque_for(cpu_dynamics, robots):

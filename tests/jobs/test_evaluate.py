@@ -52,11 +52,12 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     # it started from the trained weights (and adapted from there: the fallback is the trained f_hat)
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), inner._initial_params))
     # the ablation rows: without the prior (the same deep MPC, its f_hat learned from zero), and with
-    # the nominal torque budget (the time scaling blind to f_hat's compensation) and the learned one
-    # (f_hat itself on the path), from the prior
+    # the nominal torque budget (the time scaling blind to f_hat's compensation), the learned one
+    # (f_hat itself on the path) and the payload budget without the rated payload in reserve, from the prior
     names = [r["controller"] for r in result["rows"]]
-    assert names[-3:] == [ev.NO_PRIOR, ev.NOMINAL_BUDGET, ev.LEARNED_BUDGET]
-    assert [c.config.torque_budget for c in seen[-3:]] == ["payload", "nominal", "learned"]
+    assert names[-4:] == [ev.NO_PRIOR, ev.NOMINAL_BUDGET, ev.LEARNED_BUDGET, ev.NO_RESERVE]
+    assert [c.config.torque_budget for c in seen[-4:]] == ["payload", "nominal", "learned", "payload"]
+    assert [c.config.payload.reserve for c in seen[-4:]] == [1.0, 1.0, 1.0, 0.0]
     assert seen[0].config.torque_budget == "payload"
     assert all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), seen[-1].inner._initial_params))
     fresh = seen[names.index(ev.NO_PRIOR)].inner

@@ -294,9 +294,10 @@ class CascadeController:
 
     def budget_model(self):
         """(learned, payload): what the time scaling adds to the nominal model's torque now (its `learned`
-        f_hat on the path and `payload` theta; None where the torque budget does not count it)."""
+        f_hat on the path and the `payload` thetas [P, 4] it must carry, the identified one first; None where the
+        torque budget does not count it)."""
         learned = partial(network_forward, self.inner.net) if self._learned_scaling else None
-        return learned, (None if self._payload is None else self._payload.theta)
+        return learned, (None if self._payload is None else self._payload.budgeted)
 
     @property
     def _counts_command(self) -> bool:

@@ -65,7 +65,8 @@ def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rat
     """(hold, d1, d2) [S, n] of tau(sigma) = hold + sigma d1 + sigma^2 d2 at the source path's
     `phases` (s along it): d1 the joints' damping, d2 inertia and Coriolis, hold gravity with f_hat's
     compensation -M f_hat when `learned` (f_hat of states [S, 2n], on the path passed at `rate`);
-    `payload`: theta = (m, m c) of a payload on the flange, its torque in each term (`regressors`: the
+    `payload`: theta = (m, m c) of a payload on the flange, its torque in each term, or thetas [P, 4] of
+    payloads each of which the path must carry: then [P S, n], payload by payload (`regressors`: the
     source path's cached regressors; without them, those of these samples alone are computed)."""
     idx = np.clip(np.rint(phases / src.dt).astype(int), 0, len(src.t) - 1)
     q, qd, qdd = src.q[idx], src.qd[idx], src.qdd[idx]
@@ -74,15 +75,18 @@ def _torque_terms(dyn: ArmDynamics, src: JointReference, phases: np.ndarray, rat
     if learned is not None:  # -M f_hat as the torque of the acceleration -f_hat at rest, less gravity
         rows.append((q, zeros, -learned(np.concatenate([q, rate * qd], axis=1))))
     tau = dyn.inverse_dynamics(*(np.concatenate(a) for a in zip(*rows)))
-    S = len(idx)
+    S, n = len(idx), dyn.n
+    terms = tau[: 3 * S].reshape(1, 3, S, n)  # [P, (full, half, rest), S, n]
     if payload is not None:  # (its regressor is quadratic in qd and linear in qdd, as the arm's own torque)
         if regressors is None or regressors.path is not src:
             regressors = PathRegressors(dyn, src, chunk=1)
         y = regressors.at(idx, (1.0, 0.5, 0.0))  # [3, S, n, 4]
-        tau[: 3 * S] += (y @ np.asarray(payload, dtype=np.float64)).reshape(3 * S, -1)
-    full, half, rest = tau[:S], tau[S: 2 * S], tau[2 * S: 3 * S]
+        thetas = np.atleast_2d(np.asarray(payload, dtype=np.float64))  # [P, 4]
+        terms = terms + np.moveaxis(y @ thetas.T, -1, 0)
+    full, half, rest = (terms[:, i].reshape(-1, n) for i in range(3))
     d1 = 4 * (half - rest) - (full - rest)
-    return (rest if learned is None else tau[3 * S:]), d1, (full - rest) - d1
+    hold = rest if learned is None else np.tile(tau[3 * S:], (len(terms), 1))
+    return hold, d1, (full - rest) - d1
 
 
 def source_path(reference: JointReference) -> JointReference:
@@ -92,7 +96,8 @@ def source_path(reference: JointReference) -> JointReference:
 
 def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=None, payload=None,
                regressors=None):
-    """(hold, d1, d2) [n] of `_torque_terms` at control step `step` of `reference`, and its rate there."""
+    """(hold, d1, d2) [n] of `_torque_terms` at control step `step` of `reference` (with the first of
+    several payloads), and its rate there."""
     phase, rate = reference.phases()
     step = min(step, len(reference.t) - 1)
     hold, d1, d2 = _torque_terms(dyn, source_path(reference), np.array([phase[step]]), float(rate[step]), learned,
@@ -121,11 +126,12 @@ def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate:
     along it) whose torque keeps the limits less the margin, with the inner loop's f_hat
     compensation -M f_hat when `learned` (f_hat of states [S, 2n], evaluated on the path ahead passed
     at `rate`) is given, else the nominal model's torque alone; `offset` [n]: a torque held ahead;
-    `payload`: theta = (m, m c), a payload's torque on the path ahead (dynamics/payload.py), with the
-    source path's `regressors` when cached."""
+    `payload`: theta = (m, m c), a payload's torque on the path ahead (dynamics/payload.py), or thetas
+    [P, 4] of payloads it may carry, each of which must keep the limits, with the source path's
+    `regressors` when cached."""
     ahead = np.arange(0.0, config.lookahead + 1e-9, config.stride)
     hold, d1, d2 = _torque_terms(dyn, source_path(reference), phase + ahead, rate, learned, payload, regressors)
-    S = len(ahead)
+    S = len(hold)  # (each payload's samples: the bound is the least of theirs)
     if offset is not None:
         hold = hold + offset
     limit = dyn.robot.torque_limit * (1.0 - config.margin)
@@ -137,14 +143,14 @@ def rate_bounds(dyn: ArmDynamics, reference: JointReference, phase: float, rate:
     lo, hi = np.zeros(S), np.ones(S)
     done = keeps(hi)
     if done.all():  # (the common case: the path ahead needs less than the budget)
-        return ahead, hi
+        return ahead, np.ones(len(ahead))
     lo[done] = 1.0
     stuck = ~keeps(lo)  # not even held there
     for _ in range(24):  # bisection to the first rate where a limit is met (to 2^-24)
         mid = 0.5 * (lo + hi)
         ok = keeps(mid)
         lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-    return ahead, np.where(done, 1.0, np.where(stuck, 0.0, lo))
+    return ahead, np.where(done, 1.0, np.where(stuck, 0.0, lo)).reshape(-1, len(ahead)).min(axis=0)
 
 
 def next_rate(dyn: ArmDynamics, reference: JointReference, step: int, dt_stage: float, config: TimeScalingConfig,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError, check_positive
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
 from warp_dmpc.dynamics.arm import ArmDynamics
 
 PARAMETERS = 4  # m, and m c along the flange's x, y, z
@@ -65,9 +65,14 @@ class PayloadEstimateConfig:
     # excited only by the flange's turning, and unbounded, the fit explained a torque step at a pick (Panda, e) or
     # a force on another link with a centre of mass metres out (-63 m), whose torque on the path ahead then
     # slowed a path the arm had the torque for
+    reserve: float = 1.0  # share of the arm's rated payload (RobotModel.rated_payload) the torque budget keeps for a
+    # payload not yet seen: the path must keep every limit both with the payload identified and with this mass at
+    # the flange (0: with the identified one alone, which learns of a pick only after it, as the arm saturates)
+    reserve_offset: float = 0.05  # m, how far from the flange the reserve's centre of mass may be, along any of its axes
 
     def validate(self, where: str = "payload") -> None:
         check_positive(where, window=self.window, reach=self.reach)
+        check_non_negative(where, reserve=self.reserve, reserve_offset=self.reserve_offset)
         if not self.regularisation >= 0:
             raise ConfigError(f"{where}.regularisation: must be >= 0, got {self.regularisation}")
 
@@ -140,6 +145,16 @@ class PayloadEstimator:
         if theta[0] <= 0.0:  # no negative mass: the torque then holds no payload
             return np.zeros(PARAMETERS)
         return theta
+
+    @property
+    def budgeted(self) -> np.ndarray:
+        """[P, 4] the payloads a torque budget must carry: the one identified, and the reserve (its mass at the
+        flange) where the config keeps one."""
+        reserve = self.config.reserve * self.dyn.robot.rated_payload
+        if reserve <= 0.0:
+            return self.theta[None]
+        offsets = np.concatenate([np.zeros((1, 3)), self.config.reserve_offset * np.concatenate([np.eye(3), -np.eye(3)])])
+        return np.concatenate([self.theta[None], reserve * np.concatenate([np.ones((7, 1)), offsets], axis=1)])
 
     def torque(self, q, qd, qdd) -> np.ndarray:
         """[K, n] the estimated payload's torque at (q, qd, qdd) [K, n]."""

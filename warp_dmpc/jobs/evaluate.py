@@ -150,11 +150,13 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
         # slowed for the nominal model's torque alone, not for f_hat's compensation
     if checkpoint is not None and "deep-mpc" in configs and configs["deep-mpc"].torque_budget == "payload":
         configs[LEARNED_BUDGET] = replace(configs["deep-mpc"], torque_budget="learned")  # the previous design
+        if configs["deep-mpc"].payload.reserve > 0.0:  # the ablation: a pick unannounced, the budget learning of it after
+            configs[NO_RESERVE] = replace(configs["deep-mpc"], payload=replace(configs["deep-mpc"].payload, reserve=0.0))
     if value is None or "deep-mpc" not in configs:
         return net, configs, {}
     configs[NO_VALUE] = configs["deep-mpc"]  # the ablation: the same planner and horizon without V_hat
-    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR, NOMINAL_BUDGET, LEARNED_BUDGET)
-                          if name in configs}
+    return net, configs, {name: value[0] for name in ("deep-mpc", NO_TUBE, NO_PRIOR, NOMINAL_BUDGET, LEARNED_BUDGET,
+                                                      NO_RESERVE) if name in configs}
 
 
 NO_TUBE = "deep-mpc, w_bar 0"
@@ -166,6 +168,7 @@ NO_PRIOR = "deep-mpc, no f_hat prior"  # its inner loop starts from zero, not fr
 NO_VALUE = "deep-mpc, no V_hat"  # the deep MPC's planner and horizon without the checkpoint's V_hat
 NOMINAL_BUDGET = "deep-mpc, nominal budget"  # its time scaling blind to f_hat's compensation (torque_budget)
 LEARNED_BUDGET = "deep-mpc, learned budget"  # its time scaling with f_hat itself on the path, not the payload identified
+NO_RESERVE = "deep-mpc, no payload reserve"  # its payload budget with the payload identified alone, not the rated reserve
 
 
 def _checkpoint_tube(ck) -> tuple[float, float] | None:

@@ -186,6 +186,10 @@ def _name(model: mujoco.MjModel, obj: mujoco.mjtObj, index: int) -> str:
     return mujoco.mj_id2name(model, obj, index) or f"#{index}"
 
 
+RATED_PAYLOAD = {"ur5e": 5.0, "panda": 3.0}  # kg, the makers' rated payloads
+UR5E_MOVING_MASS = 16.9949  # kg, the UR5e's links: another arm's rated payload is scaled from the UR5e's by its own
+
+
 @dataclass(frozen=True, eq=False)
 class RobotModel:
     """A fixed-base serial chain of n hinge joints. Arrays are float64; shapes given per field."""
@@ -238,6 +242,11 @@ class RobotModel:
     @property
     def total_mass(self) -> float:
         return float(self.mass.sum())
+
+    @property
+    def rated_payload(self) -> float:
+        """kg, the most the arm is rated to carry: the maker's (RATED_PAYLOAD), else the UR5e's 5 kg scaled by mass."""
+        return RATED_PAYLOAD.get(self.name, RATED_PAYLOAD["ur5e"] * self.total_mass / UR5E_MOVING_MASS)
 
     def link_index(self, link: str) -> int:
         """Index of a link (a MuJoCo body that carries a joint). Raises UnknownLinkError with the choices.

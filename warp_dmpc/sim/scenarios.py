@@ -26,7 +26,7 @@ import numpy as np
 from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, from_dict, load_toml, to_dict
 from warp_dmpc.core.constraints import JointLimit, TaskConstraint
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.robots.model import RobotModel
+from warp_dmpc.robots.model import UR5E_MOVING_MASS, RobotModel
 from warp_dmpc.sim.disturbances import PayloadChange, Uncertainty, WrenchDisturbance
 from warp_dmpc.sim.paths import (
     DEFAULT_PATHS,
@@ -173,9 +173,6 @@ class Randomization:
 NO_RANDOMIZATION = Randomization((1.0, 1.0), 0.0, (1.0, 1.0), (1.0, 1.0), (1.0, 1.0), 0.0)
 
 
-UR5E_MOVING_MASS = 16.9949  # kg: the forces and payloads of the table are the UR5e's
-
-
 CONSTRAINT_SCENARIOS = ("g", "h", "i")  # where a controller that ignores limits fails
 SCENARIOS = DEFAULT_PATHS + CONSTRAINT_SCENARIOS
 _PATH_OF = {"g": "a", "h": "b", "i": "f"}  # the constraint scenarios' paths are variations of these
@@ -189,7 +186,6 @@ H_BUDGET_SHARE, H_HOLD_SHARE = 0.85, 0.8
 # mass-scaled 24.7 N took 106 % of its joint 2's 87 N m: no controller keeps a limit where the noise
 # alone can overpower a joint (its inner loop saturated in 19 % of i's steps); fitted, 17 N.
 I_NOISE_TORQUE_SHARE = 0.73
-RATED_PAYLOAD = {"ur5e": 5.0, "panda": 3.0}  # kg, the makers' rated payloads; other arms: scaled from the UR5e's
 
 
 def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
@@ -247,7 +243,7 @@ def builtin_scenarios(robot: RobotModel, names=None) -> dict[str, Scenario]:
                               Uncertainty(damping_scale=2.0, friction_loss=0.5 * k),
                               description="line back and forth; band-limited 25 N on every link, doubled damping, 0.5 N m friction"),
         "g": lambda: _table_scenario(robot, paths["a"], push_a()),
-        "h": lambda: _torque_budget_scenario(robot, replace(paths["b"], period=1.5), RATED_PAYLOAD.get(robot.name, 5.0 * k)),
+        "h": lambda: _torque_budget_scenario(robot, replace(paths["b"], period=1.5), robot.rated_payload),
         "i": lambda: _limits_scenario(robot, replace(paths["f"], period=paths["f"].period / 2), noise()[0]),
     }
     return {key: table[key]() for key in names}
@@ -381,6 +377,6 @@ def scenarios_to_toml_data(scenarios: list[Scenario]) -> dict:
 
 
 __all__ = [
-    "CONSTRAINT_SCENARIOS", "LINK_ROLES", "RATED_PAYLOAD", "SCENARIOS", "NO_RANDOMIZATION", "Randomization", "Scenario", "builtin_scenarios", "load_scenarios",
+    "CONSTRAINT_SCENARIOS", "LINK_ROLES", "SCENARIOS", "NO_RANDOMIZATION", "Randomization", "Scenario", "builtin_scenarios", "load_scenarios",
     "role_link", "scenario_from_dict", "scenarios_to_toml_data",
 ]
