@@ -13,6 +13,7 @@ from warp_dmpc.control.registry import preset
 from warp_dmpc.control.time_scaling import TimeScalingConfig, holding_torque, next_rate, path_torque, rate_bounds
 from warp_dmpc.core.config import ConfigError
 from warp_dmpc.dynamics.payload import PayloadEstimator, payload_torque
+from warp_dmpc.robots import SHIPPED_ROBOTS
 from warp_dmpc.sim.episode import EpisodeSpec, controlled_dynamics, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics
 from warp_dmpc.sim.paths import joint_reference
@@ -163,15 +164,17 @@ def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_d
                                rtol=1e-6, atol=1e-9)
 
 
-def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots):
-    robot = robots["ur5e"]
-    dyn = cpu_dynamics["ur5e"]
-    reserve = PayloadEstimator(dyn).budgeted  # (nothing identified, and the rated 5 kg in reserve)
-    for s in load_scenarios("a,d,f", robot):
+@pytest.mark.parametrize("name", SHIPPED_ROBOTS)
+def test_time_scaling_leaves_a_path_alone_that_the_arm_has_the_torque_for(cpu_dynamics, robots, name):
+    """Every built-in scenario but h (whose budget is set to bind) keeps every limit less the margin at
+    full rate, at the nominal model's torque and with the arm's rated payload in reserve alike: the
+    reserve slows no path but h's."""
+    robot, dyn = robots[name], cpu_dynamics[name]
+    budgeted = PayloadEstimator(dyn).budgeted  # none identified (the nominal torque) and the rated payload in reserve
+    for s in load_scenarios("a,b,c,d,e,f,g,i", robot):
         ref = joint_reference(robot, s.path, s.duration, robot.timestep)
-        for payload in (None, reserve):
-            assert min(rate_bounds(dyn, ref, p, 1.0, TimeScalingConfig(), payload=payload)[1].min()
-                       for p in np.arange(0, s.duration, 0.5)) == 1.0
+        assert min(rate_bounds(controlled_dynamics(dyn, s), ref, p, 1.0, TimeScalingConfig(), payload=budgeted)[1].min()
+                   for p in np.arange(0, s.duration, 0.5)) == 1.0, s.name
 
 
 def test_bad_time_scaling_is_refused():
