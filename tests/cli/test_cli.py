@@ -51,6 +51,13 @@ def test_robots_command_lists_shipped_models():
     assert result.exit_code == 0
     for name in ("ur5e", "panda", "planar2"):
         assert name in result.output
+    assert "rated" in result.output  # the payload the cascade's torque budget keeps in reserve
+
+
+def test_the_rated_payload_is_the_makers_or_the_ur5es_scaled_by_mass(robots):
+    assert robots["ur5e"].rated_payload == 5.0 and robots["panda"].rated_payload == 3.0
+    assert robots["planar2"].rated_payload == pytest.approx(5.0 * robots["planar2"].total_mass / robots["ur5e"].total_mass,
+                                                            rel=1e-4)
 
 
 def test_check_command_passes_and_writes_json(tmp_path):

@@ -183,6 +183,13 @@ def test_bad_time_scaling_is_refused():
             replace(preset("deep-mpc"), time_scaling=replace(TimeScalingConfig(), **bad)).validate()
 
 
+def test_a_bad_payload_reserve_is_refused():
+    for bad in ({"reserve": -0.5}, {"reserve_offset": -0.01}, {"reserve": float("nan")}):
+        config = preset("deep-mpc")
+        with pytest.raises(ConfigError, match=r"controller\.payload"):
+            replace(config, payload=replace(config.payload, **bad)).validate()
+
+
 def _episode(robot, dyn, s, budget, measured=0.0, reserve=1.0):
     """(metrics, the rate at each step, the payload identified) of one deep-MPC episode learning from zero."""
     config = replace(preset("deep-mpc"), torque_budget=budget)

@@ -22,7 +22,8 @@ def robots() -> None:
     from warp_dmpc.robots import SHIPPED_ROBOTS, RobotModel
 
     table = Table(title="Shipped robots")
-    for column in ("name", "joints", "moving mass kg", "torque limits N m", "speed limits rad/s", "flange", "file"):
+    for column in ("name", "joints", "moving mass kg", "rated payload kg", "torque limits N m", "speed limits rad/s",
+                   "flange", "file"):
         table.add_column(column, overflow="fold")
     for name in SHIPPED_ROBOTS:
         r = RobotModel.from_mjcf(name)
@@ -30,6 +31,7 @@ def robots() -> None:
             name,
             str(r.n),
             f"{r.total_mass:.2f}",
+            f"{r.rated_payload:.3g}",
             _fmt_limit(r.torque_limit),
             _fmt_limit(r.velocity_limit),
             f"{r.flange_site} ({r.link_names[r.flange_link]})",

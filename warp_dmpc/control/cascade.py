@@ -93,7 +93,8 @@ class CascadeConfig:
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)  # the path slowed where its
     # torque would pass a limit (control/time_scaling.py; what it counts: torque_budget)
     payload: PayloadEstimateConfig = field(default_factory=PayloadEstimateConfig)  # the "payload" budget's
-    # identification: its window, ridge and reach (raise the reach for a tool whose load sits farther out)
+    # identification (its window, ridge and reach: raise the reach for a tool whose load sits farther out) and the
+    # rated payload it keeps in reserve for a pick it is not told of (reserve, reserve_offset)
     replan_from: str = "desired"  # desired: from z, the inner loop's desired state; measured: from x
     reset_radius: float = 1.0  # ||x - z||_P beyond which z restarts at x (P the cost's terminal metric)
     euler_velocities: bool = True  # the plan's speeds in the semi-implicit Euler model's own sense:

@@ -65,10 +65,12 @@ class PayloadEstimateConfig:
     # excited only by the flange's turning, and unbounded, the fit explained a torque step at a pick (Panda, e) or
     # a force on another link with a centre of mass metres out (-63 m), whose torque on the path ahead then
     # slowed a path the arm had the torque for
-    reserve: float = 1.0  # share of the arm's rated payload (RobotModel.rated_payload) the torque budget keeps for a
-    # payload not yet seen: the path must keep every limit both with the payload identified and with this mass at
-    # the flange (0: with the identified one alone, which learns of a pick only after it, as the arm saturates)
-    reserve_offset: float = 0.05  # m, how far from the flange the reserve's centre of mass may be, along any of its axes
+    reserve: float = 1.0  # share of the arm's rated payload (RobotModel.rated_payload, in `dmpc robots`) the torque
+    # budget keeps for a payload not yet seen: the path must keep every limit both with the payload identified and
+    # with this mass on the flange (0: with the identified one alone, which learns of a pick only after it, as the
+    # arm saturates: on h 1.1-5.2 % of the UR5e's steps and 1.9-8.2 % of the Panda's, against none with it)
+    reserve_offset: float = 0.05  # m, the reserve's centre of mass at the flange and this far out along each of the
+    # flange's six axis directions: every payload up to the mass, centred within this 1-norm of the flange, is kept
 
     def validate(self, where: str = "payload") -> None:
         check_positive(where, window=self.window, reach=self.reach)
@@ -148,8 +150,9 @@ class PayloadEstimator:
 
     @property
     def budgeted(self) -> np.ndarray:
-        """[P, 4] the payloads a torque budget must carry: the one identified, and the reserve (its mass at the
-        flange) where the config keeps one."""
+        """[P, 4] the payloads a torque budget must carry: the one identified, and where the config keeps a
+        reserve its mass at the flange and `reserve_offset` out along each of the flange's axes, both ways (the
+        torque is linear in theta, so a payload between these keeps the limits too)."""
         reserve = self.config.reserve * self.dyn.robot.rated_payload
         if reserve <= 0.0:
             return self.theta[None]
