@@ -80,9 +80,10 @@ class CascadeConfig:
     # inertial torque as a function of the state, which then does not fall with sigma, so holding the path
     # still looked dearer than it is (on the Panda's h over 80 % of the budget in 14 % of the steps, none with
     # the payload), and off the states f_hat was fit on the path was slowed where the arm had the torque.
-    # Measured with dmpc train's checkpoint (docs/results/deep_value, payload against learned): h saturated in
-    # 1.1-5.2 against 1.8-3.3 % of the steps (UR5e, neither lower in every episode) and 1.9-8.2 against 13-21 %
-    # (Panda), 0.31-0.53 against 0.52-3.0 mm from the path (Panda); the Panda's e 0.019 against 0.064 mm (the
+    # The payload budget also keeps the arm's rated payload in reserve (`payload.reserve`), for a pick it is not
+    # told of. Measured with dmpc train's checkpoint (docs/results/deep_value, payload against learned): h
+    # saturated in 0 against 1.8-3.3 % of the steps (UR5e; without the reserve 1.1-5.2) and 0 against 13-21 %
+    # (Panda; 1.9-8.2), 0.16-0.26 against 0.52-3.0 mm from the path (Panda); the Panda's e 0.019 against 0.064 mm (the
     # inversion alone 0.019); the Panda's i kept in 4 of 4 episodes at N = 10 with V_hat against 3 (16 steps past
     # the range), and at N = 30 in 3 of 4 as with the nominal budget. Its identification costs ~1 ms a replan.
     # nominal: the nominal model's torque alone (the inner loop saturates where its compensation asks for more).

@@ -39,7 +39,8 @@ class TimeScalingConfig:
     # 3/s (a committed run, since replaced): 1.1-2.5 %, 4.8-6.8 %, e 43 mm; diagnostic runs, 0.2 and 3/s:
     # 3.5-3.6 %, 12-13 %, e 2.7 mm; 0.25 and 3/s, e 13 mm. With the payload budget (the default) at 0.2 and
     # 1/s: 3.0-6.9 %, 8.8-14 %, e 0.036 mm (the inversion alone's); with the inner loop's compensation headroom
-    # (the committed run): 1.1-5.2 %, 1.9-8.2 %, e as the inversion alone's
+    # (a committed run, since replaced): 1.1-5.2 %, 1.9-8.2 %, e as the inversion alone's; with the rated payload
+    # in reserve too (the committed run): 0 %, 0 %, e as the inversion alone's
     rise: float = 1.0  # 1/s, the most d sigma / dt back up
     lookahead: float = 0.5  # s of the path (at its own speed) the bounds are looked for ahead
     stride: float = 0.02  # s along the path between the samples checked
