@@ -63,6 +63,7 @@ def test_evaluate_starts_from_a_trained_fhat(tmp_path, fhat_checkpoint, monkeypa
     fresh = seen[names.index(ev.NO_PRIOR)].inner
     assert not all(np.array_equal(p.detach().numpy(), q) for p, q in zip(trained.parameters(), fresh._initial_params))
     assert ev.NO_PRIOR in (tmp_path / "report.md").read_text()
+    assert f"`{ev.NO_RESERVE}` slows it for the payload identified alone" in (tmp_path / "report.md").read_text()
     # the training figures next to the checkpoint come into the run directory and its report
     for name in ("fig3_validation_mae.png", "fig4_training_loss.png"):
         assert (tmp_path / name).exists() and f"]({name})" in (tmp_path / "report.md").read_text()

@@ -468,6 +468,8 @@ def _report(result: dict, scenarios, configs: dict, config: EvaluateConfig, out:
              + (f" `{NOMINAL_BUDGET}` slows the path for the nominal model's torque alone, `{LEARNED_BUDGET}` for f_hat"
                 " itself evaluated on the path ahead, not for the payload identified from it." if LEARNED_BUDGET in configs
                 else "")
+             + (f" `{NO_RESERVE}` slows it for the payload identified alone, without the arm's rated payload in reserve"
+                " before a pick it is not told of." if NO_RESERVE in configs else "")
              + (f" `{NO_VALUE}` is the deep MPC's planner at the same horizon without V_hat." if NO_VALUE in configs else ""),
              "", "## Nominal episodes", "",
              "RMS where no limit binds: over the steps 0.3 s away from where the reference itself crosses a joint range, "
