@@ -122,11 +122,8 @@ def test_a_path_that_may_carry_several_payloads_keeps_the_limits_with_each(cpu_d
     np.testing.assert_allclose(share[moving], 1.0, atol=1e-5)
     assert np.all(share[bound == 1] <= 1.0) and np.all(share[bound == 0] > 1.0)  # 0: not even held still there
     assert moving.sum() >= 5
-    assert len(replace_reserve(estimator, 0.0).budgeted) == 1  # no reserve: the identified payload alone
-
-
-def replace_reserve(estimator, reserve):
-    return PayloadEstimator(estimator.dyn, replace(estimator.config, reserve=reserve))
+    unreserved = PayloadEstimator(dyn, replace(estimator.config, reserve=0.0))
+    assert len(unreserved.budgeted) == 1  # no reserve: the identified payload alone
 
 
 def test_the_path_torque_now_is_the_inverse_dynamics_of_the_retimed_motion(cpu_dynamics, ur5e_h):

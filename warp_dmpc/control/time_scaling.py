@@ -101,6 +101,8 @@ def _terms_now(dyn: ArmDynamics, reference: JointReference, step: int, learned=N
     several payloads), and its rate there."""
     phase, rate = reference.phases()
     step = min(step, len(reference.t) - 1)
+    if payload is not None:  # (only the first counts here: the others are not computed)
+        payload = np.atleast_2d(payload)[:1]
     hold, d1, d2 = _torque_terms(dyn, source_path(reference), np.array([phase[step]]), float(rate[step]), learned,
                                  payload, regressors)
     return hold[0], d1[0], d2[0], rate[step]

@@ -87,6 +87,11 @@ class PayloadEstimator:
 
     def __init__(self, dyn: ArmDynamics, config: PayloadEstimateConfig | None = None):
         self.dyn, self.config = dyn, config or PayloadEstimateConfig()
+        mass, out = self.config.reserve * dyn.robot.rated_payload, self.config.reserve_offset
+        offsets = np.concatenate([np.zeros((1, 3)), out * np.eye(3), -out * np.eye(3)])  # [7, 3]
+        # the reserve's thetas (m, m c): fixed by the config and the arm, so made once
+        self._reserve = (mass * np.concatenate([np.ones((7, 1)), offsets], axis=1) if mass > 0.0
+                         else np.zeros((0, PARAMETERS)))
         self.reset()
 
     def reset(self) -> None:
@@ -153,11 +158,7 @@ class PayloadEstimator:
         """[P, 4] the payloads a torque budget must carry: the one identified, and where the config keeps a
         reserve its mass at the flange and `reserve_offset` out along each of the flange's axes, both ways (the
         torque is linear in theta, so a payload between these keeps the limits too)."""
-        reserve = self.config.reserve * self.dyn.robot.rated_payload
-        if reserve <= 0.0:
-            return self.theta[None]
-        offsets = np.concatenate([np.zeros((1, 3)), self.config.reserve_offset * np.concatenate([np.eye(3), -np.eye(3)])])
-        return np.concatenate([self.theta[None], reserve * np.concatenate([np.ones((7, 1)), offsets], axis=1)])
+        return np.concatenate([self.theta[None], self._reserve])
 
     def torque(self, q, qd, qdd) -> np.ndarray:
         """[K, n] the estimated payload's torque at (q, qd, qdd) [K, n]."""
