@@ -72,7 +72,7 @@ def main() -> None:
     def recording_step(k, q, qd):
         out = step(k, q, qd)
         if isinstance(ctrl, CascadeController):
-            learned, payload = ctrl.budget_model()
+            learned, payload = ctrl.retimer.budget() if ctrl.retimer is not None else (None, None)
             if learned is None and payload is None:  # (the nominal budget: what f_hat's compensation would add)
                 learned = partial(network_forward, inner.net)
             holding.append(holding_torque(ctrl.dyn, ctrl.reference, k, learned, payload))

@@ -65,22 +65,27 @@ def test_requests_and_replies_cross_the_pipe_as_they_were():
     n, horizon = 6, 30
     rng = np.random.default_rng(0)
     request = PlanRequest(40, rng.normal(size=2 * n), rng.normal(size=n), rng.normal(size=n), stall=0.2,
-                          retime=(0.9, 0.8, 440))
+                          retime=(0.9, 0.8, 440), seen=rng.normal(size=4 * n), seen_time=0.01,
+                          command=rng.normal(size=n))
     episode, back = PlanRequest.unpack(request.pack(7), n)
     assert episode == 7 and back.step == 40 and back.stall == 0.2 and back.retime == (0.9, 0.8, 440)
+    assert back.seen_time == 0.01
     assert PlanRequest.unpack(replace(request, retime=None).pack(7), n)[1].retime is None
-    for field in ("start", "speed", "torque_offset"):
+    for field in ("start", "speed", "torque_offset", "seen", "command"):
         np.testing.assert_array_equal(getattr(back, field), getattr(request, field))
-    assert PlanRequest.unpack(replace(request, torque_offset=None).pack(7), n)[1].torque_offset is None
+        if field not in ("start", "speed"):
+            assert getattr(PlanRequest.unpack(replace(request, **{field: None}).pack(7), n)[1], field) is None
     arrays = [rng.normal(size=shape) for shape in ((horizon + 1, 2 * n), (horizon + 1, n)) * 2]
     reply = PlanReply(50, *arrays, violation=-0.5, terminal_violation=0.1, cost=3.0, iterations=1,
-                      stationarity=1e-3, seconds=0.004)
+                      stationarity=1e-3, seconds=0.004, retime=(0.7, 0.69, 1240), payload_mass=4.5)
     episode, back = PlanReply.unpack(reply.pack(7), n, horizon)
     assert episode == 7 and back.step == 50 and back.iterations == 1 and back.seconds == 0.004
+    assert back.retime == (0.7, 0.69, 1240) and back.payload_mass == 4.5
     for field in ("plan", "knot_velocity", "stages", "reference_velocity"):
         np.testing.assert_array_equal(getattr(back, field), getattr(reply, field))
-    fault = PlanReply.unpack(PlanReply(50, None, seconds=0.01).pack(7), n, horizon)[1]
-    assert fault.plan is None and fault.seconds == 0.01
+    fault = PlanReply.unpack(PlanReply(50, None, seconds=0.01, retime=(0.7, 0.69, 1240)).pack(7), n, horizon)[1]
+    assert fault.plan is None and fault.seconds == 0.01 and fault.retime == (0.7, 0.69, 1240)
+    assert np.isnan(fault.payload_mass)
 
 
 def test_on_the_wall_clock_the_inner_loop_tracks_as_in_simulated_time(arm, runtime, simulated):
@@ -295,12 +300,14 @@ def test_an_observer_told_the_actuator_latency_tracks_through_it(arm):
 
 
 def test_on_the_wall_clock_the_planner_process_retimes_its_reference_as_the_controller_does():
-    """Scenario h's budget (UR5e, 5 s: the payload picked at 2 s): the controller and its planner
-    process retime their own copies of the reference from the rates each request carries; were they
-    to differ, every plan after the first retime would start off x_d and the arm would leave its tube
-    at every replan (some 300 after the pick). It slows the path and keeps the torque within the
-    budget as in simulated time. On the wall clock a late plan can still reset the tube a few times
-    (measured: 0 and 4 in two runs of the suite; none in simulated time)."""
+    """Scenario h's budget (UR5e, 5 s: the 5 kg payload picked at 2 s): the time scaling runs in the
+    planner process (the payload identified there from the stage means each request carries, none of
+    it in the inner loop's period), which retimes its reference and says how in its reply; the
+    controller retimes its own copy the same. Were they to differ, every plan after the first retime
+    would start off x_d and the arm would leave its tube at every replan (some 300 after the pick).
+    It slows the path and keeps the torque within the budget as in simulated time. On the wall clock
+    a late plan can still reset the tube a few times (measured: 0 and 4 in two runs of the suite;
+    none in simulated time)."""
     robot = RobotModel.from_mjcf("ur5e")
     dyn = ArmDynamics(robot)
     scenario = replace(load_scenarios("h", robot)[0], duration=5.0)
@@ -309,7 +316,9 @@ def test_on_the_wall_clock_the_planner_process_retimes_its_reference_as_the_cont
     with scenario_controller(dyn, preset("deep-mpc"), scenario, robot.timestep, 0, asynchronous=True) as ctrl:
         record, _ = run_realtime_episode(robot, dyn, ref, spec, controller=ctrl)
         stats, slowest = ctrl.summary(), ctrl.reference.phases()[1].min()
+        assert ctrl.retimer is None  # (not in this process)
     m = episode_metrics(robot, dyn, scenario, record)
+    assert 4.0 < stats["payload_kg"] < 6.0  # identified in the planner process, of the 5 kg picked
     seen = {"slowest": slowest, "saturation": m["saturation"], "path_rms_mm": m["path_rms_mm"],
             **{k: stats[k] for k in ("tube_resets", "holds", "safe_stop", "late_plans", "plan_latency_max_ms")}}
     # (the figures in the message: a wall-clock run's failure says which one went and by how much)

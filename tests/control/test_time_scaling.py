@@ -264,5 +264,22 @@ def test_a_lost_measurement_is_no_sample_of_the_payload(cpu_dynamics, ur5e_h):
         tau, _ = ctrl.step(k, q * np.nan if 2300 <= k < 2320 else q, qd)
         assert np.isfinite(tau).all()
         arm.step(tau)
-    assert np.isfinite(ctrl.budget_model()[1]).all() and ctrl.summary()["payload_kg"] > 3.0
+    assert np.isfinite(ctrl.retimer.budget()[1]).all() and ctrl.summary()["payload_kg"] > 3.0
     assert ctrl.reference.phases()[1].min() < 1.0
+
+
+@pytest.mark.parametrize("budget, where", [("payload", "worker"), ("nominal", "worker"), ("learned", "controller"),
+                                           ("off", None)])
+def test_the_time_scaling_runs_beside_the_planner_unless_it_needs_f_hat(cpu_dynamics, budget, where):
+    """The payload and the nominal budgets' time scaling is the planner worker's (in its own process under
+    the real-time runtime: none of it in the inner loop's period); the learned budget evaluates the inner
+    loop's f_hat on the path, so it is the controller's, and its requests carry the retime."""
+    base = preset("deep-mpc")
+    config = (replace(base, time_scaling=replace(base.time_scaling, enabled=False)) if budget == "off"
+              else replace(base, torque_budget=budget))
+    ctrl = scenario_controller(cpu_dynamics["ur5e"], config, load_scenarios("h", cpu_dynamics["ur5e"].robot)[0],
+                               0.001, 0)
+    owner = {"worker": ctrl.worker.retimer, "controller": ctrl._retimer, None: None}[where]
+    assert ctrl.retimer is owner and (ctrl.worker.retimer is None or ctrl._retimer is None)
+    if owner is not None:
+        assert (owner.payload is not None) == (budget == "payload") and (owner.learned is not None) == (budget == "learned")

@@ -29,11 +29,11 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.plan_following import FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
-from warp_dmpc.control.time_scaling import TimeScalingConfig, next_rate, path_torque, source_path
+from warp_dmpc.control.time_scaling import PathRetimer, TimeScalingConfig, counted_torque
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.dynamics.payload import PathRegressors, PayloadEstimateConfig, PayloadEstimator
+from warp_dmpc.dynamics.payload import PayloadEstimateConfig
 from warp_dmpc.nets.fhat import network_forward
 from warp_dmpc.planning.cost import CostConfig, cascade_cost, p_norm, terminal_metric
 from warp_dmpc.planning.gradient import SolverConfig
@@ -42,7 +42,6 @@ from warp_dmpc.planning.mppi import MPPIConfig
 from warp_dmpc.planning.registry import PLANNERS, TORQUE_BOUND_PLANNERS, build_planner
 
 TORQUE_BUDGETS = ("payload", "learned", "nominal", "learned-bounds")
-RETIME_STAGES = 4  # a retimed reference is computed this many horizons ahead (and retimed again half way)
 
 
 @dataclass(frozen=True)
@@ -85,7 +84,8 @@ class CascadeConfig:
     # saturated in 0 against 1.8-3.3 % of the steps (UR5e; without the reserve 1.1-5.2) and 0 against 13-21 %
     # (Panda; 1.9-8.2), 0.16-0.26 against 0.52-3.0 mm from the path (Panda); the Panda's e 0.019 against 0.064 mm (the
     # inversion alone 0.019); the Panda's i kept in 4 of 4 episodes at N = 10 with V_hat against 3 (16 steps past
-    # the range), and at N = 30 in 3 of 4 as with the nominal budget. Its identification costs ~1 ms a replan.
+    # the range), and at N = 30 in 3 of 4 as with the nominal budget. Its identification costs ~1 ms a replan,
+    # beside the planner (PathRetimer: in the planner's process under the real-time runtime).
     # nominal: the nominal model's torque alone (the inner loop saturates where its compensation asks for more).
     # learned-bounds: as learned, and the plan's torque bounds shifted by the compensation (its mean over
     # the last stage, held over the horizon): that held mean chatters with the sign law, and in one
@@ -199,18 +199,21 @@ class CascadeController:
         self.stats = CascadeStats()
         # f_hat's compensation in the budget: with an inner loop that learns, on a plan without f_hat in its
         # model; in the plan's own torque bounds only on a planner with hard ones
-        adapts = net is None and config.inner.adapt
-        self._learned_scaling = config.torque_budget in ("learned", "learned-bounds") and adapts
-        self._payload = PayloadEstimator(dyn, config.payload) if config.torque_budget == "payload" and adapts else None
+        self._learned_scaling, self._payload_counted = counted_torque(config)
         self._learned_budget = (config.torque_budget == "learned-bounds" and self._learned_scaling
                                 and config.planner in TORQUE_BOUND_PLANNERS)
+        # the time scaling runs beside the planner (the worker's), unless it evaluates f_hat on the path: here then
+        self._retimer = (PathRetimer(dyn, config, self.dt, learned=partial(network_forward, self.inner.net))
+                         if self._learned_scaling and config.time_scaling.enabled else None)
+        self._counts_command = ((self._learned_scaling or self._payload_counted)
+                                and config.time_scaling.measured > 0.0)
 
     def _start_planner(self, dyn: ArmDynamics, net, value_term):
         """What answers the plan requests: here a worker called within `step` (simulated time)."""
         c = self.config
         self.planner = build_planner(c.planner, dyn, c.cost, c.planner_settings, net=net, dt_ctrl=self.dt,
                                      value_term=value_term)
-        return PlannerWorker(self.planner, c, self.dt)
+        return PlannerWorker(self.planner, c, self.dt, dyn)
 
     def reset(self, reference: JointReference) -> None:
         """A new episode along `reference` (at the control step): planner and observer restart,
@@ -224,12 +227,10 @@ class CascadeController:
         self._f_hat_sum, self._f_hat_steps = np.zeros(self.n), 0  # the inner loop's f_hat since the last replan
         self._command_sum, self._command_steps = np.zeros(self.n), 0  # the inner loop's torque since then
         self._unexplained = np.zeros(self.n)  # the low-passed torque it asked beyond the time scaling's model
-        self._seen = np.zeros(4 * self.n)  # sums since the last retiming of q, qd, qdd_d and f_hat: the payload's data
+        self._seen = np.zeros(4 * self.n)  # sums since the last request of q, qd, qdd_d and f_hat: the payload's data
         self._seen_steps = 0
-        self._regressors = None  # the payload's regressors on the path (not on the reference: it is pickled
-        if self._payload is not None:  # for a planner process)
-            self._payload.reset()
-            self._regressors = PathRegressors(self.dyn, source_path(self.reference))
+        if self._retimer is not None:
+            self._retimer.reset(self.reference)
 
     def _tube_distance(self, d: np.ndarray) -> float:
         return float(p_norm(d, terminal_metric(self.config.cost)))
@@ -266,61 +267,30 @@ class CascadeController:
             mass = self.dyn.mass_matrix(start[None, : self.n])[0]
             offset = -mass @ (self._f_hat_sum / self._f_hat_steps)
             self._f_hat_sum[:], self._f_hat_steps = 0.0, 0
-        return PlanRequest(step, start, speed, offset, retime=self._retime(step))
+        request = PlanRequest(step, start, speed, offset, **self._stage_means())
+        if self._retimer is not None:  # (a budget with f_hat on the path: decided here, where f_hat is)
+            request.retime = self._retimer.decide(self.reference, step, request.seen, request.seen_time,
+                                                  request.command)
+            request.seen = request.command = None
+        return request
 
-    def _retime(self, step: int) -> tuple[float, float, int] | None:
-        """How the reference is to be retimed from `step` where the path ahead needs more torque than
-        the limits give (control/time_scaling.py): (its rate there, its rate a stage later, the samples
-        retimed), which the planner applies to its reference and this controller to its own
-        (`_follow_retime`); None where the rate stays as it is and the retimed samples reach far enough."""
-        ts = self.config.time_scaling
-        if not ts.enabled:
-            return None
-        self._identified_payload()
-        learned, payload = self.budget_model()
-        offset = None
-        if self._counts_command and self._command_steps:  # what the model misses now
-            # (the stage's mean: the sign law's chatter averages out), held ahead
-            missed = (self._command_sum / self._command_steps
-                      - path_torque(self.dyn, self.reference, step, learned, payload, self._regressors))
-            self._unexplained += self.config.dt_mpc / (ts.measured + self.config.dt_mpc) * (missed - self._unexplained)
+    def _stage_means(self) -> dict:
+        """What the time scaling reads of the inner loop since the last request (PlanRequest's seen, seen_time
+        and command: the means, over which the sign law's chatter averages out), the sums restarted."""
+        means = {}
+        if self._seen_steps:
+            means["seen"], means["seen_time"] = self._seen / self._seen_steps, self._seen_steps * self.dt
+            self._seen[:], self._seen_steps = 0.0, 0
+        if self._command_steps:
+            means["command"] = self._command_sum / self._command_steps
             self._command_sum[:], self._command_steps = 0.0, 0
-            offset = self._unexplained
-        now, rate = next_rate(self.dyn, self.reference, step, self.config.dt_mpc, ts, learned, offset, payload,
-                              self._regressors)
-        span = RETIME_STAGES * (self.config.horizon + 1) * self.hold  # what a plan reads, with room for faults
-        until = self.reference.valid_until
-        if rate == now and (until is None or step + span // 2 < until):
-            return None
-        return now, rate, span
-
-    def budget_model(self):
-        """(learned, payload): what the time scaling adds to the nominal model's torque now (its `learned`
-        f_hat on the path and the `payload` thetas [P, 4] it must carry, the identified one first; None where the
-        torque budget does not count it)."""
-        learned = partial(network_forward, self.inner.net) if self._learned_scaling else None
-        return learned, (None if self._payload is None else self._payload.budgeted)
+        return means
 
     @property
-    def _counts_command(self) -> bool:
-        """Whether the inner loop's torque is summed for the time scaling's `measured` part."""
-        return (self._learned_scaling or self._payload is not None) and self.config.time_scaling.measured > 0.0
-
-    def _identified_payload(self) -> None:
-        """theta = (m, m c) of the payload the inner loop's f_hat compensation is seen to carry, updated with
-        the means since the last call (the sign law's chatter averages out over a stage)."""
-        if self._payload is not None and self._seen_steps:
-            q, qd, qdd, f_hat = np.split(self._seen / self._seen_steps, 4)
-            torque = -self.dyn.mass_matrix(q[None])[0] @ f_hat  # what the inner loop adds for f_hat
-            self._payload.update(q, qd, qdd, torque, self._seen_steps * self.dt)
-            self._seen[:], self._seen_steps = 0.0, 0
-            self.stats.payload_mass = self._payload.mass
-
-    def _follow_retime(self, request: PlanRequest) -> None:
-        """This controller's reference retimed as `request` asks the planner to retime its own."""
-        if request.retime is not None:
-            now, rate, span = request.retime
-            self.reference = self.reference.retimed(request.step, now, rate, self.hold, span)
+    def retimer(self) -> PathRetimer | None:
+        """The time scaling, where it runs in this process: the worker's in simulated time, or this controller's
+        for a budget with f_hat on the path (None: in a planner process of its own, or off)."""
+        return self._retimer or getattr(self.worker, "retimer", None)
 
     def _desired(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) the inner loop is to follow at step k."""
@@ -370,8 +340,9 @@ class CascadeController:
         self._next_replan = k + self.hold  # whatever happens, the next try is a stage later
         request = self._request(k, x)
         reply = self.worker.solve(request)
-        self.reference = self.worker.reference  # (retimed as the request asked: the same object, made once)
+        self.reference = self.worker.reference  # (retimed as the reply says: the same object, made once)
         self.stats.solve_seconds.append(time.perf_counter() - clock)
+        self.stats.payload_mass = reply.payload_mass
         self._accept(reply)
 
     def step(self, k: int, q, qd) -> tuple[np.ndarray, StepInfo]:
@@ -392,7 +363,7 @@ class CascadeController:
         if self._learned_budget:
             self._f_hat_sum += self.inner.compensation
             self._f_hat_steps += 1
-        if self._payload is not None:
+        if self._payload_counted:
             sample = np.concatenate([q, qd, desired[2], self.inner.f_hat])
             if np.isfinite(sample).all():  # (a lost measurement is no sample of the payload)
                 self._seen += sample

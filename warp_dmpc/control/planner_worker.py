@@ -12,6 +12,7 @@ numbers): pickling them cost the inner loop about 100 us a replan, the buffers a
 
 from __future__ import annotations
 
+import math
 import pickle
 import time
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from warp_dmpc.control.plan_following import knot_velocities, reference_at, stage_reference
+from warp_dmpc.control.time_scaling import PathRetimer, counted_torque
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.errors import DmpcError, NonFiniteError
 from warp_dmpc.core.processes import die_with_parent
@@ -43,23 +45,37 @@ class PlanRequest:
     torque_offset: np.ndarray | None = None  # [n] the inner loop's f_hat compensation (the learned torque budget)
     stall: float = 0.0  # s the planner waits before it solves: an injected stall (tests, `dmpc evaluate --realtime`)
     retime: tuple[float, float, int] | None = None  # the reference retimed from `step` (JointReference.retimed:
-    # its rate there, a stage later, the samples computed), as the controller retimes its own; None: as it is
+    # its rate there, a stage later, the samples computed) as the controller decided (a budget with f_hat on the
+    # path); None: as the worker's own time scaling decides, if it has one
+    seen: np.ndarray | None = None  # [4n] the means of the inner loop's (q, qd, qdd_d, f_hat) since the last
+    # request, over `seen_time` s: the payload budget's sample of what f_hat compensates
+    seen_time: float = 0.0
+    command: np.ndarray | None = None  # [n] the inner loop's mean torque since the last request (`measured`)
 
     def pack(self, episode: int) -> bytes:
         n = len(self.speed)
-        offset = np.full(n, np.nan) if self.torque_offset is None else self.torque_offset
+
+        def filled(a, size):  # (an absent array travels as NaNs)
+            return np.full(size, np.nan) if a is None else a
+
         retime = (np.nan, np.nan, np.nan) if self.retime is None else self.retime
-        return PLAN + np.concatenate([[episode, self.step, self.stall, *retime], self.start, self.speed,
-                                      offset]).tobytes()
+        return PLAN + np.concatenate([[episode, self.step, self.stall, *retime, self.seen_time], self.start,
+                                      self.speed, filled(self.torque_offset, n), filled(self.seen, 4 * n),
+                                      filled(self.command, n)]).tobytes()
 
     @classmethod
     def unpack(cls, message: bytes, n: int) -> tuple[int, "PlanRequest"]:
         """(episode, request) of a packed request."""
         v = np.frombuffer(message, dtype=np.float64, offset=1)
-        offset = v[6 + 3 * n:]
         retime = None if np.isnan(v[3]) else (float(v[3]), float(v[4]), int(v[5]))
-        return int(v[0]), cls(int(v[1]), v[6: 6 + 2 * n], v[6 + 2 * n: 6 + 3 * n],
-                              None if np.isnan(offset).all() else offset, float(v[2]), retime)
+        at = 7
+        arrays = []
+        for size in (2 * n, n, n, 4 * n, n):
+            arrays.append(v[at: at + size])
+            at += size
+        start, speed, offset, seen, command = (a if i < 2 or not np.isnan(a).all() else None
+                                               for i, a in enumerate(arrays))
+        return int(v[0]), cls(int(v[1]), start, speed, offset, float(v[2]), retime, seen, float(v[6]), command)
 
 
 _FIGURES = ("violation", "terminal_violation", "cost", "iterations", "stationarity", "seconds")
@@ -81,10 +97,15 @@ class PlanReply:
     cost: float = float("nan")
     iterations: int = 0
     stationarity: float = float("nan")
-    seconds: float = 0.0  # the solve's own time
+    seconds: float = 0.0  # the planner's own time for the request: its time scaling and its solve
+    retime: tuple[float, float, int] | None = None  # how the planner retimed its reference before it planned (as
+    # the request said, or its own time scaling decided): the controller retimes its own copy the same
+    payload_mass: float = float("nan")  # kg, the payload the planner's time scaling identified (nan: none)
 
     def pack(self, episode: int) -> bytes:
-        head = [episode, self.step, self.plan is not None, *(getattr(self, f) for f in _FIGURES)]
+        retime = (np.nan, np.nan, np.nan) if self.retime is None else self.retime
+        head = [episode, self.step, self.plan is not None, *(getattr(self, f) for f in _FIGURES), *retime,
+                self.payload_mass]
         if self.plan is None:
             return PLAN + np.asarray(head, dtype=np.float64).tobytes()
         return PLAN + np.concatenate([head, self.plan.ravel(), self.knot_velocity.ravel(), self.stages.ravel(),
@@ -97,6 +118,10 @@ class PlanReply:
         head = 3 + len(_FIGURES)
         figures = dict(zip(_FIGURES, v[3:head].tolist()))
         figures["iterations"] = int(figures["iterations"])
+        r = v[head: head + 3]
+        figures["retime"] = None if np.isnan(r[0]) else (float(r[0]), float(r[1]), int(r[2]))
+        figures["payload_mass"] = float(v[head + 3])
+        head += 4
         if not v[2]:
             return int(v[0]), cls(int(v[1]), None, **figures)
         sizes = [(horizon + 1, 2 * n), (horizon + 1, n), (horizon + 1, 2 * n), (horizon + 1, n)]
@@ -109,19 +134,27 @@ class PlanReply:
 
 class PlannerWorker:
     """Answers plan requests with `planner` (any `planning.base.Planner`) along the reference of
-    the episode `reset` began: it builds each request's stage reference, expands the model about
-    its last good plan shifted to the request's step, and restarts the planner on a fault."""
+    the episode `reset` began: it retimes that reference where the path needs more torque than the
+    limits give (its own time scaling, or as the request says), builds each request's stage
+    reference, expands the model about its last good plan shifted to the request's step, and
+    restarts the planner on a fault."""
 
-    def __init__(self, planner, config, dt: float):
-        """config: the cascade's (its stage, horizon and reading of the plan's speeds); dt: the control step."""
+    def __init__(self, planner, config, dt: float, dyn: ArmDynamics):
+        """config: the cascade's (its stage, horizon, reading of the plan's speeds and time scaling); dt: the
+        control step; dyn: the model the time scaling counts the path's torque with."""
         self.planner, self.config, self.dt = planner, config, dt
         self.hold = multiple_of("controller.dt_mpc", config.dt_mpc, dt, "control step")
         self.reference: JointReference | None = None
         self._last: tuple[int, np.ndarray] | None = None  # (start step, states) of the last good plan
+        # the time scaling, unless it needs the inner loop's f_hat (the controller's then: its request says)
+        self.retimer = (PathRetimer(dyn, config, dt) if config.time_scaling.enabled and not counted_torque(config)[0]
+                        else None)
 
     def reset(self, reference: JointReference) -> None:
         """A new episode along `reference`, from holding its start: no warm start, no torque offset."""
         self.reference, self._last = reference, None
+        if self.retimer is not None:
+            self.retimer.reset(reference)
         self.planner.reset(reference.q[0])
         if hasattr(self.planner, "set_torque_offset"):
             self.planner.set_torque_offset(np.zeros(reference.q.shape[1]))
@@ -130,9 +163,18 @@ class PlannerWorker:
         if request.stall > 0:
             time.sleep(request.stall)
         clock = time.perf_counter()
-        if request.retime is not None:  # as the controller retimes its own reference
-            now, rate, span = request.retime
-            self.reference = self.reference.retimed(request.step, now, rate, self.hold, span)
+        retime = request.retime
+        if retime is None and self.retimer is not None:
+            retime = self.retimer.decide(self.reference, request.step, request.seen, request.seen_time,
+                                         request.command)
+        if retime is not None:  # (the reply says how: the controller retimes its own copy the same)
+            self.reference = self.reference.retimed(request.step, *retime[:2], self.hold, retime[2])
+        reply = self._plan(request)
+        reply.seconds, reply.retime = time.perf_counter() - clock, retime
+        reply.payload_mass = math.nan if self.retimer is None else self.retimer.payload_mass
+        return reply
+
+    def _plan(self, request: PlanRequest) -> PlanReply:
         c, r, k = self.config, self.reference, request.step
         stages = stage_reference(r, k, self.hold, c.horizon, c.dt_mpc, c.euler_velocities)
         planner = self.planner
@@ -160,13 +202,12 @@ class PlannerWorker:
                 planner.reset(r.q[min(k, len(r.t) - 1)])
             except ConfigError:  # a reference beyond a constraint: the planner restarted itself on the fault
                 pass
-            return PlanReply(k, None, seconds=time.perf_counter() - clock)
+            return PlanReply(k, None)
         plan, euler = result.plan.copy(), c.euler_velocities
         self._last = (k, plan)
         return PlanReply(k, plan, knot_velocities(plan, request.speed, euler), stages,
                          knot_velocities(stages, reference_at(r, k)[1], euler), result.violation,
-                         result.terminal_violation, result.cost, result.iterations, result.stationarity,
-                         time.perf_counter() - clock)
+                         result.terminal_violation, result.cost, result.iterations, result.stationarity)
 
 
 def serve(conn, robot, config, dt: float, value_term, parent: int, log_level: int) -> None:
@@ -180,8 +221,9 @@ def serve(conn, robot, config, dt: float, value_term, parent: int, log_level: in
     threadpool_limits(limits=1)
     init_warp_quietly(log_level)
     try:
-        worker = PlannerWorker(build_planner(config.planner, ArmDynamics(robot), config.cost, config.planner_settings,
-                                             dt_ctrl=dt, value_term=value_term), config, dt)
+        dyn = ArmDynamics(robot)
+        worker = PlannerWorker(build_planner(config.planner, dyn, config.cost, config.planner_settings, dt_ctrl=dt,
+                                             value_term=value_term), config, dt, dyn)
     except DmpcError as e:
         conn.send(("error", str(e)))
         return

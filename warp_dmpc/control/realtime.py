@@ -242,6 +242,10 @@ class AsyncCascadeController(CascadeController):
             rs = self.runtime_stats
             rs.latency.append(self.clock() - sent)
             self.stats.solve_seconds.append(reply.seconds)
+            self.stats.payload_mass = reply.payload_mass
+            if reply.retime is not None:  # this reference retimed as the planner retimed its own (whatever the plan)
+                now, rate, span = reply.retime
+                self.reference = self.reference.retimed(reply.step, now, rate, self.hold, span)
             rs.late_plans += first > reply.step
             if reply.plan is not None and first > reply.step + (len(reply.plan) - 1) * self.hold:
                 rs.expired_plans += 1
@@ -324,7 +328,6 @@ class AsyncCascadeController(CascadeController):
             if self._braking is not None:  # holding: the task waits, the next plan takes it up where it paused
                 self._pause_reference(k + self.hold)
             request = self._request(k, x, ahead=self.hold if self._plan is not None else 0)
-            self._follow_retime(request)  # (the planner process retimes its own copy as it takes the request)
             request.stall, self._stall = self._stall, 0.0
             self.worker.send(request)
             self._outstanding = (request, self.clock())

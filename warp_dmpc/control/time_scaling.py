@@ -20,10 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive
+from warp_dmpc.core.config import ConfigError, check_non_negative, check_positive, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
-from warp_dmpc.dynamics.payload import PathRegressors
+from warp_dmpc.dynamics.payload import PathRegressors, PayloadEstimator
+
+RETIME_STAGES = 4  # a retimed reference is computed this many horizons ahead (and retimed again half way)
 
 
 @dataclass(frozen=True)
@@ -169,3 +171,70 @@ def next_rate(dyn: ArmDynamics, reference: JointReference, step: int, dt_stage: 
     allowed = float(np.min(bound + config.rate * ahead))  # (reaching a sample takes at least its path time)
     return now, float(np.clip(min(allowed, 1.0), max(now - config.rate * dt_stage, config.floor),
                               now + config.rise * dt_stage))
+
+
+def counted_torque(config) -> tuple[bool, bool]:
+    """(whether f_hat itself is evaluated on the path, whether a payload is identified from its compensation):
+    what a cascade's (`config`, a CascadeConfig) time scaling counts beyond the nominal model. Both need an
+    inner loop that learns, on a plan without f_hat in its model."""
+    adapts = config.inner.adapt and not config.learned_plan
+    return (adapts and config.torque_budget in ("learned", "learned-bounds"),
+            adapts and config.torque_budget == "payload")
+
+
+class PathRetimer:
+    """How a cascade's reference is retimed at each replan (`decide`), with what that carries over an episode:
+    the payload identified from the inner loop's f_hat compensation (the "payload" budget) and the low-passed
+    torque the model misses (`measured`). It runs beside the planner (control/planner_worker.py), so under the
+    real-time runtime in the planner's process, where its ~1 ms a replan costs the inner loop's period nothing;
+    a budget with f_hat itself on the path (`learned`) needs the inner loop's network, and runs in its process."""
+
+    def __init__(self, dyn: ArmDynamics, config, dt: float, learned=None):
+        """config: the cascade's (a CascadeConfig); dt: the control step; learned: f_hat of states [S, 2n] (the
+        learned budget's; None: the payload or the nominal budget, as `config.torque_budget` says)."""
+        self.dyn, self.config, self.learned = dyn, config, learned
+        self.hold = multiple_of("controller.dt_mpc", config.dt_mpc, dt, "control step")
+        self.span = RETIME_STAGES * (config.horizon + 1) * self.hold  # what a plan reads, with room for faults
+        self.payload = PayloadEstimator(dyn, config.payload) if counted_torque(config)[1] else None
+        self.counts_command = (learned is not None or self.payload is not None) and config.time_scaling.measured > 0.0
+        self._regressors: PathRegressors | None = None
+
+    def reset(self, reference: JointReference) -> None:
+        """A new episode along `reference`: nothing identified, nothing missed."""
+        self._unexplained = np.zeros(self.dyn.n)  # the low-passed torque the inner loop asked beyond this model's
+        if self.payload is not None:
+            self.payload.reset()
+            self._regressors = PathRegressors(self.dyn, source_path(reference))
+
+    def budget(self):
+        """(learned, payload): what the time scaling adds to the nominal model's torque now (f_hat on the path,
+        and the thetas [P, 4] it must carry, the identified one first; None where the budget does not count it)."""
+        return self.learned, (None if self.payload is None else self.payload.budgeted)
+
+    @property
+    def payload_mass(self) -> float:
+        """kg, the payload identified last (nan: none is)."""
+        return float("nan") if self.payload is None else self.payload.mass
+
+    def decide(self, reference: JointReference, step: int, seen=None, seen_time: float = 0.0,
+               command=None) -> tuple[float, float, int] | None:
+        """How `reference` is to be retimed from control step `step`: (its rate there, a stage later, the samples
+        retimed), or None where the rate stays and the retimed samples reach far enough. seen [4n]: the means of
+        (q, qd, qdd_d, f_hat) over the last `seen_time` s, the payload's sample; command [n]: the inner loop's mean
+        torque over the last stage (`measured`); None where there was none (the sign law's chatter averages out)."""
+        ts, dt_stage = self.config.time_scaling, self.config.dt_mpc
+        if self.payload is not None and seen is not None:
+            q, qd, qdd, f_hat = np.split(np.asarray(seen, dtype=np.float64), 4)
+            torque = -self.dyn.mass_matrix(q[None])[0] @ f_hat  # what the inner loop adds for f_hat
+            self.payload.update(q, qd, qdd, torque, seen_time)
+        learned, payload = self.budget()
+        offset = None
+        if self.counts_command and command is not None:  # what the model misses now, held ahead
+            missed = command - path_torque(self.dyn, reference, step, learned, payload, self._regressors)
+            self._unexplained += dt_stage / (ts.measured + dt_stage) * (missed - self._unexplained)
+            offset = self._unexplained
+        now, rate = next_rate(self.dyn, reference, step, dt_stage, ts, learned, offset, payload, self._regressors)
+        until = reference.valid_until
+        if rate == now and (until is None or step + self.span // 2 < until):
+            return None
+        return now, rate, self.span
