@@ -12,6 +12,8 @@
                                                          # default bench_control.json
     python scripts/results_tables.py realtime            # docs/results/realtime/*/metrics.json (dmpc evaluate
                                                          # --realtime): deadlines and tracking vs simulated time
+    python scripts/results_tables.py realtime-constraints  # docs/results/realtime/realtime_ghi (g, h, i at 1 ms
+                                                         # on the wall clock) against sim_ghi
 
 The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
 against this script's output by tests/test_readme.py; `--write` rewrites them in README.md.
@@ -232,9 +234,10 @@ def realtime_table() -> str:
     """`dmpc evaluate --realtime` on the UR5e's six scenarios (docs/results/realtime): per run and
     controller, the deadlines over all six episodes and the tracking against the same episodes in
     simulated time (the worst ratio of the six)."""
-    lines = ["| run | injected | controller | missed deadlines / periods | step p99 us, worst | late plans | steps on "
-             "the previous plan | holds | safe stops | steps past a limit | tube max | final RMS mm, worst "
-             "| final RMS / simulated time, worst | RMS / simulated time, worst |", "|" + "---|" * 14]
+    lines = ["| run | injected | controller | missed deadlines / periods | step p99 us, worst | after-step p99 us, "
+             "worst | late plans | steps on the previous plan | holds | safe stops | steps past a limit | tube max "
+             "| final RMS mm, worst | final RMS / simulated time, worst | RMS / simulated time, worst |",
+             "|" + "---|" * 15]
     for run, injected, baseline in REALTIME_RUNS:
         rows = json.loads((DOCS / "realtime" / run / "metrics.json").read_text())["rows"]
         sim = {(r["scenario"], r["controller"]): r
@@ -255,16 +258,45 @@ def realtime_table() -> str:
             ratio_rms = max(r["rms_mm"] / sim[(r["scenario"], controller)]["rms_mm"] for r in rs)
             tube = fmt(max(r["tube_max"] for r in rs)) if planned else ""
             lines.append(f"| {period:g} ms | {injected} | {controller} | {missed} / {periods} | "
-                         f"{max(r['step_p99_us'] for r in rs):.0f} | {total('late_plans')} | "
+                         f"{max(r['step_p99_us'] for r in rs):.0f} | {max(r['after_step_p99_us'] for r in rs):.0f} | "
+                         f"{total('late_plans')} | "
                          f"{total('previous_plan_steps')} | {total('holds')} | "
                          f"{sum(bool(r['safe_stop']) for r in rs) if planned else ''} | {limits} | {tube} | "
                          f"{fmt(max(r['final_rms_mm'] for r in rs))} | {ratio:.2f}x | {ratio_rms:.2f}x |")
     return "\n".join(lines)
 
 
+def realtime_constraints_table() -> str:
+    """`dmpc evaluate --realtime --scenarios g,h,i` on the UR5e at 1 ms (docs/results/realtime/realtime_ghi):
+    per scenario and controller, the deadlines, the steps past each limit, the saturation and the distance from
+    the path, against the same episode in simulated time (sim_ghi)."""
+    lines = ["| scenario | controller | missed deadlines / periods | after-step p99 us | late plans | tube resets | "
+             "steps past a limit (simulated time) | saturated % (simulated time) | RMS from the path mm "
+             "(simulated time) |", "|" + "---|" * 9]
+    rows = json.loads((DOCS / "realtime" / "realtime_ghi" / "metrics.json").read_text())["rows"]
+    sim = {(r["scenario"], r["controller"]): r
+           for r in json.loads((DOCS / "realtime" / "sim_ghi" / "metrics.json").read_text())["rows"]}
+    for r in rows:
+        if r["trial"] != 0:
+            continue
+        s = sim[(r["scenario"], r["controller"])]
+        planned = "late_plans" in r
+
+        def limits(row):
+            return sum(row.get(k, 0) for k in LIMIT_STEPS)
+
+        lines.append(f"| {r['scenario']} | {r['controller']} | {r['missed_deadlines']} / {r['periods']} | "
+                     f"{r['after_step_p99_us']:.0f} | {r['late_plans'] if planned else ''} | "
+                     f"{r['tube_resets'] if planned else ''} | {limits(r)} ({limits(s)}) | "
+                     f"{100 * r['saturation']:.2g} ({100 * s['saturation']:.2g}) | "
+                     f"{fmt(r['path_rms_mm'])} ({fmt(s['path_rms_mm'])}) |")
+    return "\n".join(lines)
+
+
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
           "constraints": constraints_table, "deep_value": deep_value_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
-          "tune": tune_table, "check": check_table, "control": control_table, "realtime": realtime_table}
+          "tune": tune_table, "check": check_table, "control": control_table, "realtime": realtime_table,
+          "realtime-constraints": realtime_constraints_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
 
