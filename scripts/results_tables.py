@@ -12,7 +12,7 @@
                                                          # default bench_control.json
     python scripts/results_tables.py realtime            # docs/results/realtime/*/metrics.json (dmpc evaluate
                                                          # --realtime): deadlines and tracking vs simulated time
-    python scripts/results_tables.py realtime-constraints  # docs/results/realtime/realtime_ghi (g, h, i at 1 ms
+    python scripts/results_tables.py realtime_constraints  # docs/results/realtime/realtime_ghi (g, h, i at 1 ms
                                                          # on the wall clock) against sim_ghi
 
 The README's tables between `<!-- results: WHICH ARGS -->` and `<!-- end results -->` are checked
@@ -296,7 +296,7 @@ def realtime_constraints_table() -> str:
 TABLES = {"mpc": mpc_table, "bench": bench_table, "sweep": sweep_table, "evaluate": evaluate_table,
           "constraints": constraints_table, "deep_value": deep_value_table, "montecarlo": montecarlo_table, "gradients": gradients_table,
           "tune": tune_table, "check": check_table, "control": control_table, "realtime": realtime_table,
-          "realtime-constraints": realtime_constraints_table}
+          "realtime_constraints": realtime_constraints_table}
 MARKER = re.compile(r"(<!-- results: (\w+)([^>]*?) -->\n)(.*?)(\n?<!-- end results -->)", re.S)  # body may be empty
 
 

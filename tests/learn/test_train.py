@@ -468,6 +468,14 @@ def test_value_training_resumes_to_the_same_bits(dataset_a, dyn, tmp_path):
     assert (tmp_path / "a" / "fig_value.png").exists() and (tmp_path / "a" / "metrics_vhat.csv").exists()
     with pytest.raises(ck.CheckpointError, match="already exists"):
         train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "a")
+    # the tube it learned in (the deep MPC's default without one) is recorded, and a resume in another refused
+    assert a.meta["config"]["tube"] == {"rho": 0.1, "w_bar": 0.05}
+    with pytest.raises(ConfigError, match="another tube"):
+        train_value(dataset_a, dyn, cfg, out_dir=tmp_path / "b", resume=True, tube=(0.1, 0.0855))
+    # in the tube f_hat's checkpoint stored (dmpc train passes it): the planner V_hat learns is tightened by it
+    tubed = train_value(dataset_a, dyn, change(cfg, rounds=1), out_dir=tmp_path / "c", tube=(0.1, 0.0855))
+    assert tubed["learner"].cost.w_bar == 0.0855 and tubed["learner"].mpc.cost_config.w_bar == 0.0855
+    assert ck.load_checkpoint(tmp_path / "c" / "vhat.ckpt").meta["config"]["tube"] == {"rho": 0.1, "w_bar": 0.0855}
 
 
 @pytest.mark.slow

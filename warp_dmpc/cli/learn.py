@@ -46,7 +46,7 @@ def train(
     from warp_dmpc.dynamics.arm import ArmDynamics
     from warp_dmpc.jobs.tube import dataset_tube, recorded
     from warp_dmpc.learn.train import FHatTrainConfig, ValueTrainConfig, train_fhat, train_value
-    from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset
+    from warp_dmpc.planning.constants import TUBE_QUANTILE, constants_from_dataset, stored_tube
     from warp_dmpc.robots import dataset_robot
 
     if resume and overwrite:
@@ -89,6 +89,7 @@ def train(
                 vtask = progress.add_task("V_hat round", total=value_rounds, info="")
                 vcfg = ValueTrainConfig(rounds=value_rounds, horizon=value_horizon, seed=seed)
                 value = train_value(ds, dyn, vcfg, out_dir=out, resume=resume, overwrite=overwrite,
+                                    tube=stored_tube(result.constants),  # (the tube the deep MPC will plan in)
                                     on_round=lambda r, m: progress.update(
                                         vtask, completed=r, info=f"loss {m['loss']:.3g}, held-out error {m['eval_error_rad']:.4g} rad"))
     best = result.best_epoch

@@ -39,7 +39,7 @@ from warp_dmpc.jobs.reporting import out_dir, plot_tracking_errors
 from warp_dmpc.jobs.video import render_episode
 from warp_dmpc.learn.checkpoint import checkpoint_flange
 from warp_dmpc.learn.train import VALUE_CHECKPOINT, FHatTrainConfig, load_fhat, load_vhat
-from warp_dmpc.planning.constants import TUBE_SOURCE
+from warp_dmpc.planning.constants import stored_tube
 from warp_dmpc.robots.model import RobotModel
 from warp_dmpc.sim.episode import EpisodeSpec, run_episode, scenario_controller
 from warp_dmpc.sim.metrics import episode_metrics, flange_error
@@ -174,10 +174,7 @@ NO_RESERVE = "deep-mpc, no payload reserve"  # its payload budget with the paylo
 def _checkpoint_tube(ck) -> tuple[float, float] | None:
     """(rho, w_bar) of the tube `dmpc train` stored with f_hat, or None when it stored none (the
     constants were not estimated, or with another procedure than the tube's)."""
-    c = ck.meta.get("constants")
-    if not c or c.get("procedure", {}).get("w_bar", {}).get("source") != TUBE_SOURCE:
-        return None
-    return float(c["rho"]), float(c["w_bar"])
+    return stored_tube(ck.meta.get("constants"))
 
 
 @dataclass

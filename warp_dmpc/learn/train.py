@@ -451,7 +451,8 @@ VALUE_CHECKPOINT = "vhat.ckpt"
 class ValueTrainConfig:
     """Algorithm 1 in `dmpc train`: `rounds` of (fit, evaluate on held-out episodes, online
     episodes), after a first collection from the dataset's own states. V_hat learns the cost-to-go
-    of the planner it will serve, with the deep MPC's cost and tube (planning.cost.cascade_cost): `planner`
+    of the planner it will serve, with the deep MPC's cost (planning.cost.cascade_cost) and the tube f_hat's
+    checkpoint stored (train_value's `tube`): `planner`
     "sqp" (the deep MPC's, which takes V_hat's quadratic form exactly) or "gradient"."""
 
     rounds: int = 3
@@ -520,12 +521,15 @@ def _stage_starts(ds, episodes: list[int], hold: int, count: int, need: int, rng
 
 def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrainConfig(), value=None,
                 out_dir: str | os.PathLike = ".", *, resume: bool = False, overwrite: bool = False,
-                on_round: Callable[[int, dict], None] | None = None) -> dict:
+                on_round: Callable[[int, dict], None] | None = None, tube: tuple[float, float] | None = None) -> dict:
     """V_hat by Algorithm 1 (learn.value.ValueLearner) from the dataset's states, then online episodes
     on the nominal model; `out_dir/vhat.ckpt` after every round (atomic: the value and target
     networks, Adam's state, the replay buffer, the fit's RNG), `metrics_vhat.csv` and
     `fig_value.png`. Resumed, a run ends with the same bits as an uninterrupted one: every random
-    choice is a function of the seed and the round, or lives in the checkpoint."""
+    choice is a function of the seed and the round, or lives in the checkpoint. tube: (rho, w_bar)
+    of the tube the deep MPC will plan in (the one `dmpc train` stored with f_hat, which `dmpc evaluate
+    --checkpoint` plans in): V_hat learns the cost-to-go of that planner, tightened as it will be
+    (None: the deep MPC's default tube, planning.cost.cascade_cost)."""
 
     config.validate()
     value = ValueConfig(seed=config.seed) if value is None else value
@@ -545,6 +549,8 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
         solver = config.planner_settings()
         hold = int(round(solver.dt_mpc / float(ds.attrs["dt_ctrl"])))
         cost = cascade_cost()  # the deep MPC's cost and tube
+        if tube is not None:
+            cost = replace(cost, rho=float(tube[0]), w_bar=float(tube[1]))
         learner = ValueLearner(dyn, value, cost, solver, planner=config.planner)
         train_eps, val_eps = split_episodes(ds, 0.25)
         need = config.horizon + config.replans + 2
@@ -554,13 +560,17 @@ def train_value(dataset, dyn: ArmDynamics, config: ValueTrainConfig = ValueTrain
                                             np.random.default_rng([config.seed, 1]), learner.mpc)
         losses, errors, start, restored = [], [], 0, False
         data_sha = ck.dataset_sha256(ds)
-        configs = {"vhat": to_dict(config), "value": to_dict(value)}
+        configs = {"vhat": to_dict(config), "value": to_dict(value),
+                   "tube": {"rho": cost.rho, "w_bar": cost.w_bar}}
         if resume and path.exists():
             c = ck.load_checkpoint(path, expect_robot=dyn.robot.name, expect_kind="vhat")
             ck.check_dataset(c.meta, ds, where)
             if {k: v for k, v in c.meta["config"]["vhat"].items() if k != "rounds"} != \
                     {k: v for k, v in configs["vhat"].items() if k != "rounds"} or c.meta["config"]["value"] != configs["value"]:
                 raise ConfigError(f"cannot resume {where}: it was trained with another value config")
+            if c.meta["config"].get("tube", configs["tube"]) != configs["tube"]:
+                raise ConfigError(f"cannot resume {where}: it was trained in another tube "
+                                  f"({c.meta['config']['tube']}, now {configs['tube']})")
             start, restored = int(c.meta["progress"]["round"]), True
             _restore_learner(learner, c, where)
             losses, errors = c.tensors["metrics/loss"].tolist(), c.tensors["metrics/eval_error"].tolist()

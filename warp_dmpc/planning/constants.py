@@ -367,6 +367,14 @@ TUBE_QUANTILE = 0.99  # of the closed loop's deviations: the tube covers all but
 TUBE_SOURCE = "the closed loop's deviation from its reference"  # w_bar's procedure, as the checkpoint records it
 
 
+def stored_tube(constants: dict | None) -> tuple[float, float] | None:
+    """(rho, w_bar) of the cascade's tube in constants as a checkpoint stores them (RobustConstants as a
+    dict), or None where there are none or w_bar came by another procedure than the tube's."""
+    if not constants or constants.get("procedure", {}).get("w_bar", {}).get("source") != TUBE_SOURCE:
+        return None
+    return float(constants["rho"]), float(constants["w_bar"])
+
+
 def tube_w_bar(deviations, p_q: float, p_qd: float, p_x: float = 0.0, quantile: float = TUBE_QUANTILE
                ) -> tuple[float, dict]:
     """w_bar of the cascade's tube: the `quantile` of ||x - x_ref||_P over a closed loop's stages,
