@@ -226,7 +226,6 @@ class CascadeController:
         self._next_replan = 0
         self._f_hat_sum, self._f_hat_steps = np.zeros(self.n), 0  # the inner loop's f_hat since the last replan
         self._command_sum, self._command_steps = np.zeros(self.n), 0  # the inner loop's torque since then
-        self._unexplained = np.zeros(self.n)  # the low-passed torque it asked beyond the time scaling's model
         self._seen = np.zeros(4 * self.n)  # sums since the last request of q, qd, qdd_d and f_hat: the payload's data
         self._seen_steps = 0
         if self._retimer is not None:
