@@ -92,6 +92,14 @@ def test_the_estimate_recovers_a_payload_from_the_torque_it_needs(robots, cpu_dy
             est.update(ref.q[k], ref.qd[k], ref.qdd[k], -2.0 * np.eye(robot.n)[joint], 0.01)
         reach = np.linalg.norm(est.theta[1:]) / est.mass
         assert est.mass > 0.01 and reach <= 0.2 and reach == pytest.approx(0.2, rel=1e-5)
+    # a torque no payload the arm is rated for makes (a 40 kg payload's, 8x the UR5e's 5): bounded at 3x
+    # the rated mass, the centre of mass as fitted
+    est.reset()
+    for k, tau in zip(idx, need):
+        est.update(ref.q[k], ref.qd[k], ref.qdd[k], 8.0 * tau, 0.01)
+    assert est.mass == pytest.approx(15.0, rel=1e-12) and abs(est.theta[3] / est.mass - 0.05) < 0.002
+    with pytest.raises(ConfigError, match="payload.max_mass"):
+        PayloadEstimateConfig(max_mass=0.0).validate()
     with pytest.raises(ConfigError, match="payload.window"):
         PayloadEstimateConfig(window=0.0).validate()
     with pytest.raises(ConfigError, match="payload.reach"):

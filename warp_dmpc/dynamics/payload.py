@@ -65,6 +65,12 @@ class PayloadEstimateConfig:
     # excited only by the flange's turning, and unbounded, the fit explained a torque step at a pick (Panda, e) or
     # a force on another link with a centre of mass metres out (-63 m), whose torque on the path ahead then
     # slowed a path the arm had the torque for
+    max_mass: float = 3.0  # share of the arm's rated payload (RobotModel.rated_payload) the identified mass is
+    # bounded by (its centre of mass kept): three times what the maker rates the arm for is no payload it carries
+    # but a force elsewhere fitted as one. Unbounded, the 320 N push of the sweep's 8x on scenario a was fitted as
+    # 17.2 kg on the UR5e's flange and the path slowed to 0.35 of its speed, where the arm had the torque for it
+    # (0.025 mm in the final window with the bound, 98 mm behind the reference's time without); the built-in
+    # episodes a-i (nominal, and g-i's randomised trials) identify at most 1.67x the rated payload
     reserve: float = 1.0  # share of the arm's rated payload (RobotModel.rated_payload, in `dmpc robots`) the torque
     # budget keeps for a payload not yet seen: the path must keep every limit both with the payload identified and
     # with this mass on the flange (0: with the identified one alone, which learns of a pick only after it, as the
@@ -73,7 +79,7 @@ class PayloadEstimateConfig:
     # flange's six axis directions: every payload up to the mass, centred within this 1-norm of the flange, is kept
 
     def validate(self, where: str = "payload") -> None:
-        check_positive(where, window=self.window, reach=self.reach)
+        check_positive(where, window=self.window, reach=self.reach, max_mass=self.max_mass)
         check_non_negative(where, reserve=self.reserve, reserve_offset=self.reserve_offset)
         if not self.regularisation >= 0:
             raise ConfigError(f"{where}.regularisation: must be >= 0, got {self.regularisation}")
@@ -87,6 +93,7 @@ class PayloadEstimator:
 
     def __init__(self, dyn: ArmDynamics, config: PayloadEstimateConfig | None = None):
         self.dyn, self.config = dyn, config or PayloadEstimateConfig()
+        self._max_mass = self.config.max_mass * dyn.robot.rated_payload
         mass, out = self.config.reserve * dyn.robot.rated_payload, self.config.reserve_offset
         offsets = np.concatenate([np.zeros((1, 3)), out * np.eye(3), -out * np.eye(3)])  # [7, 3]
         # the reserve's thetas (m, m c): fixed by the config and the arm, so made once
@@ -151,6 +158,8 @@ class PayloadEstimator:
                     break
         if theta[0] <= 0.0:  # no negative mass: the torque then holds no payload
             return np.zeros(PARAMETERS)
+        if theta[0] > self._max_mass:  # (m c scaled with m: the centre of mass as fitted)
+            theta = theta * (self._max_mass / theta[0])
         return theta
 
     @property
