@@ -29,7 +29,7 @@ from warp_dmpc.control.adaptive import AdaptiveDynamicInversion, DynamicInversio
 from warp_dmpc.control.base import StepInfo, check_reference_step
 from warp_dmpc.control.plan_following import FollowedPlan, reference_at
 from warp_dmpc.control.planner_worker import PlannerWorker, PlanReply, PlanRequest
-from warp_dmpc.control.time_scaling import PathRetimer, TimeScalingConfig, counted_torque
+from warp_dmpc.control.time_scaling import PathRetimer, TimeScalingConfig, counted_torque, counts_command
 from warp_dmpc.core.config import ConfigError, multiple_of
 from warp_dmpc.core.reference import JointReference
 from warp_dmpc.dynamics.arm import ArmDynamics
@@ -205,8 +205,7 @@ class CascadeController:
         # the time scaling runs beside the planner (the worker's), unless it evaluates f_hat on the path: here then
         self._retimer = (PathRetimer(dyn, config, self.dt, learned=partial(network_forward, self.inner.net))
                          if self._learned_scaling and config.time_scaling.enabled else None)
-        self._counts_command = ((self._learned_scaling or self._payload_counted)
-                                and config.time_scaling.measured > 0.0)
+        self._counts_command = counts_command(config)
 
     def _start_planner(self, dyn: ArmDynamics, net, value_term):
         """What answers the plan requests: here a worker called within `step` (simulated time)."""

@@ -182,6 +182,12 @@ def counted_torque(config) -> tuple[bool, bool]:
             adapts and config.torque_budget == "payload")
 
 
+def counts_command(config) -> bool:
+    """Whether a cascade's time scaling holds the torque its inner loop asks beyond the model (`measured`):
+    only with a learned part of the budget to measure it against."""
+    return any(counted_torque(config)) and config.time_scaling.measured > 0.0
+
+
 class PathRetimer:
     """How a cascade's reference is retimed at each replan (`decide`), with what that carries over an episode:
     the payload identified from the inner loop's f_hat compensation (the "payload" budget) and the low-passed
@@ -196,7 +202,7 @@ class PathRetimer:
         self.hold = multiple_of("controller.dt_mpc", config.dt_mpc, dt, "control step")
         self.span = RETIME_STAGES * (config.horizon + 1) * self.hold  # what a plan reads, with room for faults
         self.payload = PayloadEstimator(dyn, config.payload) if counted_torque(config)[1] else None
-        self.counts_command = (learned is not None or self.payload is not None) and config.time_scaling.measured > 0.0
+        self.counts_command = counts_command(config)
         self._regressors: PathRegressors | None = None
 
     def reset(self, reference: JointReference) -> None:

@@ -131,7 +131,8 @@ def _controllers(config: EvaluateConfig, robot: RobotModel, checkpoint) -> tuple
         value = (load_vhat(vhat, expect_robot=robot.name, expect_flange=robot.flange_frame)[:2]
                  if config.value and vhat.exists() else None)
     every = configure(config.controller, network)
-    tube = _checkpoint_tube(ck) if checkpoint is not None and config.constants else None
+    # (rho, w_bar) of the tube `dmpc train` stored with f_hat (None: none, or by another procedure)
+    tube = stored_tube(ck.meta.get("constants")) if checkpoint is not None and config.constants else None
     if tube is not None:  # every cascade plans in the tube the checkpoint's data measured
         every = {name: replace(c, cost=replace(c.cost, rho=tube[0], w_bar=tube[1])) if isinstance(c, CascadeConfig) else c
                  for name, c in every.items()}
@@ -169,12 +170,6 @@ NO_VALUE = "deep-mpc, no V_hat"  # the deep MPC's planner and horizon without th
 NOMINAL_BUDGET = "deep-mpc, nominal budget"  # its time scaling blind to f_hat's compensation (torque_budget)
 LEARNED_BUDGET = "deep-mpc, learned budget"  # its time scaling with f_hat itself on the path, not the payload identified
 NO_RESERVE = "deep-mpc, no payload reserve"  # its payload budget with the payload identified alone, not the rated reserve
-
-
-def _checkpoint_tube(ck) -> tuple[float, float] | None:
-    """(rho, w_bar) of the tube `dmpc train` stored with f_hat, or None when it stored none (the
-    constants were not estimated, or with another procedure than the tube's)."""
-    return stored_tube(ck.meta.get("constants"))
 
 
 @dataclass
